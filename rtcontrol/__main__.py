@@ -1,0 +1,5 @@
+import sys
+
+from rtcontrol.cli import main
+
+sys.exit(main())

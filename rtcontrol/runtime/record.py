@@ -1,0 +1,73 @@
+"""The fixed-size per-cycle record the loop hands to the logger.
+
+One numpy structured dtype, packed little-endian, so the loop copies a few hundred bytes into a
+shared-memory slot and the writer process does all encoding. The field list is the log's
+contract: the MCAP channels (`/cycle`, `/drives`, `/estimate`, `/reference`, `/control`) are
+views of it. Everything the tick needs to be replayed (its inputs) is in here too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+RECORD_VERSION = 1
+
+RECORD_DTYPE = np.dtype([
+    # /cycle: timing
+    ("cycle", "<u8"),
+    ("t_ns", "<i8"),              # the cycle's deadline on the loop clock (monotonic or fake), ns
+    ("wall_ns", "<i8"),           # wall clock at wake, ns since the epoch
+    ("lateness_ns", "<i8"),       # wake time - deadline
+    ("phase_ns", "<i4", (5,)),    # after SYNC sent, feedback in, estimate, control+safety, RPDO sent (from wake)
+    ("overruns", "<u4"),          # cumulative cycles whose work ran past the next deadline
+    ("skipped", "<u4"),           # cumulative periods skipped after overruns
+    # inputs of the tick (enough to replay it)
+    ("command", "u1"),            # operator command applied this cycle (runtime.tick.Command), 0 = none
+    ("q1M", "<f8", (4,)),         # measured drive angles, rad
+    ("tau_actual", "<f8", (4,)),  # N m, joint side
+    ("fresh", "u1", (4,)),        # TPDO1 of this SYNC received
+    ("drive_state", "u1", (4,)),  # runtime.io.DriveState
+    ("fault_flags", "<u2"),       # bitmask of supervision inputs (runtime.tick.Flag)
+    # /drives: raw drive words (log only)
+    ("counts", "<i4", (4,)),
+    ("statusword", "<u2", (4,)),
+    ("controlword", "<u2", (4,)),
+    ("tau_raw", "<i2", (4,)),
+    # outputs and internals of the tick
+    ("state", "u1"),              # runtime.tick.State
+    ("reason", "<u2"),            # safe-stop reason (runtime.tick.Reason), 0 = none
+    ("request", "u1"),            # runtime.io.DriveRequest sent
+    ("missed", "<u2"),            # consecutive cycles with missing feedback
+    ("q1M_dot", "<f8", (4,)),     # rad/s used by the estimator
+    ("tau_cmd", "<f8", (4,)),     # N m commanded
+    # /estimate
+    ("x_est", "<f8", (3,)),
+    ("xd_est", "<f8", (3,)),
+    ("residual", "<f8", (4,)),    # q1M - q1(x_est), rad
+    ("residual_n", "<f8"),        # fourth-encoder residual along the null direction of J1^T, counts
+    ("dk_iterations", "<i2"),     # Newton iterations (0 for the feedback form)
+    ("dk_error", "<f8"),          # |q1M - q1(x)| feedback error norm, rad
+    # /reference
+    ("traj_t", "<f8"),            # time along the loaded trajectory, s
+    ("x_ref", "<f8", (3,)),
+    ("xd_ref", "<f8", (3,)),
+    ("xdd_ref", "<f8", (3,)),
+    # /control
+    ("err", "<f8", (3,)),         # x_ref - x_est
+    ("wrench", "<f8", (3,)),      # commanded (F_x, F_y, M_psi) in N, N, N m
+    ("preload", "<f8"),           # null-space preload lambda, N m
+    ("saturated", "u1"),
+    ("scale", "<f8"),             # wrench scale applied to fit the torque limits (1 = none)
+    ("compute_ns", "<i4"),        # tick compute time
+    # ground truth (emulator in-process only; NaN on a real robot)
+    ("x_true", "<f8", (3,)),
+], align=False)
+
+RECORD_SIZE = RECORD_DTYPE.itemsize
+
+
+def empty_record() -> np.ndarray:
+    """A zeroed record (shape (), so fields index as rec['x_est'])."""
+    rec = np.zeros((), dtype=RECORD_DTYPE)
+    rec["x_true"] = np.nan
+    return rec
