@@ -71,3 +71,11 @@ def empty_record() -> np.ndarray:
     rec = np.zeros((), dtype=RECORD_DTYPE)
     rec["x_true"] = np.nan
     return rec
+
+
+# Fields the tick reads (its inputs) and the fields it computes (compared by `replay --rerun`).
+INPUT_FIELDS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive_state",
+                "fault_flags", "counts", "statusword")
+OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "x_est", "xd_est",
+                 "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
+                 "xdd_ref", "err", "wrench", "preload", "saturated", "scale")
