@@ -61,6 +61,12 @@ RECORD_DTYPE = np.dtype([
     ("compute_ns", "<i4"),        # tick compute time
     # ground truth (emulator in-process only; NaN on a real robot)
     ("x_true", "<f8", (3,)),
+    # tick state carried from cycle to cycle (so any record restores the tick: the file snapshot)
+    ("traj_rate", "<f8"),         # time-scaling rate of the reference (1 = nominal, 0 = stopped)
+    ("traj_phase", "u1"),         # 0 none, 1 move-to-start, 2 trajectory
+    ("x_hold", "<f8", (3,)),      # pose held when not moving
+    ("state_cycles", "<u4"),      # cycles spent in the current state
+    ("sat_cycles", "<u4"),        # consecutive cycles with saturated torques
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -78,4 +84,5 @@ INPUT_FIELDS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive
                 "fault_flags", "counts", "statusword")
 OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "x_est", "xd_est",
                  "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
-                 "xdd_ref", "err", "wrench", "preload", "saturated", "scale")
+                 "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
+                 "traj_phase", "x_hold", "state_cycles", "sat_cycles")
