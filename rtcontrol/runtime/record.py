@@ -8,6 +8,9 @@ views of it. Everything the tick needs to be replayed (its inputs) is in here to
 
 from __future__ import annotations
 
+import math
+import struct
+
 import numpy as np
 
 RECORD_VERSION = 1
@@ -86,3 +89,64 @@ OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "
                  "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
                  "traj_phase", "x_hold", "state_cycles", "sat_cycles")
+
+
+def _build_io_class() -> tuple[type, struct.Struct, object, object]:
+    """TickIO (one attribute per record field: scalars, lists for arrays) and fast pack/unpack.
+
+    Generated from RECORD_DTYPE so the dtype stays the single source of truth; `pack(buf, off, io)`
+    is one struct.pack_into call, cheap enough for the loop thread.
+    """
+    codes = {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i", "u8": "Q", "i8": "q",
+             "f8": "d", "f4": "f"}
+    fmt = "<"
+    pack_args, unpack_lines = [], []
+    names, defaults = [], {}
+    pos = 0
+    for name in RECORD_DTYPE.names or ():
+        sub = RECORD_DTYPE.fields[name][0]  # type: ignore[index]
+        base = sub.base if sub.shape else sub
+        code = codes[base.str.lstrip("<>|=")]
+        count = int(np.prod(sub.shape)) if sub.shape else 1
+        fmt += (str(count) if count > 1 else "") + code
+        names.append(name)
+        zero = 0.0 if code in "df" else 0
+        if sub.shape:
+            defaults[name] = [zero] * count
+            pack_args.append(f"*o.{name}")
+            unpack_lines.append(f"    o.{name}[:] = v[{pos}:{pos + count}]")
+        else:
+            defaults[name] = zero
+            pack_args.append(f"o.{name}")
+            unpack_lines.append(f"    o.{name} = v[{pos}]")
+        pos += count
+    st = struct.Struct(fmt)
+    assert st.size == RECORD_DTYPE.itemsize, (st.size, RECORD_DTYPE.itemsize)
+
+    def init(self: object) -> None:
+        for n, d in defaults.items():
+            setattr(self, n, list(d) if isinstance(d, list) else d)
+        self.x_true[:] = [math.nan] * 3  # type: ignore[attr-defined]
+
+    cls = type("TickIO", (), {"__slots__": tuple(names), "__init__": init,
+                               "__doc__": "One cycle's values, field for field as RECORD_DTYPE."})
+    src = ("def pack(buf, off, o):\n    S.pack_into(buf, off, " + ", ".join(pack_args) + ")\n"
+           "def unpack(buf, off, o):\n    v = S.unpack_from(buf, off)\n" + "\n".join(unpack_lines) + "\n")
+    ns: dict[str, object] = {"S": st}
+    exec(compile(src, "<record pack>", "exec"), ns)  # generated once at import, for speed
+    return cls, st, ns["pack"], ns["unpack"]
+
+
+TickIO, RECORD_STRUCT, pack_io, unpack_io = _build_io_class()
+
+
+def io_to_record(io: object) -> np.ndarray:
+    buf = bytearray(RECORD_SIZE)
+    pack_io(buf, 0, io)  # type: ignore[operator]
+    return np.frombuffer(bytes(buf), dtype=RECORD_DTYPE)[0]
+
+
+def record_to_io(rec: np.ndarray | np.void, io: object | None = None) -> object:
+    out = io if io is not None else TickIO()
+    unpack_io(np.asarray(rec, dtype=RECORD_DTYPE).tobytes(), 0, out)  # type: ignore[operator]
+    return out
