@@ -378,3 +378,19 @@ def request(path: str | os.PathLike[str], line: str, timeout: float = 10.0) -> s
     if not text:
         raise ConnectionError(f"{os.fspath(path)}: connection closed without a reply")
     return text
+
+
+DEFAULT_SOCKET = "/run/rtcontrol/control.sock"
+
+
+def daemon_socket_path(env: dict[str, str] | os._Environ[str] | None = None) -> str:
+    """Where the daemon listens without --socket: systemd's $RUNTIME_DIRECTORY, else DEFAULT_SOCKET."""
+    env = os.environ if env is None else env
+    runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    return os.path.join(runtime, "control.sock") if runtime else DEFAULT_SOCKET
+
+
+def client_socket_path(env: dict[str, str] | os._Environ[str] | None = None) -> str:
+    """Where `rtcontrol ctl` connects without --socket: $RTCONTROL_SOCKET, else DEFAULT_SOCKET."""
+    env = os.environ if env is None else env
+    return env.get("RTCONTROL_SOCKET") or DEFAULT_SOCKET
