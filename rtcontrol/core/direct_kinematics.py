@@ -202,13 +202,16 @@ class StartupResult:
     """Outcome of `startup_pose`.
 
     ok: exactly one distinct solution in the configured working mode was found; x: that pose
-    (None unless ok); solutions: all distinct mode-matching poses; other_mode: converged poses
-    whose drive angles need another elbow side (the mechanism is not assembled as configured,
-    or an encoder is off by a lot); drive_residual: q1M - q1(x) (rad) at x; reason: why not ok.
+    (None unless ok); result: the Newton result that found it; solutions: all distinct
+    mode-matching poses; other_mode: converged poses whose drive angles need another elbow side
+    (the mechanism is not assembled as configured, or an encoder is off by a lot);
+    drive_residual: q1M - q1(x) (rad) at x; in_workspace: x inside the workspace box;
+    reason: why not ok (or a warning when ok but outside the box).
     """
 
     ok: bool
     x: tuple[float, float, float] | None
+    result: DKResult | None = None
     solutions: list[tuple[float, float, float]] = field(default_factory=list)
     other_mode: list[tuple[float, float, float]] = field(default_factory=list)
     drive_residual: list[float] | None = None
@@ -245,8 +248,9 @@ def startup_pose(kin: Kinematics, q1M: Sequence[float],
     """
     q = [float(v) for v in q1M]
     if len(q) != 4 or not all(math.isfinite(v) for v in q):
-        return StartupResult(False, None, reason=f"q1M must be 4 finite angles, got {list(q1M)!r}")
+        return StartupResult(False, None, None, reason=f"q1M must be 4 finite angles, got {list(q1M)!r}")
     found: list[tuple[float, float, float]] = []
+    results: list[DKResult] = []
     other: list[tuple[float, float, float]] = []
     for seed in seeds if seeds is not None else default_seeds(kin):
         res = newton(kin, q, seed, tol=tol, max_iter=max_iter)
@@ -261,16 +265,17 @@ def startup_pose(kin: Kinematics, q1M: Sequence[float],
             continue
         if max(abs(q[i] - q_ik[i]) for i in range(4)) <= mode_tol:
             found.append(x)
+            results.append(res)
         else:
             other.append(x)
     if len(found) != 1:
         reason = ("no solution in the configured working mode" if not found
                   else f"{len(found)} distinct poses fit the encoders (assembly ambiguous)")
-        return StartupResult(False, None, found, other, reason=reason)
+        return StartupResult(False, None, None, found, other, reason=reason)
     x = found[0]
     q_ik = kin.ik(x[0], x[1], x[2], q_ref=q)
     inside = kin.params.limits.in_workspace(*x)
-    return StartupResult(True, x, found, other, [q[i] - q_ik[i] for i in range(4)], inside,
+    return StartupResult(True, x, results[0], found, other, [q[i] - q_ik[i] for i in range(4)], inside,
                          "" if inside else "pose outside the workspace box")
 
 
