@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import struct
+from typing import Any
 
 import numpy as np
 
@@ -21,7 +22,7 @@ RECORD_DTYPE = np.dtype([
     ("t_ns", "<i8"),              # the cycle's deadline on the loop clock (monotonic or fake), ns
     ("wall_ns", "<i8"),           # wall clock at wake, ns since the epoch
     ("lateness_ns", "<i8"),       # wake time - deadline
-    ("phase_ns", "<i4", (5,)),    # after SYNC sent, feedback in, estimate, control+safety, RPDO sent (from wake)
+    ("phase_ns", "<i4", (5,)),    # from wake: SYNC sent, feedback in, estimate, control, RPDO sent
     ("overruns", "<u4"),          # cumulative cycles whose work ran past the next deadline
     ("skipped", "<u4"),           # cumulative periods skipped after overruns
     # inputs of the tick (enough to replay it)
@@ -91,7 +92,7 @@ OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "
                  "traj_phase", "x_hold", "state_cycles", "sat_cycles")
 
 
-def _build_io_class() -> tuple[type, struct.Struct, object, object]:
+def _build_io_class() -> tuple[Any, struct.Struct, Any, Any]:
     """TickIO (one attribute per record field: scalars, lists for arrays) and fast pack/unpack.
 
     Generated from RECORD_DTYPE so the dtype stays the single source of truth; `pack(buf, off, io)`
@@ -101,7 +102,8 @@ def _build_io_class() -> tuple[type, struct.Struct, object, object]:
              "f8": "d", "f4": "f"}
     fmt = "<"
     pack_args, unpack_lines = [], []
-    names, defaults = [], {}
+    names: list[str] = []
+    defaults: dict[str, Any] = {}
     pos = 0
     for name in RECORD_DTYPE.names or ():
         sub = RECORD_DTYPE.fields[name][0]  # type: ignore[index]
@@ -137,16 +139,19 @@ def _build_io_class() -> tuple[type, struct.Struct, object, object]:
     return cls, st, ns["pack"], ns["unpack"]
 
 
+TickIO: Any
+pack_io: Any
+unpack_io: Any
 TickIO, RECORD_STRUCT, pack_io, unpack_io = _build_io_class()
 
 
-def io_to_record(io: object) -> np.ndarray:
+def io_to_record(io: Any) -> np.ndarray:
     buf = bytearray(RECORD_SIZE)
     pack_io(buf, 0, io)  # type: ignore[operator]
     return np.frombuffer(bytes(buf), dtype=RECORD_DTYPE)[0]
 
 
-def record_to_io(rec: np.ndarray | np.void, io: object | None = None) -> object:
+def record_to_io(rec: np.ndarray | np.void, io: Any = None) -> Any:
     out = io if io is not None else TickIO()
     unpack_io(np.asarray(rec, dtype=RECORD_DTYPE).tobytes(), 0, out)  # type: ignore[operator]
     return out

@@ -1,0 +1,682 @@
+"""One control cycle as a pure function of (state, inputs, t, Ts).
+
+`Tick.step(io)` reads the input fields of a `TickIO` (measured drive angles, freshness, drive
+states, supervision flags, the operator command) and writes the outputs (estimate, reference,
+wrench, torques, drive request, state). All state carried from one cycle to the next is also in the
+record, so `restore(record)` puts a fresh Tick exactly where the logged one was: that is what makes
+a log replay bit for bit and lets each rotated log file start from a snapshot.
+
+State machine (design.md 4):
+    IDLE --enable--> ENABLING --all drives enabled--> HOLDING --start--> MOVING (--pause--> PAUSED)
+    MOVING --end--> HOLDING;  stop: MOVING -> STOPPING (brake along the path) -> HOLDING
+    disable: HOLDING -> DISABLING -> IDLE;  fault: -> STOPPING/DISABLING -> SAFE_STOPPED --reset--> IDLE
+Faults that leave the feedback valid brake in operational space along the path (the reference is
+time-scaled down to rest, so the platform stays on the path), hold, then disable. Faults that make
+the feedback invalid quick-stop the drives at once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from enum import IntEnum, IntFlag
+from typing import Any
+
+from rtcontrol.core import safety
+from rtcontrol.core.control import ComputedTorqueController, ProportionalController
+from rtcontrol.core.distribution import distribute
+from rtcontrol.core.dynamics import Dynamics, ModelTerms
+from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.kinematics import Kinematics, Unreachable
+from rtcontrol.core.smallmath import null_jt, sigma_min43
+from rtcontrol.runtime.controller_config import ControllerConfig
+from rtcontrol.runtime.events import EventCode, Level, Reason, State
+from rtcontrol.runtime.io import DriveRequest, DriveState
+
+
+class Command(IntEnum):
+    NONE = 0
+    ENABLE = 1
+    START = 2
+    PAUSE = 3
+    RESUME = 4
+    STOP = 5
+    RESET = 6
+    DISABLE = 7
+    LOAD = 8
+    SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
+
+
+class Flag(IntFlag):
+    """Supervision inputs of the tick (record field `fault_flags`)."""
+
+    EMCY = 1
+    HEARTBEAT = 2
+    BUS_OFF = 4
+    TX_ERRORS = 8
+    ENABLE_FAILED = 16
+    STALL = 32
+
+
+# Reasons after which the feedback cannot be trusted: quick stop instead of braking.
+QUICK_STOP_REASONS = frozenset({
+    Reason.FEEDBACK_LOST, Reason.EMCY_FAULT, Reason.DRIVE_FAULT, Reason.HEARTBEAT_LOST,
+    Reason.BUS_OFF, Reason.TX_ERRORS, Reason.DK_RESIDUAL, Reason.DK_FAILURE, Reason.STALL,
+    Reason.ENABLE_TIMEOUT, Reason.DRIVE_DISABLED,
+})
+_ENABLED_STATES = frozenset({State.HOLDING, State.MOVING, State.PAUSED, State.STOPPING})
+_NAN3 = (math.nan, math.nan, math.nan)
+ENABLE_TIMEOUT_S = 2.0
+DISABLE_TIMEOUT_S = 1.0
+RESET_CYCLES = 5
+STARTUP_RETRY_CYCLES = 250
+
+
+def _restore_estimator(est: Any, x: list[float], q_prev: list[float]) -> None:
+    """Put an estimator at pose x with q_prev as the last measurement it has seen."""
+    est.reset(x)
+    est._q_prev = list(q_prev)
+
+
+class Tick:
+    """The controller of one robot: estimator, reference, control, distribution, safety."""
+
+    def __init__(self, params: RobotParams, cfg: ControllerConfig) -> None:
+        from rtcontrol.core.direct_kinematics import make_estimator  # noqa: PLC0415
+
+        self.params = params
+        self.cfg = cfg
+        self.Ts = cfg.period_s
+        self.kin = Kinematics(params)
+        self.dyn = Dynamics(params, self.kin)
+        self.limit = params.drive.torque_limit
+        self.rad_per_count = params.drive.rad_per_count
+        self.estimator = make_estimator(cfg.estimator, self.kin, cfg.estimator_gain, self.Ts,
+                                        list(params.home))
+        s = cfg.safety
+        lim = params.limits
+        self.safety = safety.SafetyLimits(
+            x=lim.x, y=lim.y, psi=lim.psi, workspace_margin=s.workspace_margin,
+            min_leg_singularity=lim.min_leg_singularity, min_jacobian_sigma=lim.min_jacobian_sigma,
+            max_joint_velocity=lim.max_joint_velocity, max_platform_speed=lim.max_platform_speed,
+            max_platform_rate=lim.max_platform_rate, max_residual_counts=s.max_residual_counts,
+            max_following_error=s.max_following_error, max_following_error_psi=s.max_following_error_psi,
+            max_torque_rate=s.max_torque_rate,
+            max_saturation_cycles=max(1, round(s.max_saturation_s / self.Ts)),
+            max_missed_feedback=s.max_missed_feedback)
+        self.controller_name = cfg.controller
+        self.ref_lead = 0.0
+        self.predictive: Any = None
+        if cfg.controller == "p":
+            self.controller: Any = ProportionalController(cfg.p)
+        elif cfg.controller == "pd_ff":
+            self.controller = ComputedTorqueController(cfg.pd_ff, self._inverse_dynamics, self.Ts)
+            self.ref_lead = self.Ts if cfg.pd_ff.delay_compensation else 0.0
+        else:
+            from rtcontrol.core.predictive import PredictiveController  # noqa: PLC0415
+
+            self.controller = None
+            self.predictive = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
+        fc = cfg.velocity_filter_hz
+        self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
+        self.loaded: Any = None          # Trajectory waiting for START
+        self.active: Any = None          # trajectory being followed (phase 2)
+        self.move: Any = None            # planned move-to-start (phase 1)
+        self.pending_load: Any = None    # set by the loop together with Command.LOAD
+        self.rate_slope = 1.0
+        self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
+        self.reply: tuple[bool, str] = (True, "")
+        self._terms: ModelTerms | None = None
+        self._reset_state()
+
+    # -- state --------------------------------------------------------------------------------
+    def _reset_state(self) -> None:
+        self.initialised = False
+        self.t_prev_ns: int | None = None
+        self.q_prev = [0.0] * 4
+        self.qd_prev = [0.0] * 4
+        self.x = list(_NAN3)
+        self.xd = [0.0, 0.0, 0.0]
+        self.tau_prev = [0.0] * 4
+        self.state = State.IDLE
+        self.reason = Reason.NONE
+        self.missed = 0
+        self.traj_t = 0.0
+        self.traj_rate = 0.0
+        self.traj_phase = 0
+        self.x_hold = list(_NAN3)
+        self.state_cycles = 0
+        self.sat_cycles = 0
+        self.shutdown = False
+        self.startup_retry = 0
+
+    def restore(self, rec: Any) -> None:
+        """Continue from a logged cycle (a TickIO or a numpy record of RECORD_DTYPE)."""
+        from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
+
+        io = rec if isinstance(rec, TickIO) else record_to_io(rec)
+        self.t_prev_ns = int(io.t_ns)
+        self.q_prev = list(io.q1M)
+        self.qd_prev = list(io.q1M_dot)
+        self.x = list(io.x_est)
+        self.xd = list(io.xd_est)
+        self.initialised = all(math.isfinite(v) for v in self.x)
+        if self.initialised:
+            _restore_estimator(self.estimator, self.x, self.q_prev)
+        self.tau_prev = list(io.tau_cmd)
+        self.state = State(int(io.state))
+        self.reason = Reason(int(io.reason))
+        self.missed = int(io.missed)
+        self.traj_t = float(io.traj_t)
+        self.traj_rate = float(io.traj_rate)
+        self.traj_phase = int(io.traj_phase)
+        self.x_hold = list(io.x_hold)
+        self.state_cycles = int(io.state_cycles)
+        self.sat_cycles = int(io.sat_cycles)
+        self.shutdown = self.reason == Reason.SIGNAL
+        if self.traj_phase == 1 and self.loaded is not None:
+            self.move = self._plan_move(self.x_hold, self.loaded.start)
+            self._set_rate_slope(self.move)
+        elif self.traj_phase == 2 and self.loaded is not None:
+            self.active = self.loaded
+            self._set_rate_slope(self.active)
+
+    @property
+    def finished(self) -> bool:
+        """True once a shutdown request has brought the robot to rest with the drives off."""
+        return self.shutdown and self.state in (State.IDLE, State.SAFE_STOPPED)
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _event(self, level: int, code: int, node: int = 0, value: int = 0) -> None:
+        self.events.append((level, code, node, value))
+
+    def _enter(self, state: State) -> None:
+        if state != self.state:
+            self.state = state
+            self.state_cycles = 0
+            self._event(Level.INFO, EventCode.STATE_CHANGE, 0, int(state))
+
+    def _safe_stop(self, reason: Reason) -> None:
+        if self.reason != Reason.NONE and self.state in (State.DISABLING, State.SAFE_STOPPED):
+            return  # already stopping for a reason; keep the first
+        if self.state in (State.IDLE, State.SAFE_STOPPED):
+            if self.reason == Reason.NONE or reason == Reason.SIGNAL:
+                self.reason = reason
+                self._event(Level.ERROR if reason != Reason.SIGNAL else Level.INFO,
+                            EventCode.SAFE_STOP, 0, int(reason))
+            if self.state == State.IDLE and reason != Reason.SIGNAL:
+                self._enter(State.SAFE_STOPPED)
+            elif reason == Reason.SIGNAL:
+                self._enter(State.SAFE_STOPPED)
+            return
+        self.reason = reason
+        self._event(Level.ERROR if reason not in (Reason.SIGNAL,) else Level.INFO,
+                    EventCode.SAFE_STOP, 0, int(reason))
+        if reason in QUICK_STOP_REASONS or self.state == State.ENABLING:
+            self._enter(State.DISABLING)
+        elif self.state in (State.MOVING, State.PAUSED, State.HOLDING):
+            self._enter(State.STOPPING)
+        elif self.state == State.STOPPING:
+            pass
+
+    def _plan_move(self, x_from: list[float], x_to: Any) -> Any:
+        from rtcontrol.core.trajectory import plan_point_to_point  # noqa: PLC0415
+
+        return plan_point_to_point(list(x_from), [float(v) for v in x_to], self.Ts,
+                                   self.cfg.move_speed, self.cfg.move_rate)
+
+    def _set_rate_slope(self, traj: Any) -> None:
+        """How fast the time scaling may go to zero so braking stays within the limits."""
+        import numpy as np  # noqa: PLC0415
+
+        Xd = np.asarray(traj.Xd)
+        v = float(np.max(np.hypot(Xd[:, 0], Xd[:, 1]))) if len(Xd) else 0.0
+        w = float(np.max(np.abs(Xd[:, 2]))) if len(Xd) else 0.0
+        s = self.cfg.safety
+        slope = 50.0  # never faster than 20 ms from full speed to rest
+        if v > 0.0:
+            slope = min(slope, s.braking_deceleration / v)
+        if w > 0.0:
+            slope = min(slope, s.braking_angular_deceleration / w)
+        self.rate_slope = slope
+
+    def _inverse_dynamics(self, x: Any, xd: Any, xdd: Any, xd_friction: Any) -> list[float]:
+        t = self.dyn.evaluate(x[0], x[1], x[2], xd[0], xd[1], xd[2], need_q=False)
+        F = self.dyn.inverse_scalar(t, xdd, friction=False)
+        if xd_friction is not None:
+            J = t.J1
+            qd = [J[i][0] * xd_friction[0] + J[i][1] * xd_friction[1] + J[i][2] * xd_friction[2]
+                  for i in range(4)]
+            tf = self.dyn.friction_scalar(qd)
+            for j in range(3):
+                F[j] += J[0][j] * tf[0] + J[1][j] * tf[1] + J[2][j] * tf[2] + J[3][j] * tf[3]
+        return F
+
+    # -- commands -----------------------------------------------------------------------------
+    def _command(self, cmd: int, io: Any) -> None:
+        ok, msg = self._apply_command(Command(cmd), io)
+        self.reply = (ok, msg)
+        self._event(Level.INFO if ok else Level.WARNING,
+                    EventCode.COMMAND_ACCEPTED if ok else EventCode.COMMAND_REFUSED, 0, int(cmd))
+
+    def _apply_command(self, cmd: Command, io: Any) -> tuple[bool, str]:
+        st = self.state
+        if cmd == Command.SHUTDOWN:
+            self.shutdown = True
+            self._safe_stop(Reason.SIGNAL)
+            return True, "stopping"
+        if cmd == Command.LOAD:
+            traj = self.pending_load
+            self.pending_load = None
+            if traj is None:
+                return False, "no trajectory given"
+            if st in (State.MOVING, State.STOPPING, State.DISABLING, State.ENABLING):
+                return False, f"cannot load while {st.name}"
+            self.loaded = traj
+            return True, f"trajectory loaded ({traj.duration:.3f} s)"
+        if cmd == Command.ENABLE:
+            if st != State.IDLE:
+                return False, f"enable needs IDLE, state is {st.name}"
+            if not self.initialised:
+                return False, "no valid start-up pose from the encoders"
+            if not all(io.fresh):
+                return False, "feedback from all four drives is required"
+            if io.fault_flags:
+                return False, f"supervision flags active (0x{int(io.fault_flags):02X})"
+            if any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
+                return False, "a drive is in FAULT: reset first"
+            if abs(self._residual_n) > self.safety.max_residual_counts:
+                return False, (f"fourth-encoder residual {self._residual_n:.2f} counts exceeds "
+                               f"{self.safety.max_residual_counts}: encoder fault or wrong calibration")
+            if safety.check_pose(self.safety, self.x):
+                return False, "estimated pose outside the workspace"
+            self._enter(State.ENABLING)
+            return True, "enabling"
+        if cmd == Command.START:
+            if st != State.HOLDING:
+                return False, f"start needs HOLDING, state is {st.name}"
+            if self.loaded is None:
+                return False, "no trajectory loaded"
+            start = [float(v) for v in self.loaded.start]
+            d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
+            dpsi = abs(start[2] - self.x_hold[2])
+            s = self.cfg.safety
+            if d > s.start_tolerance or dpsi > s.start_tolerance_psi:
+                self.move = self._plan_move(self.x_hold, start)
+                self._set_rate_slope(self.move)
+                self.traj_phase = 1
+            else:
+                self.active = self.loaded
+                self._set_rate_slope(self.active)
+                self.traj_phase = 2
+            self.traj_t = 0.0
+            self.traj_rate = 1.0
+            self._enter(State.MOVING)
+            self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, self.traj_phase)
+            return True, "moving to the start pose" if self.traj_phase == 1 else "trajectory started"
+        if cmd == Command.PAUSE:
+            if st != State.MOVING:
+                return False, f"pause needs MOVING, state is {st.name}"
+            self._enter(State.PAUSED)
+            return True, "pausing"
+        if cmd == Command.RESUME:
+            if st != State.PAUSED:
+                return False, f"resume needs PAUSED, state is {st.name}"
+            self._enter(State.MOVING)
+            return True, "resuming"
+        if cmd == Command.STOP:
+            if st not in (State.MOVING, State.PAUSED):
+                return False, f"stop needs MOVING or PAUSED, state is {st.name}"
+            self._enter(State.STOPPING)
+            return True, "stopping"
+        if cmd == Command.DISABLE:
+            if st not in (State.HOLDING, State.ENABLING):
+                return False, f"disable needs HOLDING (stop first), state is {st.name}"
+            self._enter(State.DISABLING)
+            return True, "disabling"
+        if cmd == Command.RESET:
+            if st != State.SAFE_STOPPED:
+                return False, f"reset needs SAFE_STOPPED, state is {st.name}"
+            if self.shutdown:
+                return False, "shutting down"
+            self._enter(State.IDLE)
+            self.reason = Reason.NONE
+            self.initialised = False  # fresh start-up pose after a fault
+            self.startup_retry = 0
+            self.state_cycles = 0
+            self._resetting = RESET_CYCLES
+            return True, "fault reset"
+        return False, f"unknown command {int(cmd)}"
+
+    _resetting = 0
+    _residual_n = 0.0
+
+    # -- the cycle ----------------------------------------------------------------------------
+    def step(self, io: Any) -> None:
+        self.events.clear()
+        Ts = self.Ts
+        dt = (io.t_ns - self.t_prev_ns) * 1e-9 if self.t_prev_ns is not None else Ts
+        if dt <= 0.0:
+            dt = Ts
+        self.t_prev_ns = io.t_ns
+        fresh = io.fresh
+        all_fresh = fresh[0] and fresh[1] and fresh[2] and fresh[3]
+
+        # feedback: measured where fresh, predicted from the last velocity where missing
+        q = io.q1M
+        if all_fresh:
+            self.missed = 0
+            q_used = q
+        else:
+            self.missed += 1
+            q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
+            if self.missed == 1 or self.missed % 100 == 0:
+                node = next(i for i in range(4) if not fresh[i]) + 1
+                self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, self.missed)
+
+        # estimate
+        dk_ok = True
+        if not self.initialised:
+            if all_fresh and self.startup_retry <= 0:
+                self._startup_pose(q_used)
+            else:
+                self.startup_retry -= 1
+            qdot = [0.0] * 4
+        else:
+            inv = 1.0 / dt
+            qdot = [(q_used[i] - self.q_prev[i]) * inv for i in range(4)]
+            try:
+                self.x = self.estimator.step(q_used, qdot)
+                xd_raw = self.estimator.xd
+                a = self.vel_alpha
+                self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
+            except (Unreachable, ZeroDivisionError, ValueError, ArithmeticError):
+                dk_ok = False
+        self.q_prev = list(q_used)
+        self.qd_prev = qdot
+
+        terms: ModelTerms | None = None
+        residual = [0.0] * 4
+        residual_n = 0.0
+        if self.initialised and dk_ok:
+            x, xd = self.x, self.xd
+            try:
+                terms = self.dyn.evaluate(x[0], x[1], x[2], xd[0], xd[1], xd[2], q_ref=q_used)
+                residual = [q_used[i] - terms.q[i] for i in range(4)]
+                n = null_jt(terms.J1)
+                residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
+                              + n[3] * residual[3]) / self.rad_per_count
+            except (Unreachable, ZeroDivisionError, ValueError):
+                dk_ok = False
+            if not all(math.isfinite(v) for v in x):
+                dk_ok = False
+        self._terms = terms
+        self._residual_n = residual_n
+
+        # supervision inputs -> faults (checked before commands so a fault wins)
+        flags = int(io.fault_flags)
+        reason = Reason.NONE
+        if flags & Flag.BUS_OFF:
+            reason = Reason.BUS_OFF
+        elif flags & Flag.EMCY:
+            reason = Reason.EMCY_FAULT
+        elif flags & Flag.HEARTBEAT:
+            reason = Reason.HEARTBEAT_LOST
+        elif flags & Flag.TX_ERRORS:
+            reason = Reason.TX_ERRORS
+        elif flags & Flag.STALL:
+            reason = Reason.STALL
+        elif flags & Flag.ENABLE_FAILED and self.state == State.ENABLING:
+            reason = Reason.ENABLE_TIMEOUT
+        elif any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
+            reason = Reason.DRIVE_FAULT
+        elif self.missed > self.safety.max_missed_feedback:
+            reason = Reason.FEEDBACK_LOST
+        elif self.initialised and not dk_ok:
+            reason = Reason.DK_FAILURE
+        if reason != Reason.NONE and (self.state != State.IDLE or reason in (Reason.DRIVE_FAULT,)):
+            if self.state not in (State.SAFE_STOPPED,) and not self._resetting:
+                self._safe_stop(reason)
+
+        if io.command:
+            self._command(io.command, io)
+
+        enabled = self.state in _ENABLED_STATES or (
+            self.state == State.DISABLING and self.reason not in QUICK_STOP_REASONS)
+        if enabled and self.initialised and dk_ok and terms is not None and all_fresh:
+            # checks that need a valid estimate, while the drives carry the platform
+            r = safety.check_residual(self.safety, residual_n)
+            if not r:
+                r = safety.check_pose(self.safety, self.x)
+            if not r:
+                r = safety.check_conditioning(self.safety, terms.min_abs_sin, sigma_min43(terms.J1))
+            if not r:
+                r = safety.check_velocity(self.safety, qdot, self.xd)
+            if r:
+                self._safe_stop(Reason(r))
+            elif self.state in (State.HOLDING, State.MOVING, State.PAUSED) and any(
+                    s != DriveState.OPERATION_ENABLED for s in io.drive_state):
+                self._safe_stop(Reason.DRIVE_DISABLED)
+
+        # reference and state progression
+        ref_x, ref_xd, ref_xdd = self._reference(io)
+
+        # control
+        tau = [0.0, 0.0, 0.0, 0.0]
+        wrench = [0.0, 0.0, 0.0]
+        preload = 0.0
+        scale = 1.0
+        saturated = False
+        request = DriveRequest.DISABLE
+        st = self.state
+        control_on = st in _ENABLED_STATES or (st == State.DISABLING and self.reason not in QUICK_STOP_REASONS
+                                               and self.state_cycles < self._hold_cycles())
+        if st == State.ENABLING:
+            request = DriveRequest.ENABLE
+        elif control_on:
+            request = DriveRequest.ENABLE
+            if terms is not None:
+                x_c, xd_c = self.x, self.xd
+                if self.predictive is not None:
+                    tau = self._predictive(x_c, xd_c)
+                    p = self.predictive
+                    wrench = list(p.wrench)
+                    preload = float(p.preload)
+                    saturated = bool(p.saturated)
+                else:
+                    wrench = self.controller.update(x_c, xd_c, ref_x, ref_xd, ref_xdd)
+                    d = distribute(terms.J1, wrench, self.cfg.preload, self.limit)
+                    tau, preload, scale, saturated = d.tau, d.preload, d.scale, d.saturated
+                    if scale != 1.0:
+                        wrench = [w * scale for w in wrench]
+            else:
+                request = DriveRequest.QUICK_STOP
+        elif st == State.DISABLING:
+            request = DriveRequest.QUICK_STOP if self.reason in QUICK_STOP_REASONS else DriveRequest.DISABLE
+        elif st == State.IDLE and self._resetting:
+            request = DriveRequest.FAULT_RESET
+            self._resetting -= 1
+        elif st == State.SAFE_STOPPED:
+            request = DriveRequest.DISABLE
+
+        # limits on the output
+        if control_on and terms is not None:
+            self.sat_cycles = self.sat_cycles + 1 if saturated else 0
+            r = 0
+            if self.sat_cycles > self.safety.max_saturation_cycles:
+                r = safety.SATURATION
+            elif self.state_cycles > 1 and safety.check_torque_rate(self.safety, tau, self.tau_prev, dt):
+                r = safety.TORQUE_RATE
+            elif st in (State.MOVING, State.HOLDING, State.PAUSED):
+                err = [ref_x[j] - self.x[j] for j in range(3)]
+                r = safety.check_following(self.safety, err)
+            if r and self.reason == Reason.NONE:
+                self._safe_stop(Reason(r))
+        else:
+            self.sat_cycles = 0
+
+        # drives confirmed off -> final state
+        self._progress_disable(io)
+
+        # outputs
+        io.state = int(self.state)
+        io.reason = int(self.reason)
+        io.request = int(request)
+        io.missed = self.missed
+        io.q1M_dot[:] = qdot
+        io.tau_cmd[:] = tau
+        io.x_est[:] = self.x
+        io.xd_est[:] = self.xd
+        io.residual[:] = residual
+        io.residual_n = residual_n
+        io.dk_iterations = int(getattr(self.estimator, "iterations", 0))
+        io.dk_error = float(getattr(self.estimator, "error_norm", 0.0))
+        io.traj_t = self.traj_t
+        io.x_ref[:] = ref_x
+        io.xd_ref[:] = ref_xd
+        io.xdd_ref[:] = ref_xdd
+        io.err[:] = [ref_x[j] - self.x[j] for j in range(3)]
+        io.wrench[:] = wrench
+        io.preload = preload
+        io.saturated = int(saturated)
+        io.scale = scale
+        io.traj_rate = self.traj_rate
+        io.traj_phase = self.traj_phase
+        io.x_hold[:] = self.x_hold
+        self.state_cycles += 1
+        io.state_cycles = self.state_cycles
+        io.sat_cycles = self.sat_cycles
+        self.tau_prev = tau
+
+    def _hold_cycles(self) -> int:
+        return round(self.cfg.safety.hold_before_disable_s / self.Ts)
+
+    def _startup_pose(self, q: list[float]) -> None:
+        from rtcontrol.core.direct_kinematics import startup_pose  # noqa: PLC0415
+
+        res = startup_pose(self.kin, q)
+        if res.ok and res.x is not None:
+            self.x = [float(v) for v in res.x]
+            self.xd = [0.0, 0.0, 0.0]
+            _restore_estimator(self.estimator, self.x, list(q))
+            self.initialised = True
+            self.x_hold = list(self.x)
+        else:
+            self.startup_retry = STARTUP_RETRY_CYCLES
+
+    def _predictive(self, x: list[float], xd: list[float]) -> list[float]:
+        import numpy as np  # noqa: PLC0415
+
+        p = self.predictive
+        N = p.horizon
+        Ts = self.Ts
+        refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
+        RX = np.array([r[0] for r in refs])
+        RXd = np.array([r[1] for r in refs])
+        RXdd = np.array([r[2] for r in refs])
+        return [float(v) for v in p.update(x, xd, self.tau_prev, RX, RXd, RXdd, self.cfg.preload)]
+
+    def _sample_ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
+        """Reference `lead` seconds ahead at the current time scaling (rate held)."""
+        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        if traj is None or self.state not in (State.MOVING, State.PAUSED, State.STOPPING):
+            return list(self.x_hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        r = self.traj_rate
+        X, Xd, Xdd = traj.sample(min(self.traj_t + r * lead, traj.duration))
+        return ([float(v) for v in X], [r * float(v) for v in Xd], [r * r * float(v) for v in Xdd])
+
+    def _reference(self, io: Any) -> tuple[list[float], list[float], list[float]]:
+        st = self.state
+        zero = [0.0, 0.0, 0.0]
+        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        if st in (State.MOVING, State.PAUSED, State.STOPPING) and traj is not None:
+            target = 1.0 if st == State.MOVING else 0.0
+            step = self.rate_slope * self.Ts
+            r_old = self.traj_rate
+            r = min(target, r_old + step) if target > r_old else max(target, r_old - step)
+            rdot = (r - r_old) / self.Ts
+            self.traj_rate = r
+            self.traj_t = min(self.traj_t + r * self.Ts, traj.duration)
+            t_eval = min(self.traj_t + r * self.ref_lead, traj.duration)
+            X, Xd, Xdd = traj.sample(t_eval)
+            ref_x = [float(v) for v in X]
+            ref_xd = [r * float(v) for v in Xd]
+            ref_xdd = [r * r * float(Xdd[j]) + rdot * float(Xd[j]) for j in range(3)]
+            if self.traj_t >= traj.duration:
+                if self.traj_phase == 1:
+                    self.traj_phase = 2
+                    self.active = self.loaded
+                    self._set_rate_slope(self.active)
+                    self.traj_t = 0.0
+                    self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, 2)
+                else:
+                    self._finish_motion(ref_x, done=True)
+            elif st == State.STOPPING and r == 0.0:
+                self._finish_motion(ref_x, done=False)
+            elif st == State.PAUSED and r == 0.0:
+                ref_xd, ref_xdd = list(zero), list(zero)
+            return ref_x, ref_xd, ref_xdd
+        if st == State.STOPPING:  # nothing to brake along: hold where we are
+            self._finish_motion(list(self.x_hold) if self._hold_valid() else list(self.x), done=False)
+        if st == State.ENABLING:
+            self.x_hold = list(self.x)
+            if all(s == DriveState.OPERATION_ENABLED for s in io.drive_state):
+                self._enter(State.HOLDING)
+                self._event(Level.INFO, EventCode.ENABLED)
+            elif self.state_cycles * self.Ts > ENABLE_TIMEOUT_S:
+                self._safe_stop(Reason.ENABLE_TIMEOUT)
+        if not self._hold_valid():
+            self.x_hold = list(self.x)
+        return list(self.x_hold), list(zero), list(zero)
+
+    def _hold_valid(self) -> bool:
+        return all(math.isfinite(v) for v in self.x_hold)
+
+    def _finish_motion(self, pose: list[float], done: bool) -> None:
+        self.x_hold = list(pose)
+        self.traj_phase = 0
+        self.traj_rate = 0.0
+        self.active = None
+        self.move = None
+        if done:
+            self._event(Level.INFO, EventCode.TRAJECTORY_DONE)
+        if self.state == State.STOPPING and self.reason != Reason.NONE:
+            self._enter(State.DISABLING)
+        else:
+            self._enter(State.HOLDING)
+
+    def _progress_disable(self, io: Any) -> None:
+        if self.state != State.DISABLING:
+            return
+        quick = self.reason in QUICK_STOP_REASONS
+        if not quick and self.state_cycles < self._hold_cycles():
+            return
+        off = all(s not in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
+                  for s in io.drive_state)
+        timeout = self.state_cycles * self.Ts > DISABLE_TIMEOUT_S + self.cfg.safety.hold_before_disable_s
+        if (off and self.state_cycles > 0) or timeout:
+            if self.reason == Reason.NONE:
+                self._enter(State.IDLE)
+                self._event(Level.INFO, EventCode.DISABLED)
+            else:
+                self._enter(State.SAFE_STOPPED)
+                self._event(Level.INFO, EventCode.DISABLED)
+
+    # -- replay -------------------------------------------------------------------------------
+    @classmethod
+    def from_metadata(cls, metadata: Mapping[str, Mapping[str, str]]) -> Tick:
+        """Rebuild the tick from a log's metadata (the config texts the run used)."""
+        import tomllib  # noqa: PLC0415
+
+        cfg = metadata.get("config", {})
+        robot = RobotParams.from_dict(tomllib.loads(cfg["robot.toml"]), "robot.toml (log)")
+        ctl = ControllerConfig.from_dict(tomllib.loads(cfg["controller.toml"]), "controller.toml (log)")
+        return cls(robot, ctl)
+
+    def rerun_step(self, rec_in: Any, rec_out: Any | None = None) -> Any:
+        """Feed a logged record's inputs through the tick; returns a TickIO with the outputs."""
+        from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
+
+        io = record_to_io(rec_in, TickIO())
+        self.step(io)
+        return io
