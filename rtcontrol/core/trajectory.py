@@ -1,0 +1,801 @@
+"""Trajectory planning of the paper's section 3: segments, the time law of eqs. (4)-(15), sampling.
+
+A trajectory is a chain of segments (line, circular arc, spiral, cubic spline through points, or a
+rotation in place). Each segment moves the platform reference point along its path by the length
+s of eq. (4a) and rotates the platform by psi_final - psi_initial of eq. (4b), both at the same time
+and over the same segment duration t_final. Boundary speeds are given at the joins: the path speed
+v (m/s, along the path) and the rotation rate w (rad/s).
+
+Time law (one scalar axis: path length s or angle psi, over one segment of duration T):
+
+    p(t) = v_i t + A tau^3 + B tau^4 + C tau^5,    tau = t / T,
+    A = 10 h - 4 g,   B = 7 g - 15 h,   C = 6 h - 3 g,   h = D - v_i T,   g = (v_f - v_i) T,
+
+the unique polynomial of this form with p(T) = D, p'(T) = v_f and p''(0) = p''(T) = 0 (the
+conditions (10) and (14)). Its acceleration is a0 + a1 t + a2 t^2 + a3 t^3 with a0 = 0. The
+paper's law (7)-(9) is the special case a3 = 0, which holds exactly when T = 2 D / (v_i + v_f), the
+t1 / t2 of eq. (6); then C = 0, A = g, B = -g/2, i.e. a1 = 6 dv / T^2 and a2 = -6 dv / T^3. The
+cubic term C = 6 (D - (v_i + v_f) T / 2) absorbs exactly the mismatch that appears when T is
+rounded up to a multiple of Ts or taken from the other axis, so position and angle end exactly at
+their targets, the boundary velocities are exactly the join values (velocity continuous across
+segments) and the boundary path accelerations are exactly zero (acceleration of s and psi
+continuous across segments). For v_i = v_f = 0 (start-stop, where eq. (6) has no finite answer)
+the same formula gives the quintic 10 tau^3 - 15 tau^4 + 6 tau^5.
+
+Duration of a segment: the largest of t1 (eq. 6a, when v_i + v_f > 0), t2 (eq. 6b, when
+w_i + w_f != 0), for an axis that starts and ends at rest the time at which the quintic's peak
+rate 15 D / (8 T) equals the file's v_max / w_max, and an optional per-segment minimum `duration`;
+rounded UP to a whole number of samples (the paper says "rounded to the nearest"; rounding up
+never shortens the time the law needs). A segment whose path speed would turn negative (the path
+traversed backwards, which happens when T is much longer than eq. (6) asks for) is refused.
+
+Cartesian motion: X = P(s(t)), Xd = T_hat s', Xdd = T_hat s'' + kappa_vec s'^2 (kappa_vec = d T_hat /
+ds). Joins with a non-zero speed must be tangent (else the velocity would jump). Where the
+curvature changes at a join (line into arc) the centripetal part of Xdd jumps by v^2 dkappa: that
+is a property of the geometry (the paper's Figure 3 has it) and is reported in `Trajectory.joins`.
+
+Pure: numpy/scipy only; files are read in `rtcontrol.trajectory_file`.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rtcontrol.core.validate import ConfigError, Table, check_number
+
+FloatArray = NDArray[np.float64]
+
+SEGMENT_TYPES = ("line", "arc", "spiral", "spline", "rotate")
+RADIUS_LAWS = ("linear", "ease_out", "ease_in")
+_EPS_LEN = 1e-9            # m: a shorter path counts as zero length
+_EPS_ANGLE = 1e-9          # rad: a smaller rotation counts as none
+_TANGENT_TOL = 1e-6        # rad: allowed kink at a join with non-zero speed
+_QUINTIC_PEAK = 15.0 / 8.0  # peak rate of the rest-to-rest law = 15/8 * D / T
+
+
+# --------------------------------------------------------------------------------------------
+# time law
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AxisLaw:
+    """One scalar axis over one segment: p(0) = 0, p(T) = D, rates v_i -> v_f, zero end accelerations."""
+
+    T: float
+    D: float
+    v_i: float
+    v_f: float
+    A: float
+    B: float
+    C: float
+
+    @staticmethod
+    def solve(T: float, D: float, v_i: float, v_f: float) -> AxisLaw:
+        if not T > 0.0:
+            raise ValueError(f"segment duration must be > 0, got {T}")
+        h = D - v_i * T
+        g = (v_f - v_i) * T
+        return AxisLaw(T, D, v_i, v_f, A=10.0 * h - 4.0 * g, B=7.0 * g - 15.0 * h, C=6.0 * h - 3.0 * g)
+
+    def eval(self, t: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(p, p', p'') at local times t (clipped to [0, T])."""
+        t = np.clip(t, 0.0, self.T)
+        tau = t / self.T
+        A, B, C, T = self.A, self.B, self.C, self.T
+        p = self.v_i * t + tau ** 3 * (A + tau * (B + tau * C))
+        v = self.v_i + tau ** 2 * (3.0 * A + tau * (4.0 * B + tau * 5.0 * C)) / T
+        a = tau * (6.0 * A + tau * (12.0 * B + tau * 20.0 * C)) / (T * T)
+        return p, v, a
+
+    def min_rate(self) -> float:
+        """Smallest p' over [0, T] (the stationary points of p' are roots of a quadratic in tau)."""
+        cands = [0.0, 1.0]
+        a2, a1, a0 = 20.0 * self.C, 12.0 * self.B, 6.0 * self.A   # p''(tau) ~ tau (a0 + a1 tau + a2 tau^2)
+        if abs(a2) > 1e-300:
+            disc = a1 * a1 - 4.0 * a2 * a0
+            if disc >= 0.0:
+                r = math.sqrt(disc)
+                cands += [(-a1 + r) / (2.0 * a2), (-a1 - r) / (2.0 * a2)]
+        elif abs(a1) > 1e-300:
+            cands.append(-a0 / a1)
+        taus = np.array([c for c in cands if 0.0 <= c <= 1.0])
+        return float(np.min(self.eval(taus * self.T)[1]))
+
+    @property
+    def is_paper_law(self) -> bool:
+        """True when the cubic term vanishes, i.e. T is eq. (6)'s t_final (to rounding)."""
+        scale = abs(self.D) + abs(self.v_i * self.T) + abs(self.v_f * self.T) + 1e-300
+        return abs(self.C) <= 1e-12 * scale
+
+
+# --------------------------------------------------------------------------------------------
+# paths, parametrised by arc length s in [0, length]
+# --------------------------------------------------------------------------------------------
+def _e(theta: FloatArray) -> FloatArray:
+    return np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+
+
+def _rot90(v: FloatArray) -> FloatArray:
+    """E v (90 degrees counter-clockwise), for (..., 2) arrays."""
+    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+class Path:
+    """A planar curve by arc length: point, unit tangent and curvature vector dT/ds."""
+
+    kind = "path"
+    length: float
+    p0: FloatArray
+    p1: FloatArray
+
+    def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        raise NotImplementedError
+
+    def tangent_at(self, s: float) -> FloatArray:
+        return self.eval(np.array([s]))[1][0]
+
+    def curvature_at(self, s: float) -> FloatArray:
+        return self.eval(np.array([s]))[2][0]
+
+
+class PointPath(Path):
+    """Zero length: the platform only rotates."""
+
+    kind = "rotate"
+
+    def __init__(self, p: ArrayLike) -> None:
+        self.p0 = self.p1 = np.array(p, dtype=float)
+        self.length = 0.0
+
+    def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        n = len(s)
+        return np.tile(self.p0, (n, 1)), np.zeros((n, 2)), np.zeros((n, 2))
+
+
+class LinePath(Path):
+    kind = "line"
+
+    def __init__(self, p0: ArrayLike, p1: ArrayLike) -> None:
+        self.p0 = np.array(p0, dtype=float)
+        self.p1 = np.array(p1, dtype=float)
+        d = self.p1 - self.p0
+        self.length = float(np.hypot(d[0], d[1]))
+        self.dir = d / self.length if self.length > 0.0 else np.zeros(2)
+
+    def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        n = len(s)
+        return self.p0 + s[:, None] * self.dir, np.tile(self.dir, (n, 1)), np.zeros((n, 2))
+
+
+class ArcPath(Path):
+    """Circle arc about `centre` from angle theta0, swept by `sweep` (rad, > 0 counter-clockwise)."""
+
+    kind = "arc"
+
+    def __init__(self, centre: ArrayLike, radius: float, theta0: float, sweep: float) -> None:
+        self.centre = np.array(centre, dtype=float)
+        self.radius = float(radius)
+        self.theta0 = float(theta0)
+        self.sweep = float(sweep)
+        self.sign = 1.0 if sweep >= 0.0 else -1.0
+        self.length = self.radius * abs(self.sweep)
+        self.p0 = self.centre + self.radius * _e(np.array(self.theta0))
+        self.p1 = self.centre + self.radius * _e(np.array(self.theta0 + self.sweep))
+
+    def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        th = self.theta0 + self.sign * s / self.radius
+        er = _e(th)
+        return self.centre + self.radius * er, self.sign * _rot90(er), -er / self.radius
+
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
+
+
+class CurvePath(Path):
+    """A regular curve P(u), u in [0, U], re-parametrised by arc length numerically.
+
+    The length table uses 8-point Gauss-Legendre on sub-intervals aligned with the curve's own
+    breakpoints; s -> u is found by Newton on L(u) - s from a table guess, so positions,
+    tangents and curvatures are exact to rounding for any s.
+    """
+
+    def _setup(self, breaks: ArrayLike, per_piece: int) -> None:
+        b = np.asarray(breaks, dtype=float)
+        nodes = [b[0]]
+        for lo, hi in zip(b[:-1], b[1:], strict=True):
+            nodes.extend(np.linspace(lo, hi, per_piece + 1)[1:])
+        self._u = np.array(nodes)
+        seg = np.array([self._integral(lo, hi) for lo, hi in zip(self._u[:-1], self._u[1:], strict=True)])
+        self._L = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(self._L[-1])
+        self.U = float(self._u[-1])
+        self.p0 = self._p(np.array([0.0]))[0]
+        self.p1 = self._p(np.array([self.U]))[0]
+
+    # subclasses: vectorised P(u), P'(u), P''(u) for u of shape (n,)
+    def _p(self, u: FloatArray) -> FloatArray:
+        raise NotImplementedError
+
+    def _dp(self, u: FloatArray) -> FloatArray:
+        raise NotImplementedError
+
+    def _ddp(self, u: FloatArray) -> FloatArray:
+        raise NotImplementedError
+
+    def _speed(self, u: FloatArray) -> FloatArray:
+        d = self._dp(u)
+        return np.hypot(d[:, 0], d[:, 1])
+
+    def _integral(self, lo: float, hi: float) -> float:
+        u = 0.5 * (hi - lo) * _GL_X + 0.5 * (hi + lo)
+        return float(0.5 * (hi - lo) * np.dot(_GL_W, self._speed(u)))
+
+    def _integral_vec(self, lo: FloatArray, hi: FloatArray) -> FloatArray:
+        half = 0.5 * (hi - lo)
+        u = half[:, None] * _GL_X[None, :] + (0.5 * (hi + lo))[:, None]
+        g = self._speed(u.ravel()).reshape(u.shape)
+        return half * (g @ _GL_W)
+
+    def u_of_s(self, s: FloatArray) -> FloatArray:
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        k = np.clip(np.searchsorted(self._L, s, side="right") - 1, 0, len(self._u) - 2)
+        frac = (s - self._L[k]) / np.maximum(self._L[k + 1] - self._L[k], 1e-300)
+        u = self._u[k] + frac * (self._u[k + 1] - self._u[k])
+        for _ in range(6):
+            k = np.clip(np.searchsorted(self._u, u, side="right") - 1, 0, len(self._u) - 2)
+            L = self._L[k] + self._integral_vec(self._u[k], u)
+            u = np.clip(u - (L - s) / self._speed(u), 0.0, self.U)
+        return u
+
+    def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        u = self.u_of_s(s)
+        d1 = self._dp(u)
+        d2 = self._ddp(u)
+        g = np.hypot(d1[:, 0], d1[:, 1])
+        T = d1 / g[:, None]
+        # dT/ds = (P'' - (T . P'') T) / g^2
+        proj = np.sum(T * d2, axis=1)
+        K = (d2 - proj[:, None] * T) / (g * g)[:, None]
+        return self._p(u), T, K
+
+
+def _radius_law(name: str, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """f, f', f'' of the radius blend f(0) = 0, f(1) = 1."""
+    if name == "linear":
+        return lam, np.ones_like(lam), np.zeros_like(lam)
+    if name == "ease_out":        # f'(1) = f''(1) = 0: ends tangent to its circle, same curvature
+        m = 1.0 - lam
+        return 1.0 - m ** 3, 3.0 * m ** 2, -6.0 * m
+    if name == "ease_in":         # f'(0) = f''(0) = 0: leaves its start circle tangentially
+        return lam ** 3, 3.0 * lam ** 2, 6.0 * lam
+    raise ValueError(name)
+
+
+class SpiralPath(CurvePath):
+    """P = c + r(lambda) e(theta0 + sweep lambda), r = r0 + (r1 - r0) f(lambda), lambda in [0, 1].
+
+    radius_law "linear" is the Archimedean spiral (r linear in the angle).
+    """
+
+    kind = "spiral"
+
+    def __init__(self, centre: ArrayLike, r0: float, r1: float, theta0: float, sweep: float,
+                 radius_law: str = "linear") -> None:
+        self.centre = np.array(centre, dtype=float)
+        self.r0, self.r1 = float(r0), float(r1)
+        self.theta0, self.sweep = float(theta0), float(sweep)
+        self.radius_law = radius_law
+        pieces = max(64, int(math.ceil(abs(sweep) / (2.0 * math.pi) * 256)))
+        self._setup([0.0, 1.0], pieces)
+
+    def _parts(self, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        f, df, ddf = _radius_law(self.radius_law, u)
+        dr = self.r1 - self.r0
+        return self.r0 + dr * f, dr * df, dr * ddf, _e(self.theta0 + self.sweep * u)
+
+    def _p(self, u: FloatArray) -> FloatArray:
+        r, _, _, e = self._parts(u)
+        return self.centre + r[:, None] * e
+
+    def _dp(self, u: FloatArray) -> FloatArray:
+        r, dr, _, e = self._parts(u)
+        return dr[:, None] * e + (r * self.sweep)[:, None] * _rot90(e)
+
+    def _ddp(self, u: FloatArray) -> FloatArray:
+        r, dr, ddr, e = self._parts(u)
+        w = self.sweep
+        return (ddr - r * w * w)[:, None] * e + (2.0 * dr * w)[:, None] * _rot90(e)
+
+
+class SplinePath(CurvePath):
+    """Interpolating cubic spline through points (piecewise Ferguson cubics, C2), by chord length."""
+
+    kind = "spline"
+
+    def __init__(self, points: FloatArray, start_tangent: FloatArray | None,
+                 end_tangent: FloatArray | None) -> None:
+        from scipy.interpolate import CubicSpline
+
+        chords = np.hypot(*np.diff(points, axis=0).T)
+        u = np.concatenate([[0.0], np.cumsum(chords)])
+        bc_start: Any = (1, start_tangent) if start_tangent is not None else (2, np.zeros(2))
+        bc_end: Any = (1, end_tangent) if end_tangent is not None else (2, np.zeros(2))
+        self._cs = CubicSpline(u, points, axis=0, bc_type=(bc_start, bc_end))
+        self._d1 = self._cs.derivative(1)
+        self._d2 = self._cs.derivative(2)
+        self.points = points
+        self._setup(u, 32)
+        speeds = self._speed(np.linspace(0.0, self.U, 64 * len(points) + 1))
+        if float(np.min(speeds)) < 1e-6 * float(np.max(speeds)):
+            raise ValueError("the spline through these points has a cusp (it stops and turns)")
+
+    def _p(self, u: FloatArray) -> FloatArray:
+        return np.asarray(self._cs(u), dtype=float)
+
+    def _dp(self, u: FloatArray) -> FloatArray:
+        return np.asarray(self._d1(u), dtype=float)
+
+    def _ddp(self, u: FloatArray) -> FloatArray:
+        return np.asarray(self._d2(u), dtype=float)
+
+
+# --------------------------------------------------------------------------------------------
+# segments and the trajectory
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Segment:
+    """One planned segment. Times are absolute (s), samples k0 .. k0 + n at Ts."""
+
+    index: int                 # 0-based position in the file
+    kind: str
+    path: Path
+    psi0: float
+    psi1: float
+    t0: float
+    k0: int
+    n: int                     # duration in samples
+    s_law: AxisLaw | None      # None for zero length
+    psi_law: AxisLaw | None    # None for zero rotation
+    v_start: float
+    v_end: float
+    w_start: float
+    w_end: float
+    t_eq6: float | None        # largest eq. (6) time before rounding (None: limits/duration set T)
+
+    @property
+    def duration(self) -> float:
+        return self.t1 - self.t0
+
+    @property
+    def t1(self) -> float:
+        return self.t0 + self._T
+
+    @property
+    def _T(self) -> float:
+        law = self.s_law or self.psi_law
+        return law.T if law is not None else 0.0
+
+    @property
+    def length(self) -> float:
+        return self.path.length
+
+    @property
+    def label(self) -> str:
+        return f"segment {self.index + 1} ({self.kind})"
+
+    def eval(self, t_local: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(X, Xd, Xdd), each (n, 3), at local times in [0, duration]."""
+        t_local = np.atleast_1d(np.asarray(t_local, dtype=float))
+        n = len(t_local)
+        X = np.empty((n, 3))
+        Xd = np.zeros((n, 3))
+        Xdd = np.zeros((n, 3))
+        if self.s_law is not None:
+            s, sd, sdd = self.s_law.eval(t_local)
+            P, Tn, K = self.path.eval(s)
+            X[:, :2] = P
+            Xd[:, :2] = Tn * sd[:, None]
+            Xdd[:, :2] = Tn * sdd[:, None] + K * (sd * sd)[:, None]
+        else:
+            X[:, :2] = self.path.p0
+        if self.psi_law is not None:
+            p, w, a = self.psi_law.eval(t_local)
+            X[:, 2] = self.psi0 + p
+            Xd[:, 2] = w
+            Xdd[:, 2] = a
+        else:
+            X[:, 2] = self.psi0
+        return X, Xd, Xdd
+
+
+@dataclass(frozen=True)
+class Join:
+    """The boundary between segments `before` and `before + 1` (0-based)."""
+
+    before: int
+    time: float
+    speed: float               # path speed at the join, m/s
+    rate: float                # psi rate at the join, rad/s
+    kink: float                # angle between the tangents, rad (0 when the speed is 0 or tangent)
+    accel_jump: float          # |Xdd after - Xdd before| at the join (centripetal part), m/s^2
+
+
+@dataclass
+class Trajectory:
+    """A planned trajectory, pre-sampled at Ts (eq. 15): t (n,), X, Xd, Xdd (n, 3).
+
+    Before t = 0 and after the end, the reference is the start / final pose at rest.
+    """
+
+    Ts: float
+    start: FloatArray
+    segments: list[Segment]
+    joins: list[Join]
+    name: str = ""
+    source: str = ""
+    t: FloatArray = field(init=False)
+    X: FloatArray = field(init=False)
+    Xd: FloatArray = field(init=False)
+    Xdd: FloatArray = field(init=False)
+    segment_index: NDArray[np.int64] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.start = np.asarray(self.start, dtype=float)
+        n_total = sum(s.n for s in self.segments)
+        self.t = np.arange(n_total + 1, dtype=np.float64) * float(self.Ts)
+        self.X = np.empty((n_total + 1, 3))
+        self.Xd = np.zeros((n_total + 1, 3))
+        self.Xdd = np.zeros((n_total + 1, 3))
+        self.segment_index = np.zeros(n_total + 1, dtype=np.int64)
+        self.X[0] = self.start
+        self._t0 = [s.t0 for s in self.segments]
+        for j, seg in enumerate(self.segments):
+            k = np.arange(seg.k0, seg.k0 + seg.n)
+            X, Xd, Xdd = seg.eval(k * self.Ts - seg.t0)
+            self.X[k], self.Xd[k], self.Xdd[k] = X, Xd, Xdd
+            self.segment_index[k] = j
+        if self.segments:
+            last = self.segments[-1]
+            X, Xd, Xdd = last.eval(np.array([last.duration]))
+            self.X[-1], self.Xd[-1], self.Xdd[-1] = X[0], Xd[0], Xdd[0]
+            self.segment_index[-1] = len(self.segments) - 1
+
+    # -- facts ------------------------------------------------------------------------------
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.t)
+
+    @property
+    def end(self) -> FloatArray:
+        return self.X[-1].copy()
+
+    @property
+    def length(self) -> float:
+        return float(sum(s.length for s in self.segments))
+
+    def segment_at(self, t: float) -> int:
+        """0-based index of the segment active at time t (clamped to the first / last)."""
+        if not self.segments:
+            return -1
+        return max(0, min(len(self.segments) - 1, bisect_right(self._t0, t) - 1))
+
+    # -- evaluation -------------------------------------------------------------------------
+    def sample(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(X, Xd, Xdd) at any time t from the time law itself (not from the samples)."""
+        if not self.segments or t <= 0.0:
+            X0 = self.X[0].copy()
+            if self.segments and t == 0.0:
+                X, Xd, Xdd = self.segments[0].eval(np.array([0.0]))
+                return X[0], Xd[0], Xdd[0]
+            return X0, np.zeros(3), np.zeros(3)
+        if t >= self.duration:
+            return self.end, np.zeros(3), np.zeros(3)
+        seg = self.segments[self.segment_at(t)]
+        X, Xd, Xdd = seg.eval(np.array([t - seg.t0]))
+        return X[0], Xd[0], Xdd[0]
+
+    def window(self, k: int, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Samples k .. k + n - 1, padded with the final pose at rest after the end (a horizon)."""
+        last = len(self.t) - 1
+        idx = np.clip(np.arange(k, k + n), 0, last)
+        X = self.X[idx]
+        Xd = self.Xd[idx].copy()
+        Xdd = self.Xdd[idx].copy()
+        after = np.arange(k, k + n) > last
+        Xd[after] = 0.0
+        Xdd[after] = 0.0
+        return X, Xd, Xdd
+
+    def pairs(self) -> FloatArray:
+        """The ordered pairs of eq. (15): rows [t, x, y, psi, xd, yd, psid, xdd, ydd, psidd]."""
+        return np.column_stack([self.t, self.X, self.Xd, self.Xdd])
+
+
+# --------------------------------------------------------------------------------------------
+# planning
+# --------------------------------------------------------------------------------------------
+def _samples(T: float, Ts: float) -> int:
+    """Whole samples covering T, rounded up (a hair of floating-point slack is not a sample)."""
+    return max(1, int(math.ceil(T / Ts - 1e-9)))
+
+
+@dataclass
+class _SegmentSpec:
+    index: int
+    kind: str
+    path: Path
+    psi0: float
+    psi1: float
+    v_end: float
+    w_end: float
+    duration: float | None
+    table: Table
+
+
+def _axis_times(D: float, v_i: float, v_f: float, limit: float | None) -> tuple[float | None, float | None]:
+    """(eq. 6 time, time from the rest-to-rest limit) for one axis; None where not defined."""
+    if abs(D) <= 0.0:
+        return None, None
+    if v_i + v_f != 0.0:
+        t = 2.0 * D / (v_i + v_f)
+        return t, None
+    if limit is not None:
+        return None, _QUINTIC_PEAK * abs(D) / limit
+    return None, None
+
+
+def _plan(specs: list[_SegmentSpec], start: FloatArray, Ts: float, v_max: float | None,
+          w_max: float | None, source: str, name: str) -> Trajectory:
+    segments: list[Segment] = []
+    joins: list[Join] = []
+    v_prev, w_prev = 0.0, 0.0
+    k0 = 0
+    for spec in specs:
+        label = f"segment {spec.index + 1} ({spec.kind})"
+        key = spec.table.path
+        S = spec.path.length
+        dpsi = spec.psi1 - spec.psi0
+        has_s = S > _EPS_LEN
+        has_psi = abs(dpsi) > _EPS_ANGLE
+        if not has_s and not has_psi:
+            raise ConfigError(key, f"{label} has zero length and zero rotation", source)
+        v_i, v_f = v_prev, spec.v_end
+        if not has_s and (v_i != 0.0 or v_f != 0.0):
+            raise ConfigError(key, f"{label} has zero length, so the path speed at both its ends must be 0 "
+                              f"(got {v_i} and {v_f} m/s)", source)
+        if not has_psi and (w_prev != 0.0 or spec.w_end != 0.0):
+            raise ConfigError(key, f"{label} has no rotation, so the psi rate at both its ends must be 0 "
+                              f"(got {w_prev} and {spec.w_end} rad/s)", source)
+        t1, t1_lim = _axis_times(S, v_i, v_f, v_max) if has_s else (None, None)
+        t2, t2_lim = _axis_times(dpsi, w_prev, spec.w_end, w_max) if has_psi else (None, None)
+        for t_eq, axis, unit in ((t1, "path", "m/s"), (t2, "rotation", "rad/s")):
+            if t_eq is not None and t_eq <= 0.0:
+                raise ConfigError(key, f"{label}: eq. (6) gives a non-positive time for the {axis} "
+                                  f"({t_eq:.4g} s); the boundary rates ({unit}) point against the motion",
+                                  source)
+        cands = [c for c in (t1, t2, t1_lim, t2_lim, spec.duration) if c is not None]
+        if not cands:
+            raise ConfigError(key, f"{label} starts and ends at rest, so eq. (6) gives no duration: give "
+                              "`duration` for the segment or `v_max` / `w_max` for the file", source)
+        T_need = max(cands)
+        n = _samples(T_need, Ts)
+        T = n * Ts
+        t_eq6 = max((c for c in (t1, t2) if c is not None), default=None)
+        s_law = AxisLaw.solve(T, S, v_i, v_f) if has_s else None
+        psi_law = AxisLaw.solve(T, dpsi, w_prev, spec.w_end) if has_psi else None
+        if s_law is not None:
+            vmin = s_law.min_rate()
+            if vmin < -1e-9 * max(1.0, abs(v_i), abs(v_f)):
+                eq6 = f"{t1:.4g} s" if t1 is not None else "none"
+                raise ConfigError(key, f"{label}: with duration {T:.4g} s (eq. 6 for the path: {eq6}) "
+                                  f"the path speed would turn negative ({vmin:.3g} m/s), i.e. run "
+                                  "backwards; raise the boundary speeds or split the segment", source)
+        # joins: tangency where the speed is non-zero, and the acceleration step
+        if segments:
+            prev = segments[-1]
+            kink, jump = 0.0, 0.0
+            if has_s and prev.length > _EPS_LEN:
+                ta = prev.path.tangent_at(prev.length)
+                tb = spec.path.tangent_at(0.0)
+                kink = abs(math.atan2(ta[0] * tb[1] - ta[1] * tb[0], float(np.dot(ta, tb))))
+                if v_i != 0.0 and kink > _TANGENT_TOL:
+                    raise ConfigError(key, f"{label} starts with a corner of {math.degrees(kink):.3f} deg "
+                                      f"against segment {prev.index + 1} at t = {k0 * Ts:.4f} s while the "
+                                      f"path speed there is {v_i} m/s (the velocity would jump): make the "
+                                      "segments tangent or set v_end = 0 at the join", source)
+                ka = prev.path.curvature_at(prev.length)
+                kb = spec.path.curvature_at(0.0)
+                jump = float(np.hypot(*(kb - ka))) * v_i * v_i
+            joins.append(Join(before=prev.index, time=k0 * Ts, speed=v_i, rate=w_prev, kink=kink,
+                              accel_jump=jump))
+        segments.append(Segment(
+            index=spec.index, kind=spec.kind, path=spec.path, psi0=spec.psi0, psi1=spec.psi1,
+            t0=k0 * Ts, k0=k0, n=n, s_law=s_law, psi_law=psi_law, v_start=v_i, v_end=v_f,
+            w_start=w_prev, w_end=spec.w_end, t_eq6=t_eq6))
+        k0 += n
+        v_prev, w_prev = v_f, spec.w_end
+    if specs and (v_prev != 0.0 or w_prev != 0.0):
+        last = specs[-1]
+        raise ConfigError(last.table.path, f"segment {last.index + 1} ({last.kind}): the trajectory "
+                          f"must end at rest (v_end = 0 and w_end = 0), got {v_prev} m/s and "
+                          f"{w_prev} rad/s", source)
+    return Trajectory(Ts=Ts, start=start, segments=segments, joins=joins, name=name, source=source)
+
+
+def _check_Ts(Ts: float) -> float:
+    return check_number(Ts, "Ts", "", positive=True)
+
+
+def _heading_in(t: Table, name: str) -> FloatArray | None:
+    if not t.has(name):
+        return None
+    a = math.radians(t.number(name))
+    return np.array([math.cos(a), math.sin(a)])
+
+
+def _parse_segment(t: Table, index: int, p: FloatArray, psi: float,
+                   prev_tangent: FloatArray | None) -> _SegmentSpec:
+    kind = t.string("type", choices=SEGMENT_TYPES)
+    label = f"segment {index + 1} ({kind})"
+
+    def bad(key: str, msg: str) -> ConfigError:
+        return t.error(key, f"{label}: {msg}")
+
+    path: Path
+    if kind == "line":
+        path = LinePath(p, t.vector("to", 2))
+    elif kind == "rotate":
+        path = PointPath(p)
+    elif kind == "arc":
+        sweep = math.radians(t.number("sweep_deg"))
+        if sweep == 0.0:
+            raise bad("sweep_deg", "must not be 0")
+        if t.has("centre"):
+            if t.has("radius"):
+                raise bad("radius", "give either `centre` or `radius` (a tangent arc), not both")
+            c = np.array(t.vector("centre", 2))
+            R = float(np.hypot(*(p - c)))
+            if R <= _EPS_LEN:
+                raise bad("centre", "the arc's centre is its start point (radius 0)")
+        else:
+            R = t.number("radius", positive=True)
+            heading = _heading_in(t, "start_heading_deg")
+            tan = heading if heading is not None else prev_tangent
+            if tan is None:
+                raise bad("radius", "a tangent arc needs a previous segment with a direction or "
+                          "`start_heading_deg`; or give `centre`")
+            left = np.array([-tan[1], tan[0]])
+            c = p + (R if sweep > 0.0 else -R) * left
+        theta0 = math.atan2(p[1] - c[1], p[0] - c[0])
+        path = ArcPath(c, R, theta0, sweep)
+    elif kind == "spiral":
+        sweep = math.radians(t.number("sweep_deg"))
+        if sweep == 0.0:
+            raise bad("sweep_deg", "must not be 0")
+        c = np.array(t.vector("centre", 2))
+        r1 = t.number("radius_end", nonnegative=True)
+        law = t.string("radius_law", "linear", choices=RADIUS_LAWS)
+        r0 = float(np.hypot(*(p - c)))
+        if r0 <= _EPS_LEN:
+            r0 = 0.0
+            if not t.has("start_angle_deg"):
+                raise bad("start_angle_deg", "the spiral starts at its centre: give the start direction "
+                          "`start_angle_deg`")
+            theta0 = math.radians(t.number("start_angle_deg"))
+        else:
+            if t.has("start_angle_deg"):
+                raise bad("start_angle_deg", "only for a spiral that starts at its centre (otherwise the "
+                          "start point sets the angle)")
+            theta0 = math.atan2(p[1] - c[1], p[0] - c[0])
+        if abs(r1 - r0) <= _EPS_LEN:
+            raise bad("radius_end", f"equals the start radius {r0:.6g} m: use an arc")
+        path = SpiralPath(c, r0, r1, theta0, sweep, law)
+    else:  # spline
+        raw = t.raw("points")
+        if not isinstance(raw, list) or len(raw) < 1:
+            raise bad("points", "expected a list of [x, y] points (the start point is the previous end)")
+        pts = [p]
+        for j, q in enumerate(raw):
+            sub = Table({"p": q}, t.key(f"points[{j}]"), t.source)
+            pts.append(np.array(sub.vector("p", 2)))
+        P = np.array(pts)
+        chords = np.hypot(*np.diff(P, axis=0).T)
+        if np.any(chords <= _EPS_LEN):
+            j = int(np.argmax(chords <= _EPS_LEN))
+            raise bad(f"points[{j}]", "repeats the point before it")
+        start_tan = _heading_in(t, "start_heading_deg")
+        if start_tan is None:
+            start_tan = prev_tangent
+        end_tan = _heading_in(t, "end_heading_deg")
+        try:
+            path = SplinePath(P, start_tan, end_tan)
+        except ValueError as exc:
+            raise bad("points", str(exc)) from None
+    psi1 = t.number("psi", psi)
+    v_end = t.number("v_end", 0.0, nonnegative=True)
+    w_end = t.number("w_end", 0.0)
+    duration = t.number("duration", positive=True) if t.has("duration") else None
+    unknown = t.unknown_keys()
+    if unknown:
+        raise ConfigError(unknown[0], f"{label}: unknown key (allowed for {kind}: "
+                          f"{', '.join(_ALLOWED[kind])})", t.source)
+    return _SegmentSpec(index, kind, path, psi, psi1, v_end, w_end, duration, t)
+
+
+_COMMON_KEYS = ("type", "psi", "v_end", "w_end", "duration")
+_ALLOWED = {
+    "line": _COMMON_KEYS + ("to",),
+    "rotate": _COMMON_KEYS,
+    "arc": _COMMON_KEYS + ("sweep_deg", "centre", "radius", "start_heading_deg"),
+    "spiral": _COMMON_KEYS + ("sweep_deg", "centre", "radius_end", "radius_law", "start_angle_deg"),
+    "spline": _COMMON_KEYS + ("points", "start_heading_deg", "end_heading_deg"),
+}
+
+
+def trajectory_from_dict(data: Mapping[str, Any], source: str = "", Ts: float = 0.002) -> Trajectory:
+    """Plan the trajectory described by a parsed TOML dict (format: docs/trajectory.md).
+
+    Raises ConfigError naming the segment and key for any invalid or infeasible description.
+    """
+    Ts = check_number(Ts, "Ts", source, positive=True)
+    root = Table(data, "", source)
+    name = root.string("name", "")
+    root.string("description", "")
+    start = np.array(root.vector("start", 3), dtype=float)
+    v_max = root.number("v_max", positive=True) if root.has("v_max") else None
+    w_max = root.number("w_max", positive=True) if root.has("w_max") else None
+    raw = root.raw("segments")
+    if not isinstance(raw, list) or not raw:
+        raise root.error("segments", "expected a non-empty array of tables ([[segments]])")
+    unknown = root.unknown_keys()
+    if unknown:
+        raise ConfigError(unknown[0], "unknown key (allowed: name, description, start, v_max, w_max, "
+                          "segments)", source)
+    specs: list[_SegmentSpec] = []
+    p = start[:2].copy()
+    psi = float(start[2])
+    tangent: FloatArray | None = None
+    for i, item in enumerate(raw):
+        t = Table(item, f"segments[{i}]", source)
+        spec = _parse_segment(t, i, p, psi, tangent)
+        specs.append(spec)
+        p = np.array(spec.path.p1, dtype=float)
+        psi = spec.psi1
+        if spec.path.length > _EPS_LEN:
+            tangent = spec.path.tangent_at(spec.path.length)
+    return _plan(specs, start, Ts, v_max, w_max, source, name)
+
+
+def plan_point_to_point(x_from: Sequence[float], x_to: Sequence[float], Ts: float, v_max: float,
+                        w_max: float) -> Trajectory:
+    """A rest-to-rest straight move with simultaneous rotation (e.g. move-to-start).
+
+    Duration: the shortest whole number of samples in which neither the quintic's peak speed
+    (15/8 s / T) exceeds v_max nor its peak rate exceeds w_max. Equal poses give a trajectory of
+    duration 0 (one sample).
+    """
+    Ts = _check_Ts(Ts)
+    v_max = check_number(v_max, "v_max", "", positive=True)
+    w_max = check_number(w_max, "w_max", "", positive=True)
+    a = np.asarray(x_from, dtype=float).reshape(3)
+    b = np.asarray(x_to, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("poses must be finite")
+    path: Path = LinePath(a[:2], b[:2])
+    if path.length <= _EPS_LEN:
+        path = PointPath(a[:2])
+    if path.length <= _EPS_LEN and abs(b[2] - a[2]) <= _EPS_ANGLE:
+        return Trajectory(Ts=Ts, start=a, segments=[], joins=[], name="hold", source="")
+    spec = _SegmentSpec(0, path.kind, path, float(a[2]), float(b[2]), 0.0, 0.0, None,
+                        Table({}, "move", ""))
+    return _plan([spec], a, Ts, v_max, w_max, "", "move")
