@@ -95,11 +95,14 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
            max_iter: int = 20, max_step: float | None = None, max_growth: int = 3) -> DKResult:
     """Solve g_i(X) = |C_i(X) - B_i(q1M_i)|^2 - l2_i^2 = 0 (i = 1..4) for X by Gauss-Newton.
 
-    X <- X - (G^T G)^-1 G^T g with G_i = 2 [(C_i - B_i)^T, (C_i - B_i)^T E r_i], starting at x0
-    (warm start: the previous sample). Converged when |dX| <= tol (Euclidean over x, y, psi in
+    X <- X - (G^T G)^-1 G^T g with G_i = 2 [(C_i - B_i)^T, (C_i - B_i)^T E r_i], each equation
+    divided by dg_i/dq_i so that the least-squares solution of inconsistent counts is the one in
+    drive-angle space (that of J1^+, eq. 25); starting at x0 (warm start: the previous
+    sample). Converged when |dX| <= tol (Euclidean over x, y, psi in
     m and rad). Divergence guard, each ending the iteration with converged=False:
     "left reachable set" (a leg's drive-to-attachment distance outside [|l1-l2|, l1+l2]),
-    "step too large" (|dX| > max_step, default the largest reach l1+l2), "diverging" (|dX| grew
+    "step too large" (a position step above max_step, default the largest reach l1+l2, or a
+    psi step above pi), "diverging" (|dX| grew
     max_growth times in a row), "singular" (G^T G not invertible), "nonfinite" (NaN/inf in the
     input or the iterate), "max_iter".
     """
@@ -112,7 +115,9 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
     if not all(math.isfinite(v) for v in q) or not all(math.isfinite(v) for v in X):
         return DKResult((X[0], X[1], X[2]), False, 0, math.nan, math.nan, "nonfinite")
     A, l1s, l2s, bs = kin.A, kin.l1, kin.l2, kin.b
-    B = [(A[i][0] + l1s[i] * math.cos(q[i]), A[i][1] + l1s[i] * math.sin(q[i])) for i in range(4)]
+    cq = [math.cos(v) for v in q]
+    sq = [math.sin(v) for v in q]
+    B = [(A[i][0] + l1s[i] * cq[i], A[i][1] + l1s[i] * sq[i]) for i in range(4)]
     reach = [((l1s[i] - l2s[i]) ** 2, (l1s[i] + l2s[i]) ** 2) for i in range(4)]
     x, y, psi = X
     prev = math.inf
@@ -133,9 +138,17 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
                 reason = "nonfinite" if not math.isfinite(rho2) else "left reachable set"
                 return DKResult((x, y, psi), False, it - 1, math.nan, step, reason)
             dx, dy = cx - B[i][0], cy - B[i][1]
-            g = dx * dx + dy * dy - l2s[i] * l2s[i]
-            # G_i / 2 = (dx, dy, d . E r); the factor 2 cancels in (G^T G)^-1 G^T g except once
-            g0, g1, g2 = dx, dy, ry * -dx + rx * dy
+            # Row i scaled by 1 / (dg_i/dq_i): g_i / (dg_i/dq_i) is, to first order, the drive
+            # angle error of leg i, so the least-squares fixed point is the one in drive space
+            # (the one the feedback estimators converge to), not one weighted by sin(beta_i - q_i).
+            w = -2.0 * l1s[i] * (dy * cq[i] - dx * sq[i])
+            if not abs(w) > 1e-12:
+                reason = "nonfinite" if not math.isfinite(w) else "singular"
+                return DKResult((x, y, psi), False, it - 1, math.nan, step, reason)
+            w = 1.0 / w
+            g = (dx * dx + dy * dy - l2s[i] * l2s[i]) * w
+            w *= 2.0
+            g0, g1, g2 = dx * w, dy * w, (ry * -dx + rx * dy) * w
             a00 += g0 * g0
             a01 += g0 * g1
             a02 += g0 * g2
@@ -154,15 +167,16 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
         c11 = a00 * a22 - a02 * a02
         c12 = a01 * a02 - a00 * a12
         c22 = a00 * a11 - a01 * a01
-        # dX = -(G^T G)^-1 G^T g with G = 2 * rows above: -(1/2) (rows^T rows)^-1 rows^T g
-        s = -0.5 / det
+        # dX = -(G^T G)^-1 G^T g (both scaled rows)
+        s = -1.0 / det
         d0 = s * (c00 * v0 + c01 * v1 + c02 * v2)
         d1 = s * (c01 * v0 + c11 * v1 + c12 * v2)
         d2 = s * (c02 * v0 + c12 * v1 + c22 * v2)
         step = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         if not math.isfinite(step):
             return DKResult((x, y, psi), False, it - 1, math.nan, step, "nonfinite")
-        if step > max_step:
+        # cold starts legitimately take psi steps near 1 rad; more than half a turn is lost
+        if d0 * d0 + d1 * d1 > max_step * max_step or abs(d2) > math.pi:
             return DKResult((x, y, psi), False, it - 1, math.nan, step, "step too large")
         x += d0
         y += d1
@@ -601,24 +615,32 @@ class OpenLoopDesired(Estimator):
 
 
 class NewtonEstimator(Estimator):
-    """`newton` warm-started from the previous estimate each sample (the paper's section 4.1).
+    """`newton` warm-started every sample (the paper's section 4.1).
 
-    Raises DKFault("not_converged") when Newton fails (iteration cap or divergence guard).
-    residual = q1M(t_k) - q1(x_k); iterations = Gauss-Newton steps of this sample.
+    The start is the previous estimate, or with predict=True (default) the previous estimate
+    moved by J1^+ q1M_dot(t_k) Ts (J1 of the previous solution), which saves about one
+    iteration in motion. Raises DKFault("not_converged") when Newton fails (iteration cap or
+    divergence guard). residual = q1M(t_k) - q1(x_k); iterations = Gauss-Newton steps of this sample.
     """
 
     name = "newton"
 
     def __init__(self, kin: Kinematics, Ts: float, x0: Sequence[float], tol: float = 1e-9,
-                 max_iter: int = 20, min_sigma: float | None = None) -> None:
+                 max_iter: int = 20, min_sigma: float | None = None, predict: bool = True) -> None:
         self.tol = float(tol)
         self.max_iter = int(max_iter)
+        self.predict = bool(predict)
         self.last: DKResult | None = None
         super().__init__(kin, Ts, x0, min_sigma)
 
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
-        res = newton(self.kin, qm, self.x, self.tol, self.max_iter)
+        start = self.x
+        if self.predict:
+            p = _pinv_apply(self._J, self._M, q1M_dot)
+            Ts = self.Ts
+            start = [start[0] + p[0] * Ts, start[1] + p[1] * Ts, start[2] + p[2] * Ts]
+        res = newton(self.kin, qm, start, self.tol, self.max_iter)
         self.last = res
         if not res.converged:
             raise DKFault("not_converged", f"Newton stopped after {res.iterations} iterations: {res.reason}")
