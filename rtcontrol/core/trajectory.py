@@ -93,6 +93,17 @@ class AxisLaw:
         a = tau * (6.0 * A + tau * (12.0 * B + tau * 20.0 * C)) / (T * T)
         return p, v, a
 
+    def eval_scalar(self, t: float) -> tuple[float, float, float]:
+        """`eval` for one time, in plain floats (the real-time reference)."""
+        T = self.T
+        t = 0.0 if t < 0.0 else (T if t > T else t)
+        tau = t / T
+        A, B, C = self.A, self.B, self.C
+        tau2 = tau * tau
+        return (self.v_i * t + tau2 * tau * (A + tau * (B + tau * C)),
+                self.v_i + tau2 * (3.0 * A + tau * (4.0 * B + tau * 5.0 * C)) / T,
+                tau * (6.0 * A + tau * (12.0 * B + tau * 20.0 * C)) / (T * T))
+
     def min_rate(self) -> float:
         """Smallest p' over [0, T] (the stationary points of p' are roots of a quadratic in tau)."""
         cands = [0.0, 1.0]
@@ -137,6 +148,10 @@ class Path:
     def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         raise NotImplementedError
 
+    def eval_scalar(self, s: float) -> tuple[float, float, float, float, float, float]:
+        """(px, py, tx, ty, kx, ky) at one arc length, in plain floats."""
+        raise NotImplementedError
+
     def tangent_at(self, s: float) -> FloatArray:
         return self.eval(np.array([s]))[1][0]
 
@@ -157,6 +172,9 @@ class PointPath(Path):
         n = len(s)
         return np.tile(self.p0, (n, 1)), np.zeros((n, 2)), np.zeros((n, 2))
 
+    def eval_scalar(self, s: float) -> tuple[float, float, float, float, float, float]:
+        return float(self.p0[0]), float(self.p0[1]), 0.0, 0.0, 0.0, 0.0
+
 
 class LinePath(Path):
     kind = "line"
@@ -167,10 +185,15 @@ class LinePath(Path):
         d = self.p1 - self.p0
         self.length = float(np.hypot(d[0], d[1]))
         self.dir = d / self.length if self.length > 0.0 else np.zeros(2)
+        self._f = (float(self.p0[0]), float(self.p0[1]), float(self.dir[0]), float(self.dir[1]))
 
     def eval(self, s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         n = len(s)
         return self.p0 + s[:, None] * self.dir, np.tile(self.dir, (n, 1)), np.zeros((n, 2))
+
+    def eval_scalar(self, s: float) -> tuple[float, float, float, float, float, float]:
+        px, py, dx, dy = self._f
+        return px + s * dx, py + s * dy, dx, dy, 0.0, 0.0
 
 
 class ArcPath(Path):
@@ -193,6 +216,13 @@ class ArcPath(Path):
         er = _e(th)
         return self.centre + self.radius * er, self.sign * _rot90(er), -er / self.radius
 
+    def eval_scalar(self, s: float) -> tuple[float, float, float, float, float, float]:
+        R, sg = self.radius, self.sign
+        th = self.theta0 + sg * s / R
+        c, sn = math.cos(th), math.sin(th)
+        return (float(self.centre[0]) + R * c, float(self.centre[1]) + R * sn, -sg * sn, sg * c,
+                -c / R, -sn / R)
+
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)
 
@@ -201,8 +231,9 @@ class CurvePath(Path):
     """A regular curve P(u), u in [0, U], re-parametrised by arc length numerically.
 
     The length table uses 8-point Gauss-Legendre on sub-intervals aligned with the curve's own
-    breakpoints; s -> u is found by Newton on L(u) - s from a table guess, so positions,
-    tangents and curvatures are exact to rounding for any s.
+    breakpoints. s -> u: cubic Hermite interpolation of the table (slopes du/ds = 1 / |P'| at the
+    nodes), then Newton on L(u) - s, so positions, tangents and curvatures are exact to rounding
+    for any s. `eval_scalar` does the same in plain floats (one Newton step) for the real-time tick.
     """
 
     def _setup(self, breaks: ArrayLike, per_piece: int) -> None:
@@ -211,12 +242,24 @@ class CurvePath(Path):
         for lo, hi in zip(b[:-1], b[1:], strict=True):
             nodes.extend(np.linspace(lo, hi, per_piece + 1)[1:])
         self._u = np.array(nodes)
-        seg = np.array([self._integral(lo, hi) for lo, hi in zip(self._u[:-1], self._u[1:], strict=True)])
+        seg = self._integral_vec(self._u[:-1], self._u[1:])
         self._L = np.concatenate([[0.0], np.cumsum(seg)])
+        self._g = self._speed(self._u)
         self.length = float(self._L[-1])
         self.U = float(self._u[-1])
         self.p0 = self._p(np.array([0.0]))[0]
         self.p1 = self._p(np.array([self.U]))[0]
+        self._u_list = self._u.tolist()
+        self._L_list = self._L.tolist()
+        self._g_list = self._g.tolist()
+        self._gl = list(zip(_GL_X.tolist(), _GL_W.tolist(), strict=True))
+
+    # subclasses, scalar: P'(u) and (P, P', P'') as plain floats
+    def _dp_s(self, u: float) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def _all_s(self, u: float) -> tuple[float, float, float, float, float, float]:
+        raise NotImplementedError
 
     # subclasses: vectorised P(u), P'(u), P''(u) for u of shape (n,)
     def _p(self, u: FloatArray) -> FloatArray:
@@ -245,9 +288,12 @@ class CurvePath(Path):
     def u_of_s(self, s: FloatArray) -> FloatArray:
         s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
         k = np.clip(np.searchsorted(self._L, s, side="right") - 1, 0, len(self._u) - 2)
-        frac = (s - self._L[k]) / np.maximum(self._L[k + 1] - self._L[k], 1e-300)
-        u = self._u[k] + frac * (self._u[k + 1] - self._u[k])
-        for _ in range(6):
+        h = self._L[k + 1] - self._L[k]
+        w = (s - self._L[k]) / h
+        w2, w3 = w * w, w * w * w
+        u = ((2 * w3 - 3 * w2 + 1) * self._u[k] + (w3 - 2 * w2 + w) * h / self._g[k]
+             + (-2 * w3 + 3 * w2) * self._u[k + 1] + (w3 - w2) * h / self._g[k + 1])
+        for _ in range(3):
             k = np.clip(np.searchsorted(self._u, u, side="right") - 1, 0, len(self._u) - 2)
             L = self._L[k] + self._integral_vec(self._u[k], u)
             u = np.clip(u - (L - s) / self._speed(u), 0.0, self.U)
@@ -263,6 +309,35 @@ class CurvePath(Path):
         proj = np.sum(T * d2, axis=1)
         K = (d2 - proj[:, None] * T) / (g * g)[:, None]
         return self._p(u), T, K
+
+    def _u_scalar(self, s: float) -> float:
+        L, U, G = self._L_list, self._u_list, self._g_list
+        s = 0.0 if s < 0.0 else (self.length if s > self.length else s)
+        k = min(max(bisect_right(L, s) - 1, 0), len(U) - 2)
+        h = L[k + 1] - L[k]
+        w = (s - L[k]) / h
+        w2 = w * w
+        w3 = w2 * w
+        u = ((2 * w3 - 3 * w2 + 1) * U[k] + (w3 - 2 * w2 + w) * h / G[k]
+             + (-2 * w3 + 3 * w2) * U[k + 1] + (w3 - w2) * h / G[k + 1])
+        # one Newton step on L(u) - s; the Hermite guess is already close (4th order)
+        lo = U[k]
+        half, mid = 0.5 * (u - lo), 0.5 * (u + lo)
+        acc = 0.0
+        for xg, wg in self._gl:
+            dx, dy = self._dp_s(half * xg + mid)
+            acc += wg * math.sqrt(dx * dx + dy * dy)
+        dx, dy = self._dp_s(u)
+        u -= (L[k] + half * acc - s) / math.sqrt(dx * dx + dy * dy)
+        return 0.0 if u < 0.0 else (self.U if u > self.U else u)
+
+    def eval_scalar(self, s: float) -> tuple[float, float, float, float, float, float]:
+        px, py, d1x, d1y, d2x, d2y = self._all_s(self._u_scalar(s))
+        g = math.sqrt(d1x * d1x + d1y * d1y)
+        tx, ty = d1x / g, d1y / g
+        proj = tx * d2x + ty * d2y
+        g2 = g * g
+        return px, py, tx, ty, (d2x - proj * tx) / g2, (d2y - proj * ty) / g2
 
 
 def _radius_law(name: str, lam: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -312,6 +387,32 @@ class SpiralPath(CurvePath):
         w = self.sweep
         return (ddr - r * w * w)[:, None] * e + (2.0 * dr * w)[:, None] * _rot90(e)
 
+    def _parts_s(self, u: float) -> tuple[float, float, float, float, float]:
+        law = self.radius_law
+        if law == "linear":
+            f, df, ddf = u, 1.0, 0.0
+        elif law == "ease_out":
+            m = 1.0 - u
+            f, df, ddf = 1.0 - m * m * m, 3.0 * m * m, -6.0 * m
+        else:
+            f, df, ddf = u * u * u, 3.0 * u * u, 6.0 * u
+        dr = self.r1 - self.r0
+        th = self.theta0 + self.sweep * u
+        return self.r0 + dr * f, dr * df, dr * ddf, math.cos(th), math.sin(th)
+
+    def _dp_s(self, u: float) -> tuple[float, float]:
+        r, dr, _, c, sn = self._parts_s(u)
+        rw = r * self.sweep
+        return dr * c - rw * sn, dr * sn + rw * c
+
+    def _all_s(self, u: float) -> tuple[float, float, float, float, float, float]:
+        r, dr, ddr, c, sn = self._parts_s(u)
+        w = self.sweep
+        rw = r * w
+        a, b = ddr - r * w * w, 2.0 * dr * w
+        cx, cy = float(self.centre[0]), float(self.centre[1])
+        return (cx + r * c, cy + r * sn, dr * c - rw * sn, dr * sn + rw * c, a * c - b * sn, a * sn + b * c)
+
 
 class SplinePath(CurvePath):
     """Interpolating cubic spline through points (piecewise Ferguson cubics, C2), by chord length."""
@@ -330,6 +431,9 @@ class SplinePath(CurvePath):
         self._d1 = self._cs.derivative(1)
         self._d2 = self._cs.derivative(2)
         self.points = points
+        self._breaks = self._cs.x.tolist()
+        self._coef = [[[float(self._cs.c[j, i, d]) for j in range(4)] for d in range(2)]
+                      for i in range(len(self._breaks) - 1)]
         self._setup(u, 32)
         speeds = self._speed(np.linspace(0.0, self.U, 64 * len(points) + 1))
         if float(np.min(speeds)) < 1e-6 * float(np.max(speeds)):
@@ -343,6 +447,20 @@ class SplinePath(CurvePath):
 
     def _ddp(self, u: FloatArray) -> FloatArray:
         return np.asarray(self._d2(u), dtype=float)
+
+    def _piece(self, u: float) -> tuple[float, list[list[float]]]:
+        i = min(max(bisect_right(self._breaks, u) - 1, 0), len(self._coef) - 1)
+        return u - self._breaks[i], self._coef[i]
+
+    def _dp_s(self, u: float) -> tuple[float, float]:
+        h, cf = self._piece(u)
+        return tuple(3.0 * c[0] * h * h + 2.0 * c[1] * h + c[2] for c in cf)  # type: ignore[return-value]
+
+    def _all_s(self, u: float) -> tuple[float, float, float, float, float, float]:
+        h, (cx, cy) = self._piece(u)
+        return (((cx[0] * h + cx[1]) * h + cx[2]) * h + cx[3], ((cy[0] * h + cy[1]) * h + cy[2]) * h + cy[3],
+                3.0 * cx[0] * h * h + 2.0 * cx[1] * h + cx[2], 3.0 * cy[0] * h * h + 2.0 * cy[1] * h + cy[2],
+                6.0 * cx[0] * h + 2.0 * cx[1], 6.0 * cy[0] * h + 2.0 * cy[1])
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,6 +532,27 @@ class Segment:
         return X, Xd, Xdd
 
 
+    def eval_scalar(self, tl: float) -> tuple[list[float], list[float], list[float]]:
+        """`eval` at one local time, as lists of plain floats (the real-time reference)."""
+        X = [0.0, 0.0, self.psi0]
+        Xd = [0.0, 0.0, 0.0]
+        Xdd = [0.0, 0.0, 0.0]
+        if self.s_law is not None:
+            s, sd, sdd = self.s_law.eval_scalar(tl)
+            px, py, tx, ty, kx, ky = self.path.eval_scalar(s)
+            sd2 = sd * sd
+            X[0], X[1] = px, py
+            Xd[0], Xd[1] = tx * sd, ty * sd
+            Xdd[0], Xdd[1] = tx * sdd + kx * sd2, ty * sdd + ky * sd2
+        else:
+            X[0], X[1] = float(self.path.p0[0]), float(self.path.p0[1])
+        if self.psi_law is not None:
+            p, w, a = self.psi_law.eval_scalar(tl)
+            X[2] = self.psi0 + p
+            Xd[2], Xdd[2] = w, a
+        return X, Xd, Xdd
+
+
 @dataclass(frozen=True)
 class Join:
     """The boundary between segments `before` and `before + 1` (0-based)."""
@@ -455,6 +594,7 @@ class Trajectory:
         self.segment_index = np.zeros(n_total + 1, dtype=np.int64)
         self.X[0] = self.start
         self._t0 = [s.t0 for s in self.segments]
+        self._duration = float(self.t[-1])
         for j, seg in enumerate(self.segments):
             k = np.arange(seg.k0, seg.k0 + seg.n)
             X, Xd, Xdd = seg.eval(k * self.Ts - seg.t0)
@@ -465,6 +605,7 @@ class Trajectory:
             X, Xd, Xdd = last.eval(np.array([last.duration]))
             self.X[-1], self.Xd[-1], self.Xdd[-1] = X[0], Xd[0], Xdd[0]
             self.segment_index[-1] = len(self.segments) - 1
+        self._end = [float(v) for v in self.X[-1]]
 
     # -- facts ------------------------------------------------------------------------------
     @property
@@ -491,18 +632,22 @@ class Trajectory:
 
     # -- evaluation -------------------------------------------------------------------------
     def sample(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(X, Xd, Xdd) at any time t from the time law itself (not from the samples)."""
-        if not self.segments or t <= 0.0:
-            X0 = self.X[0].copy()
-            if self.segments and t == 0.0:
-                X, Xd, Xdd = self.segments[0].eval(np.array([0.0]))
-                return X[0], Xd[0], Xdd[0]
-            return X0, np.zeros(3), np.zeros(3)
-        if t >= self.duration:
-            return self.end, np.zeros(3), np.zeros(3)
-        seg = self.segments[self.segment_at(t)]
-        X, Xd, Xdd = seg.eval(np.array([t - seg.t0]))
-        return X[0], Xd[0], Xdd[0]
+        """(X, Xd, Xdd) at any time t from the time law itself (not from the samples).
+
+        At rest with the start pose before t = 0 and with the final pose after the end.
+        """
+        X, Xd, Xdd = self.sample_lists(t)
+        return np.array(X), np.array(Xd), np.array(Xdd)
+
+    def sample_lists(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        """`sample` as lists of plain floats (cheaper in the real-time tick)."""
+        t = float(t)
+        if not self.segments or t < 0.0:
+            return [float(v) for v in self.X[0]], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        if t > self._duration:
+            return list(self._end), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        seg = self.segments[max(0, bisect_right(self._t0, t) - 1)]
+        return seg.eval_scalar(t - seg.t0)
 
     def window(self, k: int, n: int) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Samples k .. k + n - 1, padded with the final pose at rest after the end (a horizon)."""
