@@ -25,7 +25,7 @@ from typing import Any
 from rtcontrol.core import safety
 from rtcontrol.core.control import ComputedTorqueController, ProportionalController
 from rtcontrol.core.distribution import distribute
-from rtcontrol.core.dynamics import Dynamics, ModelTerms
+from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import null_jt, sigma_min43
@@ -70,6 +70,65 @@ ENABLE_TIMEOUT_S = 2.0
 DISABLE_TIMEOUT_S = 1.0
 RESET_CYCLES = 5
 STARTUP_RETRY_CYCLES = 250
+
+
+class RefTable:
+    """A trajectory's samples at Ts as plain lists, evaluated in O(1) per cycle.
+
+    On the sampling grid it returns the planner's samples of the time law exactly; between grid
+    points (only while the time scaling brakes or resumes) positions are cubic Hermite from the
+    sampled positions and velocities, velocities and accelerations linear. The time law itself
+    (`Trajectory.sample`) is exact everywhere but costs about a millisecond per call for a spiral,
+    too much for the 2 ms tick.
+    """
+
+    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "duration", "start", "end")
+
+    def __init__(self, traj: Any) -> None:
+        self.Ts = float(traj.Ts)
+        self.X = traj.X.tolist()
+        self.Xd = traj.Xd.tolist()
+        self.Xdd = traj.Xdd.tolist()
+        self.n = len(self.X)
+        self.duration = float(traj.duration)
+        self.start = [float(v) for v in traj.start]
+        self.end = [float(v) for v in traj.end]
+
+    def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        if t <= 0.0:
+            return list(self.X[0]), list(self.Xd[0]), list(self.Xdd[0])
+        if t >= self.duration:
+            return list(self.end), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        u = t / self.Ts
+        k = int(u)
+        f = u - k
+        if f > 1.0 - 1e-9:
+            k, f = k + 1, 0.0
+        if f < 1e-9 or k + 1 >= self.n:
+            k = min(k, self.n - 1)
+            return list(self.X[k]), list(self.Xd[k]), list(self.Xdd[k])
+        X0, X1 = self.X[k], self.X[k + 1]
+        V0, V1 = self.Xd[k], self.Xd[k + 1]
+        A0, A1 = self.Xdd[k], self.Xdd[k + 1]
+        h = self.Ts
+        f2, f3 = f * f, f * f * f
+        h00, h10, h01, h11 = 2 * f3 - 3 * f2 + 1, f3 - 2 * f2 + f, -2 * f3 + 3 * f2, f3 - f2
+        X = [h00 * X0[j] + h10 * h * V0[j] + h01 * X1[j] + h11 * h * V1[j] for j in range(3)]
+        V = [V0[j] + f * (V1[j] - V0[j]) for j in range(3)]
+        A = [A0[j] + f * (A1[j] - A0[j]) for j in range(3)]
+        return X, V, A
+
+
+def ref_table(traj: Any) -> RefTable:
+    """The RefTable of a trajectory, built once and kept on it (call off the loop thread)."""
+    table = getattr(traj, "_ref_table", None)
+    if table is None:
+        table = RefTable(traj)
+        try:
+            traj._ref_table = table
+        except AttributeError:
+            pass
+    return table
 
 
 def _restore_estimator(est: Any, x: list[float], q_prev: list[float]) -> None:
@@ -126,7 +185,6 @@ class Tick:
         self.rate_slope = 1.0
         self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
         self.reply: tuple[bool, str] = (True, "")
-        self._terms: ModelTerms | None = None
         self._reset_state()
 
     # -- state --------------------------------------------------------------------------------
@@ -175,10 +233,10 @@ class Tick:
         self.sat_cycles = int(io.sat_cycles)
         self.shutdown = self.reason == Reason.SIGNAL
         if self.traj_phase == 1 and self.loaded is not None:
-            self.move = self._plan_move(self.x_hold, self.loaded.start)
+            self.move = ref_table(self._plan_move(self.x_hold, self.loaded.start))
             self._set_rate_slope(self.move)
         elif self.traj_phase == 2 and self.loaded is not None:
-            self.active = self.loaded
+            self.active = ref_table(self.loaded)
             self._set_rate_slope(self.active)
 
     @property
@@ -229,7 +287,7 @@ class Tick:
         """How fast the time scaling may go to zero so braking stays within the limits."""
         import numpy as np  # noqa: PLC0415
 
-        Xd = np.asarray(traj.Xd)
+        Xd = np.asarray(traj.Xd, dtype=float).reshape(-1, 3)
         v = float(np.max(np.hypot(Xd[:, 0], Xd[:, 1]))) if len(Xd) else 0.0
         w = float(np.max(np.abs(Xd[:, 2]))) if len(Xd) else 0.0
         s = self.cfg.safety
@@ -273,6 +331,7 @@ class Tick:
             if st in (State.MOVING, State.STOPPING, State.DISABLING, State.ENABLING):
                 return False, f"cannot load while {st.name}"
             self.loaded = traj
+            ref_table(traj)
             return True, f"trajectory loaded ({traj.duration:.3f} s)"
         if cmd == Command.ENABLE:
             if st != State.IDLE:
@@ -302,11 +361,11 @@ class Tick:
             dpsi = abs(start[2] - self.x_hold[2])
             s = self.cfg.safety
             if d > s.start_tolerance or dpsi > s.start_tolerance_psi:
-                self.move = self._plan_move(self.x_hold, start)
+                self.move = ref_table(self._plan_move(self.x_hold, start))
                 self._set_rate_slope(self.move)
                 self.traj_phase = 1
             else:
-                self.active = self.loaded
+                self.active = ref_table(self.loaded)
                 self._set_rate_slope(self.active)
                 self.traj_phase = 2
             self.traj_t = 0.0
@@ -395,22 +454,23 @@ class Tick:
         self.q_prev = list(q_used)
         self.qd_prev = qdot
 
-        terms: ModelTerms | None = None
         residual = [0.0] * 4
         residual_n = 0.0
+        J1: list[list[float]] | None = None
         if self.initialised and dk_ok:
-            x, xd = self.x, self.xd
+            x = self.x
             try:
-                terms = self.dyn.evaluate(x[0], x[1], x[2], xd[0], xd[1], xd[2], q_ref=q_used)
-                residual = [q_used[i] - terms.q[i] for i in range(4)]
-                n = null_jt(terms.J1)
+                q_model, J1 = self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
+                residual = [q_used[i] - q_model[i] for i in range(4)]
+                n = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
+                J1 = None
             if not all(math.isfinite(v) for v in x):
                 dk_ok = False
-        self._terms = terms
+                J1 = None
         self._residual_n = residual_n
 
         # supervision inputs -> faults (checked before commands so a fault wins)
@@ -443,13 +503,14 @@ class Tick:
 
         enabled = self.state in _ENABLED_STATES or (
             self.state == State.DISABLING and self.reason not in QUICK_STOP_REASONS)
-        if enabled and self.initialised and dk_ok and terms is not None and all_fresh:
+        if enabled and self.initialised and dk_ok and J1 is not None and all_fresh:
             # checks that need a valid estimate, while the drives carry the platform
             r = safety.check_residual(self.safety, residual_n)
             if not r:
                 r = safety.check_pose(self.safety, self.x)
             if not r:
-                r = safety.check_conditioning(self.safety, terms.min_abs_sin, sigma_min43(terms.J1))
+                r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
+                                              sigma_min43(J1))
             if not r:
                 r = safety.check_velocity(self.safety, qdot, self.xd)
             if r:
@@ -475,7 +536,7 @@ class Tick:
             request = DriveRequest.ENABLE
         elif control_on:
             request = DriveRequest.ENABLE
-            if terms is not None:
+            if J1 is not None:
                 x_c, xd_c = self.x, self.xd
                 if self.predictive is not None:
                     tau = self._predictive(x_c, xd_c)
@@ -484,8 +545,12 @@ class Tick:
                     preload = float(p.preload)
                     saturated = bool(p.saturated)
                 else:
-                    wrench = self.controller.update(x_c, xd_c, ref_x, ref_xd, ref_xdd)
-                    d = distribute(terms.J1, wrench, self.cfg.preload, self.limit)
+                    if self.ref_lead:  # the torque acts from the next SYNC: aim one period ahead
+                        rx, rxd, rxdd = self._sample_ahead(self.ref_lead)
+                    else:
+                        rx, rxd, rxdd = ref_x, ref_xd, ref_xdd
+                    wrench = self.controller.update(x_c, xd_c, rx, rxd, rxdd)
+                    d = distribute(J1, wrench, self.cfg.preload, self.limit)
                     tau, preload, scale, saturated = d.tau, d.preload, d.scale, d.saturated
                     if scale != 1.0:
                         wrench = [w * scale for w in wrench]
@@ -500,7 +565,7 @@ class Tick:
             request = DriveRequest.DISABLE
 
         # limits on the output
-        if control_on and terms is not None:
+        if control_on and J1 is not None:
             self.sat_cycles = self.sat_cycles + 1 if saturated else 0
             r = 0
             if self.sat_cycles > self.safety.max_saturation_cycles:
@@ -597,15 +662,14 @@ class Tick:
             rdot = (r - r_old) / self.Ts
             self.traj_rate = r
             self.traj_t = min(self.traj_t + r * self.Ts, traj.duration)
-            t_eval = min(self.traj_t + r * self.ref_lead, traj.duration)
-            X, Xd, Xdd = traj.sample(t_eval)
+            X, Xd, Xdd = traj.sample(self.traj_t)
             ref_x = [float(v) for v in X]
             ref_xd = [r * float(v) for v in Xd]
             ref_xdd = [r * r * float(Xdd[j]) + rdot * float(Xd[j]) for j in range(3)]
             if self.traj_t >= traj.duration:
                 if self.traj_phase == 1:
                     self.traj_phase = 2
-                    self.active = self.loaded
+                    self.active = ref_table(self.loaded)
                     self._set_rate_slope(self.active)
                     self.traj_t = 0.0
                     self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, 2)
