@@ -291,5 +291,8 @@ def test_round_trip_with_quantised_counts_stays_within_the_floor(X: tuple[float,
     J = np.array(KIN.jacobian(*X))
     bound = np.abs(np.linalg.pinv(J) @ dq)
     assert np.all(np.abs(np.array(res.x) - X) <= 1.2 * bound + 1e-12)
-    # the loop-closure residual is what the redundant encoder cannot agree with: not zero
-    assert res.residual > 0.0 or np.allclose(dq, J @ (np.array(res.x) - X), atol=1e-15)
+    # the reported residual is the loop-closure error |C_i - B_i| - l2 at the solution
+    C = np.array(KIN.attachment_points(*res.x))
+    B = np.array(KIN.elbows(qm))
+    gaps = np.linalg.norm(C - B, axis=1) - np.array(PARAMS.l2)
+    assert res.residual == pytest.approx(float(np.linalg.norm(gaps)), rel=1e-9, abs=1e-15)

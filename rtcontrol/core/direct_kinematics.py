@@ -92,7 +92,8 @@ def _closure_residual(kin: Kinematics, x: float, y: float, psi: float,
 
 
 def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: float = 1e-9,
-           max_iter: int = 20, max_step: float | None = None, max_growth: int = 3) -> DKResult:
+           max_iter: int = 20, max_step: float | None = None, max_growth: int = 3,
+           min_sigma: float | None = None) -> DKResult:
     """Solve g_i(X) = |C_i(X) - B_i(q1M_i)|^2 - l2_i^2 = 0 (i = 1..4) for X by Gauss-Newton.
 
     X <- X - (G^T G)^-1 G^T g with G_i = 2 [(C_i - B_i)^T, (C_i - B_i)^T E r_i], each equation
@@ -103,8 +104,9 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
     "left reachable set" (a leg's drive-to-attachment distance outside [|l1-l2|, l1+l2]),
     "step too large" (a position step above max_step, default the largest reach l1+l2, or a
     psi step above pi), "diverging" (|dX| grew
-    max_growth times in a row), "singular" (G^T G not invertible), "nonfinite" (NaN/inf in the
-    input or the iterate), "max_iter".
+    max_growth times in a row), "singular" (the scaled G, which equals -J1 at a solution, has
+    sigma_min below min_sigma, default half of limits.min_jacobian_sigma, or a leg is at
+    dg_i/dq_i = 0), "nonfinite" (NaN/inf in the input or the iterate), "max_iter".
     """
     q = [float(v) for v in q1M]
     X = [float(v) for v in x0]
@@ -112,6 +114,9 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
         raise ValueError(f"newton: q1M needs 4 values and x0 3, got {len(q)} and {len(X)}")
     if max_step is None:
         max_step = max(kin.l1[i] + kin.l2[i] for i in range(4))
+    if min_sigma is None:
+        min_sigma = 0.5 * kin.params.limits.min_jacobian_sigma
+    min_sigma2 = min_sigma * min_sigma
     if not all(math.isfinite(v) for v in q) or not all(math.isfinite(v) for v in X):
         return DKResult((X[0], X[1], X[2]), False, 0, math.nan, math.nan, "nonfinite")
     A, l1s, l2s, bs = kin.A, kin.l1, kin.l2, kin.b
@@ -167,6 +172,9 @@ def newton(kin: Kinematics, q1M: Sequence[float], x0: Sequence[float], tol: floa
         c11 = a00 * a22 - a02 * a02
         c12 = a01 * a02 - a00 * a12
         c22 = a00 * a11 - a01 * a01
+        # the scaled rows are -J1 rows: same conditioning guard as the estimators
+        if det < min_sigma2 * (c00 + c11 + c22):
+            return DKResult((x, y, psi), False, it - 1, math.nan, step, "singular")
         # dX = -(G^T G)^-1 G^T g (both scaled rows)
         s = -1.0 / det
         d0 = s * (c00 * v0 + c01 * v1 + c02 * v2)
@@ -304,8 +312,10 @@ def _dist(a: Sequence[float], b: Sequence[float]) -> float:
 def _normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list[float]]:
     """(J^T J)^-1 for the left pseudo-inverse (eq. 25), refusing near-singular J.
 
-    Guard: lambda_min(J^T J) >= 4 det / trace^2 (from lambda_2 lambda_3 <= (trace / 2)^2), so
-    the check trips no later than sigma_min(J) < min_sigma and costs no eigenvalue solve.
+    Guard without an eigenvalue solve: with lambda_1 >= lambda_2 >= lambda_3 of J^T J, the sum
+    of its principal 2x2 minors m = l1 l2 + l1 l3 + l2 l3 lies in [l1 l2, 3 l1 l2], so
+    det / m <= lambda_3 <= 3 det / m. Refusing det / m < min_sigma^2 trips no later than
+    sigma_min(J) < min_sigma and no earlier than sigma_min(J) < sqrt(3) min_sigma.
     """
     a00 = a01 = a02 = a11 = a12 = a22 = 0.0
     for r in J:
@@ -319,18 +329,21 @@ def _normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    tr = a00 + a11 + a22
+    minors = c00 + c11 + c22
     # 'not >=' also catches NaN
-    if not det > 0.0 or not 4.0 * det >= min_sigma * min_sigma * tr * tr:
+    if not det > 0.0 or not det >= min_sigma * min_sigma * minors:
         if not math.isfinite(det):
             raise DKFault("nonfinite", "J1 is not finite")
-        bound = math.sqrt(max(0.0, 4.0 * det / (tr * tr))) if tr > 0.0 else 0.0
-        raise DKFault("singular", f"J1 nearly singular (sigma_min >= {bound:.3g} not above {min_sigma:.3g})")
+        bound = math.sqrt(max(0.0, det / minors)) if minors > 0.0 else 0.0
+        raise DKFault("singular", f"J1 nearly singular: sigma_min <= {math.sqrt(3.0) * bound:.3g}, "
+                                  f"guard {min_sigma:.3g}")
     inv = 1.0 / det
-    c11 = (a00 * a22 - a02 * a02) * inv
+    c11 *= inv
     c12 = (a01 * a02 - a00 * a12) * inv
-    c22 = (a00 * a11 - a01 * a01) * inv
+    c22 *= inv
     c00 *= inv
     c01 *= inv
     c02 *= inv
@@ -402,6 +415,9 @@ class Estimator:
             min_sigma = 0.5 * kin.params.limits.min_jacobian_sigma
         self.min_sigma = float(min_sigma)
         self._ikj = kin.ik_jacobian
+        self._A = kin.A
+        self._b = kin.b
+        self._reach = [((kin.l1[i] - kin.l2[i]) ** 2, (kin.l1[i] + kin.l2[i]) ** 2) for i in range(4)]
         self._counts_per_rad = 1.0 / kin.params.drive.rad_per_count
         self.x: list[float] = [0.0, 0.0, 0.0]
         self.xd: list[float] = [0.0, 0.0, 0.0]
@@ -456,6 +472,16 @@ class Estimator:
         if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
                 and math.isfinite(xd[0]) and math.isfinite(xd[1]) and math.isfinite(xd[2])):
             raise DKFault("nonfinite", f"non-finite estimate {x} (input q1M or q1M_dot not finite?)")
+        # an estimate no leg can reach is certainly wrong (garbage rates, encoder jump)
+        cp, sp = math.cos(x[2]), math.sin(x[2])
+        for i in range(4):
+            bx, by = self._b[i]
+            ax = x[0] + cp * bx - sp * by - self._A[i][0]
+            ay = x[1] + sp * bx + cp * by - self._A[i][1]
+            lo, hi = self._reach[i]
+            if not lo <= ax * ax + ay * ay <= hi:
+                raise DKFault("unreachable", f"estimate ({x[0]:.6g}, {x[1]:.6g}, {x[2]:.6g}) cannot be "
+                                             f"assembled (leg {i + 1} out of reach)")
         self.x = x
         self.xd = xd
         self.residual = e
