@@ -1,0 +1,400 @@
+"""Four emulated CiA 402 drives and the robot's mechanism on one python-can bus, driven by SYNC.
+
+One thread owns one bus object: it sends the boot-up messages, serves SDO, and on every SYNC
+- advances the mechanism by one communication cycle period 0x1006 with the joint torques the
+  drives applied since the previous SYNC (the default period while 0x1006 = 0),
+- applies the fault script for this SYNC,
+- samples the encoders and sends the TPDOs that are due (late or held frames later),
+- latches the RPDOs received since the previous SYNC (the new torques act until the next SYNC),
+- records the true pose and releases `wait_answered(k)`.
+
+When SYNC stops, the mechanism stops with it: the emulator advances physics only per SYNC, so time
+without SYNC does not exist for the robot (deterministic, and what the controller's supervision
+sees is unchanged: the drives' heartbeat consumer and RPDO event timer still run on the clock and
+take the torque away). A real robot would coast for that time instead.
+
+Time: an injected clock (callable returning ns, default `time.monotonic_ns`) judges the sync
+window, the event timer and the heartbeats. A received frame is stamped with the clock when the
+emulator thread takes it off the bus; with `frame_timestamps=True` it is stamped with the frame's
+own timestamp instead (seconds, as set by a virtual bus created with `preserve_timestamps=True`
+whose sender stamps frames in the same clock), which makes the sync-window verdict independent of
+thread scheduling in lockstep tests.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import IO, Any
+
+import can
+
+from drivers.emulator.config import EmulatorConfig
+from drivers.emulator.drive import Drive, DrivePhysics
+from drivers.emulator.faults import FaultScript, FaultSpec
+from rtcontrol.core.geometry import RobotParams
+
+log = logging.getLogger(__name__)
+
+BusFactory = Callable[[], can.BusABC]
+Clock = Callable[[], int]
+
+TRUTH_COLUMNS = ("cycle", "t", "x", "y", "psi", "xd", "yd", "psid",
+                 "q1", "q2", "q3", "q4", "tau1", "tau2", "tau3", "tau4")
+
+
+class TruthWriter:
+    """Ground truth per SYNC as CSV: cycle, physics time (s), X (m, m, rad), Xd, joint angles q (rad)
+    and the joint torques (N m) applied from this SYNC to the next. Flushed every `flush_every`
+    lines; readers of a growing file should use complete lines only (`read_truth`)."""
+
+    def __init__(self, path: str | Path, flush_every: int = 50) -> None:
+        self.path = Path(path)
+        self._f: IO[str] = self.path.open("w", encoding="ascii", buffering=1 << 16)
+        self._f.write(",".join(TRUTH_COLUMNS) + "\n")
+        self._n = 0
+        self._flush_every = flush_every
+
+    def write(self, k: int, t: float, X: Sequence[float], Xd: Sequence[float], q: Sequence[float],
+              tau: Sequence[float]) -> None:
+        vals = (*X, *Xd, *q, *tau)
+        self._f.write(f"{k},{t:.6f}," + ",".join(f"{v:.12g}" for v in vals) + "\n")
+        self._n += 1
+        if self._n % self._flush_every == 0:
+            self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+
+def read_truth(path: str | Path) -> dict[str, Any]:
+    """Columns of a truth file as numpy arrays (incomplete last line ignored)."""
+    import numpy as np
+
+    text = Path(path).read_text(encoding="ascii")
+    lines = text.split("\n")
+    if not lines or lines[0].split(",") != list(TRUTH_COLUMNS):
+        raise ValueError(f"{path}: not an emulator truth file")
+    rows = [ln.split(",") for ln in lines[1:] if ln and len(ln.split(",")) == len(TRUTH_COLUMNS)]
+    if text and not text.endswith("\n") and rows:
+        rows.pop()
+    data = np.array(rows, dtype=float).reshape(-1, len(TRUTH_COLUMNS))
+    out: dict[str, Any] = {name: data[:, i] for i, name in enumerate(TRUTH_COLUMNS)}
+    out["cycle"] = out["cycle"].astype(int)
+    return out
+
+
+class Emulator:
+    """The drives and the mechanism on one bus; see the module docstring for the cycle."""
+
+    def __init__(self, params: RobotParams, cfg: EmulatorConfig | None = None,
+                 bus_factory: BusFactory | None = None, *, clock: Clock | None = None,
+                 faults: Iterable[FaultSpec] | None = None, truth: str | Path | None = None,
+                 mechanism_factory: Callable[..., Any] | None = None,
+                 frame_timestamps: bool = False, poll_s: float | None = None,
+                 history: int = 20000) -> None:
+        self.cfg = cfg = cfg if cfg is not None else EmulatorConfig()
+        self.model_params = params
+        self.true_params = cfg.deviation.apply(params)
+        self._bus_factory = bus_factory or (lambda: can.Bus(interface=cfg.interface, channel=cfg.channel))
+        self._clock: Clock = clock or time.monotonic_ns
+        self._realtime = clock is None
+        self._poll_s = poll_s if poll_s is not None else (0.05 if self._realtime else 0.002)
+        self._frame_timestamps = frame_timestamps
+        specs = list(cfg.faults) + list(faults or ())
+        self.faults = FaultScript(specs, cfg.node_ids)
+        self._truth_path = truth
+        self._mechanism_factory = mechanism_factory
+        tp = self.true_params
+        rated = cfg.rated_torque_for(tp)
+        offsets = cfg.offsets_for(params)
+        self.drives: list[Drive] = []
+        for i, nid in enumerate(cfg.node_ids):
+            phys = DrivePhysics(
+                node_id=nid,
+                increments_per_motor_rev=tp.drive.encoder_lines * tp.drive.encoder_quadrature,
+                gear_ratio=tp.drive.gear_ratio, rated_torque_mNm=rated,
+                rated_current_mA=cfg.rated_current_mA, power_on_offset=int(offsets[i]),
+                noise_counts=cfg.noise_counts, seed=cfg.seed, vendor_id=cfg.vendor_id,
+                product_code=cfg.product_code, revision=cfg.revision, serial=cfg.serial_base + i)
+            self.drives.append(Drive(phys, self._send))
+        self.by_node = {d.node_id: d for d in self.drives}
+        self.mechanism: Any = None
+        self._bus: can.BusABC | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._booted = threading.Event()
+        self._cond = threading.Condition()
+        self._sync_rx = 0
+        self._dead = False
+        self.error: BaseException | None = None
+        self._pending: list[tuple[int, int, bytes]] = []
+        self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
+        self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
+        self._truth: TruthWriter | None = None
+        self._physics_t = 0.0
+        # statistics
+        self.frames_rx = 0
+        self.frames_tx = 0
+        self.frames_suppressed = 0
+        self.tx_errors = 0
+        self.mechanism_errors = 0
+        self.last_mechanism_error = ""
+        self.sync_cost_ns: list[int] | None = None
+
+    @classmethod
+    def from_config(cls, robot_params: RobotParams, emulator_cfg: EmulatorConfig,
+                    bus_factory: BusFactory | None = None, **kwargs: Any) -> Emulator:
+        return cls(robot_params, emulator_cfg, bus_factory, **kwargs)
+
+    # -- life cycle ----------------------------------------------------------------------------------
+    def start(self, X0: Sequence[float] | None = None, Xd0: Sequence[float] = (0.0, 0.0, 0.0),
+              timeout: float = 10.0) -> None:
+        """Build the mechanism at X0 (default: emulator.toml start_pose, else robot.toml home), open
+        the bus, power on the drives (boot-up messages) and start the thread. Returns once the
+        boot-up messages are on the bus."""
+        if self._thread is not None:
+            raise RuntimeError("emulator already started")
+        if X0 is None:
+            X0 = self.cfg.start_pose if self.cfg.start_pose is not None else self.model_params.home
+        if self._mechanism_factory is not None:
+            self.mechanism = self._mechanism_factory(self.true_params, X0, Xd0)
+        else:
+            from drivers.emulator.mechanism import Mechanism
+
+            self.mechanism = Mechanism(self.true_params, X0, Xd0, substeps=self.cfg.substeps,
+                                       friction=self.cfg.friction)
+        if self._truth_path is not None:
+            self._truth = TruthWriter(self._truth_path)
+        self._bus = self._bus_factory()
+        self._set_pose(0)
+        self._thread = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
+        self._thread.start()
+        if not self._booted.wait(timeout):
+            self.stop()
+            raise RuntimeError("emulator thread did not boot the drives in time")
+        if self.error is not None:
+            err = self.error
+            self.stop()
+            raise RuntimeError(f"emulator failed at start: {err}") from err
+
+    def stop(self) -> None:
+        """Stop the thread, shut the bus down and close the truth record."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        if self._bus is not None:
+            try:
+                self._bus.shutdown()
+            except Exception:  # noqa: BLE001 - shutting down anyway
+                log.debug("bus shutdown failed", exc_info=True)
+            self._bus = None
+        if self._truth is not None:
+            self._truth.close()
+        with self._cond:
+            self._dead = True
+            self._cond.notify_all()
+
+    def __enter__(self) -> Emulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- barrier and ground truth ------------------------------------------------------------------
+    @property
+    def sync_count(self) -> int:
+        """SYNC frames fully processed since start."""
+        return self._sync_rx
+
+    def wait_answered(self, k: int, timeout: float) -> bool:
+        """True once the k-th SYNC since start (1-based) has been fully processed: its TPDOs and
+        EMCY sent (or dropped/held by the fault script), its RPDO latch done."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._sync_rx >= k or self._dead, timeout)
+            return self._sync_rx >= k
+
+    def true_pose(self) -> tuple[Any, Any]:
+        """(X (3,), Xd (3,)) of the mechanism at the last processed SYNC (m, m, rad; m/s, rad/s)."""
+        import numpy as np
+
+        X, Xd = self._pose
+        return np.array(X), np.array(Xd)
+
+    def pose_at(self, k: int) -> tuple[Any, Any]:
+        """(X, Xd) at SYNC k (0 = start), from a bounded history; KeyError when not held."""
+        import numpy as np
+
+        for kk, X, Xd in reversed(self._history):
+            if kk == k:
+                return np.array(X), np.array(Xd)
+            if kk < k:
+                break
+        raise KeyError(f"pose of SYNC {k} not in the history")
+
+    def _set_pose(self, k: int) -> None:
+        m = self.mechanism
+        X = tuple(float(v) for v in m.X)
+        Xd = tuple(float(v) for v in m.Xd)
+        self._pose = (X, Xd)
+        self._history.append((k, X, Xd))
+
+    # -- the thread ------------------------------------------------------------------------------------
+    def _now(self) -> int:
+        return self._clock()
+
+    def _run(self) -> None:
+        bus = self._bus
+        assert bus is not None
+        try:
+            t = self._now()
+            q = [float(v) for v in self.mechanism.q]
+            qd = [float(v) for v in self.mechanism.qd]
+            for i, d in enumerate(self.drives):
+                d.boot(t)
+                d.sample(q[i], qd[i])
+            self._booted.set()
+            while not self._stop.is_set():
+                msg = bus.recv(self._timeout())
+                t = self._now()
+                self._poll(t)
+                if msg is not None:
+                    if self._frame_timestamps:
+                        t = int(msg.timestamp * 1e9)
+                    self._dispatch(msg, t)
+        except Exception as exc:  # noqa: BLE001 - reported through .error and the barrier
+            log.exception("drive emulator stopped by an error")
+            self.error = exc
+        finally:
+            self._booted.set()
+            with self._cond:
+                self._dead = True
+                self._cond.notify_all()
+
+    def _timeout(self) -> float:
+        if not self._realtime:
+            return self._poll_s
+        due = [t for t in (d.next_timer_ns() for d in self.drives) if t is not None]
+        due.extend(p[0] for p in self._pending)
+        if not due:
+            return self._poll_s
+        return min(self._poll_s, max(0.0, (min(due) - self._now()) * 1e-9))
+
+    def _poll(self, t: int) -> None:
+        if self._pending:
+            ready = [p for p in self._pending if p[0] <= t]
+            if ready:
+                self._pending = [p for p in self._pending if p[0] > t]
+                for _, cob, data in sorted(ready, key=lambda p: p[0]):
+                    self._send(cob, data)
+        for d in self.drives:
+            d.poll(t)
+
+    def _send(self, cob: int, data: bytes) -> None:
+        if self.faults.silent:
+            self.frames_suppressed += 1
+            return
+        bus = self._bus
+        if bus is None:
+            return
+        try:
+            bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+            self.frames_tx += 1
+        except can.CanError:
+            self.tx_errors += 1
+
+    def _rebuild_routes(self) -> None:
+        routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        for d in self.drives:
+            for cob, handler in d.routes().items():
+                routes.setdefault(cob, []).append(handler)
+        self._routes = routes
+
+    def _dispatch(self, msg: can.Message, t: int) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        self.frames_rx += 1
+        cob = msg.arbitration_id
+        data = bytes(msg.data)
+        if cob == 0x000:
+            if len(data) >= 2:
+                for d in self.drives:
+                    if data[1] in (0, d.node_id):
+                        d.on_nmt(data[0], t)
+            return
+        if cob == self.drives[0].sync_cob or any(cob == d.sync_cob for d in self.drives[1:]):
+            self._on_sync(cob, data, t)
+            return
+        if 0x701 <= cob <= 0x77F:
+            for d in self.drives:
+                d.on_heartbeat(cob - 0x700, t)
+            return
+        if any(d.routes_changed for d in self.drives):
+            self._rebuild_routes()
+        handlers = self._routes.get(cob)
+        if handlers:
+            for h in handlers:
+                h(data, t)
+
+    def _period_s(self) -> float:
+        for d in self.drives:
+            if d.period_us:
+                return d.period_us * 1e-6
+        return self.cfg.default_period_us * 1e-6
+
+    def _on_sync(self, cob: int, data: bytes, t: int) -> None:
+        t0 = time.perf_counter_ns() if self.sync_cost_ns is not None else 0
+        k = self._sync_rx + 1
+        drives = self.drives
+        accepted = [d.sync_cob == cob and d.sync_accept(data, t) for d in drives]
+        mech = self.mechanism
+        if k > 1:
+            dt = self._period_s()
+            tau = [d.tau_joint for d in drives]
+            try:
+                mech.step(tau, dt)
+            except Exception as exc:  # MechanismError: a hard stop, the platform stays put
+                self.mechanism_errors += 1
+                self.last_mechanism_error = str(exc)
+                mech.set_state(mech.X, (0.0, 0.0, 0.0))
+            self._physics_t += dt
+        self.faults.apply(k, self.by_node, t)
+        q = mech.q
+        qd = mech.qd
+        for i, d in enumerate(drives):
+            d.sample(float(q[i]), float(qd[i]))
+            if accepted[i]:
+                for due, out_cob, payload in d.sync_transmit(k, t):
+                    if due <= t:
+                        self._send(out_cob, payload)
+                    else:
+                        self._pending.append((due, out_cob, payload))
+        for i, d in enumerate(drives):
+            if accepted[i]:
+                d.sync_latch()
+        self._set_pose(k)
+        if self._truth is not None:
+            X, Xd = self._pose
+            self._truth.write(k, self._physics_t, X, Xd, [float(v) for v in q],
+                              [d.tau_joint for d in drives])
+        if self.sync_cost_ns is not None:
+            self.sync_cost_ns.append(time.perf_counter_ns() - t0)
+        with self._cond:
+            self._sync_rx = k
+            self._cond.notify_all()
+
+
+def make_virtual_bus_factory(channel: str, **kwargs: Any) -> BusFactory:
+    """A factory of python-can virtual buses on one channel (in-process tests and the demo)."""
+    return lambda: can.Bus(interface="virtual", channel=channel, **kwargs)
+
