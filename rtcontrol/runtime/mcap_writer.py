@@ -391,10 +391,12 @@ class LogWriter:
         due = req != self.rotate_seen
         if self.cfg.rotate_s is not None and now - self.file_opened >= self.cfg.rotate_s:
             due = True
-        if self.cfg.rotate_bytes is not None and self.stream.tell() + self.chunk_bytes >= self.cfg.rotate_bytes:
+        limit = self.cfg.rotate_bytes
+        if limit is not None and self.stream.tell() + self.chunk_bytes >= limit:
             due = True
         if due:
             self.rotate_seen = req
+            self.write_stats()
             self.close_file()
             self.open_file()
             self.hdr[rc.H_ROTATE_DONE] = req

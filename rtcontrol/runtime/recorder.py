@@ -243,7 +243,7 @@ class Recorder:
             self._src_mv = self._bytes_of(rec)
             self._src_obj = rec
         off = self._rec_off + (w % self._cap) * RECORD_SIZE
-        self._mv[off:off + RECORD_SIZE] = self._src_mv  # type: ignore[index]
+        self._mv[off:off + RECORD_SIZE] = self._src_mv  # type: ignore[index,assignment]
         self._w = w + 1
         self._hdr[H_WRITE] = self._w
         return True
@@ -270,7 +270,7 @@ class Recorder:
             raise TypeError(f"Recorder.push expects one record, got shape {arr.shape}")
         if not arr.flags.c_contiguous:
             raise TypeError("Recorder.push expects a contiguous record")
-        return memoryview(arr.reshape(1).view(np.uint8))
+        return memoryview(arr.reshape(1).view(np.uint8))  # type: ignore[arg-type]
 
     def push_event(self, cycle: int, t_ns: int, level: int, code: int, node: int = 0,
                    value: int = 0) -> bool:
