@@ -1,0 +1,177 @@
+"""The tick as a pure function: determinism, restore from any record, state machine, faults.
+
+The plant here is the emulator's mechanism driven directly (no CAN): these are unit tests of
+the tick's logic. Drive states are set from the tick's request the way a CiA 402 drive would end
+up after its sequence (that part is tested against the emulator over CAN elsewhere).
+"""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.emulator.mechanism import Mechanism
+from rtcontrol.config import load_config_dir
+from rtcontrol.runtime.events import Reason, State
+from rtcontrol.runtime.io import DriveRequest, DriveState
+from rtcontrol.runtime.record import OUTPUT_FIELDS, TickIO, io_to_record
+from rtcontrol.runtime.tick import Command, Flag, Tick
+from rtcontrol.trajectory_file import load_trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+APP = load_config_dir(ROOT / "configs")
+TS = APP.controller.period_s
+CPR = APP.robot.drive.counts_per_rev
+LINE_ARC = ROOT / "configs/trajectories/line_arc.toml"
+
+
+def _inputs(io, k, mech, states, command=0, fresh=(1, 1, 1, 1), flags=0):
+    io.cycle = k
+    io.t_ns = k * round(TS * 1e9)
+    io.q1M[:] = [round(q * CPR / (2 * math.pi)) * 2 * math.pi / CPR for q in mech.q]
+    io.fresh[:] = list(fresh)
+    io.drive_state[:] = [int(s) for s in states]
+    io.fault_flags = flags
+    io.command = int(command)
+
+
+def _drives_after(request, states):
+    if request == DriveRequest.ENABLE:
+        return [DriveState.OPERATION_ENABLED] * 4
+    if request in (DriveRequest.DISABLE, DriveRequest.QUICK_STOP):
+        return [DriveState.SWITCH_ON_DISABLED] * 4
+    return states
+
+
+def simulate(n, script, traj=None, fault=None):
+    """Run tick + mechanism for n cycles; script maps cycle -> command. Returns the records."""
+    tick = Tick(APP.robot, APP.controller)
+    mech = Mechanism(APP.robot, APP.robot.home)
+    io = TickIO()
+    states = [DriveState.SWITCH_ON_DISABLED] * 4
+    tau = [0.0] * 4
+    recs = []
+    for k in range(1, n + 1):
+        cmd = script.get(k, 0)
+        if cmd == Command.LOAD:
+            tick.pending_load = traj
+        fresh, flags = (1, 1, 1, 1), 0
+        if fault is not None:
+            fresh, flags = fault(k)
+        _inputs(io, k, mech, states, cmd, fresh, flags)
+        tick.step(io)
+        recs.append(io_to_record(io))
+        states = _drives_after(DriveRequest(io.request), states)
+        mech.step(tau, TS)
+        tau = list(io.tau_cmd) if states[0] == DriveState.OPERATION_ENABLED else [0.0] * 4
+    return tick, np.array(recs)
+
+
+@pytest.fixture(scope="module")
+def run():
+    traj = load_trajectory(LINE_ARC, TS)
+    script = {3: Command.ENABLE, 10: Command.LOAD, 12: Command.START}
+    from rtcontrol.core.trajectory import plan_point_to_point
+
+    move = plan_point_to_point(APP.robot.home, traj.start, TS, APP.controller.move_speed,
+                               APP.controller.move_rate)
+    n = 12 + int((move.duration + traj.duration) / TS) + 400   # move-to-start, trajectory, hold
+    tick, recs = simulate(n, script, traj)
+    return traj, script, recs
+
+
+def _replay(recs, traj, start=0):
+    tick = Tick(APP.robot, APP.controller)
+    tick.loaded = traj
+    if start:
+        tick.restore(recs[start - 1])
+    out = []
+    for rec in recs[start:]:
+        if rec["command"] == Command.LOAD:
+            tick.pending_load = traj
+        io = tick.rerun_step(rec)
+        out.append(io_to_record(io))
+    return np.array(out)
+
+
+def _same(a, b):
+    for f in OUTPUT_FIELDS:
+        x, y = np.asarray(a[f]), np.asarray(b[f])
+        assert np.array_equal(x, y, equal_nan=True), f
+
+
+def test_completes_trajectory_and_holds(run):
+    traj, _, recs = run
+    states = recs["state"]
+    assert State.MOVING in states
+    assert states[-1] == State.HOLDING and recs["reason"][-1] == 0
+    np.testing.assert_allclose(recs["x_ref"][-1], traj.end, atol=1e-12)
+    assert np.max(np.abs(recs["tau_cmd"])) <= APP.robot.drive.torque_limit
+
+
+def test_same_inputs_same_outputs(run):
+    traj, _, recs = run
+    _same(recs, _replay(recs, traj))
+
+
+def test_restore_from_any_record_continues_identically(run):
+    traj, _, recs = run
+    moving = np.flatnonzero(recs["state"] == State.MOVING)
+    for start in (int(moving[0]) + 5, int(moving[len(moving) // 2])):
+        _same(recs[start:], _replay(recs, traj, start))
+
+
+def test_commands_out_of_state_are_refused():
+    tick = Tick(APP.robot, APP.controller)
+    mech = Mechanism(APP.robot, APP.robot.home)
+    io = TickIO()
+    states = [DriveState.SWITCH_ON_DISABLED] * 4
+    for k, cmd in enumerate([Command.START, Command.PAUSE, Command.RESET, Command.DISABLE], start=1):
+        _inputs(io, k, mech, states, cmd)
+        tick.step(io)
+        ok, msg = tick.reply
+        assert not ok and "needs" in msg, (cmd, msg)
+        assert io.state == State.IDLE and io.request == DriveRequest.DISABLE
+
+
+def test_enable_refused_with_a_faulted_drive():
+    tick = Tick(APP.robot, APP.controller)
+    mech = Mechanism(APP.robot, APP.robot.home)
+    io = TickIO()
+    _inputs(io, 1, mech, [DriveState.SWITCH_ON_DISABLED] * 4)
+    tick.step(io)
+    _inputs(io, 2, mech, [DriveState.FAULT] + [DriveState.SWITCH_ON_DISABLED] * 3, Command.ENABLE)
+    tick.step(io)
+    assert not tick.reply[0]
+
+
+@pytest.mark.parametrize("lost_at", [200, 450])
+def test_lost_feedback_quick_stops_after_the_allowed_misses(lost_at):
+    traj = load_trajectory(LINE_ARC, TS)
+    n_miss = APP.controller.safety.max_missed_feedback
+
+    def fault(k):
+        return ((0, 1, 1, 1) if k >= lost_at else (1, 1, 1, 1)), 0
+
+    _, recs = simulate(lost_at + 20, {3: Command.ENABLE, 10: Command.LOAD, 12: Command.START}, traj, fault)
+    stop = int(np.flatnonzero(recs["reason"] != 0)[0]) + 1   # cycle numbers are 1-based
+    assert recs["reason"][stop - 1] == Reason.FEEDBACK_LOST
+    assert stop == lost_at + n_miss        # predicted for n_miss cycles, stopped on the next miss
+    assert recs["request"][stop - 1] == DriveRequest.QUICK_STOP
+    assert recs["state"][-1] == State.SAFE_STOPPED
+    assert np.all(recs["tau_cmd"][stop - 1:] == 0.0)
+
+
+def test_emcy_flag_stops_and_reset_returns_to_idle():
+    def fault(k):
+        return (1, 1, 1, 1), (int(Flag.EMCY) if 100 <= k < 110 else 0)
+
+    tick, recs = simulate(200, {3: Command.ENABLE}, None, fault)
+    assert recs["reason"][100 - 1] == Reason.EMCY_FAULT
+    assert recs["state"][-1] == State.SAFE_STOPPED
+    mech = Mechanism(APP.robot, APP.robot.home)
+    io = TickIO()
+    _inputs(io, 201, mech, [DriveState.SWITCH_ON_DISABLED] * 4, Command.RESET)
+    tick.step(io)
+    assert tick.reply[0] and io.state == State.IDLE and io.request == DriveRequest.FAULT_RESET
