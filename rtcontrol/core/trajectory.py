@@ -57,6 +57,7 @@ RADIUS_LAWS = ("linear", "ease_out", "ease_in")
 _EPS_LEN = 1e-9            # m: a shorter path counts as zero length
 _EPS_ANGLE = 1e-9          # rad: a smaller rotation counts as none
 _TANGENT_TOL = 1e-6        # rad: allowed kink at a join with non-zero speed
+_MAX_SEGMENT_S = 3600.0    # s: longer segments are refused (near-zero boundary speeds, typos)
 _QUINTIC_PEAK = 15.0 / 8.0  # peak rate of the rest-to-rest law = 15/8 * D / T
 
 
@@ -366,6 +367,11 @@ class SpiralPath(CurvePath):
         self.r0, self.r1 = float(r0), float(r1)
         self.theta0, self.sweep = float(theta0), float(sweep)
         self.radius_law = radius_law
+        # |P'| = 0 where r = 0 and dr/dlambda = 0: a cusp, no tangent, no arc-length parametrisation
+        if ((radius_law == "ease_in" and self.r0 <= _EPS_LEN)
+                or (radius_law == "ease_out" and self.r1 <= _EPS_LEN)):
+            raise ValueError(f"radius_law {radius_law!r} with radius 0 at the "
+                             f"{'start' if radius_law == 'ease_in' else 'end'} makes a cusp there")
         pieces = max(64, int(math.ceil(abs(sweep) / (2.0 * math.pi) * 256)))
         self._setup([0.0, 1.0], pieces)
 
@@ -710,9 +716,9 @@ def _plan(specs: list[_SegmentSpec], start: FloatArray, Ts: float, v_max: float 
         key = spec.table.path
         S = spec.path.length
         dpsi = spec.psi1 - spec.psi0
-        has_s = S > _EPS_LEN
-        has_psi = abs(dpsi) > _EPS_ANGLE
-        if not has_s and not has_psi:
+        has_s = S > 0.0
+        has_psi = dpsi != 0.0
+        if not has_s and abs(dpsi) <= _EPS_ANGLE:
             raise ConfigError(key, f"{label} has zero length and zero rotation", source)
         v_i, v_f = v_prev, spec.v_end
         if not has_s and (v_i != 0.0 or v_f != 0.0):
@@ -733,6 +739,9 @@ def _plan(specs: list[_SegmentSpec], start: FloatArray, Ts: float, v_max: float 
             raise ConfigError(key, f"{label} starts and ends at rest, so eq. (6) gives no duration: give "
                               "`duration` for the segment or `v_max` / `w_max` for the file", source)
         T_need = max(cands)
+        if T_need > _MAX_SEGMENT_S:
+            raise ConfigError(key, f"{label} would take {T_need:.4g} s (limit {_MAX_SEGMENT_S:.0f} s): "
+                              "boundary speeds near zero? (eq. 6: t = 2 s / (v_i + v_f))", source)
         n = _samples(T_need, Ts)
         T = n * Ts
         t_eq6 = max((c for c in (t1, t2) if c is not None), default=None)
@@ -799,6 +808,8 @@ def _parse_segment(t: Table, index: int, p: FloatArray, psi: float,
     path: Path
     if kind == "line":
         path = LinePath(p, t.vector("to", 2))
+        if path.length <= _EPS_LEN:          # "to" the same point: a rotation in place
+            path = PointPath(p)
     elif kind == "rotate":
         path = PointPath(p)
     elif kind == "arc":
@@ -844,7 +855,10 @@ def _parse_segment(t: Table, index: int, p: FloatArray, psi: float,
             theta0 = math.atan2(p[1] - c[1], p[0] - c[0])
         if abs(r1 - r0) <= _EPS_LEN:
             raise bad("radius_end", f"equals the start radius {r0:.6g} m: use an arc")
-        path = SpiralPath(c, r0, r1, theta0, sweep, law)
+        try:
+            path = SpiralPath(c, r0, r1, theta0, sweep, law)
+        except ValueError as exc:
+            raise bad("radius_law", str(exc)) from None
     else:  # spline
         raw = t.raw("points")
         if not isinstance(raw, list) or len(raw) < 1:
@@ -939,7 +953,7 @@ def plan_point_to_point(x_from: Sequence[float], x_to: Sequence[float], Ts: floa
     path: Path = LinePath(a[:2], b[:2])
     if path.length <= _EPS_LEN:
         path = PointPath(a[:2])
-    if path.length <= _EPS_LEN and abs(b[2] - a[2]) <= _EPS_ANGLE:
+    if path.length == 0.0 and abs(b[2] - a[2]) <= _EPS_ANGLE:
         return Trajectory(Ts=Ts, start=a, segments=[], joins=[], name="hold", source="")
     spec = _SegmentSpec(0, path.kind, path, float(a[2]), float(b[2]), 0.0, 0.0, None,
                         Table({}, "move", ""))
