@@ -65,8 +65,8 @@ MAX_DEBUG_STALL_S = 60.0
 @dataclass
 class DaemonOptions:
     config_dir: Path
-    log_dir: Path
-    socket_path: str
+    log_dir: Path | None = None        # None: [log] directory of service.toml
+    socket_path: str | None = None     # None: [control_socket] path of service.toml
     emulator: bool = False
     stall_timeout_s: float = 10.0      # exit 6 when cycles stand still this long (0 = never)
     ready_timeout_s: float = 10.0      # first cycles must run within this after start-up
@@ -82,71 +82,22 @@ class StartupFailed(Exception):
         self.code = code
 
 
-class StallGate:
-    """Fault injection for tests and demos (only with --emulator): the loop thread sleeps once for
-    the requested time at the start of its next cycle, exactly as a hung controller would."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._pending_s = 0.0
-
-    def request(self, seconds: float) -> None:
-        with self._lock:
-            self._pending_s = seconds
-
-    def take(self) -> float:
-        # Unlocked fast path: the loop thread reads one float per cycle.
-        if self._pending_s == 0.0:
-            return 0.0
-        with self._lock:
-            seconds, self._pending_s = self._pending_s, 0.0
-        return seconds
-
-
-class StallingTransport:
-    """A DriveTransport wrapper that lets a StallGate stop the loop thread before its SYNC."""
-
-    def __init__(self, inner: Any, gate: StallGate) -> None:
-        self._inner = inner
-        self._gate = gate
-
-    def start_cycle(self, cycle: int, t_ns: int) -> None:
-        seconds = self._gate.take()
-        if seconds > 0.0:
-            time.sleep(seconds)
-        self._inner.start_cycle(cycle, t_ns)
-
-    def collect(self, deadline_ns: int, fb: Any) -> None:
-        self._inner.collect(deadline_ns, fb)
-
-    def send(self, tau: list[float], request: Any, fb: Any) -> None:
-        self._inner.send(tau, request, fb)
-
-    def close(self) -> None:
-        self._inner.close()
-
-    def __getattr__(self, name: str) -> Any:  # statistics and anything else of the real transport
-        return getattr(self._inner, name)
-
-
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-def classify_startup_error(exc: BaseException) -> int:
-    """EXIT_BUS for the CAN interface itself, EXIT_DRIVE for a node's answers (or silence)."""
-    code = getattr(exc, "exit_code", None)
-    if isinstance(code, int):
-        return code
+def classify_startup_error(exc: BaseException) -> int | None:
+    """EXIT_BUS for the CAN interface itself, EXIT_DRIVE for a node's answers (or silence), None
+    for anything else (a bug: reported as an internal error with its traceback)."""
     names = {cls.__name__ for cls in type(exc).__mro__}
     if names & {"BusError", "CanError", "CanInitializationError", "CanOperationError",
                 "CanInterfaceNotImplementedError"}:
         return EXIT_BUS
-    if getattr(exc, "node", None):
+    if names & {"StartupError", "SdoAbortedError", "SdoCommunicationError"}:
         return EXIT_DRIVE
     if isinstance(exc, OSError):
         return EXIT_BUS
-    return EXIT_DRIVE
+    return None
 
 
 class Daemon:
@@ -156,7 +107,8 @@ class Daemon:
         self.system: Any = None
         self.loop: Any = None
         self.server: ControlServer | None = None
-        self.stall_gate = StallGate() if options.emulator else None
+        self.socket_path = options.socket_path or ""
+        self.socket_mode = 0o660
         self._wake = threading.Event()
         self._stop_requested = threading.Event()
         self._rotate_requested = threading.Event()
@@ -196,20 +148,19 @@ class Daemon:
         from rtcontrol.core.validate import ConfigError
         from rtcontrol.system import System
 
-        kwargs = dict(self.opt.system_kwargs)
-        if self.stall_gate is not None:
-            gate = self.stall_gate
-            kwargs["wrap_transport"] = lambda transport: StallingTransport(transport, gate)
         try:
             if self.opt.emulator:
                 check_emulator_allowed(self.opt.config_dir)
             self.system = System.from_config_dir(self.opt.config_dir, emulator=self.opt.emulator,
-                                                 log_dir=self.opt.log_dir, **kwargs)
+                                                 log_dir=self.opt.log_dir, **self.opt.system_kwargs)
         except ConfigError as exc:
             raise StartupFailed(EXIT_CONFIG, f"configuration error: {_one_line(exc)}") from exc
+        service = self.system.app.service
+        self.socket_path = self.opt.socket_path or str(service.socket_path)
+        self.socket_mode = service.socket_mode
 
     def _bind_socket(self) -> None:
-        self.server = ControlServer(self.opt.socket_path, self.handle_command)
+        self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode)
         try:
             self.server.bind()
         except ControlSocketError as exc:
@@ -227,6 +178,8 @@ class Daemon:
             if isinstance(exc, ConfigError):
                 raise StartupFailed(EXIT_CONFIG, f"configuration error: {_one_line(exc)}") from exc
             code = classify_startup_error(exc)
+            if code is None:
+                raise
             kind = "bus error" if code == EXIT_BUS else "drive error"
             raise StartupFailed(code, f"{kind}: {_one_line(exc)}") from exc
         self.loop = self.system.loop
@@ -258,10 +211,9 @@ class Daemon:
             "pings": self.watchdog_pings,
         }
         out["stopping"] = self._stopping
-        if self.system is not None:
-            log_file = getattr(self.system.recorder, "path", None)
-            if log_file is not None:
-                out["log_file"] = str(log_file)
+        recorder = self.system.recorder if self.system is not None else None
+        if recorder is not None:
+            out["log_file"] = recorder.current_file()
         return out
 
     def status_line(self) -> str:
@@ -331,7 +283,7 @@ class Daemon:
         return self._submit("LOAD", trajectory)
 
     def _debug_stall(self, argument: str) -> str:
-        if self.stall_gate is None:
+        if not self.opt.emulator:
             return "error debug commands are only available with --emulator"
         try:
             seconds = float(argument)
@@ -340,7 +292,8 @@ class Daemon:
         if not 0.0 < seconds <= MAX_DEBUG_STALL_S:
             return f"error 'debug-stall' takes 0 < SECONDS <= {MAX_DEBUG_STALL_S:g}"
         log.warning("debug-stall: the loop thread will sleep %.3g s (fault injection)", seconds)
-        self.stall_gate.request(seconds)
+        # The loop runs its hook once, in its own thread, at the end of a cycle.
+        self.loop.stall_hook = lambda: time.sleep(seconds)
         return f"ok the loop thread sleeps {seconds:g} s at its next cycle"
 
     # -- watchdog ----------------------------------------------------------------------------------
@@ -423,7 +376,7 @@ class Daemon:
         self._last_status = line
         self.notifier.ready(line)
         log.info("ready: %s", line)
-        log.info("control socket: %s", self.opt.socket_path)
+        log.info("control socket: %s", self.socket_path)
         while True:
             self._wake.wait(1.0)
             self._wake.clear()
@@ -434,14 +387,21 @@ class Daemon:
                 self._rotate()
             if self._stall_exit_requested.is_set():
                 return self._stall_exit()
+            thread = self.system.thread
+            if thread is not None and not thread.is_alive():
+                return self._loop_died()
 
     def _rotate(self) -> None:
+        recorder = self.system.recorder
+        if recorder is None:
+            log.warning("SIGHUP: no log to rotate")
+            return
         try:
-            new = self.system.recorder.rotate()
+            recorder.rotate()
         except Exception as exc:
             log.error("log rotation failed: %s", _one_line(exc))
             return
-        log.info("log rotated%s", f": {new}" if new else "")
+        log.info("SIGHUP: log rotation requested (current file %s)", recorder.current_file())
 
     def _shutdown(self) -> int:
         from rtcontrol.runtime.events import Reason
@@ -452,34 +412,45 @@ class Daemon:
         if self.server is not None:
             self.server.close()
         try:
-            self.system.shutdown(Reason.SIGNAL)
-        except Exception as exc:
-            log.exception("shutdown failed")
-            self.notifier.status(f"shutdown failed: {_one_line(exc)}")
-            return EXIT_INTERNAL
+            problems = self.system.shutdown(Reason.SIGNAL)
         finally:
             self._stop_watchdog()
+        for problem in problems:
+            log.warning("shutdown: %s", problem)
         if "+" in self._stop_signal:
             log.info("further stop signals during the stop were ignored (%s)", self._stop_signal)
-        log.info("stopped; drives disabled, log closed")
+        log.info("stopped (%s); drives disabled, log closed",
+                 self.loop.exit_reason if self.loop is not None else "before start")
         return EXIT_OK
 
     def _stall_exit(self) -> int:
-        """The loop stands still: no safe stop is possible from here (the loop owns the bus)."""
+        """The loop stands still: stop what can be stopped from outside it, then exit."""
         log.critical("control loop stalled for more than %.3g s: exiting; the drives' heartbeat "
-                     "supervision stops the motors", self.opt.stall_timeout_s)
+                     "supervision stops the motors if the disable frames do not get through",
+                     self.opt.stall_timeout_s)
+        return self._abandon("control loop stalled", EXIT_WATCHDOG)
+
+    def _loop_died(self) -> int:
+        reason = self.loop.exit_reason or "the loop thread ended"
+        log.critical("control loop ended unexpectedly: %s", reason)
+        return self._abandon(f"control loop died: {reason}", EXIT_INTERNAL)
+
+    def _abandon(self, why: str, code: int) -> int:
+        from rtcontrol.runtime.events import Reason
+
         self._stopping = True
-        self.notifier.stopping("control loop stalled")
+        self.notifier.stopping(why)
         if self.server is not None:
             self.server.close()
         self._stop_watchdog()
-        recorder = getattr(self.system, "recorder", None)
-        if recorder is not None:
-            # Close the log from a helper thread: the stuck loop thread may hold what it needs.
-            closer = threading.Thread(target=_quiet(recorder.close), name="log-close", daemon=True)
-            closer.start()
-            closer.join(5.0)
-        return EXIT_WATCHDOG
+        # System.shutdown gives the loop a short chance to stop in stages, then sends the disable
+        # frames itself and closes the log. Run it in a helper thread: whatever stopped the loop
+        # must not keep the process from exiting.
+        shutdown = _quiet(lambda: self.system.shutdown(Reason.STALL, timeout=1.0))
+        helper = threading.Thread(target=shutdown, name="abandon", daemon=True)
+        helper.start()
+        helper.join(15.0)
+        return code
 
     def _stop_watchdog(self) -> None:
         self._watchdog_quit.set()
@@ -493,18 +464,19 @@ class Daemon:
         if self.system is not None:
             from rtcontrol.runtime.events import Reason
 
-            try:
-                self.system.shutdown(Reason.SIGNAL)
-            except Exception:
-                log.exception("cleanup after a failed start-up")
+            for problem in self.system.shutdown(Reason.SIGNAL, timeout=2.0):
+                log.warning("cleanup after a failed start-up: %s", problem)
 
 
 def _quiet(fn: Callable[[], Any]) -> Callable[[], None]:
     def run() -> None:
         try:
-            fn()
+            problems = fn()
         except Exception:
-            log.exception("closing the log failed")
+            log.exception("shutdown after a loop failure")
+            return
+        for problem in problems or ():
+            log.warning("shutdown: %s", problem)
     return run
 
 

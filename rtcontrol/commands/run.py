@@ -18,10 +18,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the drive emulator inside the daemon on the virtual bus (tests and "
                              "demos; refused when bus.toml names a real interface)")
     parser.add_argument("--log-dir", metavar="DIR", type=Path,
-                        help="MCAP log directory (default: $LOGS_DIRECTORY from systemd, else ./logs)")
+                        help="MCAP log directory (default: $LOGS_DIRECTORY from systemd, else "
+                             "[log] directory of service.toml)")
     parser.add_argument("--socket", metavar="PATH",
                         help="control socket (default: $RUNTIME_DIRECTORY/control.sock from systemd, "
-                             "else /run/rtcontrol/control.sock)")
+                             "else [control_socket] path of service.toml)")
     parser.add_argument("--stall-timeout", type=float, default=10.0, metavar="S",
                         help="exit (code 6) when the loop makes no cycle for S seconds; 0 = leave it "
                              "to systemd's watchdog (default 10)")
@@ -53,20 +54,23 @@ def setup_logging(level: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.daemon import EXIT_WATCHDOG, Daemon, DaemonOptions
-    from rtcontrol.runtime.control_socket import daemon_socket_path
+    from rtcontrol.daemon import EXIT_INTERNAL, EXIT_WATCHDOG, Daemon, DaemonOptions
 
     setup_logging(args.log_level)
-    log_dir = args.log_dir or Path(os.environ.get("LOGS_DIRECTORY", "").split(":")[0] or "logs")
+    # Precedence: the flag, then the directories systemd made for the unit, then service.toml.
+    logs_env = os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
+    runtime_env = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    log_dir = args.log_dir or (Path(logs_env) if logs_env else None)
+    socket_path = args.socket or (os.path.join(runtime_env, "control.sock") if runtime_env else None)
     options = DaemonOptions(
         config_dir=args.config,
         log_dir=log_dir,
-        socket_path=args.socket or daemon_socket_path(),
+        socket_path=socket_path,
         emulator=args.emulator,
         stall_timeout_s=args.stall_timeout,
     )
     code = Daemon(options).run()
-    if code == EXIT_WATCHDOG:
+    if code in (EXIT_WATCHDOG, EXIT_INTERNAL):
         # A stuck loop thread would keep the interpreter from exiting normally.
         logging.shutdown()
         sys.stderr.flush()

@@ -380,14 +380,8 @@ def request(path: str | os.PathLike[str], line: str, timeout: float = 10.0) -> s
     return text
 
 
+
 DEFAULT_SOCKET = "/run/rtcontrol/control.sock"
-
-
-def daemon_socket_path(env: dict[str, str] | os._Environ[str] | None = None) -> str:
-    """Where the daemon listens without --socket: systemd's $RUNTIME_DIRECTORY, else DEFAULT_SOCKET."""
-    env = os.environ if env is None else env
-    runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0]
-    return os.path.join(runtime, "control.sock") if runtime else DEFAULT_SOCKET
 
 
 def client_socket_path(env: dict[str, str] | os._Environ[str] | None = None) -> str:
