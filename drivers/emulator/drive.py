@@ -251,6 +251,7 @@ class Drive:
         self.rpdo_window_drops = 0
         self.tpdo_window_drops = 0
         self.sync_rejected = 0
+        self.apply_sync_window = True      # False: RPDOs are never judged late (lockstep)
         self.nmt = Nmt.INITIALISING
         self._power_on_state()
 
@@ -587,7 +588,11 @@ class Drive:
         self._dirty = False
         self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
         if self._dirty:
+            hb_before = self.hb_ms
             self._load_config()
+            if self.hb_ms != hb_before:
+                # producer (re)started by writing 0x1017: first heartbeat at the next poll
+                self._hb_next = 0 if self.hb_ms else None
 
     # -- NMT ----------------------------------------------------------------------------------------
     def boot(self, t_ns: int) -> None:
@@ -924,7 +929,8 @@ class Drive:
             self._clear_error(EMCY_PDO_LENGTH_EXCEEDED)
         if p.ttype <= 240:
             last = self._last_sync_ns
-            if self.window_us and last is not None and t_ns - last > self.window_us * 1000:
+            if (self.window_us and self.apply_sync_window and last is not None
+                    and t_ns - last > self.window_us * 1000):
                 self.rpdo_window_drops += 1
                 return
             p.pending = bytes(data[:size])

@@ -14,11 +14,16 @@ sees is unchanged: the drives' heartbeat consumer and RPDO event timer still run
 take the torque away). A real robot would coast for that time instead.
 
 Time: an injected clock (callable returning ns, default `time.monotonic_ns`) judges the sync
-window, the event timer and the heartbeats. A received frame is stamped with the clock when the
-emulator thread takes it off the bus; with `frame_timestamps=True` it is stamped with the frame's
-own timestamp instead (seconds, as set by a virtual bus created with `preserve_timestamps=True`
-whose sender stamps frames in the same clock), which makes the sync-window verdict independent of
-thread scheduling in lockstep tests.
+window, the event timer and the heartbeats. How a received frame is stamped (`rx_time`):
+- "clock": the clock when the emulator thread takes the frame off the bus (the default with the
+  monotonic clock: what a real drive sees).
+- "timestamp": the frame's own timestamp (seconds; e.g. a virtual bus with
+  `preserve_timestamps=True` whose sender stamps frames in the same clock).
+- "lockstep" (the default with an injected clock): the clock, except that the sync window is not
+  applied to RPDOs. With a fake clock the emulator cannot tell when a frame was sent (the clock may
+  have jumped to the next period before this thread reads the frame), and in lockstep an RPDO that
+  arrives before the next SYNC is in time by construction. Use "timestamp" to test the window
+  in lockstep.
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -92,20 +98,29 @@ def read_truth(path: str | Path) -> dict[str, Any]:
 class Emulator:
     """The drives and the mechanism on one bus; see the module docstring for the cycle."""
 
-    def __init__(self, params: RobotParams, cfg: EmulatorConfig | None = None,
+    def __init__(self, params: RobotParams, cfg: EmulatorConfig | Mapping[str, Any] | None = None,
                  bus_factory: BusFactory | None = None, *, clock: Clock | None = None,
                  faults: Iterable[FaultSpec] | None = None, truth: str | Path | None = None,
                  mechanism_factory: Callable[..., Any] | None = None,
-                 frame_timestamps: bool = False, poll_s: float | None = None,
-                 history: int = 20000) -> None:
-        self.cfg = cfg = cfg if cfg is not None else EmulatorConfig()
+                 rx_time: str | None = None, poll_s: float | None = None,
+                 history: int = 20000, bus_cfg: Any = None) -> None:
+        if cfg is None:
+            cfg = EmulatorConfig()
+        elif isinstance(cfg, Mapping):
+            cfg = EmulatorConfig.from_dict(cfg)
+        if bus_cfg is not None and getattr(bus_cfg, "node_ids", None) is not None:
+            cfg = replace(cfg, node_ids=tuple(bus_cfg.node_ids))
+        self.cfg = cfg
         self.model_params = params
         self.true_params = cfg.deviation.apply(params)
         self._bus_factory = bus_factory or (lambda: can.Bus(interface=cfg.interface, channel=cfg.channel))
         self._clock: Clock = clock or time.monotonic_ns
         self._realtime = clock is None
         self._poll_s = poll_s if poll_s is not None else (0.05 if self._realtime else 0.002)
-        self._frame_timestamps = frame_timestamps
+        rx_time = rx_time or ("clock" if self._realtime else "lockstep")
+        if rx_time not in ("clock", "timestamp", "lockstep"):
+            raise ValueError(f"rx_time must be clock, timestamp or lockstep, got {rx_time!r}")
+        self.rx_time = rx_time
         specs = list(cfg.faults) + list(faults or ())
         self.faults = FaultScript(specs, cfg.node_ids)
         self._truth_path = truth
@@ -122,7 +137,9 @@ class Emulator:
                 rated_current_mA=cfg.rated_current_mA, power_on_offset=int(offsets[i]),
                 noise_counts=cfg.noise_counts, seed=cfg.seed, vendor_id=cfg.vendor_id,
                 product_code=cfg.product_code, revision=cfg.revision, serial=cfg.serial_base + i)
-            self.drives.append(Drive(phys, self._send))
+            drive = Drive(phys, self._send)
+            drive.apply_sync_window = rx_time != "lockstep"
+            self.drives.append(drive)
         self.by_node = {d.node_id: d for d in self.drives}
         self.mechanism: Any = None
         self._bus: can.BusABC | None = None
@@ -149,7 +166,7 @@ class Emulator:
         self.sync_cost_ns: list[int] | None = None
 
     @classmethod
-    def from_config(cls, robot_params: RobotParams, emulator_cfg: EmulatorConfig,
+    def from_config(cls, robot_params: RobotParams, emulator_cfg: EmulatorConfig | Mapping[str, Any] | None,
                     bus_factory: BusFactory | None = None, **kwargs: Any) -> Emulator:
         return cls(robot_params, emulator_cfg, bus_factory, **kwargs)
 
@@ -224,6 +241,12 @@ class Emulator:
             self._cond.wait_for(lambda: self._sync_rx >= k or self._dead, timeout)
             return self._sync_rx >= k
 
+    def wait_received(self, n: int, timeout: float) -> bool:
+        """True once the emulator has taken n frames off the bus and handled them (tests)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.frames_rx >= n or self._dead, timeout)
+            return self.frames_rx >= n
+
     def true_pose(self) -> tuple[Any, Any]:
         """(X (3,), Xd (3,)) of the mechanism at the last processed SYNC (m, m, rad; m/s, rad/s)."""
         import numpy as np
@@ -269,9 +292,11 @@ class Emulator:
                 t = self._now()
                 self._poll(t)
                 if msg is not None:
-                    if self._frame_timestamps:
-                        t = int(msg.timestamp * 1e9)
+                    self.frames_rx += 1
+                    if self.rx_time == "timestamp":
+                        t = int(round(msg.timestamp * 1e9))
                     self._dispatch(msg, t)
+                    self._notify_rx()
         except Exception as exc:  # noqa: BLE001 - reported through .error and the barrier
             log.exception("drive emulator stopped by an error")
             self.error = exc
@@ -323,7 +348,6 @@ class Emulator:
     def _dispatch(self, msg: can.Message, t: int) -> None:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return
-        self.frames_rx += 1
         cob = msg.arbitration_id
         data = bytes(msg.data)
         if cob == 0x000:
@@ -345,6 +369,10 @@ class Emulator:
         if handlers:
             for h in handlers:
                 h(data, t)
+
+    def _notify_rx(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
 
     def _period_s(self) -> float:
         for d in self.drives:
