@@ -165,14 +165,14 @@ class System:
     def _start_emulator(self) -> None:
         import can  # noqa: PLC0415
 
-        from drivers.emulator import Emulator  # noqa: PLC0415
+        from drivers.emulator import Emulator, EmulatorConfig  # noqa: PLC0415
 
         channel = self.app.bus.channel
+        cfg = EmulatorConfig.from_dict(self.emulator_config, str(self.app.directory / "emulator.toml"))
         self.emulator = Emulator.from_config(
-            self.app.robot, self.emulator_config,
-            lambda: can.Bus(interface="virtual", channel=channel),
-            clock=self.clock.now_ns, bus_cfg=self.app.bus)
-        self.emulator.start(X0=list(self.app.robot.home))
+            self.app.robot, cfg, lambda: can.Bus(interface="virtual", channel=channel),
+            clock=self.clock.now_ns if self.lockstep else None)
+        self.emulator.start()
 
     def _start_recorder(self) -> None:
         from rtcontrol.runtime.recorder import Recorder, RecorderConfig  # noqa: PLC0415

@@ -259,7 +259,8 @@ class Loop:
             cyc = self.cycles + 1
             tr.start_cycle(cyc, next_t)
             p1 = perf()
-            tr.collect(next_t + self.feedback_deadline, fb)
+            # the drives get their answer time from the SYNC actually sent, also after a late wake
+            tr.collect(max(next_t, clock.now_ns()) + self.feedback_deadline, fb)
             p2 = perf()
             # inputs of the tick, SI values from the transport
             io.cycle = cyc
