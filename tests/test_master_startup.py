@@ -27,7 +27,8 @@ from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
-U8, U16, U32, I8, I16, I32 = dt.UNSIGNED8, dt.UNSIGNED16, dt.UNSIGNED32, dt.INTEGER8, dt.INTEGER16, dt.INTEGER32
+U8, U16, U32 = dt.UNSIGNED8, dt.UNSIGNED16, dt.UNSIGNED32
+I8, I16, I32 = dt.INTEGER8, dt.INTEGER16, dt.INTEGER32
 _channel = itertools.count()
 
 
@@ -130,6 +131,10 @@ class LocalDrives:
     def value(self, nid: int, index: int, sub: int, fmt: str) -> int:
         return struct.unpack(fmt, self.nodes[nid].get_data(index, sub))[0]
 
+    def entries(self, nid: int, index: int, n: int) -> list[int]:
+        """A PDO mapping: sub0 (u8) and n entries (u32)."""
+        return [self.value(nid, index, s, "<I" if s else "<B") for s in range(n + 1)]
+
     def _rules(self, node):
         def on_write(index, subindex, od, data):
             self.writes.append((node.id, index, subindex, bytes(data)))
@@ -198,11 +203,11 @@ def test_startup_configures_and_reads_back(channel):
             assert v(nid, 0x1400, 1, "<I") == 0x200 + nid
             assert v(nid, 0x1400, 2, "<B") == 1
             assert v(nid, 0x1400, 5, "<H") == 20
-            assert [v(nid, 0x1600, s, "<I" if s else "<B") for s in range(3)] == [2, 0x60400010, 0x60710010]
+            assert drives.entries(nid, 0x1600, 2) == [2, 0x60400010, 0x60710010]
             assert v(nid, 0x1800, 1, "<I") == 0x180 + nid and v(nid, 0x1800, 2, "<B") == 1
-            assert [v(nid, 0x1A00, s, "<I" if s else "<B") for s in range(4)] == [3, 0x60410010, 0x60640020, 0x60770010]
+            assert drives.entries(nid, 0x1A00, 3) == [3, 0x60410010, 0x60640020, 0x60770010]
             assert v(nid, 0x1801, 1, "<I") == 0x280 + nid and v(nid, 0x1801, 2, "<B") == 10
-            assert [v(nid, 0x1A01, s, "<I" if s else "<B") for s in range(4)] == [3, 0x606C0020, 0x603F0010, 0x60610008]
+            assert drives.entries(nid, 0x1A01, 3) == [3, 0x606C0020, 0x603F0010, 0x60610008]
             for comm, base in ((0x1401, 0x300), (0x1402, 0x400), (0x1403, 0x500), (0x1802, 0x380),
                                (0x1803, 0x480)):
                 assert v(nid, comm, 1, "<I") == 0x80000000 | (base + nid)   # unused PDOs off
@@ -345,3 +350,53 @@ def test_config_scaled_profile():
     assert vm.controller_heartbeat_ms == 2000 and vm.controller_heartbeat_timeout_ms == 10000
     assert vm.enable_step_timeout_ms == 20000 and vm.drive_heartbeat_timeout_ms == 15000
     assert BusConfig.from_dict(bus_dict()) == cfg      # shipped bus.toml is valid
+
+
+# --- against the project's drive emulator (drivers/emulator) -------------------------------------------
+def start_emulator(channel: str, **cfg):
+    from drivers.emulator.config import EmulatorConfig
+    from drivers.emulator.emulator import Emulator
+
+    emu_cfg = EmulatorConfig(channel=channel, **cfg)
+    emu = Emulator.from_config(robot_params(), emu_cfg)
+    emu.start()
+    return emu
+
+
+def test_startup_against_emulator(channel):
+    emu = start_emulator(channel)
+    try:
+        master, report = run_startup(channel, None)
+        try:
+            for i, nid in enumerate((1, 2, 3, 4)):
+                assert report.identity[nid]["product_code"] == 0x402
+                assert report.identity[nid]["serial"] == 1 + i
+                rb = report.readback[nid]
+                assert rb["0x1019:00"] == 16 and rb["0x1006:00"] == 2000 and rb["0x6061:00"] == 10
+                assert rb["0x1016:01"] == 0x007F0064 and rb["0x6076:00"] == 500
+                assert rb["0x1A00:01"] == 0x60410010 and rb["0x1600:02"] == 0x60710010
+        finally:
+            master.shutdown()
+            master.bus.shutdown()
+    finally:
+        emu.stop()
+
+
+def test_emulator_wrong_rated_torque_refused(channel):
+    emu = start_emulator(channel, rated_torque_mNm=450)
+    try:
+        with pytest.raises(StartupError) as err:
+            run_startup(channel, None)
+        assert err.value.index == 0x6076 and "450" in str(err.value)
+    finally:
+        emu.stop()
+
+
+def test_emulator_missing_node(channel):
+    emu = start_emulator(channel, node_ids=(1, 2, 3, 5))
+    try:
+        with pytest.raises(StartupError) as err:
+            run_startup(channel, None, bus_config(channel, boot_timeout_s=0.4))
+        assert err.value.node == 4 and "never booted" in str(err.value)
+    finally:
+        emu.stop()
