@@ -157,18 +157,19 @@ class Robot:
 
     # -- direct kinematics -------------------------------------------------------------------
     def direct_kinematics(self, q: Any, x0: Any = None, tol: float = 1e-9, max_iter: int = 20,
-                          mode_tol: float = 1e-2) -> DirectKinematicsResult:
+                          max_residual_counts: float = 5.0) -> DirectKinematicsResult:
         """Pose from drive angles q (4,) by Gauss-Newton on the reduced closure equations.
 
         With x0 the solve is warm-started there; without, several seeds over the workspace are
-        tried (start-up case) and exactly one solution in the configured working mode must
-        exist. A solution whose drive angles need another working mode (max |q - q1(x)| >
-        mode_tol rad) is reported as not converged, never as a pose.
+        tried (start-up case) and exactly one consistent solution must exist. A converged pose
+        that does not give back q in the configured working mode within max_residual_counts
+        encoder counts (another elbow side, or a spurious least-squares minimum) is reported
+        as converged=False with the reason, never as a pose.
         """
         Q = [float(v) for v in _vector(q, 4, "drive angles q")]
         if x0 is None:
             start = dk.startup_pose(self.kinematics, Q, tol=tol, max_iter=max(max_iter, 30),
-                                    mode_tol=mode_tol)
+                                    max_residual_counts=max_residual_counts)
             if not start.ok or start.result is None:
                 return DirectKinematicsResult(np.full(3, np.nan), False, 0, math.nan, None, start.reason)
             res = start.result
@@ -178,15 +179,14 @@ class Robot:
         x = np.array(res.x)
         if not res.converged:
             return DirectKinematicsResult(x, False, res.iterations, res.residual, None, res.reason)
-        try:
-            q_ik = self.kinematics.ik(res.x[0], res.x[1], res.x[2], Q)
-        except Unreachable as exc:
-            return DirectKinematicsResult(x, False, res.iterations, res.residual, None, str(exc))
-        dq = np.array(Q) - np.array(q_ik)
-        if float(np.max(np.abs(dq))) > mode_tol:
-            return DirectKinematicsResult(x, False, res.iterations, res.residual, dq,
-                                          "solution is in another working mode than configured")
-        return DirectKinematicsResult(x, True, res.iterations, res.residual, dq)
+        verdict, dq = dk.classify_solution(self.kinematics, Q, res.x, max_residual_counts)
+        if verdict != "ok" or dq is None:
+            why = {"other_mode": "the pose needs another working mode than configured",
+                   "inconsistent": f"the pose misses the drive angles by > {max_residual_counts:g} counts",
+                   "unreachable": "the pose is unreachable"}[verdict]
+            return DirectKinematicsResult(x, False, res.iterations, res.residual,
+                                          None if dq is None else np.array(dq), why)
+        return DirectKinematicsResult(x, True, res.iterations, res.residual, np.array(dq))
 
     def direct_kinematics_rates(self, x: Any, q_dot: Any,
                                 q_ddot: Any = None) -> tuple[np.ndarray, np.ndarray | None]:

@@ -170,7 +170,8 @@ def test_drift_terms_match_finite_differences_of_rates(X: tuple[float, float, fl
 
     def angles(t: float) -> np.ndarray:
         s = KIN.solve(*(Xa + Va * t + 0.5 * Aa * t * t), q_ref=sol.q)
-        beta = [b + 2 * math.pi * round((b0 - b) / (2 * math.pi)) for b, b0 in zip(s.beta, sol.beta, strict=True)]
+        beta = [b + 2 * math.pi * round((b0 - b) / (2 * math.pi))
+                for b, b0 in zip(s.beta, sol.beta, strict=True)]
         return np.array(s.q + beta)
 
     a_m, a_0, a_p = angles(-h), angles(0.0), angles(h)

@@ -42,7 +42,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from rtcontrol.core.kinematics import Kinematics, Unreachable
+from rtcontrol.core.kinematics import TWO_PI, Kinematics, Unreachable
 from rtcontrol.core.smallmath import jt_v, null_jt
 
 METHODS = ("feedback_consistent", "feedback_literal", "feedback_gn", "eq26", "eq27", "newton")
@@ -223,12 +223,14 @@ def newton_rates(kin: Kinematics, x: Sequence[float], q1M_dot: Sequence[float],
 class StartupResult:
     """Outcome of `startup_pose`.
 
-    ok: exactly one distinct solution in the configured working mode was found; x: that pose
-    (None unless ok); result: the Newton result that found it; solutions: all distinct
-    mode-matching poses; other_mode: converged poses whose drive angles need another elbow side
-    (the mechanism is not assembled as configured, or an encoder is off by a lot);
-    drive_residual: q1M - q1(x) (rad) at x; in_workspace: x inside the workspace box;
-    reason: why not ok (or a warning when ok but outside the box).
+    ok: exactly one distinct pose reproduces the measured angles in the configured working mode;
+    x: that pose (None unless ok); result: the Newton result that found it; solutions: all
+    distinct consistent poses (more than one = ambiguous); other_mode: converged poses whose
+    angles need another elbow side (mechanism not assembled as configured, or an encoder off
+    by a lot); inconsistent: least-squares minima that miss the measured angles by more than
+    max_residual_counts (see startup_pose); drive_residual: q1M - q1(x) (rad) at x;
+    in_workspace: x inside the workspace box; reason: why not ok (or a warning when ok but
+    outside the box).
     """
 
     ok: bool
@@ -236,6 +238,7 @@ class StartupResult:
     result: DKResult | None = None
     solutions: list[tuple[float, float, float]] = field(default_factory=list)
     other_mode: list[tuple[float, float, float]] = field(default_factory=list)
+    inconsistent: list[tuple[float, float, float]] = field(default_factory=list)
     drive_residual: list[float] | None = None
     in_workspace: bool = False
     reason: str = ""
@@ -258,46 +261,78 @@ def default_seeds(kin: Kinematics) -> list[tuple[float, float, float]]:
     return seeds  # type: ignore[return-value]
 
 
+def classify_solution(kin: Kinematics, q1M: Sequence[float], x: Sequence[float],
+                      max_residual_counts: float = 5.0,
+                      mode_tol: float = 1e-2) -> tuple[str, list[float] | None]:
+    """("ok" | "other_mode" | "inconsistent" | "unreachable", q1M - q1(x)) for a converged pose.
+
+    A converged X satisfies the closure equations in the least-squares sense whatever the elbow
+    sides are, and with four legs the least-squares problem has spurious minima (on the default
+    robot one near psi = -1.55 rad that misses the angles by ~15 counts). So the inverse
+    kinematics with the configured sigma must give back the measured angles:
+    max_i |q1M_i - q1_i(X)| <= max_residual_counts encoder counts ("ok"); above mode_tol rad
+    a leg needs the other elbow side ("other_mode": 2 alpha_i, tenths of a radian); in between
+    the pose does not explain the encoders ("inconsistent").
+    """
+    try:
+        q_ik = kin.ik(x[0], x[1], x[2], q_ref=q1M)
+    except Unreachable:
+        return "unreachable", None
+    dq = [q1M[i] - q_ik[i] for i in range(4)]
+    worst = max(abs(v) for v in dq)
+    if worst <= max_residual_counts * kin.params.drive.rad_per_count:
+        return "ok", dq
+    return ("other_mode" if worst > mode_tol else "inconsistent"), dq
+
+
 def startup_pose(kin: Kinematics, q1M: Sequence[float],
                  seeds: Sequence[Sequence[float]] | None = None, tol: float = 1e-9, max_iter: int = 30,
-                 mode_tol: float = 1e-2, distinct: float = 1e-6) -> StartupResult:
-    """Pose from absolute encoders with no prior: Newton from several seeds, assembly-mode check.
-
-    A converged X satisfies the closure equations whatever the elbow sides are, so each solution
-    is checked against the configured working mode: the inverse kinematics with sigma must give
-    back the measured angles, max_i |q1M_i - q1_i(X)| <= mode_tol (rad; the other elbow side
-    differs by 2 alpha_i, tenths of a radian). Solutions closer than `distinct` count as one.
+                 max_residual_counts: float = 5.0, mode_tol: float = 1e-2,
+                 distinct: float = 1e-6) -> StartupResult:
+    """Pose from absolute encoders with no prior: Newton from several seeds (default_seeds),
+    each converged pose classified by `classify_solution`; poses closer than `distinct` (psi
+    modulo 2 pi) count as one. ok when exactly one consistent pose remains.
     """
     q = [float(v) for v in q1M]
     if len(q) != 4 or not all(math.isfinite(v) for v in q):
         return StartupResult(False, None, None, reason=f"q1M must be 4 finite angles, got {list(q1M)!r}")
     found: list[tuple[float, float, float]] = []
     results: list[DKResult] = []
+    residuals: list[list[float]] = []
     other: list[tuple[float, float, float]] = []
+    inconsistent: list[tuple[float, float, float]] = []
     for seed in seeds if seeds is not None else default_seeds(kin):
         res = newton(kin, q, seed, tol=tol, max_iter=max_iter)
         if not res.converged:
             continue
-        x = res.x
-        if any(_dist(x, f) <= distinct for f in found) or any(_dist(x, f) <= distinct for f in other):
+        # psi and psi + 2 pi are one pose of the platform
+        psi = res.x[2] - TWO_PI * math.floor((res.x[2] + math.pi) / TWO_PI)
+        x = (res.x[0], res.x[1], psi)
+        if any(_dist(x, f) <= distinct for f in found + other + inconsistent):
             continue
-        try:
-            q_ik = kin.ik(x[0], x[1], x[2], q_ref=q)
-        except Unreachable:
-            continue
-        if max(abs(q[i] - q_ik[i]) for i in range(4)) <= mode_tol:
+        verdict, dq = classify_solution(kin, q, x, max_residual_counts, mode_tol)
+        if verdict == "ok" and dq is not None:
             found.append(x)
-            results.append(res)
-        else:
+            results.append(DKResult(x, True, res.iterations, res.residual, res.step))
+            residuals.append(dq)
+        elif verdict == "other_mode":
             other.append(x)
+        elif verdict == "inconsistent":
+            inconsistent.append(x)
     if len(found) != 1:
-        reason = ("no solution in the configured working mode" if not found
-                  else f"{len(found)} distinct poses fit the encoders (assembly ambiguous)")
-        return StartupResult(False, None, None, found, other, reason=reason)
+        if found:
+            reason = f"{len(found)} distinct poses fit the encoders (assembly ambiguous)"
+        elif other:
+            reason = "no solution in the configured working mode (a leg is on the other elbow side)"
+        elif inconsistent:
+            reason = (f"no pose reproduces the encoders within {max_residual_counts:g} counts "
+                      "(encoder or calibration fault?)")
+        else:
+            reason = "Newton converged from no seed"
+        return StartupResult(False, None, None, found, other, inconsistent, reason=reason)
     x = found[0]
-    q_ik = kin.ik(x[0], x[1], x[2], q_ref=q)
     inside = kin.params.limits.in_workspace(*x)
-    return StartupResult(True, x, results[0], found, other, [q[i] - q_ik[i] for i in range(4)], inside,
+    return StartupResult(True, x, results[0], found, other, inconsistent, residuals[0], inside,
                          "" if inside else "pose outside the workspace box")
 
 
@@ -462,9 +497,14 @@ class Estimator:
         try:
             q, J = self._ikj(x, y, psi, q_ref)
         except Unreachable as exc:
+            if not math.isfinite(exc.rho):
+                raise DKFault("nonfinite", f"non-finite estimate ({x}, {y}, {psi})") from None
             raise DKFault("unreachable", f"estimate ({x:.6g}, {y:.6g}, {psi:.6g}): {exc}") from None
         except ZeroDivisionError:
             raise DKFault("singular", f"leg singularity at ({x:.6g}, {y:.6g}, {psi:.6g})") from None
+        except (ValueError, OverflowError):
+            # unwrapping towards a NaN/inf measurement
+            raise DKFault("nonfinite", f"non-finite measurement {list(q_ref)}") from None
         return q, J, _normal_inverse(J, self.min_sigma)
 
     def _commit(self, x: list[float], xd: list[float], e: list[float], J: list[list[float]],
@@ -635,6 +675,8 @@ class OpenLoopDesired(Estimator):
             q = self.kin.ik(x0, x1, x2, qp)
         except Unreachable as exc:
             raise DKFault("unreachable", f"estimate ({x0:.6g}, {x1:.6g}, {x2:.6g}): {exc}") from None
+        except (ValueError, OverflowError):
+            raise DKFault("nonfinite", f"non-finite measurement {list(qp)}") from None
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
         xd = _pinv_apply(J, M, q1M_dot)
         return self._commit([x0 + xd[0] * Ts, x1 + xd[1] * Ts, x2 + xd[2] * Ts], xd, e, J, M, qm, 0)
