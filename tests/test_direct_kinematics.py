@@ -304,8 +304,10 @@ def test_fourth_encoder_residual_quantisation_and_fault(run: Run) -> None:
 # -- start-up ------------------------------------------------------------------------------------
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1), st.floats(-0.2, 0.2))
+@given(st.floats(-0.099, 0.099), st.floats(-0.099, 0.099), st.floats(-0.199, 0.199))
 def test_startup_pose_is_unique_in_the_workspace(x: float, y: float, psi: float) -> None:
+    """From rounded absolute counts and no prior, exactly one consistent pose (1 mm inside the box,
+    so the rounding cannot put it outside)."""
     q = np.round(np.array(KIN.ik(x, y, psi)) / RPC) * RPC
     res = dk.startup_pose(KIN, list(q))
     assert res.ok and not res.ambiguous, res.reason
