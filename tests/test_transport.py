@@ -457,3 +457,156 @@ def test_deadline_mode_collects_all_before_deadline():
         tr.close()
         bus.shutdown()
         drives.close()
+
+
+# --- start-up + transport against the project's drive emulator, in lockstep ---------------------------
+class SteppedClock:
+    """Monotonic until `freeze()`, then advanced only by the test: the emulator's timers (heartbeat
+    producer and consumer, RPDO event timer) follow the loop's fake clock."""
+
+    def __init__(self) -> None:
+        self.t: int | None = None
+
+    def __call__(self) -> int:
+        return time.monotonic_ns() if self.t is None else self.t
+
+    def freeze(self) -> int:
+        self.t = time.monotonic_ns()
+        return self.t
+
+    def advance(self, dt: int) -> int:
+        assert self.t is not None
+        self.t += dt
+        return self.t
+
+
+class EmulatorRig:
+    def __init__(self, faults=(), **emu_cfg) -> None:
+        from drivers.emulator.config import EmulatorConfig
+        from drivers.emulator.emulator import Emulator
+        from drivers.emulator.faults import FaultSpec
+        from drivers.master import DriveMaster
+        from rtcontrol.core.geometry import RobotParams
+
+        ch = f"transport-emu-{next(_channel)}"
+        with open(ROOT / "configs" / "robot.toml", "rb") as f:
+            self.robot = RobotParams.from_dict(tomllib.load(f))
+        self.cfg = bus_config(ch)
+        self.clock = SteppedClock()
+        specs = [FaultSpec(**f) for f in faults]
+        self.emu = Emulator.from_config(self.robot, EmulatorConfig(channel=ch, **emu_cfg),
+                                        clock=self.clock, faults=specs)
+        self.emu.start()
+        self.bus = can.Bus(interface="virtual", channel=ch)
+        self.master = DriveMaster(self.bus, self.cfg, self.robot)
+        self.report = self.master.startup()
+        self.t = self.clock.freeze()
+        self.tr = self.master.transport(barrier=self.barrier)
+        self.fb = Feedback()
+        self.k = 0
+
+    def barrier(self, k: int) -> None:
+        assert self.emu.wait_answered(k, 10.0), f"emulator did not answer SYNC {k}"
+
+    def cycle(self, request=DriveRequest.DISABLE, tau=(0.0, 0.0, 0.0, 0.0)) -> Feedback:
+        self.k += 1
+        t = self.clock.advance(TS_NS)
+        self.tr.start_cycle(self.k, t)
+        self.tr.collect(t + 1_000_000, self.fb)
+        self.tr.send(list(tau), request, self.fb)
+        return self.fb
+
+    def close(self) -> None:
+        try:
+            self.master.shutdown()
+        finally:
+            self.bus.shutdown()
+            self.emu.stop()
+
+
+@pytest.fixture
+def emu_rig():
+    r = EmulatorRig()
+    yield r
+    r.close()
+
+
+def test_emulator_enable_feedback_and_torque(emu_rig):
+    r = emu_rig
+    fb = r.cycle()
+    assert fb.fresh == [True] * 4
+    assert fb.state == [DriveState.SWITCH_ON_DISABLED] * 4
+    # positions: the emulator's joint angles quantised to 80 000 counts per revolution
+    q_true = [float(v) for v in r.emu.mechanism.q]
+    lsb = 2 * math.pi / 80000
+    assert all(abs(a - b) <= 0.5 * lsb + 1e-12 for a, b in zip(fb.q, q_true, strict=True))
+    n = 0
+    while fb.state != [DriveState.OPERATION_ENABLED] * 4:
+        fb = r.cycle(DriveRequest.ENABLE)
+        n += 1
+        assert n < 20 and not fb.enable_failed
+    assert n >= 2
+    fb = r.cycle(DriveRequest.ENABLE, tau=(0.1, -0.1, 0.1, -0.1))
+    assert fb.tau_raw == [20, -20, 20, -20]        # 0.1 N m / (0.5 N m * 10 / 1000)
+    fb = r.cycle(DriveRequest.ENABLE, tau=(0.1, -0.1, 0.1, -0.1))   # latched at this SYNC
+    applied = [d.tau_joint for d in r.emu.drives]
+    assert applied == pytest.approx([0.1, -0.1, 0.1, -0.1], abs=1e-12)
+    words = []
+    while fb.state != [DriveState.SWITCH_ON_DISABLED] * 4:
+        words.append(r.cycle(DriveRequest.DISABLE).controlword[0])
+        assert len(words) < 10
+    # the drive reports a step one SYNC after latching it: 0x06 until ready, then 0x00
+    assert words[0] == 0x06 and words[-1] == 0x00 and sorted(set(words)) == [0x00, 0x06]
+    assert fb.tau_raw == [0] * 4
+    assert fb.emcy_fault == [0] * 4 and fb.heartbeat_lost == [False] * 4 and fb.foreign_frames == 0
+
+
+def test_emulator_faults_reach_feedback():
+    r = EmulatorRig(faults=[
+        {"kind": "tpdo_drop", "node": 2, "cycle": 5, "cycles": 1, "params": {"pdo": [1, 2]}},
+        {"kind": "drive_fault", "node": 3, "cycle": 8, "params": {"code": 0x2310, "info": 0}},
+        {"kind": "heartbeat_stop", "node": 4, "cycle": 10, "cycles": 0},
+    ])
+    try:
+        seen_missing = None
+        for _ in range(4):
+            r.cycle()
+        fb = r.cycle()
+        seen_missing = list(fb.fresh)
+        for _ in range(4):
+            fb = r.cycle()
+        assert seen_missing == [True, False, True, True]
+        assert fb.emcy_fault[2] == 0x2310
+        assert fb.state[2] in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
+        for _ in range(120):
+            fb = r.cycle()
+        assert fb.heartbeat_lost == [False, False, False, True]
+        assert fb.fresh == [True] * 4
+    finally:
+        r.close()
+
+
+def test_emulator_comm_fault_reset():
+    r = EmulatorRig(faults=[{"kind": "heartbeat_stop", "node": 2, "cycle": 3, "cycles": 100}])
+    try:
+        for _ in range(110):
+            fb = r.cycle()
+        assert fb.heartbeat_lost == [False, True, False, False]
+        for _ in range(200):
+            fb = r.cycle(DriveRequest.FAULT_RESET)
+            if not r.tr.comm_fault[1] and not fb.heartbeat_lost[1]:
+                break
+        assert r.tr.recovery_error == [""] * 4
+        assert fb.heartbeat_lost == [False] * 4
+        reset = [m for m in r.tr.setups[1].comm_writes]
+        assert reset and reset[0][0] == 0x1006           # the communication set-up was replayed
+        for _ in range(3):
+            fb = r.cycle()
+        assert fb.fresh == [True] * 4                   # TPDO1 of node 2 mapped and sent again
+        n = 0
+        while fb.state != [DriveState.OPERATION_ENABLED] * 4:
+            fb = r.cycle(DriveRequest.ENABLE)
+            n += 1
+            assert n < 20 and not fb.enable_failed
+    finally:
+        r.close()
