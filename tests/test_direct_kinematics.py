@@ -311,9 +311,29 @@ def test_startup_pose_is_unique_in_the_workspace(x: float, y: float, psi: float)
     q = np.round(np.array(KIN.ik(x, y, psi)) / RPC) * RPC
     res = dk.startup_pose(KIN, list(q))
     assert res.ok and not res.ambiguous, res.reason
-    assert res.x is not None and res.in_workspace
+    assert res.x is not None and res.in_workspace and res.n_inside == 1
     np.testing.assert_allclose(res.x[:2], (x, y), atol=3e-5)
     assert max(abs(v) for v in res.drive_residual or []) < RPC
+
+
+def test_startup_second_assembly_at_the_symmetric_pose() -> None:
+    """At x = y = 0 the four legs are images of each other under the 90-degree symmetry, so the four
+    closure equations collapse into one in psi, which has two roots: a second exact assembly in the
+    same working mode, far outside the psi range. Start-up reports it and picks the one inside."""
+    X = np.array([0.0, 0.0, 0.15])
+    q = KIN.ik(*X)
+    res = dk.startup_pose(KIN, q)
+    assert res.ok and res.x is not None and not res.ambiguous
+    np.testing.assert_allclose(res.x, X, atol=1e-10)
+    assert len(res.solutions) == 2 and res.n_inside == 1
+    other = np.array(res.solutions[1])
+    assert abs(other[2]) > 1.0 and "other assembly" in res.reason
+    # independent check that it really is an assembly: the loops close at the measured angles
+    assert max(abs(g) for g in KIN.closure_residual(*other, q)) < 1e-12
+    np.testing.assert_allclose(KIN.ik(*other, q_ref=q), q, atol=1e-10)
+    # without the workspace to decide (box shrunk away by a negative margin) it is ambiguous
+    res = dk.startup_pose(KIN, q, margin=-1.0)
+    assert not res.ok and res.ambiguous and "ambiguous" in res.reason
 
 
 def test_startup_rejects_a_leg_in_the_other_working_mode() -> None:

@@ -223,11 +223,12 @@ def newton_rates(kin: Kinematics, x: Sequence[float], q1M_dot: Sequence[float],
 class StartupResult:
     """Outcome of `startup_pose`.
 
-    ok: exactly one distinct pose reproduces the measured angles in the configured working mode;
-    x: that pose (None unless ok); result: the Newton result that found it; solutions: all
-    distinct consistent poses (more than one = ambiguous); other_mode: converged poses whose
-    angles need another elbow side (mechanism not assembled as configured, or an encoder off
-    by a lot); inconsistent: least-squares minima that miss the measured angles by more than
+    ok: exactly one distinct pose reproduces the measured angles in the configured working mode
+    inside the workspace box (widened by the margins), or exactly one exists at all; x: that
+    pose (None unless ok); result: the Newton result that found it; solutions: all distinct
+    consistent poses, inside the box first (ambiguous = more than one of them inside);
+    other_mode: converged poses whose angles need another elbow side (mechanism not assembled
+    as configured, or an encoder off by a lot); inconsistent: least-squares minima that miss the measured angles by more than
     max_residual_counts (see startup_pose); drive_residual: q1M - q1(x) (rad) at x;
     in_workspace: x inside the workspace box; reason: why not ok (or a warning when ok but
     outside the box).
@@ -243,9 +244,11 @@ class StartupResult:
     in_workspace: bool = False
     reason: str = ""
 
+    n_inside: int = 0
+
     @property
     def ambiguous(self) -> bool:
-        return len(self.solutions) > 1
+        return self.n_inside > 1 or (self.n_inside == 0 and len(self.solutions) > 1)
 
 
 def default_seeds(kin: Kinematics) -> list[tuple[float, float, float]]:
@@ -287,11 +290,17 @@ def classify_solution(kin: Kinematics, q1M: Sequence[float], x: Sequence[float],
 
 def startup_pose(kin: Kinematics, q1M: Sequence[float],
                  seeds: Sequence[Sequence[float]] | None = None, tol: float = 1e-9, max_iter: int = 30,
-                 max_residual_counts: float = 5.0, mode_tol: float = 1e-2,
-                 distinct: float = 1e-6) -> StartupResult:
+                 max_residual_counts: float = 5.0, mode_tol: float = 1e-2, distinct: float = 1e-6,
+                 margin: float = 0.005, margin_psi: float = 0.02) -> StartupResult:
     """Pose from absolute encoders with no prior: Newton from several seeds (default_seeds),
     each converged pose classified by `classify_solution`; poses closer than `distinct` (psi
-    modulo 2 pi) count as one. ok when exactly one consistent pose remains.
+    modulo 2 pi) count as one.
+
+    Even four encoders do not always fix the assembly: at symmetric poses (x = y = 0 on the
+    default robot) all four closure equations coincide and a second exact assembly in the same
+    working mode exists about 1.9 rad away in psi. The workspace box decides then: ok when
+    exactly one consistent pose lies inside the box widened by margin (m) and margin_psi (rad),
+    or when exactly one consistent pose exists at all (reason then warns it is outside).
     """
     q = [float(v) for v in q1M]
     if len(q) != 4 or not all(math.isfinite(v) for v in q):
@@ -319,9 +328,22 @@ def startup_pose(kin: Kinematics, q1M: Sequence[float],
             other.append(x)
         elif verdict == "inconsistent":
             inconsistent.append(x)
-    if len(found) != 1:
+    lim = kin.params.limits
+
+    def inside(x: tuple[float, float, float]) -> bool:
+        return (lim.x[0] - margin <= x[0] <= lim.x[1] + margin
+                and lim.y[0] - margin <= x[1] <= lim.y[1] + margin
+                and lim.psi[0] - margin_psi <= x[2] <= lim.psi[1] + margin_psi)
+
+    order = sorted(range(len(found)), key=lambda i: not inside(found[i]))
+    found = [found[i] for i in order]
+    results = [results[i] for i in order]
+    residuals = [residuals[i] for i in order]
+    n_inside = sum(1 for f in found if inside(f))
+    if not (n_inside == 1 or len(found) == 1):
         if found:
-            reason = f"{len(found)} distinct poses fit the encoders (assembly ambiguous)"
+            where = "inside the workspace" if n_inside else "all outside the workspace"
+            reason = f"{len(found)} distinct poses fit the encoders, {where} (assembly ambiguous)"
         elif other:
             reason = "no solution in the configured working mode (a leg is on the other elbow side)"
         elif inconsistent:
@@ -329,11 +351,15 @@ def startup_pose(kin: Kinematics, q1M: Sequence[float],
                       "(encoder or calibration fault?)")
         else:
             reason = "Newton converged from no seed"
-        return StartupResult(False, None, None, found, other, inconsistent, reason=reason)
+        return StartupResult(False, None, None, found, other, inconsistent, reason=reason, n_inside=n_inside)
     x = found[0]
-    inside = kin.params.limits.in_workspace(*x)
-    return StartupResult(True, x, results[0], found, other, inconsistent, residuals[0], inside,
-                         "" if inside else "pose outside the workspace box")
+    in_box = lim.in_workspace(*x)
+    reason = "" if in_box else "pose outside the workspace box"
+    if len(found) > 1:
+        reason = (reason + "; " if reason else "") + (
+            f"{len(found) - 1} other assembly(ies) outside the workspace fit too, e.g. {found[1]}")
+    return StartupResult(True, x, results[0], found, other, inconsistent, residuals[0], in_box,
+                         reason, n_inside)
 
 
 def _dist(a: Sequence[float], b: Sequence[float]) -> float:
