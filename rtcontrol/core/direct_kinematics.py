@@ -228,10 +228,10 @@ class StartupResult:
     pose (None unless ok); result: the Newton result that found it; solutions: all distinct
     consistent poses, inside the box first (ambiguous = more than one of them inside);
     other_mode: converged poses whose angles need another elbow side (mechanism not assembled
-    as configured, or an encoder off by a lot); inconsistent: least-squares minima that miss the measured angles by more than
-    max_residual_counts (see startup_pose); drive_residual: q1M - q1(x) (rad) at x;
-    in_workspace: x inside the workspace box; reason: why not ok (or a warning when ok but
-    outside the box).
+    as configured, or an encoder off by a lot); inconsistent: least-squares minima that miss
+    the measured angles by more than max_residual_counts (see startup_pose); drive_residual:
+    q1M - q1(x) (rad) at x; in_workspace: x inside the workspace box; reason: why not ok (or a
+    warning when ok but outside the box or with other assemblies outside it).
     """
 
     ok: bool
