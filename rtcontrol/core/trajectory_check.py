@@ -29,6 +29,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import min_norm43, null_jt, sigma_min43
@@ -161,6 +163,33 @@ def torque_feasible(tau0: Sequence[float], n: Sequence[float], limit: float) -> 
     return lo <= hi
 
 
+def segment_distance_vec(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """`segment_distance` for arrays of segments (..., 2) -> (...)."""
+    def point_seg(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        ab = b - a
+        ap = p - a
+        den = np.sum(ab * ab, axis=-1)
+        t = np.clip(np.sum(ap * ab, axis=-1) / np.where(den > 0.0, den, 1.0), 0.0, 1.0)
+        d = ap - t[..., None] * ab
+        return np.hypot(d[..., 0], d[..., 1])
+
+    def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return ((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
+                - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0]))
+
+    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
+    cross = ((d1 > 0.0) != (d2 > 0.0)) & (d1 != 0.0) & (d2 != 0.0) & ((d3 > 0.0) != (d4 > 0.0)) \
+        & (d3 != 0.0) & (d4 != 0.0)
+    d = np.minimum(np.minimum(point_seg(p1, q1, q2), point_seg(p2, q1, q2)),
+                   np.minimum(point_seg(q1, p1, p2), point_seg(q2, p1, p2)))
+    return np.where(cross, 0.0, d)
+
+
+#: the 16 arm pairs of neighbouring legs: (leg i, leg j, arm of i, arm of j), 0-based, 0 = proximal
+ARM_PAIRS = tuple((i, (i + 1) % 4, a, b) for i in range(4) for a in range(2) for b in range(2))
+
+
 def arm_distances(kin: Kinematics, x: float, y: float, psi: float, q: Sequence[float]
                   ) -> list[tuple[float, int, int, str, str]]:
     """(distance, leg i, leg j, arm of i, arm of j) for every arm pair of neighbouring legs (0-based)."""
@@ -243,6 +272,9 @@ def analyze_trajectory(traj: Trajectory, kinematics: Kinematics, dynamics: Any =
     X, Xd, Xdd, T = traj.X, traj.Xd, traj.Xdd, traj.t
     segs = traj.segment_index if traj.segments else None
     q_ref: list[float] | None = None
+    # joints of every assembled sample, for the vectorised arm-distance pass after the loop
+    arm_k: list[int] = []
+    arm_pts: list[list[tuple[float, float]]] = []
     for k in ks:
         t = float(T[k])
         seg = int(segs[k]) if segs is not None else -1
@@ -318,14 +350,32 @@ def analyze_trajectory(traj: Trajectory, kinematics: Kinematics, dynamics: Any =
                              f"{i_t + 1} needs {tau[i_t]:.2f} N m with minimum-norm torques and no "
                              "preload brings all four within the limit", worse=True)
 
-        dists = arm_distances(kin, x, y, psi, sol.q)
-        d, i, j, ai, aj = min(dists)
-        pair = f"{ai} arm of leg {i + 1} / {aj} arm of leg {j + 1}"
-        track("arm_distance", d, t, seg, pair)
-        if d < lim.arm_clearance:
-            runs.hit("arm_collision", k, t, seg, d, lim.arm_clearance,
-                     f"arm collision: {pair} {d * 1000:.1f} mm apart, below arm_clearance "
-                     f"{lim.arm_clearance * 1000:.1f} mm", worse=False)
+        arm_k.append(k)
+        arm_pts.append(kin.elbows(sol.q) + kin.attachment_points(x, y, psi))
+
+    if arm_k:
+        pts = np.array(arm_pts)                       # (m, 8, 2): B_1..4, C_1..4
+        A = np.array(kin.A, dtype=float)
+        ends = np.empty((len(arm_k), 4, 2, 2, 2))     # sample, leg, arm, end, xy
+        ends[:, :, 0, 0] = A[None]
+        ends[:, :, 0, 1] = pts[:, :4]
+        ends[:, :, 1, 0] = pts[:, :4]
+        ends[:, :, 1, 1] = pts[:, 4:]
+        ii, jj, aa, bb = (np.array(v) for v in zip(*ARM_PAIRS, strict=True))
+        D = segment_distance_vec(ends[:, ii, aa, 0], ends[:, ii, aa, 1],
+                                 ends[:, jj, bb, 0], ends[:, jj, bb, 1])
+        best = np.argmin(D, axis=1)
+        for m, k in enumerate(arm_k):
+            d = float(D[m, best[m]])
+            i, j, a, b = ARM_PAIRS[int(best[m])]
+            t = float(T[k])
+            seg = int(segs[k]) if segs is not None else -1
+            pair = f"{ARM_NAMES[a]} arm of leg {i + 1} / {ARM_NAMES[b]} arm of leg {j + 1}"
+            track("arm_distance", d, t, seg, pair)
+            if d < lim.arm_clearance:
+                runs.hit("arm_collision", k, t, seg, d, lim.arm_clearance,
+                         f"arm collision: {pair} {d * 1000:.1f} mm apart, below arm_clearance "
+                         f"{lim.arm_clearance * 1000:.1f} mm", worse=False)
 
     return CheckReport(
         violations=runs.finish(), extremes=ext, samples_checked=len(ks), torque_checked=inverse is not None,
