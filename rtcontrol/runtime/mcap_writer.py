@@ -322,13 +322,22 @@ class LogWriter:
         tns = batch["t_ns"].tolist()
         cycles = batch["cycle"].tolist()
         truth_l = truth.tolist()
-        for i in range(n):
-            for topic, size, buf in bufs:
-                self._add(topic, walls[i], tns[i], buf[i * size:(i + 1) * size], cycles[i])
-            if truth_l[i]:
-                self._add("/truth", walls[i], tns[i], tbuf[i * tsize:(i + 1) * tsize], cycles[i])
-            self.written += 1
-            self.chunk_records += 1
+        done = 0
+        try:
+            for i in range(n):
+                for topic, size, buf in bufs:
+                    self._add(topic, walls[i], tns[i], buf[i * size:(i + 1) * size], cycles[i])
+                if truth_l[i]:
+                    self._add("/truth", walls[i], tns[i], tbuf[i * tsize:(i + 1) * tsize], cycles[i])
+                self.written += 1
+                self.chunk_records += 1
+                done += 1
+                if self.chunk_bytes >= self.cfg.chunk_bytes:
+                    self.flush_chunk()
+        except OSError as exc:
+            self.fail(exc)                      # counts what was in the open chunk
+            self.disk_dropped += n - done       # and the rest of this batch
+            self.hdr[rc.H_DISK_DROPPED] = self.disk_dropped
 
     def wall_of(self, t_ns: int) -> int:
         if self.last_wall_ns:
@@ -433,7 +442,10 @@ class LogWriter:
             if self.writer is None and not self.stopping and now >= self.retry_at:
                 self.open_file()
                 self.hdr[rc.H_STATE] = rc.W_RUNNING
-            self.write_records(self.take_records())
+            batch = self.take_records()
+            if len(batch):
+                self.maybe_rotate(now)      # a new file starts with a record, never empty
+            self.write_records(batch)
             self.write_events(self.take_events())
             if now >= self.next_stats:
                 self.write_stats()
@@ -444,7 +456,6 @@ class LogWriter:
                 self.flush_chunk()
             elif self.stream is not None:
                 self.stream.flush()
-            self.maybe_rotate(now)
         except OSError as exc:
             self.fail(exc)
         self.publish()
