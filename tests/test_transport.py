@@ -516,9 +516,9 @@ class EmulatorRig:
         self.tr.send(list(tau), request, self.fb)
         return self.fb
 
-    def close(self) -> None:
+    def close(self) -> list[str]:
         try:
-            self.master.shutdown()
+            return self.master.shutdown()
         finally:
             self.bus.shutdown()
             self.emu.stop()
@@ -559,6 +559,11 @@ def test_emulator_enable_feedback_and_torque(emu_rig):
     assert words[0] == 0x06 and words[-1] == 0x00 and sorted(set(words)) == [0x00, 0x06]
     assert fb.tau_raw == [0] * 4
     assert fb.emcy_fault == [0] * 4 and fb.heartbeat_lost == [False] * 4 and fb.foreign_frames == 0
+    # shutdown: drives pre-operational, their consumer of the controller heartbeat switched off
+    assert r.master.shutdown() == []
+    for d in r.emu.drives:
+        assert d.nmt == 0x7F
+        assert d.node.get_data(0x1016, 1) == bytes(4)
 
 
 def test_emulator_faults_reach_feedback():

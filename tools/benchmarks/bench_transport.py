@@ -1,0 +1,155 @@
+"""CANopen master hot path: codec cost per cycle and CanTransport phases on the virtual bus.
+
+    tools/bench transport            # 20 000 cycles
+    tools/bench transport --quick    # 2 000 cycles
+
+1. codec per cycle: 4 x (TPDO1 decode + statusword + unwrap + SI scaling) and 4 x (torque scaling +
+   RPDO1 pack), pure Python, no bus.
+2. transport per cycle on python-can's virtual bus, lockstep: start_cycle (drain + SYNC +
+   heartbeat), collect (frames of 4 drives; the responder's own time inside the barrier is
+   subtracted), send (4 RPDO1); with the CAN filters installed (python-can filters the virtual
+   bus in Python, SocketCAN in the kernel) and without. python-can's virtual bus deep-copies every
+   frame it sends, which is most of `send`; SocketCAN packs the frame instead.
+Measures only; never passes or fails on a timing.
+"""
+
+from __future__ import annotations
+
+import gc
+import statistics
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import can  # noqa: E402
+
+from drivers import cia402 as c  # noqa: E402
+from drivers.config import BusConfig  # noqa: E402
+from drivers.transport import CanTransport, NodeSetup  # noqa: E402
+from rtcontrol.runtime.io import DriveRequest, Feedback  # noqa: E402
+
+
+def _pct(values: list[int], p: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(p / 100.0 * len(s)))] / 1000.0
+
+
+def _row(name: str, values: list[int]) -> str:
+    return (f"| {name:<34} | {statistics.median(values) / 1000.0:8.1f} | {_pct(values, 99):8.1f} "
+            f"| {_pct(values, 99.9):8.1f} | {max(values) / 1000.0:8.1f} |")
+
+
+def bench_codec(cycles: int) -> list[int]:
+    scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
+    frames = [bytearray(c.TPDO1.pack(0x1237, 1000 * i - 2000, 17 * i)) for i in range(4)]
+    bufs = [bytearray(4) for _ in range(4)]
+    unpack = c.TPDO1.unpack_from
+    pack = c.RPDO1.pack_into
+    state = c.drive_state
+    delta = c.int32_delta
+    rpu = scaling.rad_per_unit
+    npp = scaling.nm_per_permille
+    to_pm = scaling.torque_to_permille
+    prev = [0] * 4
+    acc = [0] * 4
+    q = [0.0] * 4
+    tq = [0.0] * 4
+    st = [0] * 4
+    tau = [0.3, -0.2, 0.1, -0.4]
+    out: list[int] = []
+    clock = time.perf_counter_ns
+    for _ in range(cycles):
+        t0 = clock()
+        for i in range(4):
+            sw, pos, t = unpack(frames[i])
+            st[i] = state(sw)
+            acc[i] += delta(pos, prev[i])
+            prev[i] = pos
+            q[i] = acc[i] * rpu
+            tq[i] = t * npp
+        for i in range(4):
+            pack(bufs[i], 0, 0x0F, to_pm(tau[i]))
+        out.append(clock() - t0)
+    return out
+
+
+class _Responder:
+    """Answers each SYNC with four TPDO1 from its own bus object; times itself."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.msgs = [can.Message(arbitration_id=0x180 + n, is_extended_id=False,
+                                 data=c.TPDO1.pack(0x0250, 100 * n, 0)) for n in (1, 2, 3, 4)]
+        self.spent = 0
+
+    def barrier(self, k: int) -> None:
+        t0 = time.perf_counter_ns()
+        while self.bus.recv(0.0) is not None:
+            pass
+        for m in self.msgs:
+            self.bus.send(m)
+        self.spent = time.perf_counter_ns() - t0
+
+
+def bench_transport(cycles: int, filters: bool) -> dict[str, list[int]]:
+    with open(ROOT / "configs" / "bus.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["bus"]["channel"] = "bench-transport"
+    d["bus"]["hardware_filters"] = filters
+    cfg = BusConfig.from_dict(d)
+    responder = _Responder(cfg.channel)
+    bus = can.Bus(interface="virtual", channel=cfg.channel)
+    scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
+    tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=responder.barrier)
+    fb = Feedback()
+    tau = [0.1, -0.1, 0.2, -0.2]
+    res: dict[str, list[int]] = {"start_cycle": [], "collect": [], "send": [], "total": []}
+    clock = time.perf_counter_ns
+    t = 0
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(1, cycles + 1):
+            t += cfg.period_ns
+            t0 = clock()
+            tr.start_cycle(k, t)
+            t1 = clock()
+            tr.collect(t + cfg.feedback_deadline_ns, fb)
+            t2 = clock()
+            tr.send(tau, DriveRequest.DISABLE, fb)
+            t3 = clock()
+            collect = t2 - t1 - responder.spent
+            res["start_cycle"].append(t1 - t0)
+            res["collect"].append(collect)
+            res["send"].append(t3 - t2)
+            res["total"].append(t1 - t0 + collect + t3 - t2)
+            assert fb.fresh == [True, True, True, True]
+    finally:
+        gc.enable()
+        tr.close()
+        bus.shutdown()
+        responder.bus.shutdown()
+    return res
+
+
+def main(argv: list[str]) -> int:
+    cycles = 2000 if "--quick" in argv else 20000
+    print(f"cycles: {cycles}, python {sys.version.split()[0]}, python-can {can.__version__}\n")
+    print("| per cycle (us)                     |   median |      p99 |    p99.9 |      max |")
+    print("|------------------------------------|---------:|---------:|---------:|---------:|")
+    print(_row("codec: 4 TPDO1 decode + 4 RPDO1", bench_codec(cycles)))
+    for filters in (True, False):
+        res = bench_transport(cycles, filters)
+        label = "filters" if filters else "no filters"
+        for name in ("start_cycle", "collect", "send", "total"):
+            print(_row(f"virtual bus, {label}: {name}", res[name]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
