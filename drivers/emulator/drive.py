@@ -20,9 +20,9 @@ Behaviour worth knowing (CiA 301 / CiA 402 where they leave a choice):
 - Quick stop in CST removes the torque at once (no torque ramp; the joint is not braked by the
   drive). 0x605A = 0: straight to SWITCH_ON_DISABLED; 1..4: QUICK_STOP_ACTIVE for one SYNC, then
   SWITCH_ON_DISABLED; 5..8: stay in QUICK_STOP_ACTIVE (transition 16 back with 0x0F).
-- Fault reaction: torque off at once, FAULT_REACTION_ACTIVE until the next SYNC (or one period of
-  the clock when no SYNC runs), then FAULT. Fault reset (rising edge of controlword bit 7) is
-  refused while the cause persists.
+- Fault reaction: torque off at once; FAULT_REACTION_ACTIVE is reported by the TPDOs of the next
+  SYNC (or lasts one period of the clock when the drive is not OPERATIONAL), then FAULT. Fault
+  reset (rising edge of controlword bit 7) is refused while the cause persists.
 - 0x6007 (abort connection) applies on heartbeat-consumer timeout, RPDO event-timer timeout and
   when NMT leaves OPERATIONAL while the power stage is enabled: 0 none, 1 (and manufacturer
   values < 0) fault, 2 disable voltage, 3 quick stop.
@@ -581,18 +581,17 @@ class Drive:
             if value:
                 self._mappable(value >> 16, (value >> 8) & 0xFF, value & 0xFF, tx)
 
-    def on_sdo(self, data: bytes) -> None:
+    def on_sdo(self, data: bytes, t_ns: int) -> None:
         """An SDO request to this drive (COB-ID 0x600 + n)."""
         if self.nmt not in (Nmt.PRE_OPERATIONAL, Nmt.OPERATIONAL) or len(data) < 8:
             return
         self._dirty = False
+        hb_before = self.hb_ms
         self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
         if self._dirty:
-            hb_before = self.hb_ms
             self._load_config()
-            if self.hb_ms != hb_before:
-                # producer (re)started by writing 0x1017: first heartbeat at the next poll
-                self._hb_next = 0 if self.hb_ms else None
+            if self.hb_ms != hb_before:      # a new producer time restarts the heartbeat timer
+                self._hb_next = t_ns + self.hb_ms * 1_000_000 if self.hb_ms else None
 
     # -- NMT ----------------------------------------------------------------------------------------
     def boot(self, t_ns: int) -> None:
@@ -947,7 +946,7 @@ class Drive:
         """COB-ID -> handler(data, t_ns) of the frames this drive consumes (except NMT, SYNC and
         heartbeats, which the emulator dispatches itself)."""
         self.routes_changed = False
-        r: dict[int, Callable[[bytes, int], None]] = {0x600 + self.node_id: lambda d, t: self.on_sdo(d)}
+        r: dict[int, Callable[[bytes, int], None]] = {0x600 + self.node_id: self.on_sdo}
         for p in self.rpdos:
             if p.valid:
                 r[p.cob] = (lambda pdo: lambda d, t: self.on_rpdo(pdo, d, t))(p)

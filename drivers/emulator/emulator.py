@@ -68,7 +68,7 @@ class TruthWriter:
     def write(self, k: int, t: float, X: Sequence[float], Xd: Sequence[float], q: Sequence[float],
               tau: Sequence[float]) -> None:
         vals = (*X, *Xd, *q, *tau)
-        self._f.write(f"{k},{t:.6f}," + ",".join(f"{v:.12g}" for v in vals) + "\n")
+        self._f.write(f"{k},{t:.6f}," + ",".join(repr(float(v)) for v in vals) + "\n")
         self._n += 1
         if self._n % self._flush_every == 0:
             self._f.flush()
