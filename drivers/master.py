@@ -25,6 +25,7 @@ from drivers.bus import BusInfo
 from drivers.config import BusConfig
 from drivers.transport import CanTransport, NodeSetup
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.runtime.io import DriveState
 
 _FMT = {"u8": "<B", "i8": "<b", "u16": "<H", "i16": "<h", "u32": "<I", "i32": "<i"}
 ABORT_NOT_IN_OD = 0x06020000
@@ -162,16 +163,29 @@ class DriveMaster:
     # --- start-up ----------------------------------------------------------------------------
     def startup(self) -> StartupReport:
         t0 = time.monotonic()
-        cfg = self.cfg
         self.report = report = StartupReport()
         if self.bus_info is not None:
             report.bus = self.bus_info.as_dict()
             report.warnings.extend(self.bus_info.warnings)
         self.network = net = canopen.Network(self.bus)
         net.connect()
+        try:
+            self._startup(report)
+        except BaseException:
+            self._stop_notifier()
+            raise
+        report.duration_s = time.monotonic() - t0
+        return report
+
+    def _startup(self, report: StartupReport) -> None:
+        cfg = self.cfg
+        net = self.network
+        assert net is not None
         for nid in cfg.node_ids:
             self.nodes[nid] = _Node(nid, net.add_node(nid, ObjectDictionary()), cfg, report)
         self._check_node_list()
+        for nid in cfg.node_ids:
+            self._read_diagnostics(self.nodes[nid])
         for nid in cfg.node_ids:
             self._nmt(c.NMT_PRE_OPERATIONAL, nid)
         self.setups = []
@@ -181,8 +195,18 @@ class DriveMaster:
             self._nmt(c.NMT_START, nid)
         for nid in cfg.node_ids:
             self._wait_nmt_state(nid, c.HB_OPERATIONAL, "NMT start")
-        report.duration_s = time.monotonic() - t0
-        return report
+
+    def _read_diagnostics(self, node: _Node) -> None:
+        """Drive state and fault history as found (for the log; a fault is never reset here)."""
+        sw = node.read(0x6041, 0, "u16", optional=True)
+        if sw is not None and c.drive_state(sw) in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
+            err = node.read(0x603F, 0, "u16", optional=True)
+            self.report.warnings.append(
+                f"node {node.id}: drive in FAULT at start-up (statusword 0x{sw:04X}, error code "
+                f"{'unknown' if err is None else f'0x{err:04X}'}); enabling needs an explicit fault reset")
+        count = node.read(0x1003, 0, "u8", optional=True)
+        for sub in range(1, min(count or 0, 8) + 1):
+            node.read(0x1003, sub, "u32", optional=True)
 
     def _nmt(self, command: int, node_id: int) -> None:
         nmt = self.nodes[node_id].remote.nmt

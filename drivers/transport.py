@@ -363,8 +363,12 @@ class CanTransport:
                     # The drive reset on its own: its communication set-up is gone.
                     self.comm_fault[i] = True
                     self.heartbeat_lost[i] = True
-            elif st == c.HB_OPERATIONAL and self.recovery[i] == _REC_WAIT_OPERATIONAL:
-                self._recovered(i)
+            elif st == c.HB_OPERATIONAL:
+                if self.recovery[i] == _REC_WAIT_OPERATIONAL:
+                    self._recovered(i)
+            elif self.recovery[i] == _REC_IDLE:
+                # Pre-operational or stopped on its own: no PDOs; a reset re-establishes it.
+                self.comm_fault[i] = True
         elif kind == _KIND_EMCY:
             if msg.dlc < 3:
                 self.foreign_frames += 1
@@ -506,6 +510,8 @@ class CanTransport:
         self.recovery[i] = _REC_IDLE
         self.comm_fault[i] = False
         self.heartbeat_lost[i] = False
+        if COMM_TABLE[self.emcy_fault[i]]:
+            self.emcy_fault[i] = 0          # the communication fault it reported is resolved
         self._last_hb[i] = self._t_ns
         self._have_position[i] = False   # the drive may have re-homed its position count
 
