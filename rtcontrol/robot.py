@@ -205,9 +205,13 @@ class Robot:
         """Start-up pose from absolute encoders with no prior (see core.direct_kinematics.startup_pose)."""
         return dk.startup_pose(self.kinematics, _vector(q, 4, "drive angles q").tolist(), **options)
 
-    def estimator(self, method: str = "feedback_consistent", gain: float | Sequence[float] = 10.0,
+    def estimator(self, method: str = "feedback_consistent", gain: float | Sequence[float] = 100.0,
                   Ts: float = 0.002, x0: Any = None, **options: Any) -> PoseEstimator:
-        """A direct-kinematics estimator (core.direct_kinematics.METHODS) started at x0 (default: home)."""
+        """A direct-kinematics estimator (core.direct_kinematics.METHODS) started at x0 (default: home).
+
+        gain: k of K = k I (1/s) or four values; 0 < k Ts < 2. The default 100 1/s (k Ts = 0.2
+        at 2 ms) reaches the quantisation floor; the paper's 10 1/s leaves a visible lag.
+        """
         X0 = _vector(self.params.home if x0 is None else x0, 3, "initial pose x0")
         if method not in dk.METHODS:
             raise ValueError(f"unknown estimator method {method!r}; choose one of {', '.join(dk.METHODS)}")
@@ -229,8 +233,10 @@ class PoseEstimator:
         self.core = core
         self.method = core.name
 
-    def reset(self, x0: Any) -> None:
-        self.core.reset(_vector(x0, 3, "initial pose x0").tolist())
+    def reset(self, x0: Any, q1M_prev: Any = None) -> None:
+        """Restart at pose x0, optionally with the drive angles (4,) measured there."""
+        qp = None if q1M_prev is None else _vector(q1M_prev, 4, "q1M_prev").tolist()
+        self.core.reset(_vector(x0, 3, "initial pose x0").tolist(), qp)
 
     def step(self, q1M: Any, q1M_dot: Any, x_desired: Any = None) -> np.ndarray:
         """One sample: measured drive angles (4,) rad and rates (4,) rad/s -> pose estimate (3,)."""

@@ -273,19 +273,29 @@ def classify_solution(kin: Kinematics, q1M: Sequence[float], x: Sequence[float],
     sides are, and with four legs the least-squares problem has spurious minima (on the default
     robot one near psi = -1.55 rad that misses the angles by ~15 counts). So the inverse
     kinematics with the configured sigma must give back the measured angles:
-    max_i |q1M_i - q1_i(X)| <= max_residual_counts encoder counts ("ok"); above mode_tol rad
-    a leg needs the other elbow side ("other_mode": 2 alpha_i, tenths of a radian); in between
-    the pose does not explain the encoders ("inconsistent").
+    max_i |q1M_i - q1_i(X)| <= max_residual_counts encoder counts ("ok"). Otherwise, if every
+    leg that misses is matched (within mode_tol rad) by the other elbow side, q = phi - sigma
+    alpha, the mechanism is in another working mode ("other_mode"); else the pose does not
+    explain the encoders ("inconsistent").
     """
     try:
         q_ik = kin.ik(x[0], x[1], x[2], q_ref=q1M)
     except Unreachable:
         return "unreachable", None
     dq = [q1M[i] - q_ik[i] for i in range(4)]
-    worst = max(abs(v) for v in dq)
-    if worst <= max_residual_counts * kin.params.drive.rad_per_count:
+    tol = max_residual_counts * kin.params.drive.rad_per_count
+    if max(abs(v) for v in dq) <= tol:
         return "ok", dq
-    return ("other_mode" if worst > mode_tol else "inconsistent"), dq
+    C = kin.attachment_points(x[0], x[1], x[2])
+    for i in range(4):
+        if abs(dq[i]) <= tol:
+            continue
+        phi = math.atan2(C[i][1] - kin.A[i][1], C[i][0] - kin.A[i][0])
+        flipped = 2.0 * phi - q_ik[i]          # phi - sigma alpha
+        miss = q1M[i] - flipped
+        if abs(miss - TWO_PI * round(miss / TWO_PI)) > mode_tol:
+            return "inconsistent", dq
+    return "other_mode", dq
 
 
 def startup_pose(kin: Kinematics, q1M: Sequence[float],
@@ -489,8 +499,9 @@ class Estimator:
         self._q_prev: list[float] | None = None
         self.reset(x0)
 
-    def reset(self, x0: Sequence[float]) -> None:
-        """Restart from pose x0 (no measurement history)."""
+    def reset(self, x0: Sequence[float], q1M_prev: Sequence[float] | None = None) -> None:
+        """Restart from pose x0; q1M_prev, when given, is the measurement taken at x0 (the
+        index-consistent forms then compare against it on the next step)."""
         x = [float(v) for v in x0]
         if len(x) != 3 or not all(math.isfinite(v) for v in x):
             raise ValueError(f"x0 must be 3 finite numbers (x, y, psi), got {list(x0)!r}")
@@ -505,6 +516,11 @@ class Estimator:
         self.residual = [0.0, 0.0, 0.0, 0.0]
         self.iterations = 0
         self._q_prev = None
+        if q1M_prev is not None:
+            qp = [float(v) for v in q1M_prev]
+            if len(qp) != 4 or not all(math.isfinite(v) for v in qp):
+                raise ValueError(f"q1M_prev must be 4 finite angles, got {list(q1M_prev)!r}")
+            self._q_prev = qp
 
     @property
     def residual_n(self) -> float:
