@@ -615,3 +615,37 @@ def test_emulator_comm_fault_reset():
             assert n < 20 and not fb.enable_failed
     finally:
         r.close()
+
+
+# --- bus set-up --------------------------------------------------------------------------------------
+def test_receive_buffer_raised_and_read_back():
+    import socket
+
+    from drivers.bus import set_receive_buffer
+
+    want = 8 * 1024 * 1024
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        before = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        forced, granted = set_receive_buffer(sock, want)
+        assert granted == sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if forced:
+            assert granted >= want              # Linux reports twice the requested size
+        else:
+            rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+            assert before <= granted <= 2 * max(rmem_max, want)
+
+
+def test_open_virtual_bus_and_error():
+    from drivers.bus import BusError, open_bus
+
+    cfg = bus_config(f"transport-{next(_channel)}")
+    bus, info = open_bus(cfg)
+    try:
+        assert info.interface == "virtual" and info.txqueuelen is None and info.warnings == ()
+        assert info.as_dict()["channel"] == cfg.channel
+    finally:
+        bus.shutdown()
+    bad = bus_config("x", interface="no-such-interface")
+    with pytest.raises(BusError) as err:
+        open_bus(bad)
+    assert "no-such-interface" in str(err.value)
