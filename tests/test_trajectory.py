@@ -165,6 +165,23 @@ def test_spline_passes_through_points_and_respects_tangents():
     assert polyline_length(P) == pytest.approx(sp.length, rel=1e-8)
 
 
+@pytest.mark.parametrize("clamped", [True, False])
+def test_spline_matches_scipy(clamped):
+    from scipy.interpolate import CubicSpline
+
+    pts = np.array([[0.0, 0.0], [0.03, 0.02], [0.05, -0.01], [0.06, 0.03], [0.08, 0.0]])
+    t0 = np.array([0.6, 0.8]) if clamped else None
+    t1 = np.array([1.0, 0.0]) if clamped else None
+    sp = SplinePath(pts, t0, t1)
+    u = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    bc = ((1, t0), (1, t1)) if clamped else "natural"
+    ref = CubicSpline(u, pts, axis=0, bc_type=bc)
+    uu = np.linspace(0.0, u[-1], 777)
+    np.testing.assert_allclose(sp._p(uu), ref(uu), atol=1e-14)
+    np.testing.assert_allclose(sp._dp(uu), ref(uu, 1), atol=1e-12)
+    np.testing.assert_allclose(sp._ddp(uu), ref(uu, 2), atol=1e-9)
+
+
 def test_line_length():
     ln = LinePath((0.0, 0.0), (0.03, 0.04))
     assert ln.length == pytest.approx(0.05)

@@ -420,39 +420,84 @@ class SpiralPath(CurvePath):
         return (cx + r * c, cy + r * sn, dr * c - rw * sn, dr * sn + rw * c, a * c - b * sn, a * sn + b * c)
 
 
+def cubic_spline_coefficients(u: FloatArray, y: FloatArray, d_start: FloatArray | None,
+                              d_end: FloatArray | None) -> FloatArray:
+    """C2 interpolating cubic through (u_i, y_i), y of shape (n, dim); end slopes given or natural.
+
+    Returns c of shape (n - 1, 4, dim): on piece i, y(u) = ((c0 h + c1) h + c2) h + c3, h = u - u_i
+    (Hermite form: c3 = y_i, c2 = the node slope m_i from the tridiagonal C2 system).
+    """
+    n = len(u)
+    h = np.diff(u)
+    delta = np.diff(y, axis=0) / h[:, None]
+    M = np.zeros((n, n))
+    rhs = np.zeros_like(y, dtype=float)
+    if d_start is not None:
+        M[0, 0] = 1.0
+        rhs[0] = d_start
+    else:                                   # natural: y''(u_0) = 0
+        M[0, 0], M[0, 1] = 2.0, 1.0
+        rhs[0] = 3.0 * delta[0]
+    if d_end is not None:
+        M[-1, -1] = 1.0
+        rhs[-1] = d_end
+    else:
+        M[-1, -2], M[-1, -1] = 1.0, 2.0
+        rhs[-1] = 3.0 * delta[-1]
+    for i in range(1, n - 1):
+        M[i, i - 1] = h[i]
+        M[i, i] = 2.0 * (h[i - 1] + h[i])
+        M[i, i + 1] = h[i - 1]
+        rhs[i] = 3.0 * (h[i] * delta[i - 1] + h[i - 1] * delta[i])
+    m = np.linalg.solve(M, rhs)
+    c = np.empty((n - 1, 4, y.shape[1]))
+    c[:, 0] = (m[:-1] + m[1:] - 2.0 * delta) / (h * h)[:, None]
+    c[:, 1] = (3.0 * delta - 2.0 * m[:-1] - m[1:]) / h[:, None]
+    c[:, 2] = m[:-1]
+    c[:, 3] = y[:-1]
+    return c
+
+
 class SplinePath(CurvePath):
-    """Interpolating cubic spline through points (piecewise Ferguson cubics, C2), by chord length."""
+    """Interpolating cubic spline through points (piecewise Ferguson cubics, C2), by chord length.
+
+    The parameter is the cumulative chord length, so a given end tangent (unit vector) is also
+    the end derivative; without one the end is natural (zero second derivative).
+    """
 
     kind = "spline"
 
     def __init__(self, points: FloatArray, start_tangent: FloatArray | None,
                  end_tangent: FloatArray | None) -> None:
-        from scipy.interpolate import CubicSpline
-
+        points = np.asarray(points, dtype=float)
         chords = np.hypot(*np.diff(points, axis=0).T)
         u = np.concatenate([[0.0], np.cumsum(chords)])
-        bc_start: Any = (1, start_tangent) if start_tangent is not None else (2, np.zeros(2))
-        bc_end: Any = (1, end_tangent) if end_tangent is not None else (2, np.zeros(2))
-        self._cs = CubicSpline(u, points, axis=0, bc_type=(bc_start, bc_end))
-        self._d1 = self._cs.derivative(1)
-        self._d2 = self._cs.derivative(2)
         self.points = points
-        self._breaks = self._cs.x.tolist()
-        self._coef = [[[float(self._cs.c[j, i, d]) for j in range(4)] for d in range(2)]
-                      for i in range(len(self._breaks) - 1)]
+        self._knots = u
+        self._c = cubic_spline_coefficients(u, points, start_tangent, end_tangent)
+        self._breaks = u.tolist()
+        self._coef = [[[float(self._c[i, j, d]) for j in range(4)] for d in range(2)]
+                      for i in range(len(u) - 1)]
         self._setup(u, 32)
         speeds = self._speed(np.linspace(0.0, self.U, 64 * len(points) + 1))
         if float(np.min(speeds)) < 1e-6 * float(np.max(speeds)):
             raise ValueError("the spline through these points has a cusp (it stops and turns)")
 
+    def _pieces(self, u: FloatArray) -> tuple[FloatArray, FloatArray]:
+        i = np.clip(np.searchsorted(self._knots, u, side="right") - 1, 0, len(self._c) - 1)
+        return (u - self._knots[i])[:, None], self._c[i]
+
     def _p(self, u: FloatArray) -> FloatArray:
-        return np.asarray(self._cs(u), dtype=float)
+        h, c = self._pieces(u)
+        return ((c[:, 0] * h + c[:, 1]) * h + c[:, 2]) * h + c[:, 3]
 
     def _dp(self, u: FloatArray) -> FloatArray:
-        return np.asarray(self._d1(u), dtype=float)
+        h, c = self._pieces(u)
+        return (3.0 * c[:, 0] * h + 2.0 * c[:, 1]) * h + c[:, 2]
 
     def _ddp(self, u: FloatArray) -> FloatArray:
-        return np.asarray(self._d2(u), dtype=float)
+        h, c = self._pieces(u)
+        return 6.0 * c[:, 0] * h + 2.0 * c[:, 1]
 
     def _piece(self, u: float) -> tuple[float, list[list[float]]]:
         i = min(max(bisect_right(self._breaks, u) - 1, 0), len(self._coef) - 1)
