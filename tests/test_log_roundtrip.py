@@ -68,7 +68,7 @@ def decode_all(path: Path) -> tuple[dict[str, list], object]:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         by_topic: dict[str, list] = {}
-        for schema, channel, message in reader.iter_messages():
+        for _schema, channel, message in reader.iter_messages():
             if channel.message_encoding == "json":
                 by_topic.setdefault(channel.topic, []).append((message, json.loads(message.data)))
             else:
@@ -77,7 +77,7 @@ def decode_all(path: Path) -> tuple[dict[str, list], object]:
         f.seek(0)
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         decoded: dict[str, list] = {}
-        for schema, channel, message, dec in reader.iter_decoded_messages(
+        for _schema, channel, message, dec in reader.iter_decoded_messages(
                 topics=["/cycle", "/drives", "/estimate", "/reference", "/control", "/truth", "/snapshot"]):
             decoded.setdefault(channel.topic, []).append((message, dec))
         by_topic.update(decoded)

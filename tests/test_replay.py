@@ -7,8 +7,8 @@ from __future__ import annotations
 import csv
 import math
 import time
-from io import BytesIO
 from collections.abc import Mapping
+from io import BytesIO
 from pathlib import Path
 from typing import Any
 
