@@ -54,8 +54,10 @@ def transition(state: str, cw: int, prev_cw: int) -> str:
 class Drives:
     """Four test drives behind their own bus object."""
 
-    def __init__(self, channel: str, ids=(1, 2, 3, 4)) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
+    def __init__(self, channel: str, ids=(1, 2, 3, 4), interface: str = "virtual",
+                 wait_s: float = 0.0) -> None:
+        self.bus = can.Bus(interface=interface, channel=channel)
+        self.wait_s = wait_s                        # > 0 on SocketCAN: wait for SYNC k to arrive
         self.ids = ids
         self.state = {n: SOD for n in ids}
         self.cw = {n: 0 for n in ids}
@@ -70,7 +72,6 @@ class Drives:
         self.received: list[can.Message] = []
         self.syncs: list[bytes] = []
         self.after_sync: list = []                  # callables(k) run after answering
-        self.auto_sdo = True
         self.k = 0
 
     def frame(self, cob: int, data: bytes, **kw) -> None:
@@ -83,7 +84,7 @@ class Drives:
 
     def barrier(self, k: int) -> None:
         while True:
-            msg = self.bus.recv(0.0)
+            msg = self.bus.recv(0.0 if len(self.syncs) >= k else self.wait_s)
             if msg is None:
                 break
             self.received.append(msg)
@@ -99,8 +100,6 @@ class Drives:
             elif cob == 0x080:
                 self.syncs.append(bytes(msg.data))
                 self.on_sync()
-            elif cob == 0x000 and self.auto_sdo:
-                pass
         assert len(self.syncs) == k, "the barrier must see SYNC k"
         for fn in self.after_sync:
             fn(k)
@@ -137,12 +136,15 @@ COMM = ((0x1006, 0, bytes.fromhex("00000000")), (0x1019, 0, bytes.fromhex("10"))
 
 
 class Rig:
-    def __init__(self, heartbeat_every: int = 25, **cfg) -> None:
-        ch = f"transport-{next(_channel)}"
+    def __init__(self, heartbeat_every: int = 25, channel: str | None = None, **cfg) -> None:
+        from drivers.bus import open_bus
+
+        ch = channel or f"transport-{next(_channel)}"
         self.cfg = bus_config(ch, **cfg)
-        self.drives = Drives(ch)
+        self.drives = Drives(ch, interface=self.cfg.interface,
+                             wait_s=0.0 if self.cfg.interface == "virtual" else 10.0)
         self.drives.heartbeat_every = heartbeat_every
-        self.bus = can.Bus(interface="virtual", channel=ch)
+        self.bus, self.info = open_bus(self.cfg)
         setups = [NodeSetup(n, SCALING, comm_writes=COMM) for n in (1, 2, 3, 4)]
         self.tr = CanTransport(self.bus, self.cfg, setups, barrier=self.drives.barrier)
         self.fb = Feedback()
@@ -649,3 +651,24 @@ def test_open_virtual_bus_and_error():
     with pytest.raises(BusError) as err:
         open_bus(bad)
     assert "no-such-interface" in str(err.value)
+
+
+# --- the same over the kernel's SocketCAN (vcan; skipped without one, run in the CI VM) ------------------
+@pytest.mark.socketcan
+def test_socketcan_lockstep_enable_filters_and_buffer(vcan_channel):
+    r = Rig(channel=vcan_channel, interface="socketcan", lockstep_grace_ms=10_000)
+    try:
+        assert r.info.receive_buffer_requested == 8 * 1024 * 1024
+        assert r.info.receive_buffer_forced or r.info.warnings   # capped by rmem_max: said so
+        fb = r.cycle()
+        assert fb.fresh == [True] * 4
+        seq = [list(r.cycle(DriveRequest.ENABLE).controlword)[0] for _ in range(4)]
+        assert seq == [0x06, 0x07, 0x0F, 0x0F] and r.fb.state == [DriveState.OPERATION_ENABLED] * 4
+        r.drives.frame(0x123, b"\x01")                           # dropped by the kernel filter
+        r.drives.frame(0x181, bytes(8), ext=True)                 # extended: dropped by the filter
+        r.drives.frame(0x181, b"", is_remote_frame=True, dlc=8)   # passes the id filter: counted
+        fb = r.cycle(DriveRequest.ENABLE)
+        assert fb.foreign_frames == 1 and fb.fresh == [True] * 4
+        assert r.drives.syncs[-1] == bytes([6])
+    finally:
+        r.close()
