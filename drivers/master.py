@@ -21,7 +21,7 @@ from canopen.objectdictionary import ObjectDictionary
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from drivers import cia402 as c
-from drivers.bus import BusInfo
+from drivers.bus import BusInfo, open_bus
 from drivers.config import BusConfig
 from drivers.transport import CanTransport, NodeSetup
 from rtcontrol.core.geometry import RobotParams
@@ -159,6 +159,12 @@ class DriveMaster:
         self.setups: list[NodeSetup] = []
         self.report = StartupReport()
         self._transport: CanTransport | None = None
+
+    @classmethod
+    def open(cls, cfg: BusConfig, robot: RobotParams, **bus_kwargs: object) -> DriveMaster:
+        """Open the bus named in `cfg` (socket options applied, see drivers.bus) and wrap it."""
+        bus, info = open_bus(cfg, **bus_kwargs)
+        return cls(bus, cfg, robot, info)
 
     # --- start-up ----------------------------------------------------------------------------
     def startup(self) -> StartupReport:
@@ -330,6 +336,11 @@ class DriveMaster:
         self._wait_mode(node, c.MODE_CST)
         scaling = c.DriveScaling(units_per_rev=units_per_rev, gear_ratio=drive.gear_ratio,
                                  rated_torque_mnm=rated, max_permille=cfg.max_torque_permille)
+        joint_limit = cfg.max_torque_permille * scaling.nm_per_permille
+        if joint_limit < drive.torque_limit * (1.0 - 1e-9):
+            self.report.warnings.append(
+                f"node {nid}: 0x6072 = {cfg.max_torque_permille} per mille limits the joint torque to "
+                f"{joint_limit:g} N m, below robot.toml drive.torque_limit = {drive.torque_limit:g} N m")
         self.report.scaling[nid] = {"units_per_rev": units_per_rev, "rad_per_unit": scaling.rad_per_unit,
                                     "nm_per_permille": scaling.nm_per_permille, "home_offset": home}
         return NodeSetup(node_id=nid, scaling=scaling, rpdo_timer=rpdo_timer,

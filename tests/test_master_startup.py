@@ -400,3 +400,23 @@ def test_emulator_missing_node(channel):
         assert err.value.node == 4 and "never booted" in str(err.value)
     finally:
         emu.stop()
+
+
+def test_torque_limit_below_model_is_reported(channel):
+    drives = LocalDrives(channel)
+    drives.boot()
+    d = bus_dict()
+    d["bus"]["channel"] = channel
+    d["supervision"]["max_torque_permille"] = 500      # 500 x 0.005 N m = 2.5 N m < 5 N m
+    cfg = BusConfig.from_dict(d)
+    master = DriveMaster.open(cfg, robot_params())
+    try:
+        report = master.startup()
+        assert drives.value(1, 0x6072, 0, "<H") == 500
+        hits = [w for w in report.warnings if "0x6072" in w]
+        assert len(hits) == 4 and "2.5 N m" in hits[0]
+        assert report.bus["interface"] == "virtual"
+    finally:
+        master.shutdown()
+        master.bus.shutdown()
+        drives.close()
