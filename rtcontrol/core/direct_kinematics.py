@@ -440,6 +440,27 @@ def _pinv_apply(J: Sequence[Sequence[float]], M: Sequence[Sequence[float]],
             M[2][0] * s0 + M[2][1] * s1 + M[2][2] * s2]
 
 
+def _pinv_apply2(J: Sequence[Sequence[float]], M: Sequence[Sequence[float]], v: Sequence[float],
+                 w: Sequence[float]) -> tuple[list[float], list[float]]:
+    """(J^+ v, J^+ w) in one pass over J."""
+    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+    for i in range(4):
+        r = J[i]
+        r0, r1, r2 = r[0], r[1], r[2]
+        vi, wi = v[i], w[i]
+        s0 += r0 * vi
+        s1 += r1 * vi
+        s2 += r2 * vi
+        t0 += r0 * wi
+        t1 += r1 * wi
+        t2 += r2 * wi
+    m0, m1, m2 = M
+    return ([m0[0] * s0 + m0[1] * s1 + m0[2] * s2, m1[0] * s0 + m1[1] * s1 + m1[2] * s2,
+             m2[0] * s0 + m2[1] * s1 + m2[2] * s2],
+            [m0[0] * t0 + m0[1] * t1 + m0[2] * t2, m1[0] * t0 + m1[1] * t1 + m1[2] * t2,
+             m2[0] * t0 + m2[1] * t1 + m2[2] * t2])
+
+
 def check_sample_time(Ts: float) -> float:
     if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not math.isfinite(Ts) or Ts <= 0.0:
         raise ValueError(f"sample time Ts must be a positive number of seconds, got {Ts!r}")
@@ -488,7 +509,9 @@ class Estimator:
         self._ikj = kin.ik_jacobian
         self._A = kin.A
         self._b = kin.b
-        self._reach = [((kin.l1[i] - kin.l2[i]) ** 2, (kin.l1[i] + kin.l2[i]) ** 2) for i in range(4)]
+        self._reach = [(abs(kin.l1[i] - kin.l2[i]), kin.l1[i] + kin.l2[i]) for i in range(4)]
+        self._r_max = max(math.hypot(bx, by) for bx, by in kin.b)
+        self._margin = 0.0
         self._counts_per_rad = 1.0 / kin.params.drive.rad_per_count
         self.x: list[float] = [0.0, 0.0, 0.0]
         self.xd: list[float] = [0.0, 0.0, 0.0]
@@ -511,6 +534,7 @@ class Estimator:
             raise DKFault("unreachable", f"initial pose {x}: {exc}") from None
         self._M = _normal_inverse(J, self.min_sigma)
         self._J = J
+        self._check_reach(x)
         self.x = x
         self.xd = [0.0, 0.0, 0.0]
         self.residual = [0.0, 0.0, 0.0, 0.0]
@@ -554,16 +578,15 @@ class Estimator:
         if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
                 and math.isfinite(xd[0]) and math.isfinite(xd[1]) and math.isfinite(xd[2])):
             raise DKFault("nonfinite", f"non-finite estimate {x} (input q1M or q1M_dot not finite?)")
-        # an estimate no leg can reach is certainly wrong (garbage rates, encoder jump)
-        cp, sp = math.cos(x[2]), math.sin(x[2])
-        for i in range(4):
-            bx, by = self._b[i]
-            ax = x[0] + cp * bx - sp * by - self._A[i][0]
-            ay = x[1] + sp * bx + cp * by - self._A[i][1]
-            lo, hi = self._reach[i]
-            if not lo <= ax * ax + ay * ay <= hi:
-                raise DKFault("unreachable", f"estimate ({x[0]:.6g}, {x[1]:.6g}, {x[2]:.6g}) cannot be "
-                                             f"assembled (leg {i + 1} out of reach)")
+        # An estimate no leg can reach is certainly wrong (garbage rates, encoder jump). Each
+        # attachment point moves by at most |dp| + r_max |dpsi|, so while the steps since the
+        # last full check stay inside its reach margin the new pose is reachable too.
+        old = self.x
+        moved = math.hypot(x[0] - old[0], x[1] - old[1]) + self._r_max * abs(x[2] - old[2])
+        if moved < self._margin:
+            self._margin -= moved
+        else:
+            self._check_reach(x)
         self.x = x
         self.xd = xd
         self.residual = e
@@ -572,6 +595,22 @@ class Estimator:
         self._q_prev = q1M
         self.iterations = iterations
         return x
+
+    def _check_reach(self, x: Sequence[float]) -> None:
+        """Raise unless every leg reaches its attachment point at x; remember the margin (m)."""
+        cp, sp = math.cos(x[2]), math.sin(x[2])
+        margin = math.inf
+        for i in range(4):
+            bx, by = self._b[i]
+            ax, ay = self._A[i]
+            rho = math.hypot(x[0] + cp * bx - sp * by - ax, x[1] + sp * bx + cp * by - ay)
+            lo, hi = self._reach[i]
+            m = min(rho - lo, hi - rho)
+            if not m >= 0.0:
+                raise DKFault("unreachable", f"estimate ({x[0]:.6g}, {x[1]:.6g}, {x[2]:.6g}) cannot be "
+                                             f"assembled (leg {i + 1} out of reach)")
+            margin = min(margin, m)
+        self._margin = margin
 
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:  # pragma: no cover
         raise NotImplementedError
@@ -597,8 +636,7 @@ class FeedbackLiteral(Estimator):
         q, J, M = self._linearise(x0, x1, x2, qm)
         K = self.K
         e = [qm[0] - q[0], qm[1] - q[1], qm[2] - q[2], qm[3] - q[3]]
-        xd = _pinv_apply(J, M, q1M_dot)
-        c = _pinv_apply(J, M, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
+        xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
         Ts = self.Ts
         return self._commit([x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts],
                             xd, e, J, M, qm, 1)
@@ -634,8 +672,7 @@ class FeedbackConsistent(Estimator):
         q, J, M = self._linearise(x0, x1, x2, qp)
         K = self.K
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
-        xd = _pinv_apply(J, M, q1M_dot)
-        c = _pinv_apply(J, M, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
+        xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
         return self._commit([x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts],
                             xd, e, J, M, qm, 1)
 
@@ -667,8 +704,8 @@ class FeedbackGaussNewton(Estimator):
         q, J, M = self._linearise(x0, x1, x2, qm)
         K = self.K
         e = [qm[0] - q[0], qm[1] - q[1], qm[2] - q[2], qm[3] - q[3]]
-        xd = _pinv_apply(J, M, q1M_dot)
-        c = _pinv_apply(J, M, [K[0] * Ts * e[0], K[1] * Ts * e[1], K[2] * Ts * e[2], K[3] * Ts * e[3]])
+        xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * Ts * e[0], K[1] * Ts * e[1], K[2] * Ts * e[2],
+                                             K[3] * Ts * e[3]])
         return self._commit([x0 + c[0], x1 + c[1], x2 + c[2]], xd, e, J, M, qm, 1)
 
 
