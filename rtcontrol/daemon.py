@@ -464,8 +464,9 @@ class Daemon:
         if self.system is not None:
             from rtcontrol.runtime.events import Reason
 
-            for problem in self.system.shutdown(Reason.SIGNAL, timeout=2.0):
-                log.warning("cleanup after a failed start-up: %s", problem)
+            problems = self.system.shutdown(Reason.SIGNAL, timeout=2.0)
+            if problems:  # expected when drives never answered; one line, below the reason
+                log.info("cleanup after the failed start-up: %s", "; ".join(problems))
 
 
 def _quiet(fn: Callable[[], Any]) -> Callable[[], None]:

@@ -69,10 +69,14 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_UNREACHABLE
     word, _, text = reply.partition(" ")
     if word == "ok":
-        if args.command == "status" and not args.json:
-            print(_format_status(text))
-        elif text:
-            print(text)
+        try:
+            if args.command == "status" and not args.json:
+                print(_format_status(text))
+            elif text:
+                print(text)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `rtcontrol ctl status | head`
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
     print(f"rtcontrol ctl: {args.command}: {text or reply}", file=sys.stderr)
     return EXIT_REFUSED

@@ -51,6 +51,11 @@ def setup_logging(level: str) -> None:
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper()))
+    # canopen logs every SDO transfer at INFO and every abort at ERROR; the drive master turns each
+    # failure into one message naming node and object, so canopen speaks only with --log-level debug.
+    debug = root.level <= logging.DEBUG
+    logging.getLogger("canopen").setLevel(logging.DEBUG if debug else logging.CRITICAL)
+    logging.getLogger("can").setLevel(logging.DEBUG if debug else logging.WARNING)
 
 
 def run(args: argparse.Namespace) -> int:
