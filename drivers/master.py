@@ -444,6 +444,8 @@ class DriveMaster:
             if net.notifier is None:
                 net.notifier = can.Notifier(self.bus, net.listeners, net.NOTIFIER_CYCLE)
             for nid, node in self.nodes.items():
+                if _key(0x1016, 1) not in node.readback:
+                    continue            # never configured: nothing to switch off
                 try:
                     node.remote.sdo.download(0x1016, 1, struct.pack("<I", 0))
                 except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
