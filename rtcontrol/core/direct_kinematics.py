@@ -3,13 +3,16 @@
 Two families, both on measured drive angles q1M (rad, unwrapped, shape (4,)):
 
 * `newton`: Gauss-Newton on the *reduced* closure system of robot.md section 4, 4 equations
-  g_i(X) = |C_i(X) - B_i(q_i)|^2 - l2_i^2 in the 3 unknowns X = (x, y, psi). The paper keeps the
-  passive angles as unknowns too (8 equations, 7 unknowns); eliminating them gives the same X and
-  needs a 3x3 instead of a 7x7 solve. Stop rule |dX| <= tol (the paper's |dZ| <= eps): with
-  inconsistent (quantised) counts the residual never reaches zero, the step does.
+  g_i(X) = |C_i(X) - B_i(q_i)|^2 - l2_i^2 in the 3 unknowns X = (x, y, psi), each divided by
+  dg_i/dq_i so that inconsistent counts are resolved in drive-angle space like eq. (25). The
+  paper keeps the passive angles as unknowns too (8 equations, 7 unknowns); eliminating them
+  gives the same X with a 3x3 instead of a 7x7 solve. Stop rule |dX| <= tol (the paper's
+  |dZ| <= eps): with inconsistent (quantised) counts the residual never reaches zero, the step
+  does. `newton_rates` gives velocities and accelerations (eq. 20); `startup_pose` solves with
+  no prior from several seeds and checks the assembly against the configured working mode.
 * Feedback estimators (one linearisation per sample, no iteration), common interface
-  `reset(x0)`, `step(q1M, q1M_dot) -> [x, y, psi]`, and after each step `.x`, `.xd`,
-  `.residual` (4,), `.residual_n`, `.error_norm`, `.iterations`:
+  `reset(x0, q1M_prev=None)`, `step(q1M, q1M_dot) -> [x, y, psi]`, and after each step `.x`,
+  `.xd`, `.residual` (4,), `.residual_n`, `.error_norm`, `.iterations`:
 
   ====================  =====================================================================
   FeedbackLiteral       eq. (35) exactly as printed: feedback on q1M(t_k) - q1(x(t_{k-1})) plus
@@ -24,7 +27,8 @@ Two families, both on measured drive angles q1M (rad, unwrapped, shape (4,)):
                         it is one full Gauss-Newton step per sample.
   OpenLoopDesired       eq. (26): integrate J1^+(x_d(t_k)) q1M_dot (needs x_desired).
   OpenLoop              eq. (27): integrate J1^+(x(t_{k-1})) q1M_dot; drifts.
-  NewtonEstimator       `newton` warm-started from the previous estimate every sample.
+  NewtonEstimator       `newton` every sample, warm-started from the previous estimate moved by
+                        J1^+ q1M_dot Ts.
   ====================  =====================================================================
 
 Failure policy: an estimator never returns a pose it cannot vouch for. `step` raises `DKFault`
@@ -532,6 +536,8 @@ class Estimator:
             _, J = self._ikj(x[0], x[1], x[2])
         except Unreachable as exc:
             raise DKFault("unreachable", f"initial pose {x}: {exc}") from None
+        except ZeroDivisionError:
+            raise DKFault("singular", f"initial pose {x} is at a leg singularity") from None
         self._M = _normal_inverse(J, self.min_sigma)
         self._J = J
         self._check_reach(x)
