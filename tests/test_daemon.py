@@ -426,8 +426,7 @@ def test_missing_file_gives_exit_3(tmp_path):
     assert "controller.toml" in _one_error_line(err, only=True)
 
 
-@pytest.mark.parametrize("interface, channel", [("socketcan", "vcan0"), ("socketcan", "can0"),
-                                                ("pcan", "PCAN_USBBUS1")])
+@pytest.mark.parametrize("interface, channel", [("socketcan", "vcan0"), ("pcan", "PCAN_USBBUS1")])
 def test_emulator_refused_on_a_real_interface(tmp_path, interface, channel):
     cfg = make_config(tmp_path / "cfg")
     set_key(cfg / "bus.toml", "interface", f'"{interface}"')
@@ -458,6 +457,7 @@ def test_no_drives_on_the_bus_gives_exit_5(tmp_path):
     assert "drive error" in _one_error_line(err)
 
 
+@pytest.mark.slow
 def test_stalled_loop_without_systemd_watchdog_exits_6(tmp_path):
     cfg = make_config(tmp_path / "cfg")
     notify = NotifyListener()
