@@ -116,9 +116,7 @@ def test_leg_singularity_and_sigma(params, kin):
     first = next(x for x in v if x.kind == "leg_singularity")
     assert "leg 3" in first.reason and first.value < p.limits.min_leg_singularity
     # independent: the first sample where |sin| of leg 3 falls below the limit
-    for k, X in enumerate(traj.X):
-        if abs(kin.solve(*X).s[2]) < p.limits.min_leg_singularity:
-            break
+    k = next(k for k, X in enumerate(traj.X) if abs(kin.solve(*X).s[2]) < p.limits.min_leg_singularity)
     assert first.time == pytest.approx(traj.t[k], abs=1e-12)
     # a stricter sigma_min limit flags the platform-type measure too
     v2 = check_trajectory(line((0.02, 0.0)), kin, params=with_limits(params, min_jacobian_sigma=0.3))
