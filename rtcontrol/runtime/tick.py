@@ -59,12 +59,20 @@ class Flag(IntFlag):
 
 
 # Reasons after which the feedback cannot be trusted: quick stop instead of braking.
-QUICK_STOP_REASONS = frozenset({
+# (plain ints: IntEnum hashes in Python, far too slow for a per-cycle set lookup)
+QUICK_STOP_REASONS = frozenset(int(r) for r in (
     Reason.FEEDBACK_LOST, Reason.EMCY_FAULT, Reason.DRIVE_FAULT, Reason.HEARTBEAT_LOST,
     Reason.BUS_OFF, Reason.TX_ERRORS, Reason.DK_RESIDUAL, Reason.DK_FAILURE, Reason.STALL,
-    Reason.ENABLE_TIMEOUT, Reason.DRIVE_DISABLED,
-})
-_ENABLED_STATES = frozenset({State.HOLDING, State.MOVING, State.PAUSED, State.STOPPING})
+    Reason.ENABLE_TIMEOUT, Reason.DRIVE_DISABLED))
+_ENABLED_STATES = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED, State.STOPPING))
+_HOLD_MOVE_PAUSE = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED))
+_FAULT = int(DriveState.FAULT)
+_FAULT_REACTION = int(DriveState.FAULT_REACTION_ACTIVE)
+_OP_ENABLED = int(DriveState.OPERATION_ENABLED)
+_QUICK_STOP_ACTIVE = int(DriveState.QUICK_STOP_ACTIVE)
+_F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
+    int(Flag.BUS_OFF), int(Flag.EMCY), int(Flag.HEARTBEAT), int(Flag.TX_ERRORS), int(Flag.STALL),
+    int(Flag.ENABLE_FAILED))
 _NAN3 = (math.nan, math.nan, math.nan)
 ENABLE_TIMEOUT_S = 2.0
 DISABLE_TIMEOUT_S = 1.0
@@ -475,27 +483,30 @@ class Tick:
 
         # supervision inputs -> faults (checked before commands so a fault wins)
         flags = int(io.fault_flags)
+        ds = io.drive_state
         reason = Reason.NONE
-        if flags & Flag.BUS_OFF:
-            reason = Reason.BUS_OFF
-        elif flags & Flag.EMCY:
-            reason = Reason.EMCY_FAULT
-        elif flags & Flag.HEARTBEAT:
-            reason = Reason.HEARTBEAT_LOST
-        elif flags & Flag.TX_ERRORS:
-            reason = Reason.TX_ERRORS
-        elif flags & Flag.STALL:
-            reason = Reason.STALL
-        elif flags & Flag.ENABLE_FAILED and self.state == State.ENABLING:
-            reason = Reason.ENABLE_TIMEOUT
-        elif any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
-            reason = Reason.DRIVE_FAULT
-        elif self.missed > self.safety.max_missed_feedback:
-            reason = Reason.FEEDBACK_LOST
-        elif self.initialised and not dk_ok:
-            reason = Reason.DK_FAILURE
-        if reason != Reason.NONE and (self.state != State.IDLE or reason in (Reason.DRIVE_FAULT,)):
-            if self.state not in (State.SAFE_STOPPED,) and not self._resetting:
+        if flags:
+            if flags & _F_BUS_OFF:
+                reason = Reason.BUS_OFF
+            elif flags & _F_EMCY:
+                reason = Reason.EMCY_FAULT
+            elif flags & _F_HEARTBEAT:
+                reason = Reason.HEARTBEAT_LOST
+            elif flags & _F_TX:
+                reason = Reason.TX_ERRORS
+            elif flags & _F_STALL:
+                reason = Reason.STALL
+            elif flags & _F_ENABLE and self.state == State.ENABLING:
+                reason = Reason.ENABLE_TIMEOUT
+        if reason == Reason.NONE:
+            if _FAULT in ds or _FAULT_REACTION in ds:
+                reason = Reason.DRIVE_FAULT
+            elif self.missed > self.safety.max_missed_feedback:
+                reason = Reason.FEEDBACK_LOST
+            elif self.initialised and not dk_ok:
+                reason = Reason.DK_FAILURE
+        if reason != Reason.NONE and (self.state != State.IDLE or reason == Reason.DRIVE_FAULT):
+            if self.state != State.SAFE_STOPPED and not self._resetting:
                 self._safe_stop(reason)
 
         if io.command:
@@ -515,8 +526,8 @@ class Tick:
                 r = safety.check_velocity(self.safety, qdot, self.xd)
             if r:
                 self._safe_stop(Reason(r))
-            elif self.state in (State.HOLDING, State.MOVING, State.PAUSED) and any(
-                    s != DriveState.OPERATION_ENABLED for s in io.drive_state):
+            elif self.state in _HOLD_MOVE_PAUSE and (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED
+                                                      or ds[2] != _OP_ENABLED or ds[3] != _OP_ENABLED):
                 self._safe_stop(Reason.DRIVE_DISABLED)
 
         # reference and state progression
