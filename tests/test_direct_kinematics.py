@@ -356,6 +356,7 @@ def test_gains_outside_the_stability_interval_are_rejected(gain: object) -> None
 
 
 def test_bad_estimator_arguments() -> None:
+    """Wrong gain shape, Ts, method name, x0 shape and an unreachable x0 are refused by name."""
     with pytest.raises(ValueError, match="gain"):
         dk.make_estimator("feedback_literal", KIN, [10.0, 10.0], TS, X_REST)
     with pytest.raises(ValueError, match="Ts"):
@@ -371,6 +372,7 @@ def test_bad_estimator_arguments() -> None:
 
 @pytest.mark.parametrize("method", dk.METHODS)
 def test_nan_measurement_raises_and_keeps_the_state(method: str) -> None:
+    """NaN in a measurement never becomes a pose: DKFault, and the previous estimate stays."""
     est = dk.make_estimator(method, KIN, 10.0, TS, X_REST)
     q = list(KIN.ik(*X_REST))
     kw = {"x_desired": list(X_REST)} if method == "eq26" else {}
@@ -407,6 +409,8 @@ def test_near_singular_robot_is_refused() -> None:
 
 
 def test_newton_failures_are_results_not_exceptions() -> None:
+    """NaN, a start out of reach, the iteration cap and impossible angles give converged=False
+    with a reason; only a wrongly shaped argument raises."""
     q = KIN.ik(*X_REST)
     res = dk.newton(KIN, [q[0], math.nan, q[2], q[3]], X_REST)
     assert not res.converged and res.reason == "nonfinite"
