@@ -109,6 +109,11 @@ def main(argv: list[str]) -> int:
             gain = "" if method == "eq27" else f"k = {args.gain:g} 1/s"
             rows.append((f"feedback step: {method}", med, p99, gain))
             err_stats(f"{method} ({gain or 'open loop'})", xs)
+        # accuracy at the paper's K = diag(10) as well (not timed)
+        if args.gain != 10.0:
+            for method in ("feedback_consistent", "feedback_literal"):
+                est = dk.make_estimator(method, kin, 10.0, Ts, X[0])
+                err_stats(f"{method} (k = 10 1/s, the paper's)", [est.step(qm[k], qd[k]) for k in range(n)])
         # eq. 26 needs x_d: give it the true pose of the sample
         est26 = dk.OpenLoopDesired(kin, Ts, X[0])
         xs = [est26.step(qm[k], qd[k], X[k]) for k in range(n)]
