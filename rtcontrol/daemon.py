@@ -363,7 +363,6 @@ class Daemon:
         if self._stop_requested.is_set():
             return EXIT_OK
         self._bind_socket()
-        self.notifier.extend_timeout(self.opt.ready_timeout_s + 30.0)
         self._start_system()
         self._wait_first_cycles()
         if self._stop_requested.is_set():

@@ -76,6 +76,7 @@ def test_printed_home_joint_angles_close_the_chains(capsys, cfgdir):
     (lambda d: edit(d / "controller.toml", "period_s = 0.002", "period_s = 0.004"), "period"),
     (lambda d: edit(d / "bus.toml", "ids = [1, 2, 3, 4]", "ids = [1, 2, 3, 3]"), "ids"),
     (lambda d: (d / "robot.toml").write_text("[geometry\n"), "TOML"),
+    (lambda d: edit(d / "emulator.toml", "noise_counts = 0.0", "noise_counts = -1.0"), "noise_counts"),
 ])
 def test_bad_configuration_gives_exit_3_and_one_line(capsys, cfgdir, mutate, expect):
     mutate(cfgdir)

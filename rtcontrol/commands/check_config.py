@@ -74,9 +74,21 @@ def describe(cfg: Any) -> list[str]:
         f"  real time (requested): SCHED_FIFO {s.realtime.fifo_priority or 'no'}, CPUs "
         f"{list(s.realtime.cpus) or 'any'}, mlockall {'yes' if s.realtime.lock_memory else 'no'}, "
         f"spin {s.spin_us} us",
-        f"emulator.toml: {'present' if cfg.emulator is not None else 'absent (emulator defaults)'}",
     ]
+    out.append(describe_emulator(cfg))
     return out
+
+
+def describe_emulator(cfg: Any) -> str:
+    """emulator.toml is read only by `run --emulator` / `emulate`, but parsed here all the same."""
+    from drivers.emulator.config import EmulatorConfig
+
+    if cfg.emulator is None:
+        return "emulator.toml: absent (emulator defaults)"
+    emu = EmulatorConfig.from_dict(cfg.emulator, str(cfg.directory / "emulator.toml"))
+    deviation = "no model deviation" if emu.deviation.is_zero else "model deviation configured"
+    return (f"emulator.toml: valid: start pose {_fmt(list(emu.start_pose or cfg.robot.home))}, "
+            f"{len(emu.faults)} fault(s) scripted, {deviation}, noise {emu.noise_counts:g} counts")
 
 
 def check_trajectories(cfg: Any, directory: Path) -> tuple[list[str], list[str]]:
@@ -121,7 +133,12 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"check-config: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    print("\n".join(describe(cfg)))
+    try:
+        lines = describe(cfg)
+    except ConfigError as exc:
+        print(f"check-config: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    print("\n".join(lines))
     errors: list[str] = []
     if args.emulator and cfg.bus.interface != "virtual":
         errors.append(f"--emulator would be refused: bus.toml names interface '{cfg.bus.interface}' "

@@ -59,7 +59,8 @@ def setup_logging(level: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.daemon import EXIT_INTERNAL, EXIT_WATCHDOG, Daemon, DaemonOptions
+    from rtcontrol.daemon import EXIT_CONFIG, EXIT_INTERNAL, EXIT_WATCHDOG, Daemon, DaemonOptions
+    from rtcontrol.runtime.notify import Notifier, NotifyError
 
     setup_logging(args.log_level)
     # Precedence: the flag, then the directories systemd made for the unit, then service.toml.
@@ -74,7 +75,12 @@ def run(args: argparse.Namespace) -> int:
         emulator=args.emulator,
         stall_timeout_s=args.stall_timeout,
     )
-    code = Daemon(options).run()
+    try:
+        notifier = Notifier.from_environ()
+    except NotifyError as exc:
+        logging.getLogger("rtcontrol.daemon").error("systemd notification: %s", exc)
+        return EXIT_CONFIG
+    code = Daemon(options, notifier).run()
     if code in (EXIT_WATCHDOG, EXIT_INTERNAL):
         # A stuck loop thread would keep the interpreter from exiting normally.
         logging.shutdown()
