@@ -160,9 +160,11 @@ class LogWriter:
             chan[ls.TEXT_TOPIC] = w.register_channel(ls.TEXT_TOPIC, "json", sid)
             sid = w.register_schema("rtcontrol.LogStats", "jsonschema", ls.STATS_SCHEMA.encode())
             chan[ls.STATS_TOPIC] = w.register_channel(ls.STATS_TOPIC, "json", sid)
-            w.add_metadata(ls.META_RUN, self._run_metadata())
+            # one `rtcontrol` record: the caller's keys plus the writer's (which win)
+            w.add_metadata(ls.META_RUN, {**self.metadata.get(ls.META_RUN, {}), **self._run_metadata()})
             for name, data in self.metadata.items():
-                w.add_metadata(name, data)
+                if name != ls.META_RUN:
+                    w.add_metadata(name, data)
             for name, data in self.effective.items():
                 w.add_metadata(name, data)
             self.writer, self.stream, self.chan, self.path = w, stream, chan, path

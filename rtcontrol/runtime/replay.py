@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from rtcontrol.runtime import log_schema as ls
-from rtcontrol.runtime.record import OUTPUT_FIELDS, RECORD_DTYPE
+from rtcontrol.runtime.record import OUTPUT_FIELDS, RECORD_DTYPE, RECORD_SIZE, pack_io
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
@@ -77,6 +77,36 @@ class LogData:
     @property
     def has_truth(self) -> bool:
         return self.truth is not None and bool(self.truth.any())
+
+
+def _gather(arr: np.ndarray, chunk: bytes, starts: np.ndarray, size: int) -> np.ndarray:
+    """Rows of `size` bytes starting at `starts`, as a (n, size) uint8 array.
+
+    A channel's messages are usually evenly spaced in a chunk (one per cycle, the same set of
+    channels every cycle), broken only where an event or a /truth gap intervenes: each evenly
+    spaced run is copied with one strided view."""
+    n = len(starts)
+    if n == 0:
+        return np.zeros((0, size), np.uint8)
+    if n == 1:
+        first = int(starts[0])
+        return arr[first:first + size].reshape(1, size).copy()
+    d = np.diff(starts)
+    # a run continues while the spacing equals the previous spacing
+    brk = np.flatnonzero(d[1:] != d[:-1]) + 1
+    bounds = [0, *brk.tolist(), n - 1]
+    if len(bounds) > n // 4 + 2:        # irregular: per-message slices are cheaper
+        joined = b"".join([chunk[o:o + size] for o in starts.tolist()])
+        return np.frombuffer(joined, np.uint8).reshape(n, size)
+    out = np.empty((n, size), np.uint8)
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        first = int(starts[lo])
+        m = hi - lo + 1
+        stride = int(d[lo]) if lo < len(d) else size
+        if stride < size:
+            raise LogError("overlapping messages in a chunk")
+        out[lo:hi + 1] = np.lib.stride_tricks.as_strided(arr[first:], shape=(m, size), strides=(stride, 1))
+    return out
 
 
 def _string(buf: memoryview | bytes, pos: int) -> tuple[str, int]:
@@ -137,7 +167,9 @@ class _Reader:
             self.metadata[m.name] = dict(m.metadata)
 
     def _messages(self, chunk: bytes, chan_ids: np.ndarray, offsets: np.ndarray) -> None:
-        """Decode the messages at `offsets` (record starts in `chunk`), grouped by channel."""
+        """Decode the messages at `offsets` (record starts in `chunk`), grouped by channel. A
+        fixed-size channel whose records do not all have its CDR size is skipped (the file
+        disagrees with its own schema)."""
         arr = np.frombuffer(chunk, np.uint8)
         for cid in np.unique(chan_ids).tolist():
             ch = self.channels.get(int(cid))
@@ -146,10 +178,15 @@ class _Reader:
                 continue
             offs = offsets[chan_ids == cid]
             if ch.dtype is not None:
-                size = ch.dtype.itemsize
-                idx = (offs + _MSG_HEAD)[:, None] + np.arange(size)
-                rows = arr[idx].reshape(-1)
-                self.parts.setdefault(ch.topic, []).append(rows.view(ch.dtype))
+                lens = _gather(arr, chunk, offs + 1, 8).view("<u8").ravel()
+                bad = lens != ch.dtype.itemsize + _MSG_HEAD - 9
+                if bad.any():
+                    self.problems.append(f"{ch.topic}: {int(bad.sum())} message(s) of the wrong "
+                                         "size; channel skipped")
+                    ch.dtype = None
+                    continue
+                self.parts.setdefault(ch.topic, []).append(_gather(arr, chunk, offs + _MSG_HEAD,
+                                                                   ch.dtype.itemsize))
             elif ch.encoding == "json":
                 out = self.json_msgs.setdefault(ch.topic, [])
                 for o in offs.tolist():
@@ -159,20 +196,37 @@ class _Reader:
                     except ValueError:
                         self.problems.append(f"{ch.topic}: undecodable JSON message")
 
-    def _check_lengths(self, chunk: bytes, chan_ids: np.ndarray, offsets: np.ndarray) -> bool:
-        """Every fixed-size channel's messages have its CDR size (else the file disagrees with
-        its own schema)."""
-        lens = np.frombuffer(chunk, np.uint8)[(offsets + 1)[:, None] + np.arange(8)].view("<u8").ravel()
-        for cid in np.unique(chan_ids).tolist():
-            ch = self.channels.get(int(cid))
-            if ch is not None and ch.dtype is not None:
-                want = ch.dtype.itemsize + _MSG_HEAD - 9
-                bad = lens[chan_ids == cid] != want
-                if bad.any():
-                    self.problems.append(
-                        f"{ch.topic}: {int(bad.sum())} message(s) of the wrong size, skipped")
-                    ch.dtype = None
-        return True
+    def _indexed(self, chunk: bytes,
+                 indexes: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
+        """(channel ids, offsets) from the message indexes, if they account for the whole chunk:
+        records back to back from offset 0, every one a message. Otherwise None (walk it)."""
+        if not indexes or not all(cid in self.channels for cid, _ in indexes):
+            return None
+        cids = np.concatenate([np.full(len(o), cid, np.int64) for cid, o in indexes])
+        offs = np.concatenate([o for _, o in indexes]).astype(np.int64)
+        if len(offs) == 0:
+            return None
+        order = np.argsort(offs, kind="stable")
+        offs, cids = offs[order], cids[order]
+        if int(offs[0]) != 0 or int(offs[-1]) + _MSG_HEAD > len(chunk):
+            return None
+        arr = np.frombuffer(chunk, np.uint8)
+        if not bool((arr[offs] == OP_MESSAGE).all()):
+            return None
+        # record lengths implied by the spacing must match the stored ones (checked per channel
+        # in _messages for fixed-size channels; here for the last record and the JSON ones)
+        spans = np.diff(np.append(offs, len(chunk))) - 9
+        for cid in np.unique(cids).tolist():
+            ch = self.channels[int(cid)]
+            sel = spans[cids == cid]
+            if ch.dtype is not None:
+                if not bool((sel == ch.dtype.itemsize + _MSG_HEAD - 9).all()):
+                    return None
+            else:
+                for o, span in zip(offs[cids == cid].tolist(), sel.tolist(), strict=True):
+                    if _REC.unpack_from(chunk, o)[1] != span:
+                        return None
+        return cids, offs
 
     def _walk_chunk(self, chunk: bytes) -> tuple[np.ndarray, np.ndarray]:
         """All records of a chunk in order; schemas and channels are registered on the way."""
@@ -220,24 +274,10 @@ class _Reader:
             return
         self.chunks += 1
         self.seen_chunk = True
-        cids = offs = None
-        if indexes_complete and indexes and all(cid in self.channels for cid, _ in indexes):
-            cids = np.concatenate([np.full(len(o), cid, np.int64) for cid, o in indexes])
-            offs = np.concatenate([o for _, o in indexes]).astype(np.int64)
-            ok = len(offs) > 0 and int(offs.max()) + 9 <= len(chunk)
-            if ok:
-                arr = np.frombuffer(chunk, np.uint8)
-                ok = bool((arr[offs] == OP_MESSAGE).all())
-            if ok:
-                lens = arr[(offs + 1)[:, None] + np.arange(8)].view("<u8").ravel()
-                ok = int(lens.sum()) + 9 * len(offs) == len(chunk)   # nothing but these messages
-            if not ok:
-                cids = offs = None
-        if cids is None or offs is None:
-            cids, offs = self._walk_chunk(chunk)
+        found = self._indexed(chunk, indexes) if indexes_complete else None
+        cids, offs = found if found is not None else self._walk_chunk(chunk)
         if len(offs) == 0:
             return
-        self._check_lengths(chunk, cids, offs)
         self._messages(chunk, cids, offs)
 
     def read(self) -> tuple[int, bool]:
@@ -324,27 +364,42 @@ def _assemble(rd: _Reader) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | 
     """Per-channel arrays -> records of the cycles that are complete on every per-cycle channel."""
     def cat(topic: str) -> np.ndarray | None:
         parts = rd.parts.get(topic)
-        return np.concatenate(parts) if parts else None
+        ch = next((c for c in rd.channels.values() if c.topic == topic and c.dtype is not None), None)
+        if not parts or ch is None or ch.dtype is None:
+            return None
+        raw = np.concatenate(parts) if len(parts) > 1 else parts[0]
+        return np.ascontiguousarray(raw).reshape(-1).view(ch.dtype)
+
+    def increasing(c: np.ndarray) -> bool:
+        return len(c) < 2 or bool((c[1:] > c[:-1]).all())
+
+    def by_cycle(arr: np.ndarray) -> np.ndarray:
+        # one message per cycle in cycle order is the normal case; sort and de-duplicate otherwise
+        if increasing(arr["cycle"]):
+            return arr
+        _, i = np.unique(arr["cycle"], return_index=True)
+        return arr[i]
 
     spine = cat("/cycle")
     if spine is None:
         return np.zeros(0, RECORD_DTYPE), None, None, ["no /cycle messages"]
-    cycles, first = np.unique(spine["cycle"], return_index=True)
-    keep = np.ones(len(cycles), bool)
     per: dict[str, np.ndarray] = {}
     for topic in ls.PER_CYCLE_TOPICS:
         arr = cat(topic)
-        if arr is None:
-            continue
-        c, i = np.unique(arr["cycle"], return_index=True)
-        per[topic] = arr[i]
-        keep &= np.isin(cycles, c)
-    cycles = cycles[keep]
+        if arr is not None:
+            per[topic] = by_cycle(arr)
+    cycles = per["/cycle"]["cycle"]
+    aligned = all(len(a) == len(cycles) and np.array_equal(a["cycle"], cycles) for a in per.values())
+    if not aligned:     # keep the cycles present on every per-cycle channel (a cut-off tail)
+        keep = np.ones(len(cycles), bool)
+        for a in per.values():
+            keep &= np.isin(cycles, a["cycle"])
+        cycles = cycles[keep]
     recs = np.zeros(len(cycles), RECORD_DTYPE)
     recs["x_true"] = np.nan
     present: set[str] = set()
     for arr in per.values():
-        sel = arr[np.searchsorted(arr["cycle"], cycles)]
+        sel = arr if aligned else arr[np.searchsorted(arr["cycle"], cycles)]
         _copy_fields(sel, recs, present)
     truth = np.zeros(len(cycles), bool)
     tarr = cat("/truth")
@@ -815,15 +870,15 @@ def compare_outputs(logged: np.ndarray, rerun: np.ndarray) -> tuple[list[FieldDi
     return diffs, first
 
 
-def _as_record(res: Any, out: np.ndarray) -> None:
+def _store(res: Any, out: np.ndarray, dest: memoryview, off: int) -> None:
+    """Put the tick's result for one cycle at byte `off` of `dest`: a record it filled in place
+    (`out`, or one it returned) or a TickIO it returned (packed straight into place)."""
     if res is None or res is out:
-        return
-    if isinstance(res, (np.ndarray, np.void)):
-        out[()] = res
-        return
-    from rtcontrol.runtime.record import io_to_record
-
-    out[()] = io_to_record(res)
+        dest[off:off + RECORD_SIZE] = out.tobytes()
+    elif isinstance(res, (np.ndarray, np.void)):
+        dest[off:off + RECORD_SIZE] = np.asarray(res, dtype=RECORD_DTYPE).tobytes()
+    else:
+        pack_io(dest, off, res)
 
 
 def rerun(log: LogData, factory: TickFactory,
@@ -844,6 +899,7 @@ def rerun(log: LogData, factory: TickFactory,
     if log.snapshot is not None:
         tick.restore(log.snapshot)
     out_all = r.copy()
+    dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
     out = np.zeros((), RECORD_DTYPE)
     rebuilds: list[int] = []
     gaps = 0
@@ -863,8 +919,7 @@ def rerun(log: LogData, factory: TickFactory,
                 tick.restore(prev)
             rebuilds.append(c)
         out[()] = r[i]
-        _as_record(tick.rerun_step(r[i], out), out)
-        out_all[i] = out
+        _store(tick.rerun_step(r[i], out), out, dest, i * RECORD_SIZE)
         if progress is not None and (i & 1023) == 0:
             now = time.monotonic()
             if now - last_progress > 0.1:
