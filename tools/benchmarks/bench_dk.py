@@ -113,7 +113,7 @@ def main(argv: list[str]) -> int:
         if args.gain != 10.0:
             for method in ("feedback_consistent", "feedback_literal"):
                 est = dk.make_estimator(method, kin, 10.0, Ts, X[0])
-                err_stats(f"{method} (k = 10 1/s, the paper's)", [est.step(qm[k], qd[k]) for k in range(n)])
+                err_stats(f"{method} (k = 10 1/s, paper)", [est.step(qm[k], qd[k]) for k in range(n)])
         # eq. 26 needs x_d: give it the true pose of the sample
         est26 = dk.OpenLoopDesired(kin, Ts, X[0])
         xs = [est26.step(qm[k], qd[k], X[k]) for k in range(n)]
