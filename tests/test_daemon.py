@@ -317,7 +317,9 @@ def test_watchdog_stops_while_the_loop_is_stalled(daemon):
     assert daemon.ctl(f"debug-stall {stall_s:g}").startswith("ok")
     # pings come back once the loop runs again
     end = notify.wait_pings(3, start, timeout=WAIT + stall_s)
-    pings = [t for t, m in notify.messages[start:end] if m.get("WATCHDOG") == "1"]
+    # from the last ping before the request on (the stall may begin before the next sample)
+    pings = [t for t, m in notify.messages[:end] if m.get("WATCHDOG") == "1"]
+    pings = [t for t in pings if t >= max(p for p in pings if p <= notify.messages[start - 1][0])]
     gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
     # pings are sampled every 0.5 s; while the loop sleeps none may be sent: the gap can only be
     # longer than the stall minus two sampling intervals, whatever the machine's load
