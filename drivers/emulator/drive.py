@@ -854,9 +854,10 @@ class Drive:
         for p in self.tpdos:
             if not p.valid:
                 continue
-            for item in [h for h in p.held if h[0] <= sync_index]:
-                p.held.remove(item)
-                out.append((t_sync_ns, p.cob, item[1]))
+            if p.held:
+                for item in [h for h in p.held if h[0] <= sync_index]:
+                    p.held.remove(item)
+                    out.append((t_sync_ns, p.cob, item[1]))
             p.sync_seen += 1
             if p.sync_seen % p.ttype:
                 continue

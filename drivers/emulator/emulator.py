@@ -42,6 +42,7 @@ import can
 from drivers.emulator.config import EmulatorConfig
 from drivers.emulator.drive import Drive, DrivePhysics
 from drivers.emulator.faults import FaultScript, FaultSpec
+from drivers.emulator.mechanism import MechanismError
 from rtcontrol.core.geometry import RobotParams
 
 log = logging.getLogger(__name__)
@@ -163,7 +164,10 @@ class Emulator:
         self.tx_errors = 0
         self.mechanism_errors = 0
         self.last_mechanism_error = ""
-        self.sync_cost_ns: list[int] | None = None
+        # cost measurement (benchmarks): set both to [] before start()
+        self.sync_cost_ns: list[int] | None = None      # SYNC processing incl. physics, ns
+        self.period_cost_ns: list[int] | None = None    # every frame handled in one period, ns
+        self.physics_cost_ns: list[int] | None = None   # mechanism.step alone, ns
 
     @classmethod
     def from_config(cls, robot_params: RobotParams, emulator_cfg: EmulatorConfig | Mapping[str, Any] | None,
@@ -267,8 +271,8 @@ class Emulator:
 
     def _set_pose(self, k: int) -> None:
         m = self.mechanism
-        X = tuple(float(v) for v in m.X)
-        Xd = tuple(float(v) for v in m.Xd)
+        X = tuple(_floats(m.X))
+        Xd = tuple(_floats(m.Xd))
         self._pose = (X, Xd)
         self._history.append((k, X, Xd))
 
@@ -287,16 +291,25 @@ class Emulator:
                 d.boot(t)
                 d.sample(q[i], qd[i])
             self._booted.set()
+            perf = time.perf_counter_ns
+            acc = 0
             while not self._stop.is_set():
                 msg = bus.recv(self._timeout())
+                c0 = perf()
                 t = self._now()
                 self._poll(t)
                 if msg is not None:
                     self.frames_rx += 1
                     if self.rx_time == "timestamp":
                         t = int(round(msg.timestamp * 1e9))
+                    k = self._sync_rx
                     self._dispatch(msg, t)
                     self._notify_rx()
+                    if self.period_cost_ns is not None:
+                        acc += perf() - c0
+                        if self._sync_rx != k:      # a SYNC closed the period
+                            self.period_cost_ns.append(acc)
+                            acc = 0
         except Exception as exc:  # noqa: BLE001 - reported through .error and the barrier
             log.exception("drive emulator stopped by an error")
             self.error = exc
@@ -381,7 +394,8 @@ class Emulator:
         return self.cfg.default_period_us * 1e-6
 
     def _on_sync(self, cob: int, data: bytes, t: int) -> None:
-        t0 = time.perf_counter_ns() if self.sync_cost_ns is not None else 0
+        perf = time.perf_counter_ns
+        t0 = perf() if self.sync_cost_ns is not None else 0
         k = self._sync_rx + 1
         drives = self.drives
         accepted = [d.sync_cob == cob and d.sync_accept(data, t) for d in drives]
@@ -389,22 +403,27 @@ class Emulator:
         if k > 1:
             dt = self._period_s()
             tau = [d.tau_joint for d in drives]
+            p0 = perf()
             try:
                 mech.step(tau, dt)
-            except Exception as exc:  # MechanismError: a hard stop, the platform stays put
+            except MechanismError as exc:   # a hard stop: the platform stays where it is
                 self.mechanism_errors += 1
                 self.last_mechanism_error = str(exc)
                 mech.set_state(mech.X, (0.0, 0.0, 0.0))
+            if self.physics_cost_ns is not None:
+                self.physics_cost_ns.append(perf() - p0)
             self._physics_t += dt
-        self.faults.apply(k, self.by_node, t)
-        q = mech.q
-        qd = mech.qd
+        if self.faults.specs:
+            self.faults.apply(k, self.by_node, t)
+        q = _floats(mech.q)
+        qd = _floats(mech.qd)
+        send = self._send
         for i, d in enumerate(drives):
-            d.sample(float(q[i]), float(qd[i]))
+            d.sample(q[i], qd[i])
             if accepted[i]:
                 for due, out_cob, payload in d.sync_transmit(k, t):
                     if due <= t:
-                        self._send(out_cob, payload)
+                        send(out_cob, payload)
                     else:
                         self._pending.append((due, out_cob, payload))
         for i, d in enumerate(drives):
@@ -413,13 +432,18 @@ class Emulator:
         self._set_pose(k)
         if self._truth is not None:
             X, Xd = self._pose
-            self._truth.write(k, self._physics_t, X, Xd, [float(v) for v in q],
-                              [d.tau_joint for d in drives])
+            self._truth.write(k, self._physics_t, X, Xd, q, [d.tau_joint for d in drives])
         if self.sync_cost_ns is not None:
-            self.sync_cost_ns.append(time.perf_counter_ns() - t0)
+            self.sync_cost_ns.append(perf() - t0)
         with self._cond:
             self._sync_rx = k
             self._cond.notify_all()
+
+
+def _floats(v: Any) -> list[float]:
+    """A numpy vector or a sequence as a list of Python floats."""
+    tolist = getattr(v, "tolist", None)
+    return [float(e) for e in (tolist() if tolist is not None else v)]
 
 
 def make_virtual_bus_factory(channel: str, **kwargs: Any) -> BusFactory:
