@@ -107,8 +107,8 @@ class RobotParams:
         for i, p in enumerate(axes_raw):
             if not isinstance(p, list) or len(p) != 2:
                 raise g.error(f"drive_axes[{i}]", "expected [x, y]")
-            sub = Table({"p": p}, g.key(f"drive_axes[{i}]"), source)
-            axes.append(sub.vector("p", 2))
+            sub = Table({f"drive_axes[{i}]": p}, g.path, source)
+            axes.append(sub.vector(f"drive_axes[{i}]", 2))
         l1 = g.vector("proximal_length", 4, broadcast=True, positive=True)
         l2 = g.vector("distal_length", 4, broadcast=True, positive=True)
         r = g.number("platform_radius", positive=True)
@@ -126,16 +126,16 @@ class RobotParams:
         bpsi = _interval(w, "psi")
         home = w.vector("home", 3, default=[0.0, 0.0, 0.0])
 
-        i = root.table("inertia")
+        it = root.table("inertia")
         inertia = Inertia(
-            proximal_mass=i.number("proximal_mass", nonnegative=True),
-            proximal_com=i.number("proximal_com", nonnegative=True),
-            proximal_inertia_com=i.number("proximal_inertia_com", nonnegative=True),
-            distal_mass=i.number("distal_mass", nonnegative=True),
-            distal_com=i.number("distal_com", nonnegative=True),
-            distal_inertia_com=i.number("distal_inertia_com", nonnegative=True),
-            platform_mass=i.number("platform_mass", positive=True),
-            platform_inertia=i.number("platform_inertia", positive=True),
+            proximal_mass=it.number("proximal_mass", nonnegative=True),
+            proximal_com=it.number("proximal_com", nonnegative=True),
+            proximal_inertia_com=it.number("proximal_inertia_com", nonnegative=True),
+            distal_mass=it.number("distal_mass", nonnegative=True),
+            distal_com=it.number("distal_com", nonnegative=True),
+            distal_inertia_com=it.number("distal_inertia_com", nonnegative=True),
+            platform_mass=it.number("platform_mass", positive=True),
+            platform_inertia=it.number("platform_inertia", positive=True),
         )
         d = root.table("drive")
         e = root.table("encoder")
@@ -183,11 +183,14 @@ class RobotParams:
                        l1: tuple[float, ...] | None = None, l2: tuple[float, ...] | None = None,
                        attachments: tuple[Vec2, ...] | None = None) -> RobotParams:
         """A copy with other geometry (calibration error between model and mechanism)."""
-        return replace(self,
-                       drive_axes=drive_axes if drive_axes is not None else self.drive_axes,
-                       l1=l1 if l1 is not None else self.l1,
-                       l2=l2 if l2 is not None else self.l2,
-                       attachments=attachments if attachments is not None else self.attachments)
+        changes: dict[str, Any] = {}
+        for name, value, size in (("drive_axes", drive_axes, 4), ("l1", l1, 4), ("l2", l2, 4),
+                                  ("attachments", attachments, 4)):
+            if value is not None:
+                if len(value) != size:
+                    raise ValueError(f"{name}: expected {size} values, got {len(value)}")
+                changes[name] = tuple(value)
+        return replace(self, **changes)
 
 
 def _interval(t: Table, name: str) -> Vec2:
@@ -207,6 +210,8 @@ def _check_home(p: RobotParams, source: str) -> None:
         sol = Kinematics(p).solve(x, y, psi)
     except Unreachable as exc:
         raise ConfigError("workspace.home", f"home pose is unreachable: {exc}", source) from None
+    except ZeroDivisionError:
+        raise ConfigError("workspace.home", "home pose is exactly at a leg singularity", source) from None
     if sol.min_abs_sin < p.limits.min_leg_singularity:
         raise ConfigError("workspace.home",
                           f"home pose is too close to a leg singularity (min |sin(beta-q)| = "

@@ -141,8 +141,7 @@ def ref_table(traj: Any) -> RefTable:
 
 def _restore_estimator(est: Any, x: list[float], q_prev: list[float]) -> None:
     """Put an estimator at pose x with q_prev as the last measurement it has seen."""
-    est.reset(x)
-    est._q_prev = list(q_prev)
+    est.reset(x, q1M_prev=list(q_prev))
 
 
 class Tick:
