@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 import struct
+import sys
 import tomllib
 from pathlib import Path
 
@@ -282,3 +283,38 @@ def test_bad_fault_specs_name_the_key(text: str, key: str) -> None:
 def test_fault_for_an_unknown_node_is_refused() -> None:
     with pytest.raises(ConfigError, match="node 9"):
         Emulator(PARAMS, EmulatorConfig(), faults=[FaultSpec("tpdo_drop", cycle=1, node=9)])
+
+
+def test_emulate_command_runs_until_sigterm(tmp_path: Path) -> None:
+    import os
+    import signal
+    import subprocess
+
+    truth = tmp_path / "truth.csv"
+    faults = tmp_path / "faults.toml"
+    faults.write_text('[[fault]]\nkind = "bus_silence"\ncycle = 1\ncycles = 2\n')
+    cmd = [sys.executable, "-m", "rtcontrol", "emulate", "--interface", "virtual", "--channel",
+           f"emu-cli-{os.getpid()}", "--config", str(ROOT / "configs/emulator.toml"),
+           "--robot", str(ROOT / "configs/robot.toml"), "--faults", str(faults),
+           "--fault", "tpdo_drop:node=2,cycle=5", "--truth", str(truth)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        line = proc.stderr.readline()            # printed once the drives have booted
+        assert "drives [1, 2, 3, 4]" in line and "2 fault(s)" in line, line
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert truth.read_text().startswith("cycle,t,x,y,psi,")
+
+
+def test_emulate_command_refuses_a_bad_fault_spec() -> None:
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-m", "rtcontrol", "emulate", "--fault", "tpdo_drop:cycle=3"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 3
+    assert "--fault.node" in out.stderr and "Traceback" not in out.stderr
