@@ -90,10 +90,17 @@ class RefTable:
     too much for the 2 ms tick.
     """
 
-    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "duration", "start", "end")
+    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "aX", "aXd", "aXdd", "duration", "start", "end")
 
     def __init__(self, traj: Any) -> None:
+        import numpy as np  # noqa: PLC0415
+
         self.Ts = float(traj.Ts)
+        # numpy copies for horizons (predictive control), padded with the final pose at rest
+        pad = 512
+        self.aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
+        self.aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
+        self.aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
         self.X = traj.X.tolist()
         self.Xd = traj.Xd.tolist()
         self.Xdd = traj.Xdd.tolist()
@@ -125,6 +132,15 @@ class RefTable:
         V = [V0[j] + f * (V1[j] - V0[j]) for j in range(3)]
         A = [A0[j] + f * (A1[j] - A0[j]) for j in range(3)]
         return X, V, A
+
+
+    def window(self, t: float, n: int) -> tuple[Any, Any, Any] | None:
+        """Samples at t + Ts, ..., t + n Ts as (n, 3) arrays when t is on the grid, else None."""
+        u = t / self.Ts
+        k = round(u)
+        if abs(u - k) > 1e-9 or k + n >= len(self.aX):
+            return None
+        return self.aX[k + 1:k + 1 + n], self.aXd[k + 1:k + 1 + n], self.aXdd[k + 1:k + 1 + n]
 
 
 def ref_table(traj: Any) -> RefTable:
@@ -645,10 +661,16 @@ class Tick:
         p = self.predictive
         N = p.horizon
         Ts = self.Ts
-        refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
-        RX = np.array([r[0] for r in refs])
-        RXd = np.array([r[1] for r in refs])
-        RXdd = np.array([r[2] for r in refs])
+        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        win = None
+        if (traj is not None and self.traj_rate == 1.0
+                and self.state in (State.MOVING, State.PAUSED, State.STOPPING)):
+            win = traj.window(self.traj_t, N)
+        if win is None:  # holding, or the time scaling is braking / resuming
+            refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
+            win = (np.array([r[0] for r in refs]), np.array([r[1] for r in refs]),
+                   np.array([r[2] for r in refs]))
+        RX, RXd, RXdd = win
         return [float(v) for v in p.update(x, xd, self.tau_prev, RX, RXd, RXdd, self.cfg.preload)]
 
     def _sample_ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
