@@ -134,7 +134,8 @@ def test_curve_arc_length_parametrisation(law):
     # K = dT/ds
     dT = np.diff(T, axis=0) / np.diff(s)[:, None]
     np.testing.assert_allclose(dT, 0.5 * (K[1:] + K[:-1]), atol=1e-4 * np.max(np.abs(K)))
-    assert polyline_length(P) == pytest.approx(sp.length, rel=1e-7)   # chords fall short by ~kappa^2 ds^2 / 24
+    # chords fall short by ~kappa^2 ds^2 / 24
+    assert polyline_length(P) == pytest.approx(sp.length, rel=1e-7)
     # the end point lies on the end radius at the end angle
     np.testing.assert_allclose(P[-1], (0.01 + 0.08, 0.0), atol=1e-13)
     # scalar path agrees with the vectorised one
@@ -198,12 +199,14 @@ def check_segment_boundaries(traj):
         if seg.s_law is not None:
             p, v, a = seg.s_law.eval(np.array([0.0, T]))
             assert p[0] == 0.0 and p[1] == pytest.approx(seg.length, abs=1e-12)
-            assert v[0] == pytest.approx(seg.v_start, abs=1e-12) and v[1] == pytest.approx(seg.v_end, abs=1e-12)
+            assert v[0] == pytest.approx(seg.v_start, abs=1e-12)
+            assert v[1] == pytest.approx(seg.v_end, abs=1e-12)
             assert abs(a[0]) < 1e-12 and abs(a[1]) < 1e-9
         if seg.psi_law is not None:
             p, w, a = seg.psi_law.eval(np.array([0.0, T]))
             assert seg.psi0 + p[1] == pytest.approx(seg.psi1, abs=1e-12)
-            assert w[0] == pytest.approx(seg.w_start, abs=1e-12) and w[1] == pytest.approx(seg.w_end, abs=1e-12)
+            assert w[0] == pytest.approx(seg.w_start, abs=1e-12)
+            assert w[1] == pytest.approx(seg.w_end, abs=1e-12)
             assert abs(a[0]) < 1e-12 and abs(a[1]) < 1e-9
         X0, _, _ = seg.eval([0.0])
         X1, _, _ = seg.eval([T])
@@ -375,25 +378,22 @@ def test_hold_before_and_after_and_window():
     np.testing.assert_allclose(pairs[:, 1:4], traj.X)
 
 
-# random chains of tangent lines and arcs: the boundary conditions always hold
+# random chains of tangent arcs and splines: the boundary conditions always hold
 @st.composite
 def chains(draw):
     segs = []
     n = draw(st.integers(1, 4))
     for i in range(n):
-        last = i == n - 1
-        v_end = 0.0 if last else draw(st.floats(0.0, 0.2))
-        psi = draw(st.floats(-0.1, 0.1))
+        common = {"psi": draw(st.floats(-0.1, 0.1)),
+                  "v_end": 0.0 if i == n - 1 else draw(st.floats(0.0, 0.2))}
         if i == 0 or draw(st.booleans()):
-            segs.append({"type": "arc", "radius": draw(st.floats(0.02, 0.08)),
-                         "sweep_deg": draw(st.sampled_from([-1, 1])) * draw(st.floats(20.0, 200.0)),
-                         "psi": psi, "v_end": v_end, "start_heading_deg": 0.0} if i == 0 else
-                        {"type": "arc", "radius": draw(st.floats(0.02, 0.08)),
-                         "sweep_deg": draw(st.sampled_from([-1, 1])) * draw(st.floats(20.0, 200.0)),
-                         "psi": psi, "v_end": v_end})
+            seg = {"type": "arc", "radius": draw(st.floats(0.02, 0.08)),
+                   "sweep_deg": draw(st.sampled_from([-1, 1])) * draw(st.floats(20.0, 200.0))}
+            if i == 0:
+                seg["start_heading_deg"] = 0.0
         else:
-            segs.append({"type": "spline", "points": [[draw(st.floats(-0.05, 0.05)), draw(st.floats(-0.05, 0.05))]],
-                         "psi": psi, "v_end": v_end})
+            seg = {"type": "spline", "points": [[draw(st.floats(-0.05, 0.05)), draw(st.floats(-0.05, 0.05))]]}
+        segs.append({**seg, **common})
     return segs
 
 
@@ -416,14 +416,16 @@ def test_random_chains_keep_the_boundary_conditions(segs, Ts):
 # refusals name the segment, the key and (where it applies) the time
 # ---------------------------------------------------------------------------------------------
 def test_zero_length_zero_rotation_refused():
-    with pytest.raises(ConfigError, match=r"segments\[1\].*segment 2 \(line\) has zero length and zero rotation"):
+    with pytest.raises(ConfigError,
+                       match=r"segments\[1\].*segment 2 \(line\) has zero length and zero rotation"):
         plan([{"type": "line", "to": [0.05, 0.0], "duration": 1.0}, {"type": "line", "to": [0.05, 0.0]}])
     with pytest.raises(ConfigError, match=r"segment 1 \(rotate\) has zero length and zero rotation"):
         plan([{"type": "rotate", "psi": 0.0}])
 
 
 def test_corner_at_speed_refused_with_time():
-    with pytest.raises(ConfigError, match=r"segment 2 \(line\) starts with a corner of 90\.000 deg .* t = 1\.0000 s"):
+    with pytest.raises(ConfigError,
+                       match=r"segment 2 \(line\) starts with a corner of 90\.000 deg .* t = 1\.0000 s"):
         plan([{"type": "line", "to": [0.05, 0.0], "v_end": 0.1}, {"type": "line", "to": [0.05, 0.05]}])
     # the same corner at rest is fine
     traj = plan([{"type": "line", "to": [0.05, 0.0], "duration": 1.0},
@@ -435,11 +437,15 @@ def test_corner_at_speed_refused_with_time():
     ([{"type": "circle"}], r"segments\[0\]\.type: must be one of"),
     ([{"type": "line"}], r"segments\[0\]\.to: missing required key"),
     ([{"type": "line", "to": [0.1, "a"], "duration": 1}], r"segments\[0\]\.to\[1\]: expected a number"),
-    ([{"type": "line", "to": [0.1, 0.0], "speed": 1}], r"segments\[0\]\.speed: segment 1 \(line\): unknown key"),
+    ([{"type": "line", "to": [0.1, 0.0], "speed": 1}],
+     r"segments\[0\]\.speed: segment 1 \(line\): unknown key"),
     ([{"type": "line", "to": [0.1, 0.0], "v_end": -0.1}], r"segments\[0\]\.v_end: must be >= 0"),
-    ([{"type": "line", "to": [0.1, 0.0], "v_end": 0.1}], r"segment 1 \(line\): the trajectory must end at rest"),
-    ([{"type": "arc", "sweep_deg": 90, "radius": 0.05}], r"segments\[0\]\.radius: segment 1 \(arc\): a tangent arc"),
-    ([{"type": "arc", "sweep_deg": 0, "centre": [0.1, 0]}], r"segments\[0\]\.sweep_deg: segment 1 \(arc\): must not be 0"),
+    ([{"type": "line", "to": [0.1, 0.0], "v_end": 0.1}],
+     r"segment 1 \(line\): the trajectory must end at rest"),
+    ([{"type": "arc", "sweep_deg": 90, "radius": 0.05}],
+     r"segments\[0\]\.radius: segment 1 \(arc\): a tangent arc"),
+    ([{"type": "arc", "sweep_deg": 0, "centre": [0.1, 0]}],
+     r"segments\[0\]\.sweep_deg: segment 1 \(arc\): must not be 0"),
     ([{"type": "spiral", "centre": [0, 0], "sweep_deg": 90, "radius_end": 0.05}],
      r"segments\[0\]\.start_angle_deg: segment 1 \(spiral\)"),
     ([{"type": "spiral", "centre": [0, 0], "sweep_deg": 90, "radius_end": 0.05, "start_angle_deg": 0,
@@ -475,5 +481,6 @@ def test_bad_toml_files(tmp_path):
         load_trajectory(tmp_path / "missing.toml", TS)
     p.write_text('start = [0, 0, 0]\n[[segments]]\ntype = "line"\nto = [0.1, 0.0]\nv_end = 0.1\n'
                  '[[segments]]\ntype = "line"\nto = [0.1, 0.1]\n')
-    with pytest.raises(ConfigError, match=r"bad\.toml: segments\[1\]: segment 2 \(line\) starts with a corner"):
+    with pytest.raises(ConfigError,
+                       match=r"bad\.toml: segments\[1\]: segment 2 \(line\) starts with a corner"):
         load_trajectory(p, TS)

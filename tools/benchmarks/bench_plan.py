@@ -43,7 +43,7 @@ def main(argv: list[str]) -> int:
         with open(f, "rb") as fh:
             data = tomllib.load(fh)
         for Ts in (0.002, 0.02):
-            t_plan = _median_time(lambda d=data, ts=Ts: trajectory_from_dict(d, str(f), ts), repeat)
+            t_plan = _median_time(lambda d=data, ts=Ts, src=str(f): trajectory_from_dict(d, src, ts), repeat)
             traj = trajectory_from_dict(data, str(f), Ts)
             t_check = _median_time(lambda tr=traj: analyze_trajectory(tr, kin), 1 if quick else 3)
             t_dyn = _median_time(lambda tr=traj: analyze_trajectory(tr, kin, dyn), 1 if quick else 3)
