@@ -209,7 +209,10 @@ class Recorder:
         self._fd = os.memfd_create("rtcontrol-log", os.MFD_CLOEXEC)
         os.ftruncate(self._fd, total)
         self._mm = mmap.mmap(self._fd, total)
+        # touch every page now: a first-touch page fault on the loop thread costs microseconds
+        np.frombuffer(self._mm, np.uint8)[:] = 0
         self._hdr = np.frombuffer(self._mm, np.uint64, HEADER_WORDS, 0)
+        self._h = memoryview(self._mm)[:HEADER_BYTES].cast("Q")   # plain ints on the hot path
         self._hdr[H_MAGIC] = MAGIC
         self._hdr[H_CAPACITY] = self._cap
         self._hdr[H_EV_CAPACITY] = self._ev_cap
@@ -235,30 +238,34 @@ class Recorder:
         """Copy one record (RECORD_DTYPE, 0-d array or np.void) into the ring. Returns False, and
         counts a drop, when the ring is full. Never blocks."""
         w = self._w
-        if w - int(self._hdr[H_READ]) >= self._cap:
+        h = self._h
+        if w - h[H_READ] >= self._cap:
             self._dropped += 1
-            self._hdr[H_DROPPED] = self._dropped
+            h[H_DROPPED] = self._dropped
             return False
         if rec is not self._src_obj:
             self._src_mv = self._bytes_of(rec)
             self._src_obj = rec
         off = self._rec_off + (w % self._cap) * RECORD_SIZE
         self._mv[off:off + RECORD_SIZE] = self._src_mv  # type: ignore[index,assignment]
-        self._w = w + 1
-        self._hdr[H_WRITE] = self._w
+        w += 1
+        self._w = w
+        h[H_WRITE] = w
         return True
 
     def push_io(self, io: Any) -> bool:
         """Pack a `record.TickIO` straight into the next slot (one struct.pack_into, no record
         array needed). Same rules as `push`."""
         w = self._w
-        if w - int(self._hdr[H_READ]) >= self._cap:
+        h = self._h
+        if w - h[H_READ] >= self._cap:
             self._dropped += 1
-            self._hdr[H_DROPPED] = self._dropped
+            h[H_DROPPED] = self._dropped
             return False
         pack_io(self._mm, self._rec_off + (w % self._cap) * RECORD_SIZE, io)
-        self._w = w + 1
-        self._hdr[H_WRITE] = self._w
+        w += 1
+        self._w = w
+        h[H_WRITE] = w
         return True
 
     @staticmethod
@@ -276,13 +283,15 @@ class Recorder:
                    value: int = 0) -> bool:
         """Queue one event (runtime.events codes). Loop thread only; never blocks."""
         w = self._ev_w
-        if w - int(self._hdr[H_EV_READ]) >= self._ev_cap:
+        h = self._h
+        if w - h[H_EV_READ] >= self._ev_cap:
             self._ev_dropped += 1
-            self._hdr[H_EV_DROPPED] = self._ev_dropped
+            h[H_EV_DROPPED] = self._ev_dropped
             return False
         self._events[w % self._ev_cap] = (cycle, t_ns, value, code, level, node)
-        self._ev_w = w + 1
-        self._hdr[H_EV_WRITE] = self._ev_w
+        w += 1
+        self._ev_w = w
+        h[H_EV_WRITE] = w
         return True
 
     def mark_text(self, text_id: int, cycle: int, t_ns: int) -> bool:
@@ -293,7 +302,7 @@ class Recorder:
     def rotate(self) -> None:
         """Ask the writer to start a new file at the next record (e.g. on SIGHUP)."""
         self._rotations += 1
-        self._hdr[H_ROTATE_REQ] = self._rotations
+        self._h[H_ROTATE_REQ] = self._rotations
 
     # --- other threads --------------------------------------------------------------------
     def set_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -411,6 +420,7 @@ class Recorder:
         self._src_mv = None
         self._src_obj = None
         del self._hdr, self._events
+        self._h.release()
         self._mv.release()
         self._mm.close()
         os.close(self._fd)
