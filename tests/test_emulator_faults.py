@@ -318,3 +318,32 @@ def test_emulate_command_refuses_a_bad_fault_spec() -> None:
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 3
     assert "--fault.node" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("data, key", [
+    ({"encoder": {"nosie_counts": 1.0}}, "encoder.nosie_counts"),
+    ({"nodes": {"ids": [1, 2, 3, 3]}}, "nodes.ids"),
+    ({"encoder": {"power_on_offset": [1, 2, 3]}}, "encoder.power_on_offset"),
+    ({"deviation": {"drive_axes": [[0.0, 0.0]] * 3}}, "deviation.drive_axes"),
+    ({"mechanism": {"substeps": 0}}, "mechanism.substeps"),
+    ({"fault": [{"kind": "tpdo_drop", "cycle": 1}]}, "fault[0].node"),
+    ({"mechanics": {}}, "mechanics"),
+])
+def test_bad_emulator_config_names_the_key(data: dict, key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        EmulatorConfig.from_dict(data, "emulator.toml")
+    assert info.value.key == key
+
+
+def test_shipped_emulator_config_is_valid_and_ideal() -> None:
+    cfg = EmulatorConfig.from_toml(ROOT / "configs/emulator.toml")
+    assert cfg.deviation.is_zero and cfg.faults == () and cfg.node_ids == (1, 2, 3, 4)
+    assert cfg.deviation.apply(PARAMS) is PARAMS
+    assert cfg.rated_torque_for(PARAMS) == 500 and cfg.offsets_for(PARAMS) == PARAMS.drive.zero_counts
+
+
+def test_directly_built_fault_specs_get_their_defaults() -> None:
+    script = FaultScript([FaultSpec("tpdo_drop", cycle=3, node=1)], (1, 2, 3, 4))
+    assert script.specs[0].params == {"pdo": [1, 2]}
+    with pytest.raises(ConfigError, match="counts"):
+        FaultScript([FaultSpec("encoder_jump", cycle=3, node=1)], (1, 2, 3, 4))

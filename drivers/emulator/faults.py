@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -167,7 +167,7 @@ class FaultScript:
     """Applies fault specs to the drives at every SYNC, before the drives sample and transmit."""
 
     def __init__(self, specs: Iterable[FaultSpec], node_ids: Sequence[int]) -> None:
-        self.specs = list(specs)
+        self.specs = [_with_defaults(s) for s in specs]
         for s in self.specs:
             if s.node and s.node not in node_ids:
                 raise ConfigError(f"fault {s.kind}", f"node {s.node} is not one of the emulated drives "
@@ -220,3 +220,17 @@ class FaultScript:
                     f.heartbeat_stopped = True
                 elif s.kind == "torque_limit":
                     f.torque_limit = p["permille"]
+
+
+def _with_defaults(s: FaultSpec) -> FaultSpec:
+    """A spec built directly (not parsed) gets the defaults of its kind; required keys must be there."""
+    if s.kind not in KINDS:
+        raise ConfigError("fault.kind", f"expected one of {', '.join(KINDS)}, got {s.kind!r}", "faults")
+    params = dict(s.params)
+    for key, default in KINDS[s.kind].items():
+        if key in ("node", "cycle", "cycles") or key in params:
+            continue
+        if default is ...:
+            raise ConfigError(f"fault {s.kind}.{key}", "missing required key", "faults")
+        params[key] = default
+    return replace(s, params=params)
