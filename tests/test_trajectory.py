@@ -360,6 +360,29 @@ def test_point_to_point():
     np.testing.assert_allclose(Xd, 0.0)
 
 
+pose = st.tuples(st.floats(-0.1, 0.1), st.floats(-0.1, 0.1), st.floats(-0.2, 0.2))
+
+
+@settings(max_examples=60, deadline=None)
+@given(a=pose, b=pose, v_max=st.floats(0.01, 0.5), w_max=st.floats(0.05, 2.0),
+       Ts=st.sampled_from([0.001, 0.002, 0.02]))
+def test_point_to_point_limits_and_ends(a, b, v_max, w_max, Ts):
+    traj = plan_point_to_point(a, b, Ts, v_max, w_max)
+    np.testing.assert_allclose(traj.X[0], a, atol=1e-15)
+    np.testing.assert_allclose(traj.X[-1], b, atol=1e-9)
+    np.testing.assert_allclose(traj.Xd[-1], 0.0, atol=1e-12)
+    if traj.segments:
+        # the peaks lie between samples: evaluate the law densely
+        X, Xd, _ = traj.segments[0].eval(np.linspace(0.0, traj.duration, 4001))
+        assert np.max(np.hypot(Xd[:, 0], Xd[:, 1])) <= v_max * (1 + 1e-9)
+        assert np.max(np.abs(Xd[:, 2])) <= w_max * (1 + 1e-9)
+        # straight: every point on the segment a-b
+        d = np.array(b[:2]) - np.array(a[:2])
+        if np.hypot(*d) > 1e-9:
+            cross = (X[:, 0] - a[0]) * d[1] - (X[:, 1] - a[1]) * d[0]
+            assert np.max(np.abs(cross)) < 1e-12
+
+
 def test_hold_before_and_after_and_window():
     traj = load_trajectory(TRAJ_DIR / "line_arc.toml", TS)
     X, Xd, Xdd = traj.sample(traj.duration + 5.0)
