@@ -8,7 +8,16 @@ precomputed structs, frames dispatched by one dict lookup. Time is the loop's cl
 Frames: a TPDO1 counts as fresh only if it arrives after this cycle's SYNC (frames still queued
 from before are drained before the SYNC is sent and counted as late). Anything that is not one of
 the configured nodes' EMCY / TPDO1 / TPDO2 / heartbeat / SDO response (other IDs, extended IDs,
-remote frames, wrong lengths) is ignored and counted in `foreign_frames`.
+remote frames, wrong lengths) is ignored and counted in `foreign_frames`. With the CAN filters
+installed (bus.toml hardware_filters), SocketCAN drops other IDs in the kernel and still delivers
+error frames; python-can's software filtering (virtual bus) would drop error frames too, which
+only matters for tests that inject them.
+
+Time bases: drive heartbeat timeout, controller heartbeat production and enable-step timeouts use
+the loop clock `t_ns`; a frame counts at the cycle in which it is read. The recovery after a
+communication fault (FAULT_RESET) is the one place where SDO frames are sent from the loop: one
+expedited download per node per response, no waiting, replaying the start-up's communication
+writes after NMT reset-communication (canopen's client blocks and needs the Notifier thread).
 """
 
 from __future__ import annotations
@@ -96,6 +105,8 @@ class CanTransport:
         self._rpdo_pack = c.RPDO1.pack_into
         self._tpdo1_unpack = c.TPDO1.unpack_from
         self._tpdo2_unpack = c.TPDO2.unpack_from
+        self._drive_state = c.drive_state
+        self._int32_delta = c.int32_delta
 
         dispatch: dict[int, tuple[int, int]] = {}
         for i, n in enumerate(self.node_ids):
@@ -338,9 +349,9 @@ class CanTransport:
                 return
             sw, pos, tq = self._tpdo1_unpack(data)
             self.statusword[i] = sw
-            self.state[i] = c.drive_state(sw)
+            self.state[i] = self._drive_state(sw)
             if self._have_position[i]:
-                self.position_units[i] += c.int32_delta(pos, self.raw_position[i])
+                self.position_units[i] += self._int32_delta(pos, self.raw_position[i])
             else:
                 self.position_units[i] = pos
                 self._have_position[i] = True

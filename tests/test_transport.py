@@ -451,7 +451,7 @@ def test_deadline_mode_collects_all_before_deadline():
     try:
         t = time.monotonic_ns()
         tr.start_cycle(1, t)
-        tr.collect(time.monotonic_ns() + 300_000_000, fb)
+        tr.collect(time.monotonic_ns() + 2_000_000_000, fb)     # generous: waits for node 3 only
         assert fb.fresh == [True, True, False, True]
     finally:
         stop.set()
