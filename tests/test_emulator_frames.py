@@ -455,3 +455,19 @@ def test_calibration_error_moves_the_mechanism_not_the_model(make) -> None:
         assert counts == round(q_true[i] * CPR / (2 * math.pi))
     assert any(round(a * CPR / (2 * math.pi)) != round(b * CPR / (2 * math.pi))
                for a, b in zip(q_true, q_model, strict=True))
+
+
+def test_switching_off_a_lost_heartbeat_supervision_clears_its_error(make) -> None:
+    h = make()
+    h.frames()
+    assert h.sdo_write(1, 0x1016, 1, 0x007F0064, 4)[0] == 0x60
+    h.send(0x77F, b"\x05")
+    h.clock.advance_ms(150)
+    h.send(0x7E0, b"")
+    assert h.frames() == [(0x081, bytes([0x30, 0x81, 0x11, 0x00, 0x7F, 0x00, 0x00, 0x00]))]
+    # 0x1016:1 = 0 (e.g. the master shutting down): reset EMCY 0000, register 0, info 0x8130
+    # the SDO confirmation comes first, then the effect of the write
+    h.send(0x601, bytes([0x23, 0x16, 0x10, 0x01, 0, 0, 0, 0]))
+    assert h.frames() == [(0x581, bytes([0x60, 0x16, 0x10, 0x01, 0, 0, 0, 0])),
+                          (0x081, bytes([0x00, 0x00, 0x00, 0x00, 0x30, 0x81, 0x00, 0x00]))]
+    assert h.sdo_read(1, 0x1001) == 0

@@ -346,6 +346,11 @@ class Drive:
         self.rpdos = [self._build_pdo(n, tx=False) for n in (1, 2)]
         self.tpdos = [self._build_pdo(n, tx=True) for n in (1, 2)]
         self.routes_changed = True
+        # reconfiguring a supervision restarts it: its error is gone with it
+        if not any(c[3] for c in consumers):
+            self._clear_error(EMCY_HEARTBEAT)
+        if not any(p.timed_out for p in self.rpdos):
+            self._clear_error(EMCY_RPDO_TIMEOUT)
 
     def _build_pdo(self, n: int, tx: bool) -> _Pdo:
         comm = (0x1800 if tx else 0x1400) + n - 1
