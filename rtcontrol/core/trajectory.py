@@ -253,7 +253,9 @@ class CurvePath(Path):
         self._u_list = self._u.tolist()
         self._L_list = self._L.tolist()
         self._g_list = self._g.tolist()
-        self._gl = list(zip(_GL_X.tolist(), _GL_W.tolist(), strict=True))
+        # 4 points suffice on the short partial interval of the scalar path's Newton step
+        x4, w4 = np.polynomial.legendre.leggauss(4)
+        self._gl = list(zip(x4.tolist(), w4.tolist(), strict=True))
 
     # subclasses, scalar: P'(u) and (P, P', P'') as plain floats
     def _dp_s(self, u: float) -> tuple[float, float]:
