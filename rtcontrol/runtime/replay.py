@@ -200,7 +200,7 @@ class _Reader:
                  indexes: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
         """(channel ids, offsets) from the message indexes, if they account for the whole chunk:
         records back to back from offset 0, every one a message. Otherwise None (walk it)."""
-        if not indexes or not all(cid in self.channels for cid, _ in indexes):
+        if not indexes:
             return None
         cids = np.concatenate([np.full(len(o), cid, np.int64) for cid, o in indexes])
         offs = np.concatenate([o for _, o in indexes]).astype(np.int64)
@@ -208,7 +208,14 @@ class _Reader:
             return None
         order = np.argsort(offs, kind="stable")
         offs, cids = offs[order], cids[order]
-        if int(offs[0]) != 0 or int(offs[-1]) + _MSG_HEAD > len(chunk):
+        if int(offs[-1]) + _MSG_HEAD > len(chunk):
+            return None
+        if int(offs[0]) != 0:
+            # schema and channel records lead the first chunk of a file: walk just those
+            pre_cids, _ = self._walk_chunk(chunk, end=int(offs[0]))
+            if len(pre_cids):
+                return None
+        if not all(cid in self.channels for cid, _ in indexes):
             return None
         arr = np.frombuffer(chunk, np.uint8)
         if not bool((arr[offs] == OP_MESSAGE).all()):
@@ -228,11 +235,13 @@ class _Reader:
                         return None
         return cids, offs
 
-    def _walk_chunk(self, chunk: bytes) -> tuple[np.ndarray, np.ndarray]:
-        """All records of a chunk in order; schemas and channels are registered on the way."""
+    def _walk_chunk(self, chunk: bytes, end: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """All records of a chunk (up to byte `end`) in order; schemas and channels are
+        registered on the way."""
         cids: list[int] = []
         offs: list[int] = []
-        pos, end = 0, len(chunk)
+        pos = 0
+        end = len(chunk) if end is None else end
         view = memoryview(chunk)
         while pos + 9 <= end:
             op, ln = _REC.unpack_from(chunk, pos)
