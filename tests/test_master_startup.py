@@ -115,6 +115,7 @@ class LocalDrives:
         self.nodes: dict[int, canopen.LocalNode] = {}
         self.writes: list[tuple[int, int, int, bytes]] = []
         self.silent: set[tuple[int, int]] = set()      # (node, index): SDO responses dropped
+        self.refuse: dict[tuple[int, int], int] = {}    # (node, index) -> abort code on write
         for nid in ids:
             node = canopen.LocalNode(nid, build_od(drive_objects(nid, rated_mnm)))
             self.network.add_node(node)
@@ -138,6 +139,8 @@ class LocalDrives:
     def _rules(self, node):
         def on_write(index, subindex, od, data):
             self.writes.append((node.id, index, subindex, bytes(data)))
+            if (node.id, index) in self.refuse:
+                raise SdoAbortedError(self.refuse[(node.id, index)])
             if index == 0x1019 and struct.unpack("<I", node.get_data(0x1006, 0))[0] != 0:
                 raise SdoAbortedError(self.ABORT_STATE)
             if index in (0x1600, 0x1A00, 0x1A01):
@@ -419,4 +422,17 @@ def test_torque_limit_below_model_is_reported(channel):
     finally:
         master.shutdown()
         master.bus.shutdown()
+        drives.close()
+
+
+def test_sdo_abort_names_node_object_and_code(channel):
+    drives = LocalDrives(channel)
+    drives.refuse[(2, 0x6007)] = 0x06090030            # value range of parameter exceeded
+    drives.boot()
+    try:
+        with pytest.raises(StartupError) as err:
+            run_startup(channel, drives)
+        assert (err.value.node, err.value.index, err.value.subindex) == (2, 0x6007, 0)
+        assert "refused by the drive" in str(err.value) and "0x06090030" in str(err.value)
+    finally:
         drives.close()

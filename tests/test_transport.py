@@ -328,6 +328,16 @@ def test_drive_heartbeat_lost(rig):
     assert fb.fresh == [True, True, False, True]
 
 
+def test_drive_leaving_operational_is_a_comm_fault(rig):
+    rig.cycle()
+    rig.drives.frame(0x703, b"\x7f")                            # node 3 went pre-operational
+    rig.cycle()
+    assert rig.tr.comm_fault == [False, False, True, False] and rig.tr.nmt_state[2] == 0x7F
+    rig.drives.frame(0x704, b"\x00")                            # node 4 rebooted on its own
+    fb = rig.cycle()
+    assert rig.tr.comm_fault[3] and fb.heartbeat_lost == [False, False, False, True]
+
+
 def test_error_frames():
     # python-can's software filter (virtual bus) would drop error frames; SocketCAN filters in the
     # kernel, where error frames bypass CAN_RAW_FILTER. So this runs unfiltered.
