@@ -404,7 +404,9 @@ class DriveMaster:
     def transport(self, barrier: Callable[[int], None] | None = None,
                   bus: can.BusABC | None = None) -> CanTransport:
         """The loop's DriveTransport. canopen's Notifier is stopped first: from here on only the loop
-        thread reads the bus. `bus` gives the loop its own bus object instead."""
+        thread reads the bus. `bus` gives the loop its own bus object instead; the master's bus is
+        then read by nobody (a python-can virtual bus queues every frame for it without bound, so
+        share the bus there)."""
         if not self.setups:
             raise RuntimeError("transport() before a successful startup()")
         self._stop_notifier()
