@@ -6,10 +6,10 @@ CiA 402 power state machine) is implemented here, because `LocalNode` sends noth
 The PDO layouts are compiled from this drive's own object dictionary as configured over SDO
 (communication parameters 0x14xx/0x18xx, mappings 0x16xx/0x1Axx), never from a shared codec.
 
-The drive is passive: the emulator owns the bus and the clock and calls
-`on_nmt`, `on_sdo`, `on_rpdo`, `on_heartbeat`, the SYNC phases `sync_accept` -> `sync_sample`
--> `sync_latch`, and `poll(t_ns)` for the timers. Times are monotonic nanoseconds of the
-emulator's (injectable) clock.
+The drive is passive: the emulator owns the bus and the clock and calls `on_nmt`, `on_sdo`,
+`on_rpdo`, `on_heartbeat`, the SYNC phases `sync_accept` -> `sample` -> `sync_transmit` ->
+`sync_latch`, and `poll(t_ns)` for the timers. Times are monotonic nanoseconds of the emulator's
+(injectable) clock.
 
 Behaviour worth knowing (CiA 301 / CiA 402 where they leave a choice):
 - Statusword: bit 4 (voltage enabled) and bit 9 (remote) are set in every state after
