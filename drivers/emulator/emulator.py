@@ -24,6 +24,8 @@ window, the event timer and the heartbeats. How a received frame is stamped (`rx
   have jumped to the next period before this thread reads the frame), and in lockstep an RPDO that
   arrives before the next SYNC is in time by construction. Use "timestamp" to test the window
   in lockstep.
+An injected clock that is real time (e.g. the controller's monotonic clock object) is declared with
+`realtime=True`: the thread then sleeps exactly until the next timer and stamps frames with "clock".
 """
 
 from __future__ import annotations
@@ -103,7 +105,7 @@ class Emulator:
                  bus_factory: BusFactory | None = None, *, clock: Clock | None = None,
                  faults: Iterable[FaultSpec] | None = None, truth: str | Path | None = None,
                  mechanism_factory: Callable[..., Any] | None = None,
-                 rx_time: str | None = None, poll_s: float | None = None,
+                 rx_time: str | None = None, poll_s: float | None = None, realtime: bool | None = None,
                  history: int = 20000, bus_cfg: Any = None) -> None:
         if cfg is None:
             cfg = EmulatorConfig()
@@ -116,7 +118,7 @@ class Emulator:
         self.true_params = cfg.deviation.apply(params)
         self._bus_factory = bus_factory or (lambda: can.Bus(interface=cfg.interface, channel=cfg.channel))
         self._clock: Clock = clock or time.monotonic_ns
-        self._realtime = clock is None
+        self._realtime = clock is None if realtime is None else bool(realtime)
         self._poll_s = poll_s if poll_s is not None else (0.05 if self._realtime else 0.002)
         rx_time = rx_time or ("clock" if self._realtime else "lockstep")
         if rx_time not in ("clock", "timestamp", "lockstep"):
