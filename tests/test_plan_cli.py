@@ -65,7 +65,7 @@ def test_refused_trajectory_exit_1(tmp_path, capsys):
 @pytest.mark.parametrize("text,match", [
     ("start = [0, 0\n", "invalid TOML"),
     ('start = [0, 0, 0]\n[[segments]]\ntype = "line"\nto = [0.05, 0.0]\n[[segments]]\ntype = "line"\n'
-     'to = [0.05, 0.0]\n', "segment 1 (line) starts and ends at rest"),
+     'to = [0.05, 0.0]\n', "segment 1 (line) starting at t = 0.000 s starts and ends at rest"),
 ])
 def test_config_errors_exit_2(tmp_path, capsys, text, match):
     f = tmp_path / "bad.toml"

@@ -316,7 +316,7 @@ def test_rounding_and_the_other_axis():
 def test_rotation_time_dominates():
     # rotation: t2 = 2 * 0.2 / (0 + 0.1) = 4 s; translation alone would need 2*0.05/0.1 = 1 s but
     # ends at speed 0.1 -> stretched to 4 s the path speed would reverse: refused
-    with pytest.raises(ConfigError, match=r"segment 1 \(line\).*backwards"):
+    with pytest.raises(ConfigError, match=r"segment 1 \(line\) starting at t = 0\.000 s.*backwards"):
         plan([{"type": "line", "to": [0.05, 0.0], "psi": 0.2, "v_end": 0.1, "w_end": 0.1},
               {"type": "line", "to": [0.1, 0.0], "psi": 0.0}], Ts=TS)
     # with a rest-to-rest translation the rotation's eq. (6) time simply sets the duration
@@ -328,7 +328,7 @@ def test_rotation_time_dominates():
 
 
 def test_rest_to_rest_needs_a_duration_or_limit():
-    with pytest.raises(ConfigError, match=r"segment 1 \(line\).*duration"):
+    with pytest.raises(ConfigError, match=r"segment 1 \(line\) starting at t = 0\.000 s.*duration"):
         plan([{"type": "line", "to": [0.05, 0.0]}])
     traj = plan([{"type": "line", "to": [0.05, 0.0]}], v_max=0.1)
     T = traj.duration
@@ -439,10 +439,11 @@ def test_random_chains_keep_the_boundary_conditions(segs, Ts):
 # refusals name the segment, the key and (where it applies) the time
 # ---------------------------------------------------------------------------------------------
 def test_zero_length_zero_rotation_refused():
-    with pytest.raises(ConfigError,
-                       match=r"segments\[1\].*segment 2 \(line\) has zero length and zero rotation"):
+    with pytest.raises(ConfigError, match=r"segments\[1\].*segment 2 \(line\) starting at t = 1\.000 s "
+                                          r"has zero length and zero rotation"):
         plan([{"type": "line", "to": [0.05, 0.0], "duration": 1.0}, {"type": "line", "to": [0.05, 0.0]}])
-    with pytest.raises(ConfigError, match=r"segment 1 \(rotate\) has zero length and zero rotation"):
+    with pytest.raises(ConfigError,
+                       match=r"segment 1 \(rotate\) starting at t = 0\.000 s has zero length and zero rot"):
         plan([{"type": "rotate", "psi": 0.0}])
 
 
@@ -474,9 +475,10 @@ def test_corner_at_speed_refused_with_time():
     ([{"type": "spiral", "centre": [0, 0], "sweep_deg": 90, "radius_end": 0.05, "start_angle_deg": 0,
        "radius_law": "ease_in"}], r"segments\[0\]\.radius_law: segment 1 \(spiral\): .* cusp"),
     ([{"type": "spline", "points": [[0, 0]]}], r"segments\[0\]\.points\[0\]: segment 1 \(spline\): repeats"),
-    ([{"type": "rotate", "psi": 0.1, "v_end": 0.1}], r"segment 1 \(rotate\) has zero length"),
+    ([{"type": "rotate", "psi": 0.1, "v_end": 0.1}],
+     r"segment 1 \(rotate\) starting at t = 0\.000 s has zero length"),
     ([{"type": "rotate", "psi": 0.1, "w_end": -0.1}, {"type": "rotate", "psi": 0.2}],
-     r"segment 1 \(rotate\): eq\. \(6\) gives a non-positive time"),
+     r"segment 1 \(rotate\) starting at t = 0\.000 s: eq\. \(6\) gives a non-positive time"),
 ])
 def test_invalid_segments(segments, match):
     with pytest.raises(ConfigError, match=match):
