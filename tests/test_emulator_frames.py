@@ -471,3 +471,28 @@ def test_switching_off_a_lost_heartbeat_supervision_clears_its_error(make) -> No
     assert h.frames() == [(0x581, bytes([0x60, 0x16, 0x10, 0x01, 0, 0, 0, 0])),
                           (0x081, bytes([0x00, 0x00, 0x00, 0x00, 0x30, 0x81, 0x00, 0x00]))]
     assert h.sdo_read(1, 0x1001) == 0
+
+
+def test_real_time_clock_runs_the_heartbeat_by_itself() -> None:
+    # default monotonic clock: the emulator thread sleeps until its own timers (no frame needed)
+    channel = f"emu-frames-rt-{next(_channels)}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    emu = Emulator(PARAMS, EmulatorConfig(power_on_offset=(0, 0, 0, 0)),
+                   lambda: can.Bus(interface="virtual", channel=channel),
+                   mechanism_factory=lambda p, X0, Xd0: ScriptedMechanism([0.0] * 4, [0.0] * 4))
+    try:
+        emu.start()
+        assert emu.rx_time == "clock"
+        # 0x1017 = 10 ms on node 4: 2B 17 10 00 0A 00 00 00
+        bus.send(can.Message(arbitration_id=0x604, data=bytes([0x2B, 0x17, 0x10, 0, 10, 0, 0, 0]),
+                             is_extended_id=False))
+        beats = 0
+        while beats < 3:
+            m = bus.recv(10.0)
+            assert m is not None, "no heartbeat within 10 s"
+            if m.arbitration_id == 0x704 and bytes(m.data) != b"\x00":     # not the boot-up
+                assert bytes(m.data) == b"\x7f"                              # pre-operational
+                beats += 1
+    finally:
+        emu.stop()
+        bus.shutdown()
