@@ -309,3 +309,24 @@ def test_write_failure_drops_counts_and_never_blocks(tmp_path: Path) -> None:
         assert (np.diff(got) == 1).all()
         assert log.records.tobytes() == recs[got].tobytes()
     assert 0 < seen <= 3000 - stats.disk_dropped + 1
+
+
+def test_text_marks_never_lose_their_text(tmp_path: Path) -> None:
+    """The text goes over the pipe and its mark through the ring; a mark that overtakes its text
+    still yields the /text message at the marked cycle."""
+    recs = random_records(400, seed=13)
+    rec = Recorder(RecorderConfig(directory=tmp_path))
+    rec.start()
+    try:
+        for i in range(400):
+            if i % 20 == 0:
+                tid = rec.attach_text("trajectory", f"offset = {i}\n" + "x" * (i * 50))
+                rec.mark_text(tid, i, int(recs["t_ns"][i]))
+            rec.push(recs[i:i + 1].reshape(()))
+    finally:
+        rec.stop()
+        rec.close()
+    by_topic, _ = decode_all(next(tmp_path.glob("*.mcap")))
+    got = sorted((m["cycle"], m["text"].split("\n")[0]) for _, m in by_topic["/text"])
+    assert got == [(i, f"offset = {i}") for i in range(0, 400, 20)]
+    assert not any("never attached" in m["message"] for _, m in by_topic.get("/events", []))

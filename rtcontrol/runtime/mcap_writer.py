@@ -31,6 +31,7 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +133,8 @@ class LogWriter:
         self.rotate_seen = int(self.hdr[rc.H_ROTATE_REQ])
         self.next_stats = 0.0
         self.stopping = False
+        self.pending_marks: list[tuple[int, int, int, int]] = []
+        self.poll_control: Callable[[], None] | None = None
 
     # --- files ----------------------------------------------------------------------------
     def _new_path(self) -> Path:
@@ -362,10 +365,12 @@ class LogWriter:
 
     def text_effective(self, text_id: int, cycle: int, t_ns: int, wall: int) -> None:
         t = self.texts.get(text_id)
+        if t is None and self.poll_control is not None:
+            # the text travels over the pipe, its mark through the ring: the mark can overtake it
+            self.poll_control()
+            t = self.texts.get(text_id)
         if t is None:
-            self._add(ls.EVENTS_TOPIC, wall, t_ns, _log_json(
-                wall, 3, f"text id {text_id} marked effective but never attached", "rtcontrol.recorder",
-                cycle), cycle)
+            self.pending_marks.append((text_id, cycle, t_ns, wall))
             return
         sha = hashlib.sha256(t["text"].encode()).hexdigest()
         msg = {"cycle": cycle, "t_ns": t_ns, "id": text_id, "name": t["name"], "sha256": sha,
@@ -384,6 +389,11 @@ class LogWriter:
                 self.writer.add_metadata(msg["name"], dict(msg["data"]))
         elif op == "text":
             self.texts[int(msg["id"])] = {"name": msg["name"], "text": msg["text"]}
+            waiting = [m for m in self.pending_marks if m[0] == int(msg["id"])]
+            self.pending_marks = [m for m in self.pending_marks if m[0] != int(msg["id"])]
+            for m in waiting:
+                if self.writer is not None:
+                    self.text_effective(*m)
             if self.writer is not None:
                 wall = int(msg.get("wall_ns", time.time_ns()))
                 media = "application/toml" if msg["name"].endswith(("toml", "trajectory")) else "text/plain"
@@ -542,6 +552,19 @@ def run(fd: int) -> int:
     for m in pending:
         lw.handle(m)
     eof = False
+
+    def poll_control() -> None:
+        nonlocal eof
+        if eof:
+            return
+        readable, _, _ = select.select([ctl], [], [], 0)
+        if readable and not _read_exact(ctl, buf):
+            eof = True
+            lw.stopping = True
+        for m in _messages(buf):
+            lw.handle(m)
+
+    lw.poll_control = poll_control
     while not (lw.stopping or stop_flag["term"]):
         readable, _, _ = select.select([] if eof else [ctl], [], [], lw.cfg.poll_s)
         if readable:
@@ -557,6 +580,12 @@ def run(fd: int) -> int:
     # final drain: the producer has stopped (or died); write everything it published
     lw.step()
     try:
+        poll_control()
+        if lw.writer is not None:
+            for text_id, cycle, t_ns, wall in lw.pending_marks:
+                lw._add(ls.EVENTS_TOPIC, wall, t_ns, _log_json(
+                    wall, 3, f"text id {text_id} marked effective but never attached",
+                    "rtcontrol.recorder", cycle), cycle)
         if lw.writer is not None:
             lw.write_stats()
         lw.close_file()
