@@ -63,6 +63,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
@@ -131,9 +132,9 @@ class PredictiveController:
             blocks = [int(b) for b in blocks_raw]
         self.horizon = N
         self.blocks = blocks
-        self.position_weight = t.vector("position_weight", 3, [3.0e4, 3.0e4, 1.0e3], nonnegative=True)
-        self.velocity_weight = t.vector("velocity_weight", 3, [30.0, 30.0, 1.0], nonnegative=True)
-        self.torque_change_weight = t.vector("torque_change_weight", 4, 3.0, broadcast=True, positive=True)
+        self.position_weight = t.vector("position_weight", 3, [1.0e4, 1.0e4, 1.0e3], nonnegative=True)
+        self.velocity_weight = t.vector("velocity_weight", 3, [10.0, 10.0, 0.3], nonnegative=True)
+        self.torque_change_weight = t.vector("torque_change_weight", 4, 10.0, broadcast=True, positive=True)
         self.preload_weight = t.number("preload_weight", 10.0, nonnegative=True)
         self.torque_weight = t.number("torque_weight", 0.0, nonnegative=True)
         n_nodes = t.integer("linearisation_nodes", 2, min=2, max=N)
@@ -361,7 +362,7 @@ def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,
     never increases, so stopping at the cap still gives torques inside the limits. Returns
     (U, iterations, converged); iterations = 0 when the unconstrained minimiser is feasible.
     """
-    U = np.linalg.solve(H, -g)
+    U = _spd_solve(H, -g)
     if float(U.min()) >= lo and float(U.max()) <= hi:
         return U, 0, True
     n = len(g)
@@ -373,7 +374,7 @@ def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,
         work = at_hi | at_lo
         free = ~work
         if np.any(free):
-            xf = np.linalg.solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, work)] @ x[work]))
+            xf = _spd_solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, work)] @ x[work]))
             p = np.zeros(n)
             p[free] = xf - x[free]
         else:
@@ -405,6 +406,15 @@ def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,
                 at_lo[block] = True
                 x[block] = lo
     return np.clip(x, lo, hi), max_iter, False
+
+
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A x = b for symmetric positive definite A: LAPACK dposv (Cholesky), several times cheaper
+    than numpy's general solver at this size; the general solver if A is not numerically SPD."""
+    _, x, info = _dposv(A, b)
+    if info != 0:
+        return np.asarray(np.linalg.solve(A, b))
+    return np.asarray(x)
 
 
 def _wrap(a: float) -> float:

@@ -117,7 +117,8 @@ class PDFF:
 
 def simulate(controller: Any, params: RobotParams, traj: Trajectory, true_params: RobotParams | None = None,
              hold_s: float = 0.1, ideal_estimate: bool = False, n_cycles: int | None = None,
-             preload: float = 0.0, start_offset: Any = (0.0, 0.0, 0.0)) -> Result:
+             preload: float = 0.0, start_offset: Any = (0.0, 0.0, 0.0),
+             estimator_gain: float = 10.0) -> Result:
     """Run `controller` on `traj` (then hold for hold_s) and return the per-cycle record.
 
     The mechanism is built from `true_params` (calibration error when it differs from `params`,
@@ -130,7 +131,7 @@ def simulate(controller: Any, params: RobotParams, traj: Trajectory, true_params
     mech = Mechanism(true_params, np.asarray(X0) + np.asarray(start_offset, dtype=float))
     cpr = params.drive.counts_per_rev
     rad = params.drive.rad_per_count
-    est = make_estimator("feedback_consistent", kin, 10.0, TS, list(X0))
+    est = make_estimator("feedback_consistent", kin, estimator_gain, TS, list(X0))
     N = controller.horizon
     if n_cycles is None:
         n_cycles = traj.n_samples + int(round(hold_s / TS))
@@ -186,23 +187,50 @@ def main(argv: list[str]) -> int:
     params = load_params()
     kin = Kinematics(params)
     dyn = Dynamics(params, kin)
+    header = ("| case / controller                  | RMS xy um | max xy um | RMS psi mrad | max psi mrad "
+              "| peak tau N m | wall median us | wall p99 us | CPU median us | CPU p99 us |\n"
+              "|---|---|---|---|---|---|---|---|---|---|")
+    paper = load_trajectory("paper_spiral_arc")
+    # PD + feedforward tuned on the paper trajectory: the best natural frequency is the baseline
+    best_hz, best_rms = 10.0, math.inf
+    if not quick:
+        print("PD + feedforward tuning (paper trajectory, zeta = 1):")
+        print(header)
+        for hz in (5.0, 10.0, 15.0, 20.0, 30.0):
+            r = simulate(PDFF(params, dyn, hz), params, paper)
+            print(_row(f"pd_ff wn = 2 pi {hz:g} Hz", r), flush=True)
+            if r.rms()[0] < best_rms:
+                best_hz, best_rms = hz, r.rms()[0]
+        print()
     cases = [("paper_spiral_arc", False)]
     if not quick:
         cases += [("paper_spiral_arc", True), ("line_arc", False), ("line_arc", True)]
-    print("| case / controller                  | RMS xy um | max xy um | RMS psi mrad | max psi mrad "
-          "| peak tau N m | wall median us | wall p99 us | CPU median us | CPU p99 us |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(f"Closed loop (PD + feedforward at wn = 2 pi {best_hz:g} Hz):")
+    print(header)
     for name, calib in cases:
-        traj = load_trajectory(name)
+        traj = paper if name == "paper_spiral_arc" else load_trajectory(name)
         true_p = calibration_error(params) if calib else params
         tag = f"{name}{' +calib' if calib else ''}"
-        for label, ctl in (("pd_ff", PDFF(params, dyn)),
-                           ("predictive", PredictiveController(params, dyn, kin, TS, {}))):
-            r = simulate(ctl, params, traj, true_p)
-            print(_row(f"{tag} {label}", r), flush=True)
+        r = simulate(PDFF(params, dyn, best_hz), params, traj, true_p)
+        print(_row(f"{tag} pd_ff", r), flush=True)
         r = simulate(PredictiveController(params, dyn, kin, TS, {}), params, traj, true_p)
-        fl = np.sqrt(np.mean(r.est_err[:, 0] ** 2 + r.est_err[:, 1] ** 2))
-        print(f"|   estimator error (est - true) RMS xy: {fl * 1e6:.1f} um |")
+        print(_row(f"{tag} predictive", r), flush=True)
+        e = r.est_err
+        exy = np.hypot(e[:, 0], e[:, 1])
+        print(f"| {tag} estimator (est - true)   | {np.sqrt(np.mean(exy ** 2)) * 1e6:8.1f} "
+              f"| {exy.max() * 1e6:8.1f} | {np.sqrt(np.mean(e[:, 2] ** 2)) * 1e3:7.3f} "
+              f"| {np.max(np.abs(e[:, 2])) * 1e3:7.3f} | | | | | |", flush=True)
+    if not quick:
+        print()
+        print("Predictive with an ideal estimate (true state) and with estimator gain k = 100 1/s:")
+        print(header)
+        r = simulate(PredictiveController(params, dyn, kin, TS, {"velocity_lag": 0.0}), params, paper,
+                     ideal_estimate=True)
+        print(_row("paper ideal estimate", r), flush=True)
+        r = simulate(PredictiveController(params, dyn, kin, TS, {}), params, paper, estimator_gain=100.0)
+        print(_row("paper estimator k = 100", r), flush=True)
+        r = simulate(PDFF(params, dyn, best_hz), params, paper, estimator_gain=100.0)
+        print(_row("paper estimator k = 100, pd_ff", r), flush=True)
     return 0
 
 
