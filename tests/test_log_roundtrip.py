@@ -330,3 +330,26 @@ def test_text_marks_never_lose_their_text(tmp_path: Path) -> None:
     got = sorted((m["cycle"], m["text"].split("\n")[0]) for _, m in by_topic["/text"])
     assert got == [(i, f"offset = {i}") for i in range(0, 400, 20)]
     assert not any("never attached" in m["message"] for _, m in by_topic.get("/events", []))
+
+
+def test_rotation_by_time(tmp_path: Path) -> None:
+    """A file older than rotate_s is closed before the next record (elapsed time is guaranteed by
+    the sleep; nothing here depends on how fast anything runs)."""
+    recs = random_records(200, seed=17)
+    rec = Recorder(RecorderConfig(directory=tmp_path, rotate_s=0.2, rotate_bytes=None))
+    rec.start()
+    try:
+        for i in range(100):
+            rec.push(recs[i:i + 1].reshape(()))
+        wait_for(rec, lambda s: s.written == 100)
+        time.sleep(0.3)
+        for i in range(100, 200):
+            rec.push(recs[i:i + 1].reshape(()))
+    finally:
+        rec.stop()
+        rec.close()
+    files = sorted(tmp_path.glob("*.mcap"))
+    assert len(files) == 2
+    a, b = replay.read_log(files[0]), replay.read_log(files[1])
+    assert a.records.tobytes() == recs[:100].tobytes() and b.records.tobytes() == recs[100:].tobytes()
+    assert b.snapshot is not None and b.snapshot.tobytes() == recs[99].tobytes()
