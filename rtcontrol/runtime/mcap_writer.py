@@ -116,6 +116,7 @@ class LogWriter:
         self.writer: Writer | None = None
         self.chan: dict[str, int] = {}
         self.file_opened = 0.0
+        self.file_records = 0
         self.chunk_open_since: float | None = None
         self.chunk_bytes = 0
         self.chunk_records = 0
@@ -172,6 +173,7 @@ class LogWriter:
                 w.add_metadata(name, data)
             self.writer, self.stream, self.chan, self.path = w, stream, chan, path
             self.file_opened = time.monotonic()
+            self.file_records = 0
             self.chunk_open_since = None
             self.chunk_bytes = 0
             self.chunk_records = 0
@@ -336,6 +338,7 @@ class LogWriter:
                     self._add("/truth", walls[i], tns[i], tbuf[i * tsize:(i + 1) * tsize], cycles[i])
                 self.written += 1
                 self.chunk_records += 1
+                self.file_records += 1
                 done += 1
                 if self.chunk_bytes >= self.cfg.chunk_bytes:
                     self.flush_chunk()
@@ -409,6 +412,9 @@ class LogWriter:
         if self.writer is None or self.stream is None:
             return
         req = int(self.hdr[rc.H_ROTATE_REQ])
+        if self.file_records == 0:      # a file holds at least one record before it rotates
+            self.rotate_seen = req
+            return
         due = req != self.rotate_seen
         if self.cfg.rotate_s is not None and now - self.file_opened >= self.cfg.rotate_s:
             due = True
