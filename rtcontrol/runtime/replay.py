@@ -20,7 +20,9 @@ import struct
 import sys
 import time
 import zlib
+from collections import deque
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -166,17 +168,16 @@ class _Reader:
         else:
             self.metadata[m.name] = dict(m.metadata)
 
-    def _messages(self, chunk: bytes, chan_ids: np.ndarray, offsets: np.ndarray) -> None:
-        """Decode the messages at `offsets` (record starts in `chunk`), grouped by channel. A
+    def _messages(self, chunk: bytes, groups: list[tuple[int, np.ndarray]]) -> None:
+        """Decode the messages at the record offsets of each (channel id, offsets) group. A
         fixed-size channel whose records do not all have its CDR size is skipped (the file
         disagrees with its own schema)."""
         arr = np.frombuffer(chunk, np.uint8)
-        for cid in np.unique(chan_ids).tolist():
+        for cid, offs in groups:
             ch = self.channels.get(int(cid))
             if ch is None:
                 self.problems.append(f"message on unknown channel {cid}")
                 continue
-            offs = offsets[chan_ids == cid]
             if ch.dtype is not None:
                 lens = _gather(arr, chunk, offs + 1, 8).view("<u8").ravel()
                 bad = lens != ch.dtype.itemsize + _MSG_HEAD - 9
@@ -197,43 +198,34 @@ class _Reader:
                         self.problems.append(f"{ch.topic}: undecodable JSON message")
 
     def _indexed(self, chunk: bytes,
-                 indexes: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
-        """(channel ids, offsets) from the message indexes, if they account for the whole chunk:
-        records back to back from offset 0, every one a message. Otherwise None (walk it)."""
-        if not indexes:
+                 indexes: list[tuple[int, np.ndarray]]) -> list[tuple[int, np.ndarray]] | None:
+        """The (channel id, offsets) groups of the message indexes, if they account for the whole
+        chunk: after any leading schema/channel records, nothing but the indexed messages, whose
+        sizes add up to the rest of the chunk. Otherwise None (walk the chunk instead)."""
+        groups = [(cid, o.astype(np.int64)) for cid, o in indexes if len(o)]
+        if not groups:
             return None
-        cids = np.concatenate([np.full(len(o), cid, np.int64) for cid, o in indexes])
-        offs = np.concatenate([o for _, o in indexes]).astype(np.int64)
-        if len(offs) == 0:
-            return None
-        order = np.argsort(offs, kind="stable")
-        offs, cids = offs[order], cids[order]
-        if int(offs[-1]) + _MSG_HEAD > len(chunk):
-            return None
-        if int(offs[0]) != 0:
-            # schema and channel records lead the first chunk of a file: walk just those
-            pre_cids, _ = self._walk_chunk(chunk, end=int(offs[0]))
-            if len(pre_cids):
+        n = len(chunk)
+        for _, o in groups:
+            if int(o[-1]) + _MSG_HEAD > n or (len(o) > 1 and not bool((o[1:] > o[:-1]).all())):
                 return None
-        if not all(cid in self.channels for cid, _ in indexes):
-            return None
+        start = min(int(o[0]) for _, o in groups)
+        if start:
+            # schema and channel records lead the first chunk of a file: walk just those
+            pre, _ = self._walk_chunk(chunk, end=start)
+            if len(pre):
+                return None
         arr = np.frombuffer(chunk, np.uint8)
-        if not bool((arr[offs] == OP_MESSAGE).all()):
-            return None
-        # record lengths implied by the spacing must match the stored ones (checked per channel
-        # in _messages for fixed-size channels; here for the last record and the JSON ones)
-        spans = np.diff(np.append(offs, len(chunk))) - 9
-        for cid in np.unique(cids).tolist():
-            ch = self.channels[int(cid)]
-            sel = spans[cids == cid]
+        total = 0
+        for cid, o in groups:
+            ch = self.channels.get(cid)
+            if ch is None or not bool((arr[o] == OP_MESSAGE).all()):
+                return None
             if ch.dtype is not None:
-                if not bool((sel == ch.dtype.itemsize + _MSG_HEAD - 9).all()):
-                    return None
+                total += len(o) * (ch.dtype.itemsize + _MSG_HEAD)   # sizes verified in _messages
             else:
-                for o, span in zip(offs[cids == cid].tolist(), sel.tolist(), strict=True):
-                    if _REC.unpack_from(chunk, o)[1] != span:
-                        return None
-        return cids, offs
+                total += sum(_REC.unpack_from(chunk, x)[1] + 9 for x in o.tolist())
+        return groups if total == n - start else None
 
     def _walk_chunk(self, chunk: bytes, end: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """All records of a chunk (up to byte `end`) in order; schemas and channels are
@@ -259,8 +251,11 @@ class _Reader:
             pos += 9 + ln
         return np.array(cids, dtype=np.int64), np.array(offs, dtype=np.int64)
 
-    def _chunk(self, body: memoryview, indexes: list[tuple[int, np.ndarray]], indexes_complete: bool) -> None:
-        start, end_t, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
+    @staticmethod
+    def _inflate(body: memoryview) -> bytes | str:
+        """Decompress and check one chunk record's body (thread-safe: zstd and crc32 release
+        the GIL, so chunks inflate on another core while this one decodes). A str is an error."""
+        _start, _end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
         comp, pos = _string(body, _CHUNK_HEAD.size)
         (rlen,) = struct.unpack_from("<Q", body, pos)
         data = body[pos + 8:pos + 8 + rlen]
@@ -273,21 +268,26 @@ class _Reader:
         elif comp == "lz4":
             try:
                 import lz4.frame  # type: ignore[import-not-found]
-            except ImportError as exc:
-                raise LogError("the log uses lz4 chunks; install the lz4 package") from exc
+            except ImportError:
+                return "the log uses lz4 chunks; install the lz4 package"
             chunk = lz4.frame.decompress(bytes(data))
         else:
-            raise LogError(f"unknown chunk compression {comp!r}")
+            return f"unknown chunk compression {comp!r}"
         if len(chunk) != usize or (crc and zlib.crc32(chunk) != crc):
-            self.problems.append(f"chunk {self.chunks + 1}: CRC or size mismatch, skipped")
+            return "CRC or size mismatch"
+        return chunk
+
+    def _chunk(self, chunk: bytes | str, indexes: list[tuple[int, np.ndarray]],
+               indexes_complete: bool) -> None:
+        if isinstance(chunk, str):
+            self.problems.append(f"chunk {self.chunks + 1}: {chunk}, skipped")
             return
         self.chunks += 1
-        self.seen_chunk = True
-        found = self._indexed(chunk, indexes) if indexes_complete else None
-        cids, offs = found if found is not None else self._walk_chunk(chunk)
-        if len(offs) == 0:
-            return
-        self._messages(chunk, cids, offs)
+        groups = self._indexed(chunk, indexes) if indexes_complete else None
+        if groups is None:
+            cids, offs = self._walk_chunk(chunk)
+            groups = [(int(c), offs[cids == c]) for c in np.unique(cids).tolist()]
+        self._messages(chunk, groups)
 
     def read(self) -> tuple[int, bool]:
         with open(self.path, "rb") as f:
@@ -308,11 +308,21 @@ class _Reader:
         pending: memoryview | None = None
         indexes: list[tuple[int, np.ndarray]] = []
         last_progress = 0.0
+        pool = ThreadPoolExecutor(max_workers=2)
+        inflight: deque[tuple[Future[bytes | str], list[tuple[int, np.ndarray]], bool]] = deque()
+
+        def submit(body: memoryview, idx: list[tuple[int, np.ndarray]], complete: bool) -> None:
+            self.seen_chunk = True      # metadata after this point is "later" metadata
+            inflight.append((pool.submit(self._inflate, body), idx, complete))
+            while len(inflight) > 3:
+                fut, i, c = inflight.popleft()
+                self._chunk(fut.result(), i, c)
+
         try:
             while True:
                 if pos + 9 > size:
                     if pending is not None:
-                        self._chunk(pending, indexes, indexes_complete=False)
+                        submit(pending, indexes, False)
                     if pos < size:
                         self.problems.append(f"file ends inside a record header at byte {pos}")
                     break
@@ -320,7 +330,7 @@ class _Reader:
                 body_end = pos + 9 + ln
                 if body_end > size:
                     if pending is not None:
-                        self._chunk(pending, indexes, indexes_complete=False)
+                        submit(pending, indexes, False)
                         pending = None
                     self.problems.append(f"file ends inside a record (opcode 0x{op:02x}) at byte {pos}: "
                                          "the run was cut short; read up to the last complete chunk")
@@ -333,7 +343,7 @@ class _Reader:
                     indexes.append((cid, pairs[1::2].copy()))
                 else:
                     if pending is not None:
-                        self._chunk(pending, indexes, indexes_complete=True)
+                        submit(pending, indexes, True)
                         pending = None
                         indexes = []
                     if op == OP_CHUNK:
@@ -353,15 +363,20 @@ class _Reader:
                         break
                     elif op == OP_MESSAGE:
                         self._messages(bytes(mm[pos:body_end]),
-                                       np.array([struct.unpack_from("<H", body, 0)[0]], np.int64),
-                                       np.array([0], np.int64))
+                                       [(struct.unpack_from("<H", body, 0)[0], np.array([0], np.int64))])
                 pos = body_end
                 if self.progress is not None:
                     now = time.monotonic()
                     if now - last_progress > 0.1:
                         self.progress(pos, size)
                         last_progress = now
+            while inflight:
+                fut, i, c = inflight.popleft()
+                self._chunk(fut.result(), i, c)
         finally:
+            for fut, _, _ in inflight:
+                fut.cancel()
+            pool.shutdown(wait=True)
             view.release()
         self.bytes_read = pos
         if self.progress is not None:
@@ -532,12 +547,12 @@ def summarize(log: LogData) -> dict[str, Any]:
     out["cycle_gaps"] = int((dc > 1).sum())
     out["cycles_missing"] = int((dc[dc > 1] - 1).sum())
     late = r["lateness_ns"].astype(np.float64) / 1e3
-    out["lateness_us"] = {k: float(np.percentile(late, q)) for k, q in
-                          (("p50", 50), ("p90", 90), ("p99", 99), ("p99.9", 99.9))}
+    lq = np.percentile(late, [50, 90, 99, 99.9])
+    out["lateness_us"] = {k: float(v) for k, v in zip(("p50", "p90", "p99", "p99.9"), lq, strict=True)}
     out["lateness_us"]["max"] = float(late.max())
     comp = r["compute_ns"].astype(np.float64) / 1e3
-    out["compute_us"] = {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)),
-                         "max": float(comp.max())}
+    cq = np.percentile(comp, [50, 99])
+    out["compute_us"] = {"p50": float(cq[0]), "p99": float(cq[1]), "max": float(comp.max())}
     base_over = int(log.snapshot["overruns"]) if log.snapshot is not None else 0
     base_skip = int(log.snapshot["skipped"]) if log.snapshot is not None else 0
     out["overruns"] = int(r["overruns"][-1]) - base_over
