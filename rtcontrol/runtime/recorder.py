@@ -221,6 +221,7 @@ class Recorder:
         self._events = np.frombuffer(self._mm, EVENT_DTYPE, self._ev_cap, ev_off)
         # producer-private copies of the indices it owns (no read-modify-write of shared words)
         self._w = 0
+        self._r_seen = 0             # the writer's read index as last seen (only ever grows)
         self._dropped = 0
         self._ev_w = 0
         self._ev_dropped = 0
@@ -238,11 +239,14 @@ class Recorder:
         """Copy one record (RECORD_DTYPE, 0-d array or np.void) into the ring. Returns False, and
         counts a drop, when the ring is full. Never blocks."""
         w = self._w
-        h = self._h
-        if w - h[H_READ] >= self._cap:
-            self._dropped += 1
-            h[H_DROPPED] = self._dropped
-            return False
+        if w - self._r_seen >= self._cap:
+            # looks full with the last read index seen: look at the writer's current one
+            h = self._h
+            self._r_seen = h[H_READ]
+            if w - self._r_seen >= self._cap:
+                self._dropped += 1
+                h[H_DROPPED] = self._dropped
+                return False
         if rec is not self._src_obj:
             self._src_mv = self._bytes_of(rec)
             self._src_obj = rec
@@ -250,22 +254,24 @@ class Recorder:
         self._mv[off:off + RECORD_SIZE] = self._src_mv  # type: ignore[index,assignment]
         w += 1
         self._w = w
-        h[H_WRITE] = w
+        self._h[H_WRITE] = w
         return True
 
     def push_io(self, io: Any) -> bool:
         """Pack a `record.TickIO` straight into the next slot (one struct.pack_into, no record
         array needed). Same rules as `push`."""
         w = self._w
-        h = self._h
-        if w - h[H_READ] >= self._cap:
-            self._dropped += 1
-            h[H_DROPPED] = self._dropped
-            return False
+        if w - self._r_seen >= self._cap:
+            h = self._h
+            self._r_seen = h[H_READ]
+            if w - self._r_seen >= self._cap:
+                self._dropped += 1
+                h[H_DROPPED] = self._dropped
+                return False
         pack_io(self._mm, self._rec_off + (w % self._cap) * RECORD_SIZE, io)
         w += 1
         self._w = w
-        h[H_WRITE] = w
+        self._h[H_WRITE] = w
         return True
 
     @staticmethod
