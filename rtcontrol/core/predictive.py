@@ -207,6 +207,14 @@ class PredictiveController:
         self._g1_v = Lam1.sum(axis=0)
         self._g1_w = Lam1.T @ L1
         self._Lam1, self._Lam2 = Lam1, Lam2
+        self._A1k = self._A1[:, None, :, None]
+        self._A2k = self._A2[:, None, :, None]
+        self._wl = self.preload_weight * self._block_len
+        self._Dwk = np.diag(self._wl)[:, None, :, None]
+        # [Lam2^T c_p; Lam1^T c_v] = Pc [e_p0; e_v0] - Wc w
+        self._Pc = np.vstack([np.column_stack([self._g2_p, self._g2_v]),
+                              np.column_stack([np.zeros(nb), self._g1_v])])
+        self._Wc = np.vstack([self._g2_w, self._g1_w])
         self._lo = -self.torque_limit
         self._hi = self.torque_limit
 
@@ -274,9 +282,9 @@ class PredictiveController:
         """Joint torques (4,) for the next SYNC; see the module docstring for the timing."""
         N = self.horizon
         Ts = self.Ts
-        x0 = np.array(_vec(X_est, 3, "X_est"))
-        v0 = np.array(_vec(Xd_est, 3, "Xd_est"))
-        u_prev = np.array(_vec(tau_prev, 4, "tau_prev"))
+        x0 = _vec(X_est, 3, "X_est")
+        v0 = _vec(Xd_est, 3, "Xd_est")
+        u_prev = _vec(tau_prev, 4, "tau_prev")
         RX = _ref(ref_X, N, "ref_X")
         RV = _ref(ref_Xd, N, "ref_Xd")
         RA = _ref(ref_Xdd, N, "ref_Xdd")
@@ -287,67 +295,62 @@ class PredictiveController:
         model = self._reference_model(RX, RV)
         Minv = model[:, 0:9].reshape(N, 3, 3)
         J = model[:, 21:33].reshape(N, 4, 3)
-        h = model[:, 33:36]
+        F_drift = model[:, 33:36]
         if self.friction:
             f = self.dyn
             qd = np.einsum("nij,nj->ni", J, RV)
-            tf = f.b_v * qd + f.tau_c * np.tanh(qd / f.v_s)
-            F_drift = h + np.einsum("nji,nj->ni", J, tf)
-        else:
-            F_drift = h
+            tf = f.b_v * qd + f.tau_c * np.tanh(qd * (1.0 / f.v_s))
+            F_drift = F_drift + np.einsum("nji,nj->ni", J, tf)
         # drift acceleration plus the reference's, per sample, then per interval (trapezoid)
         w = np.einsum("nij,nj->ni", Minv, F_drift) + RA
         wi = 0.5 * (w[:-1] + w[1:])
-        G0 = model[0, 9:21].reshape(3, 4)                          # acceleration per torque at t_{k+1}
         mid = 0.5 * (model[0] + model[1])                           # the first decision interval
         G = mid[9:21].reshape(3, 4)
         n = mid[36:40]
-        n = n / math.sqrt(float(n @ n))
+        n = n * (1.0 / math.sqrt(float(n @ n)))
 
-        # error at t_k against the reference extrapolated back one period, then interval -1
-        # with the torque already sent -> error at sample 0 (t_{k+1})
-        r_x = RX[0] - RV[0] * Ts + 0.5 * RA[0] * Ts * Ts
-        r_v = RV[0] - RA[0] * Ts
-        ep = x0 - r_x
-        ep[2] = _wrap(float(ep[2]))
-        ev = v0 + self.velocity_lag * Ts * RA[0] - r_v
-        a = G0 @ u_prev - w[0]
-        ep = ep + Ts * ev + (0.5 * Ts * Ts) * a
-        ev = ev + Ts * a
+        # error at t_k against the reference extrapolated back one period, then the first period
+        # with the torque already sent -> error at sample 0 (t_{k+1}); scalar: 3-vectors
+        rx, rv, ra = RX[0].tolist(), RV[0].tolist(), RA[0].tolist()
+        G0 = model[0, 9:21].tolist()                                # acceleration per torque at t_{k+1}
+        w0 = w[0].tolist()
+        h2 = 0.5 * Ts * Ts
+        lag = self.velocity_lag * Ts
+        ep, ev = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        for i in range(3):
+            e_x = x0[i] - (rx[i] - rv[i] * Ts + h2 * ra[i])
+            if i == 2:
+                e_x = _wrap(e_x)
+            e_v = v0[i] + lag * ra[i] - (rv[i] - ra[i] * Ts)
+            a = (G0[4 * i] * u_prev[0] + G0[4 * i + 1] * u_prev[1] + G0[4 * i + 2] * u_prev[2]
+                 + G0[4 * i + 3] * u_prev[3] - w0[i])
+            ep[i] = e_x + Ts * e_v + h2 * a
+            ev[i] = e_v + Ts * a
 
-        # normal equations; with the input matrix G held over the horizon the tracking Hessian is
-        # a sum of Kronecker products (block pattern x 4x4), the drift stays sample by sample
-        nb = len(self.blocks)
+        # normal equations; with the input matrix G held over the horizon the Hessian is a sum
+        # of Kronecker products (constant block pattern x 4x4), the drift stays sample by sample
         nu = self.nu
-        qp, qv = self._qp, self._qv
-        Bp = G.T @ (qp[:, None] * G)
-        Bv = G.T @ (qv[:, None] * G)
-        H = (self._A2[:, None, :, None] * Bp[None, :, None, :]
-             + self._A1[:, None, :, None] * Bv[None, :, None, :]).reshape(nu, nu) + self._H_fixed
-        # Lam^T c for positions and velocities: (nb, 3)
-        cp = np.outer(self._g2_p, ep) + np.outer(self._g2_v, ev) - self._g2_w @ wi
-        cv = np.outer(self._g1_v, ev) - self._g1_w @ wi
-        g = ((cp * qp) @ G + (cv * qv) @ G).reshape(nu)
-        g[0:4] -= self._r_du0 * u_prev
-        if self.preload_weight > 0.0:
-            wl = self.preload_weight * self._block_len
-            nn = np.outer(n, n)
-            Hb = H.reshape(nb, 4, nb, 4)
-            idx = np.arange(nb)
-            Hb[idx, :, idx, :] += wl[:, None, None] * nn[None, :, :]
-            g -= np.outer(wl * lam, n).reshape(nu)
+        Bp = (G.T * self._qp) @ G
+        Bv = (G.T * self._qv) @ G
+        H = (self._A2k * Bp[None, :, None, :] + self._A1k * Bv[None, :, None, :]
+             + self._Dwk * np.outer(n, n)[None, :, None, :]).reshape(nu, nu) + self._H_fixed
+        # Lam^T c for positions (first nb rows) and velocities (last nb rows)
+        C = self._Pc @ np.array([ep, ev]) - self._Wc @ wi
+        nb = len(self.blocks)
+        g = ((C[:nb] * self._qp + C[nb:] * self._qv) @ G - np.outer(self._wl * lam, n)).reshape(nu)
+        g[0:4] -= self._r_du0 * np.array(u_prev)
         U, iters, converged = _box_qp(H, g, self._lo, self._hi, self.max_iterations)
 
         tau = U[0:4].copy()
         # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
-        self.wrench = J[0].T @ tau
+        self.wrench = tau @ J[0]
         n0 = model[0, 36:40]
         self.preload = float(n0 @ tau) / math.sqrt(float(n0 @ n0))
-        self.saturated = bool(np.any(np.abs(tau) >= self.torque_limit * (1.0 - 1e-9)))
+        self.saturated = float(np.abs(tau).max()) >= self.torque_limit * (1.0 - 1e-9)
         self.iterations = iters
         self.converged = converged
         self.plan = U.reshape(len(self.blocks), 4)
-        self._last = (U, G, ep, ev, wi)
+        self._last = (U, G, np.array(ep), np.array(ev), wi)
         return tau
 
 
