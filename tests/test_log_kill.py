@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,49 @@ def test_sigkill_of_the_process_group_leaves_a_readable_log(tmp_path: Path) -> N
 
     # and the command line tool reports it without failing
     assert cli_main(["replay", str(files[0]), "--no-progress"]) == 0
+
+
+CHILD_ALONE = textwrap.dedent("""
+    import os, signal, sys
+    import numpy as np
+    from pathlib import Path
+    from rtcontrol.runtime.record import empty_record
+    from rtcontrol.runtime.recorder import Recorder, RecorderConfig
+
+    rec = Recorder(RecorderConfig(directory=Path(sys.argv[1])))
+    rec.start()
+    r = empty_record()
+    for i in range(500):
+        r["cycle"] = i
+        r["t_ns"] = 10**9 + i * 2_000_000
+        r["q1M"] = [i, -i, 2 * i, 0.5]
+        rec.push(r)
+    print("writer", rec.writer_pid, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)      # the controller dies alone; the writer lives on
+""")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except FileNotFoundError:
+        return True
+
+
+def test_writer_finishes_the_file_when_the_controller_dies_alone(tmp_path: Path) -> None:
+    script = tmp_path / "controller.py"
+    script.write_text(CHILD_ALONE)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, str(script), str(tmp_path / "log")], capture_output=True,
+                          text=True, env=env, timeout=120)
+    assert proc.returncode == -signal.SIGKILL
+    writer_pid = int(proc.stdout.split()[1])
+    deadline = time.monotonic() + 60
+    while not _gone(writer_pid):       # the writer saw its pipe close, drains and finishes
+        assert time.monotonic() < deadline, "writer did not finish"
+        time.sleep(0.02)
+    (f,) = sorted((tmp_path / "log").glob("*.mcap"))
+    log = replay.read_log(f)
+    assert log.complete and len(log.records) == 500
+    assert np.array_equal(log.records["q1M"][:, 2], 2.0 * np.arange(500))
