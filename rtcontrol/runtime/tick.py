@@ -432,6 +432,7 @@ class Tick:
 
     _resetting = 0
     _residual_n = 0.0
+    rerun_trajectory: Any = None   # the logged trajectory text, planned again (replay)
 
     # -- the cycle ----------------------------------------------------------------------------
     def step(self, io: Any) -> None:
@@ -767,12 +768,24 @@ class Tick:
         cfg = metadata.get("config", {})
         robot = RobotParams.from_dict(tomllib.loads(cfg["robot.toml"]), "robot.toml (log)")
         ctl = ControllerConfig.from_dict(tomllib.loads(cfg["controller.toml"]), "controller.toml (log)")
-        return cls(robot, ctl)
+        tick = cls(robot, ctl)
+        text = metadata.get("trajectory", {}).get("text")
+        if text:
+            # the trajectory in effect: a LOAD in the log re-loads it; a restore resumes it
+            from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+
+            traj = trajectory_from_dict(tomllib.loads(text), "trajectory (log)", ctl.period_s)
+            ref_table(traj)
+            tick.rerun_trajectory = traj
+            tick.loaded = traj
+        return tick
 
     def rerun_step(self, rec_in: Any, rec_out: Any | None = None) -> Any:
         """Feed a logged record's inputs through the tick; returns a TickIO with the outputs."""
         from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
 
         io = record_to_io(rec_in, TickIO())
+        if io.command == Command.LOAD:
+            self.pending_load = self.rerun_trajectory
         self.step(io)
         return io

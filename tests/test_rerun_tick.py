@@ -1,0 +1,62 @@
+"""`replay --rerun` with the real tick on a real run's log.
+
+The run is a lockstep emulator run over the virtual bus (test_integration.run); its MCAP file is
+read back, the tick is rebuilt from the log's metadata alone (config texts and the trajectory
+text) and fed the logged inputs. Every output field must come out bit-identical; a log whose
+recorded outputs were perturbed must be reported, at the perturbed cycle.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_integration import CONFIGS, run
+
+from rtcontrol.runtime import replay
+from rtcontrol.runtime.tick import Tick
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def log_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rerun")
+    run(d, trajectory=CONFIGS / "trajectories/line_arc.toml")
+    (f,) = sorted(d.glob("*.mcap"))
+    return f
+
+
+def test_rerun_is_bit_identical(log_file):
+    log = replay.read_log(log_file)
+    rep = replay.rerun(log, Tick.from_metadata)
+    assert rep.identical, replay.format_rerun(rep)
+    assert rep.cycles == len(log.records) > 1000
+    assert rep.rebuilds, "the trajectory load was not replayed"
+
+
+@pytest.mark.parametrize("field,index,delta", [("tau_cmd", 1, 1e-12), ("x_est", 2, 1e-15),
+                                              ("state", None, 1)])
+def test_rerun_reports_perturbed_outputs(log_file, field, index, delta):
+    log = replay.read_log(log_file)
+    moving = np.flatnonzero(log.records["state"] == 3)
+    k = int(moving[len(moving) // 2])
+    if index is None:
+        log.records[field][k] = log.records[field][k] + delta
+    else:
+        log.records[field][k, index] += delta
+    rep = replay.rerun(log, Tick.from_metadata)
+    assert not rep.identical
+    assert rep.first_cycle == int(log.records["cycle"][k])
+    by = {d.field: d for d in rep.fields}
+    assert by[field].cycles_different == 1 and by[field].first_cycle == rep.first_cycle
+
+
+def test_replay_command_rerun_exit_code(log_file):
+    out = subprocess.run([sys.executable, "-m", "rtcontrol", "replay", "--rerun", "--no-progress",
+                          str(log_file)], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "bit-identical" in out.stdout
