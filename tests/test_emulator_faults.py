@@ -241,8 +241,9 @@ def test_torque_limit_derating(rig) -> None:
         r.send(0x201, struct.pack("<Hh", cw, 500))
         sws.append(dict(r.sync())[0x181][:2])
     # latched at SYNC 3 (enabled), 4: 500; at 5, 6: limited to 100; at 7, 8: 500 again.
-    # steps at SYNC 2..9 use the torque latched one SYNC earlier; 1 per mille = 0.005 N m
-    assert [round(t[0] / 0.005) for t in r.mech.taus] == [0, 0, 500, 500, 100, 100, 500, 500]
+    # the period after SYNC k (integrated right after it) uses the torque latched at SYNC k;
+    # 1 per mille = 0.005 N m
+    assert [round(t[0] / 0.005) for t in r.mech.taus] == [0, 0, 500, 500, 100, 100, 500, 500, 500]
     # statusword: OE in CST 0x1237, internal limit 0x0800 while saturated (SYNC 6, 7 report it)
     assert [int.from_bytes(s, "little") for s in sws[3:9]] == [0x1237, 0x1237, 0x1A37, 0x1A37,
                                                                 0x1237, 0x1237]

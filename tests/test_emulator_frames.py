@@ -407,9 +407,10 @@ def test_sync_window_drops_late_rpdos(make) -> None:
     h.clock.advance_ms(0.199)
     h.sync()
     h.sync()
-    # steps at SYNC 5, 6, 7 in per mille (1 per mille = 0.5 mN m x 10 = 0.005 N m at the joint):
+    # the periods [t4, t5], [t5, t6], [t6, t7] (each integrated right after its first SYNC), in
+    # per mille (1 per mille = 0.5 mN m x 10 = 0.005 N m at the joint):
     # 100 latched at SYNC 3, 200 latched at SYNC 5, the late 300 never
-    assert [round(s[0][0] / 0.005) for s in mech.steps[-3:]] == [100, 200, 200]
+    assert [round(s[0][0] / 0.005) for s in mech.steps[-4:-1]] == [100, 200, 200]
     assert h.emu.by_node[1].rpdo_window_drops == 1
 
 

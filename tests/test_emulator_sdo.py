@@ -271,7 +271,9 @@ def test_cycle_period_sets_the_physics_step(setup) -> None:
     s.sync()
     s.sdo(1)[0x1006].raw = 4000
     s.sync()
-    assert [dt for _, dt in s.mech.steps] == [pytest.approx(0.002), pytest.approx(0.004)]
+    # each period is integrated right after its first SYNC, with the 0x1006 in force then
+    assert [dt for _, dt in s.mech.steps] == [pytest.approx(0.002), pytest.approx(0.002),
+                                               pytest.approx(0.004)]
 
 
 def test_mode_of_operation(setup) -> None:

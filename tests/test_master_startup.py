@@ -219,7 +219,8 @@ def test_startup_configures_and_reads_back(channel):
             assert v(nid, 0x6007, 0, "<h") == 3 and v(nid, 0x605A, 0, "<h") == 2
             assert v(nid, 0x6072, 0, "<H") == 1000 and v(nid, 0x6073, 0, "<H") == 1000
             assert v(nid, 0x6060, 0, "<b") == 10
-            assert v(nid, 0x607C, 0, "<i") == 0
+            # home offset = -(raw absolute count at q = 0) from robot.toml's calibration
+            assert v(nid, 0x607C, 0, "<i") == -robot_params().drive.zero_counts[nid - 1]
             assert drives.nodes[nid].nmt.state == "OPERATIONAL"
             rb = report.readback[nid]
             assert rb["0x6076:00"] == 500 and rb["0x6061:00"] == 10 and rb["0x1000:00"] == 0x00020192

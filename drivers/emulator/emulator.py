@@ -1,12 +1,15 @@
 """Four emulated CiA 402 drives and the robot's mechanism on one python-can bus, driven by SYNC.
 
 One thread owns one bus object: it sends the boot-up messages, serves SDO, and on every SYNC
-- advances the mechanism by one communication cycle period 0x1006 with the joint torques the
-  drives applied since the previous SYNC (the default period while 0x1006 = 0),
 - applies the fault script for this SYNC,
-- samples the encoders and sends the TPDOs that are due (late or held frames later),
+- samples the encoders (the mechanism's state at this SYNC) and sends the TPDOs that are due
+  (late or held frames later),
 - latches the RPDOs received since the previous SYNC (the new torques act until the next SYNC),
-- records the true pose and releases `wait_answered(k)`.
+- records the true pose at this SYNC,
+- advances the mechanism by one communication cycle period 0x1006 (the default period while
+  0x1006 = 0) under the torques just latched, and releases `wait_answered(k)`.
+Answering before integrating keeps the TPDO latency to the drive logic alone; the physics then
+runs while the controller computes.
 
 When SYNC stops, the mechanism stops with it: the emulator advances physics only per SYNC, so time
 without SYNC does not exist for the robot (deterministic, and what the controller's supervision
@@ -402,21 +405,10 @@ class Emulator:
         drives = self.drives
         accepted = [d.sync_cob == cob and d.sync_accept(data, t) for d in drives]
         mech = self.mechanism
-        if k > 1:
-            dt = self._period_s()
-            tau = [d.tau_joint for d in drives]
-            p0 = perf()
-            try:
-                mech.step(tau, dt)
-            except MechanismError as exc:   # a hard stop: the platform stays where it is
-                self.mechanism_errors += 1
-                self.last_mechanism_error = str(exc)
-                mech.set_state(mech.X, (0.0, 0.0, 0.0))
-            if self.physics_cost_ns is not None:
-                self.physics_cost_ns.append(perf() - p0)
-            self._physics_t += dt
         if self.faults.specs:
             self.faults.apply(k, self.by_node, t)
+        # Answer first: the state at this SYNC was integrated at the end of the previous one, so
+        # the TPDOs leave at once and the physics runs while the controller computes.
         q = _floats(mech.q)
         qd = _floats(mech.qd)
         send = self._send
@@ -435,6 +427,19 @@ class Emulator:
         if self._truth is not None:
             X, Xd = self._pose
             self._truth.write(k, self._physics_t, X, Xd, q, [d.tau_joint for d in drives])
+        # Then the mechanism to the next SYNC under the torques just latched.
+        dt = self._period_s()
+        tau = [d.tau_joint for d in drives]
+        p0 = perf()
+        try:
+            mech.step(tau, dt)
+        except MechanismError as exc:   # a hard stop: the platform stays where it is
+            self.mechanism_errors += 1
+            self.last_mechanism_error = str(exc)
+            mech.set_state(mech.X, (0.0, 0.0, 0.0))
+        if self.physics_cost_ns is not None:
+            self.physics_cost_ns.append(perf() - p0)
+        self._physics_t += dt
         if self.sync_cost_ns is not None:
             self.sync_cost_ns.append(perf() - t0)
         with self._cond:
