@@ -67,7 +67,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(skip)
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def vcan_channel() -> str:
     """Name of the virtual CAN interface to use (vcan0 unless $RTCONTROL_VCAN names another)."""
     channel = preferred_can_channel()
