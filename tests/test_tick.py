@@ -56,10 +56,12 @@ def simulate(n, script, traj=None, fault=None):
         cmd = script.get(k, 0)
         if cmd == Command.LOAD:
             tick.pending_load = traj
-        fresh, flags = (1, 1, 1, 1), 0
+        fresh, flags, late = (1, 1, 1, 1), 0, 0
         if fault is not None:
-            fresh, flags = fault(k)
+            fresh, flags, *rest = fault(k)
+            late = rest[0] if rest else 0
         _inputs(io, k, mech, states, cmd, fresh, flags)
+        io.lateness_ns = late
         tick.step(io)
         recs.append(io_to_record(io))
         states = _drives_after(DriveRequest(io.request), states)
@@ -175,3 +177,22 @@ def test_emcy_flag_stops_and_reset_returns_to_idle():
     _inputs(io, 201, mech, [DriveState.SWITCH_ON_DISABLED] * 4, Command.RESET)
     tick.step(io)
     assert tick.reply[0] and io.state == State.IDLE and io.request == DriveRequest.FAULT_RESET
+
+
+def test_misses_during_a_stall_are_bridged_until_the_stall_limit():
+    """Frames missing in cycles the loop itself woke late are the process's stall, not lost
+    frames: bridged up to max_stall_s, then stopped; on-time misses stop after max_missed."""
+    late = round(2 * APP.controller.safety.late_wake_s * 1e9)
+    limit = round(APP.controller.safety.max_stall_s / TS)
+
+    def stall(k):
+        return ((0, 0, 0, 0) if 300 <= k < 300 + n else (1, 1, 1, 1)), 0, (late if k >= 300 else 0)
+
+    n = limit - 1
+    _, recs = simulate(400, {3: Command.ENABLE}, None, stall)
+    assert (recs["reason"] == 0).all() and recs["missed"].max() == n
+    assert recs["state"][-1] == State.HOLDING
+    n = limit + 5
+    _, recs = simulate(400, {3: Command.ENABLE}, None, stall)
+    stop = int(np.flatnonzero(recs["reason"] != 0)[0]) + 1
+    assert recs["reason"][stop - 1] == Reason.FEEDBACK_LOST and stop == 300 + limit

@@ -17,6 +17,7 @@ CONTROLLERS = ("p", "pd_ff", "predictive")
 class SafetyConfig:
     max_missed_feedback: int
     max_stall_s: float
+    late_wake_s: float
     max_residual_counts: float
     max_following_error: float
     max_following_error_psi: float
@@ -85,6 +86,7 @@ class ControllerConfig:
             safety=SafetyConfig(
                 max_missed_feedback=s.integer("max_missed_feedback", 2, min=0, max=100),
                 max_stall_s=s.number("max_stall_s", 0.05, positive=True),
+                late_wake_s=s.number("late_wake_s", 0.0005, positive=True),
                 max_residual_counts=s.number("max_residual_counts", 3.0, positive=True),
                 max_following_error=s.number("max_following_error", 0.005, positive=True),
                 max_following_error_psi=s.number("max_following_error_psi", 0.05, positive=True),

@@ -71,6 +71,7 @@ RECORD_DTYPE = np.dtype([
     ("x_hold", "<f8", (3,)),      # pose held when not moving
     ("state_cycles", "<u4"),      # cycles spent in the current state
     ("sat_cycles", "<u4"),        # consecutive cycles with saturated torques
+    ("missed_on_time", "<u2"),    # of the consecutive misses, those in cycles the loop woke on time
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -84,12 +85,12 @@ def empty_record() -> np.ndarray:
 
 
 # Fields the tick reads (its inputs) and the fields it computes (compared by `replay --rerun`).
-INPUT_FIELDS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive_state",
+INPUT_FIELDS = ("cycle", "t_ns", "lateness_ns", "command", "q1M", "tau_actual", "fresh", "drive_state",
                 "fault_flags", "counts", "statusword")
 OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "x_est", "xd_est",
                  "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
-                 "traj_phase", "x_hold", "state_cycles", "sat_cycles")
+                 "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time")
 
 
 def _build_io_class() -> tuple[Any, struct.Struct, Any, Any]:

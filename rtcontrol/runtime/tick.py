@@ -199,6 +199,8 @@ class Tick:
 
             self.controller = None
             self.predictive = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
+        self.late_wake_ns = round(s.late_wake_s * 1e9)
+        self.max_stall_cycles = max(self.safety.max_missed_feedback, round(s.max_stall_s / self.Ts))
         fc = cfg.velocity_filter_hz
         self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
         self.loaded: Any = None          # Trajectory waiting for START
@@ -222,6 +224,7 @@ class Tick:
         self.state = State.IDLE
         self.reason = Reason.NONE
         self.missed = 0
+        self.missed_on_time = 0
         self.traj_t = 0.0
         self.traj_rate = 0.0
         self.traj_phase = 0
@@ -248,6 +251,7 @@ class Tick:
         self.state = State(int(io.state))
         self.reason = Reason(int(io.reason))
         self.missed = int(io.missed)
+        self.missed_on_time = int(io.missed_on_time)
         self.traj_t = float(io.traj_t)
         self.traj_rate = float(io.traj_rate)
         self.traj_phase = int(io.traj_phase)
@@ -445,13 +449,18 @@ class Tick:
         fresh = io.fresh
         all_fresh = fresh[0] and fresh[1] and fresh[2] and fresh[3]
 
-        # feedback: measured where fresh, predicted from the last velocity where missing
+        # feedback: measured where fresh, predicted from the last velocity where missing. A miss in
+        # a cycle the loop woke late may be the process's own stall (design.md 4): it is bridged
+        # like any miss but counts towards the stall limit, not the lost-frame limit.
         q = io.q1M
         if all_fresh:
             self.missed = 0
+            self.missed_on_time = 0
             q_used = q
         else:
             self.missed += 1
+            if io.lateness_ns <= self.late_wake_ns:
+                self.missed_on_time += 1
             q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
             if self.missed == 1 or self.missed % 100 == 0:
                 node = next(i for i in range(4) if not fresh[i]) + 1
@@ -517,7 +526,8 @@ class Tick:
         if reason == Reason.NONE:
             if _FAULT in ds or _FAULT_REACTION in ds:
                 reason = Reason.DRIVE_FAULT
-            elif self.missed > self.safety.max_missed_feedback:
+            elif (self.missed_on_time > self.safety.max_missed_feedback
+                  or self.missed > self.max_stall_cycles):
                 reason = Reason.FEEDBACK_LOST
             elif self.initialised and not dk_ok:
                 reason = Reason.DK_FAILURE
@@ -615,6 +625,7 @@ class Tick:
         io.reason = int(self.reason)
         io.request = int(request)
         io.missed = self.missed
+        io.missed_on_time = self.missed_on_time
         io.q1M_dot[:] = qdot
         io.tau_cmd[:] = tau
         io.x_est[:] = self.x
