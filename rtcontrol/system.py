@@ -129,12 +129,19 @@ class System:
             self.master = DriveMaster(self.bus, app.bus, app.robot, self.bus_info)
             self.startup_report = self.master.startup()
             barrier = None
+            emu = self.emulator
             if self.lockstep:
-                emu = self.emulator
-
                 def barrier(k: int) -> None:
                     if not emu.wait_answered(k, 10.0):
                         raise RuntimeError(f"emulator did not answer SYNC {k} within 10 s")
+            elif emu is not None:
+                # Real time with the emulator in this process: it answers each SYNC inside the
+                # loop thread (its thread would trade the interpreter lock with the loop on every
+                # frame); the drives' response time is then the emulator's compute time.
+                emu.go_inline()
+
+                def barrier(k: int) -> None:
+                    emu.pump(k, 0.05)
             transport = self.master.transport(barrier=barrier)
             self.transport = self.wrap_transport(transport) if self.wrap_transport else transport
             self.tick = Tick(app.robot, self.controller_config)
@@ -232,6 +239,8 @@ class System:
 
     def _teardown(self, problems: list[str] | None = None) -> None:
         problems = problems if problems is not None else self.shutdown_problems
+        if self.emulator is not None:
+            self.emulator.go_threaded()   # the loop no longer serves it; the master's SDO needs it
         if self.master is not None:
             try:
                 problems.extend(self.master.shutdown())

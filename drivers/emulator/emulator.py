@@ -11,10 +11,11 @@ One thread owns one bus object: it sends the boot-up messages, serves SDO, and o
 Answering before integrating keeps the TPDO latency to the drive logic alone; the physics then
 runs while the controller computes.
 
-When SYNC stops, the mechanism stops with it: the emulator advances physics only per SYNC, so time
-without SYNC does not exist for the robot (deterministic, and what the controller's supervision
-sees is unchanged: the drives' heartbeat consumer and RPDO event timer still run on the clock and
-take the torque away). A real robot would coast for that time instead.
+The mechanism advances per SYNC. With an injected (fake) clock it advances exactly one period per
+SYNC (deterministic lockstep); in real time a SYNC that comes late first integrates the time beyond
+the period under the torques still applied (up to 50 periods), so a stalled controller's robot
+moves on as a real one would. When SYNC stops altogether the mechanism stops with it; the drives'
+heartbeat consumer and RPDO event timer still run on the clock and take the torque away.
 
 Time: an injected clock (callable returning ns, default `time.monotonic_ns`) judges the sync
 window, the event timer and the heartbeats. How a received frame is stamped (`rx_time`):
@@ -162,6 +163,10 @@ class Emulator:
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
         self._truth: TruthWriter | None = None
         self._physics_t = 0.0
+        self._inline = False
+        self._last_sync_t: int | None = None
+        self._wall_to_clock = 0
+        self._acc = 0
         # statistics
         self.frames_rx = 0
         self.frames_tx = 0
@@ -285,36 +290,21 @@ class Emulator:
     def _now(self) -> int:
         return self._clock()
 
-    def _run(self) -> None:
+    def _run(self, boot: bool = True) -> None:
         bus = self._bus
         assert bus is not None
         try:
-            t = self._now()
-            q = [float(v) for v in self.mechanism.q]
-            qd = [float(v) for v in self.mechanism.qd]
-            for i, d in enumerate(self.drives):
-                d.boot(t)
-                d.sample(q[i], qd[i])
-            self._booted.set()
-            perf = time.perf_counter_ns
-            acc = 0
-            while not self._stop.is_set():
-                msg = bus.recv(self._timeout())
-                c0 = perf()
+            if boot:
                 t = self._now()
-                self._poll(t)
-                if msg is not None:
-                    self.frames_rx += 1
-                    if self.rx_time == "timestamp":
-                        t = int(round(msg.timestamp * 1e9))
-                    k = self._sync_rx
-                    self._dispatch(msg, t)
-                    self._notify_rx()
-                    if self.period_cost_ns is not None:
-                        acc += perf() - c0
-                        if self._sync_rx != k:      # a SYNC closed the period
-                            self.period_cost_ns.append(acc)
-                            acc = 0
+                q = [float(v) for v in self.mechanism.q]
+                qd = [float(v) for v in self.mechanism.qd]
+                for i, d in enumerate(self.drives):
+                    d.boot(t)
+                    d.sample(q[i], qd[i])
+            self._booted.set()
+            self._acc = 0
+            while not self._stop.is_set():
+                self._handle(bus.recv(self._timeout()))
         except Exception as exc:  # noqa: BLE001 - reported through .error and the barrier
             log.exception("drive emulator stopped by an error")
             self.error = exc
@@ -323,6 +313,91 @@ class Emulator:
             with self._cond:
                 self._dead = True
                 self._cond.notify_all()
+
+    def _handle(self, msg: can.Message | None) -> None:
+        perf = time.perf_counter_ns
+        c0 = perf()
+        t = self._now()
+        self._poll(t)
+        if msg is not None:
+            self.frames_rx += 1
+            if self.rx_time == "timestamp":
+                t = int(round(msg.timestamp * 1e9))
+            k = self._sync_rx
+            self._dispatch(msg, t)
+            self._notify_rx()
+            if self.period_cost_ns is not None:
+                self._acc += perf() - c0
+                if self._sync_rx != k:      # a SYNC closed the period
+                    self.period_cost_ns.append(self._acc)
+                    self._acc = 0
+
+    # -- inline service (no thread of its own) ---------------------------------------------------
+    def go_inline(self) -> None:
+        """Stop the emulator's own thread: from now on `pump` serves the bus from the caller's
+        thread. In one Python process two busy threads share one interpreter lock and hand it back
+        and forth on every frame; served from the control loop's thread, the emulated drives answer
+        a SYNC in their compute time instead (used by the in-process demo in real time)."""
+        if self._thread is None:
+            raise RuntimeError("emulator not started")
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        if self.error is not None:
+            raise RuntimeError(f"emulator failed: {self.error}") from self.error
+        self._stop.clear()
+        with self._cond:
+            self._dead = False
+        # frames are handled when pumped, but as of when they were sent: python-can stamps them
+        # with the wall clock at send; this maps that onto the emulator's clock
+        self._wall_to_clock = self._now() - time.time_ns()
+        self._inline = True
+
+    def go_threaded(self) -> None:
+        """Back to the emulator's own thread after `go_inline` (e.g. to answer the master's
+        shut-down SDO once the control loop has stopped pumping)."""
+        if not self._inline or self._bus is None:
+            return
+        self.pump()
+        self._inline = False
+        self._thread = threading.Thread(target=self._run, args=(False,), name="drive-emulator",
+                                        daemon=True)
+        self._thread.start()
+
+    def pump(self, k: int | None = None, timeout: float = 1.0) -> bool:
+        """Handle the frames queued on the emulator's bus and its timers, in the caller's thread;
+        with k, go on receiving until the k-th SYNC is answered. False when it was not (timeout)."""
+        bus = self._bus
+        if bus is None or not self._inline:
+            return False
+        recv = bus.recv
+        handle = self._handle_sent
+        msg = recv(0.0)
+        while msg is not None:
+            handle(msg)
+            msg = recv(0.0)
+        if k is None or self._sync_rx >= k:
+            self._poll(self._now())
+            return k is None or self._sync_rx >= k
+        end = time.monotonic() + timeout
+        while self._sync_rx < k:
+            left = end - time.monotonic()
+            if left <= 0.0:
+                return False
+            msg = recv(left)
+            if msg is not None:
+                handle(msg)
+        self._poll(self._now())
+        return True
+
+    def _handle_sent(self, msg: can.Message) -> None:
+        """Handle a frame (inline service) at the instant it was sent: the drives' timers run up
+        to it first, as a drive on the bus would have seen them."""
+        t = int(msg.timestamp * 1e9) + self._wall_to_clock
+        self._poll(t)
+        self.frames_rx += 1
+        self._dispatch(msg, t)
+        self._notify_rx()
 
     def _timeout(self) -> float:
         if not self._realtime:
@@ -398,6 +473,16 @@ class Emulator:
                 return d.period_us * 1e-6
         return self.cfg.default_period_us * 1e-6
 
+    def _step_mechanism(self, tau: list[float], dt: float) -> None:
+        mech = self.mechanism
+        try:
+            mech.step(tau, dt)
+        except MechanismError as exc:   # a hard stop: the platform stays where it is
+            self.mechanism_errors += 1
+            self.last_mechanism_error = str(exc)
+            mech.set_state(mech.X, (0.0, 0.0, 0.0))
+        self._physics_t += dt
+
     def _on_sync(self, cob: int, data: bytes, t: int) -> None:
         perf = time.perf_counter_ns
         t0 = perf() if self.sync_cost_ns is not None else 0
@@ -405,6 +490,14 @@ class Emulator:
         drives = self.drives
         accepted = [d.sync_cob == cob and d.sync_accept(data, t) for d in drives]
         mech = self.mechanism
+        period_ns = round(self._period_s() * 1e9)
+        if self._realtime and self._last_sync_t is not None:
+            # In real time the mechanism does not wait for a late SYNC: integrate the time beyond
+            # the period (already integrated after the previous SYNC) under the same torques.
+            extra = t - self._last_sync_t - period_ns
+            if extra > period_ns // 2:
+                self._step_mechanism([d.tau_joint for d in drives], min(extra, 50 * period_ns) * 1e-9)
+        self._last_sync_t = t
         if self.faults.specs:
             self.faults.apply(k, self.by_node, t)
         # Answer first: the state at this SYNC was integrated at the end of the previous one, so
@@ -428,18 +521,10 @@ class Emulator:
             X, Xd = self._pose
             self._truth.write(k, self._physics_t, X, Xd, q, [d.tau_joint for d in drives])
         # Then the mechanism to the next SYNC under the torques just latched.
-        dt = self._period_s()
-        tau = [d.tau_joint for d in drives]
         p0 = perf()
-        try:
-            mech.step(tau, dt)
-        except MechanismError as exc:   # a hard stop: the platform stays where it is
-            self.mechanism_errors += 1
-            self.last_mechanism_error = str(exc)
-            mech.set_state(mech.X, (0.0, 0.0, 0.0))
+        self._step_mechanism([d.tau_joint for d in drives], period_ns * 1e-9)
         if self.physics_cost_ns is not None:
             self.physics_cost_ns.append(perf() - p0)
-        self._physics_t += dt
         if self.sync_cost_ns is not None:
             self.sync_cost_ns.append(perf() - t0)
         with self._cond:
