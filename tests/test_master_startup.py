@@ -205,7 +205,7 @@ def test_startup_configures_and_reads_back(channel):
             assert (v(nid, 0x60C2, 1, "<B"), v(nid, 0x60C2, 2, "<b")) == (2, -3)
             assert v(nid, 0x1400, 1, "<I") == 0x200 + nid
             assert v(nid, 0x1400, 2, "<B") == 1
-            assert v(nid, 0x1400, 5, "<H") == 20
+            assert v(nid, 0x1400, 5, "<H") == bus_dict()["timing"]["rpdo_timeout_ms"]
             assert drives.entries(nid, 0x1600, 2) == [2, 0x60400010, 0x60710010]
             assert v(nid, 0x1800, 1, "<I") == 0x180 + nid and v(nid, 0x1800, 2, "<B") == 1
             assert drives.entries(nid, 0x1A00, 3) == [3, 0x60410010, 0x60640020, 0x60770010]
