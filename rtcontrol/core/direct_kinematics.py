@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from rtcontrol.core.kinematics import TWO_PI, Kinematics, Unreachable
 from rtcontrol.core.smallmath import jt_v, null_jt
@@ -546,6 +547,7 @@ class Estimator:
         self.residual = [0.0, 0.0, 0.0, 0.0]
         self.iterations = 0
         self._q_prev = None
+        self._lin: tuple[Any, ...] | None = None
         if q1M_prev is not None:
             qp = [float(v) for v in q1M_prev]
             if len(qp) != 4 or not all(math.isfinite(v) for v in qp):
@@ -675,12 +677,28 @@ class FeedbackConsistent(Estimator):
         if qp is None:
             qp = [qm[i] - q1M_dot[i] * Ts for i in range(4)]
         x0, x1, x2 = self.x
-        q, J, M = self._linearise(x0, x1, x2, qp)
+        lin = self._lin
+        if lin is not None and lin[0] is self.x:   # linearised at this estimate by the last step
+            q, J, M = lin[1], lin[2], lin[3]
+        else:
+            q, J, M = self._linearise(x0, x1, x2, qp)
         K = self.K
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
         xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
-        return self._commit([x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts],
-                            xd, e, J, M, qm, 1)
+        x = [x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts]
+        # The next step needs q1(x_k), J1(x_k) (unwrapped towards q1M(t_k)): compute them now, so
+        # a caller gets the residual and J1 at the current estimate for free (`at_estimate`).
+        nq, nJ, nM = self._linearise(x[0], x[1], x[2], qm) if all(map(math.isfinite, x)) else (q, J, M)
+        out = self._commit(x, xd, e, J, M, qm, 1)
+        self._lin = (self.x, nq, nJ, nM)
+        return out
+
+    def at_estimate(self) -> tuple[list[float], list[list[float]]] | None:
+        """(q1(x_k), J1(x_k)) at the current estimate, computed by the last step (None before)."""
+        lin = self._lin
+        if lin is None or lin[0] is not self.x:
+            return None
+        return lin[1], lin[2]
 
 
 class FeedbackGaussNewton(Estimator):

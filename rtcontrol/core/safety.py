@@ -60,8 +60,9 @@ def check_pose(lim: SafetyLimits, x: Sequence[float]) -> int:
     return 0
 
 
-def check_conditioning(lim: SafetyLimits, min_abs_sin: float, sigma_min: float) -> int:
-    if min_abs_sin < lim.min_leg_singularity or sigma_min < lim.min_jacobian_sigma:
+def check_conditioning(lim: SafetyLimits, min_abs_sin: float, sigma_ok: bool) -> int:
+    """sigma_ok: sigma_min(J1) >= limits.min_jacobian_sigma (smallmath.sigma_min_at_least43)."""
+    if min_abs_sin < lim.min_leg_singularity or not sigma_ok:
         return SINGULARITY
     return 0
 

@@ -118,3 +118,20 @@ def sym3_min_eig(A: Mat33) -> float:
 def sigma_min43(J: Mat43) -> float:
     """Smallest singular value of a 4x3 matrix."""
     return math.sqrt(max(0.0, sym3_min_eig(jtj(J))))
+
+
+def sigma_min_at_least43(J: Mat43, t: float) -> bool:
+    """sigma_min(J) >= t without an eigenvalue solve: J^T J - t^2 I must be positive
+    semi-definite, i.e. (Sylvester) its leading principal minors are >= 0 ... checked as > 0 on
+    the 1x1 and 2x2 minors and >= 0 on the determinant."""
+    A = jtj(J)
+    t2 = t * t
+    a, b, c = A[0][0] - t2, A[0][1], A[0][2]
+    d, e = A[1][1] - t2, A[1][2]
+    f = A[2][2] - t2
+    if a <= 0.0:
+        return False
+    m2 = a * d - b * b
+    if m2 <= 0.0:
+        return False
+    return a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c) >= 0.0

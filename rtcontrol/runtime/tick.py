@@ -28,7 +28,7 @@ from rtcontrol.core.distribution import distribute
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
-from rtcontrol.core.smallmath import null_jt, sigma_min43
+from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import EventCode, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
@@ -175,6 +175,8 @@ class Tick:
         self.rad_per_count = params.drive.rad_per_count
         self.estimator = make_estimator(cfg.estimator, self.kin, cfg.estimator_gain, self.Ts,
                                         list(params.home))
+        # q1(x), J1(x) at the current estimate when the estimator computes them anyway
+        self._at_estimate = getattr(self.estimator, "at_estimate", None)
         s = cfg.safety
         lim = params.limits
         self.safety = safety.SafetyLimits(
@@ -493,7 +495,8 @@ class Tick:
         if self.initialised and dk_ok:
             x = self.x
             try:
-                q_model, J1 = self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
+                lin = self._at_estimate() if self._at_estimate is not None else None
+                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
                 residual = [q_used[i] - q_model[i] for i in range(4)]
                 n = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
@@ -547,7 +550,7 @@ class Tick:
                 r = safety.check_pose(self.safety, self.x)
             if not r:
                 r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
-                                              sigma_min43(J1))
+                                              sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, qdot, self.xd)
             if r:
