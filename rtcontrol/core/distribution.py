@@ -73,9 +73,10 @@ def max_scale(tau0: Sequence[float], n: Sequence[float], limit: float) -> float:
 
 
 def distribute(J1: Sequence[Sequence[float]], F: Sequence[float], preload: float,
-               limit: float) -> Distribution:
-    """Torques for wrench F with the preload target `preload`, inside |tau_i| <= limit."""
-    n = null_jt(J1)
+               limit: float, null: list[float] | None = None) -> Distribution:
+    """Torques for wrench F with the preload target `preload`, inside |tau_i| <= limit.
+    `null`: the unit null vector of J1^T when the caller has it already (smallmath.null_jt)."""
+    n = null if null is not None else null_jt(J1)
     tau0 = min_norm43(J1, F)
     lo, hi = preload_interval(tau0, n, limit)
     scale = 1.0

@@ -492,13 +492,14 @@ class Tick:
         residual = [0.0] * 4
         residual_n = 0.0
         J1: list[list[float]] | None = None
+        n_null: list[float] | None = None
         if self.initialised and dk_ok:
             x = self.x
             try:
                 lin = self._at_estimate() if self._at_estimate is not None else None
                 q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
                 residual = [q_used[i] - q_model[i] for i in range(4)]
-                n = null_jt(J1)
+                n = n_null = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
             except (Unreachable, ZeroDivisionError, ValueError):
@@ -590,7 +591,7 @@ class Tick:
                     else:
                         rx, rxd, rxdd = ref_x, ref_xd, ref_xdd
                     wrench = self.controller.update(x_c, xd_c, rx, rxd, rxdd)
-                    d = distribute(J1, wrench, self.cfg.preload, self.limit)
+                    d = distribute(J1, wrench, self.cfg.preload, self.limit, n_null)
                     tau, preload, scale, saturated = d.tau, d.preload, d.scale, d.saturated
                     if scale != 1.0:
                         wrench = [w * scale for w in wrench]
