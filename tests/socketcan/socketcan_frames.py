@@ -8,8 +8,10 @@ Byte layouts (design.md section 3, little-endian, CiA 301 / CiA 402):
   NMT    0x000     2 bytes: command, node (0 = all)
   heartbeat 0x700+n  1 byte: NMT state (0x00 boot-up, 0x04 stopped, 0x05 operational, 0x7F pre-operational)
 
-The cycle check tells frames apart by the order the kernel delivered them (vcan has a single
-queue, so candump sees the true bus order) and never by their timestamps.
+Order: frames are put in the order of their kernel timestamps (taken when a frame enters the
+stack, i.e. when it is sent on vcan). The order of delivery to one socket is not enough: on a
+multi-CPU machine a drive's answer, sent from another CPU, can reach candump's socket before the
+SYNC it answers. Timestamps only order frames here; no check measures a time.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ _LINE = re.compile(r"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(
 
 @dataclass(frozen=True)
 class Frame:
-    index: int            # position in the capture
-    t: float              # candump's timestamp (kept for messages only)
+    index: int            # line in the capture (delivery order to candump)
+    t: float              # kernel timestamp: orders frames, never judged as a time
     can_id: int
     extended: bool
     remote: bool
@@ -81,6 +83,7 @@ def parse_candump(text: str) -> Capture:
         else:
             data = bytes.fromhex(body)
             frames.append(Frame(len(frames), float(t), int(ident, 16), extended, False, len(data), data))
+    frames.sort(key=lambda f: (f.t, f.index))
     return Capture(frames, drops)
 
 
@@ -199,7 +202,7 @@ def check_cycles(capture: Capture, nodes: tuple[int, ...], overflow: int,
     sequence); the last cycle before it may be cut short.
     """
     assert not capture.drops, f"candump lost frames: {capture.drops}"
-    _, cycles = split_cycles(capture.frames[:end])
+    _, cycles = split_cycles([f for f in capture.frames if end is None or f.index < end])
     check_sync_counters(cycles, overflow)
     tpdo1: dict[int, list[tuple[int, Tpdo1]]] = {n: [] for n in nodes}
     rpdo1: dict[int, list[tuple[int, Rpdo1]]] = {n: [] for n in nodes}

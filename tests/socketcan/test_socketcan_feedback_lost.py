@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import os
 import signal
+import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
 from socketcan_frames import Capture, check_cycles, is_enable_operation
-from socketcan_rig import NODES, SYNC_OVERFLOW, LogContents, RigRun
+from socketcan_rig import NODES, PROFILE, SYNC_OVERFLOW, LogContents, RigRun
 
 pytestmark = pytest.mark.socketcan
 
@@ -76,19 +77,33 @@ def test_controller_stops_with_feedback_lost(killed: KillRun) -> None:
     assert killed.daemon_rc == 0, f"daemon exit {killed.daemon_rc}\n{killed.rig.describe()}"
 
 
+def _profile_limit_cycles() -> int:
+    """Cycles the loop bridges missing feedback before it stops: max_missed_feedback for frames
+    missing while the loop woke on time, max_stall_s / period when it woke late (design.md 4)."""
+    cfg = tomllib.loads((PROFILE / "controller.toml").read_text())
+    period = cfg["loop"]["period_s"]
+    safety = cfg["safety"]
+    return max(safety["max_missed_feedback"], round(safety["max_stall_s"] / period))
+
+
 def test_bus_shows_the_answers_stop_and_the_controller_disable(killed: KillRun) -> None:
     assert killed.capture is not None
     report = check_cycles(killed.capture, NODES, SYNC_OVERFLOW, emulator_killed=True,
                           end=killed.sigterm_mark)
     last_answer = max(k for n in NODES for k, _ in report.tpdo1[n])
     assert last_answer < len(report.cycles) - 3, "the drives went on answering"
+    limit = _profile_limit_cycles()
     for n in NODES:
-        assert any(is_enable_operation(r.controlword) for _, r in report.rpdo1[n]), f"node {n} never enabled"
-        # After the drives went silent: no more 'enable operation' and no torque, to the end.
-        tail = [r for k, r in report.rpdo1[n] if k > last_answer + 3]
-        assert tail, f"node {n}: no RPDO1 after the emulator died"
-        assert all(not is_enable_operation(r.controlword) and r.target_torque == 0 for r in tail), [
-            (hex(r.controlword), r.target_torque) for r in tail]
+        rpdo = report.rpdo1[n]
+        assert any(is_enable_operation(r.controlword) for _, r in rpdo), f"node {n} never enabled"
+        # The last cycle with 'enable operation' comes within the bridging limit (+1 for the stop
+        # cycle, +1 for an answer that came after the deadline); from then on to SIGTERM no
+        # enable and no torque.
+        last_enabled = max(k for k, r in rpdo if is_enable_operation(r.controlword))
+        assert last_enabled <= last_answer + limit + 2, (n, last_answer, last_enabled, limit)
+        tail = [r for k, r in rpdo if k > last_enabled]
+        assert tail, f"node {n}: no RPDO1 after the stop"
+        assert all(r.target_torque == 0 for r in tail), [(hex(r.controlword), r.target_torque) for r in tail]
 
 
 def test_mcap_log_is_complete(killed: KillRun) -> None:

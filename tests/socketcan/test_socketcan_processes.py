@@ -134,8 +134,8 @@ def test_every_cycle_carries_sync_four_tpdo1_four_rpdo1_and_heartbeats(run: Norm
 
     # NMT start (0x01) for each node (or all, node 0) before that node's first TPDO1.
     for n in NODES:
-        first_tpdo = cycles[report.first_answered[n]].sync.index
-        starts = [f for f in capture.frames[:first_tpdo]
+        first_sync = cycles[report.first_answered[n]].sync
+        starts = [f for f in capture.frames[:capture.frames.index(first_sync)]
                   if f.is_std(NMT_ID, 2) and f.data[0] == 0x01 and f.data[1] in (0, n)]
         assert starts, f"node {n}: no NMT start before its first TPDO1"
 
@@ -228,7 +228,7 @@ def test_foreign_frames_are_ignored_and_counted(run: NormalRun) -> None:
     # frames of others after the loop started that pass the kernel filter and are not well-formed
     # drive frames.
     _, cycles = split_cycles(frames)
-    start = cycles[0].sync.index
+    start = frames.index(cycles[0].sync)
     expected = sum(1 for f in frames[start:]
                    if not controller_sent(f, NODES, CONTROLLER_ID) and passes_drive_filter(f, NODES)
                    and not is_drive_frame(f, NODES))
