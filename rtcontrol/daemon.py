@@ -250,6 +250,14 @@ class Daemon:
         if command in OPERATOR_COMMANDS:
             if argument:
                 return f"error '{command}' takes no argument"
+            if command == "start":
+                # the move to the trajectory's start is planned and checked here, not in the loop
+                from rtcontrol.core.validate import ConfigError
+
+                try:
+                    return self._submit("START", self.system.start_arg())
+                except ConfigError as exc:
+                    return f"error {_one_line(exc)}"
             return self._submit(command.upper(), None)
         if command == "load":
             return self._load(argument)

@@ -6,7 +6,7 @@
     system.start()                 # bus up, drives configured (not enabled), log open, loop running
     system.loop.submit(Command.ENABLE)
     system.loop.submit(Command.LOAD, system.load_trajectory("configs/trajectories/x.toml"))
-    system.loop.submit(Command.START)
+    system.loop.submit(Command.START, system.start_arg())   # with the checked move to the start
     ...
     system.shutdown()              # staged safe stop, drives off, log closed
 
@@ -17,6 +17,7 @@ the monotonic clock by a fake one, so runs do not depend on the machine's timing
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -212,6 +213,33 @@ class System:
         ref_table(traj)
         text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
         return traj, text_id
+
+    def start_arg(self) -> Any:
+        """What `loop.submit(Command.START, ...)` takes: the move from the held pose to the loaded
+        trajectory's start, planned and checked here (off the loop thread), or None when the
+        robot already holds the start pose. Raises ConfigError when the move is not feasible."""
+        from rtcontrol.core.dynamics import Dynamics  # noqa: PLC0415
+        from rtcontrol.core.kinematics import Kinematics  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import check_trajectory, format_violations  # noqa: PLC0415
+
+        tick, loop = self.tick, self.loop
+        if tick is None or loop is None or tick.loaded is None:
+            return None
+        hold = list(loop.io.x_hold)
+        start = [float(v) for v in tick.loaded.start]
+        s = self.controller_config.safety
+        if not all(math.isfinite(v) for v in hold):
+            return None
+        if (math.hypot(start[0] - hold[0], start[1] - hold[1]) <= s.start_tolerance
+                and abs(start[2] - hold[2]) <= s.start_tolerance_psi):
+            return None
+        move = tick.plan_move(hold, start)
+        kin = Kinematics(self.app.robot)
+        violations = check_trajectory(move, kin, Dynamics(self.app.robot, kin), self.app.robot)
+        if violations:
+            raise ConfigError("move to start", format_violations(violations, "move to the start pose"))
+        ref_table(move)
+        return move
 
     def wait_finished(self, timeout: float | None = None) -> bool:
         if self.thread is None:

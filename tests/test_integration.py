@@ -52,15 +52,15 @@ def run(tmp_path, *, controller=None, faults=(), trajectory=PAPER, stop_after=No
     try:
         _wait(system, lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est), 30)
         traj = system.load_trajectory(trajectory)
-        assert system.loop.submit(Command.ENABLE)[0]
+        assert system.loop.submit(Command.ENABLE, timeout=30)[0]
         _wait(system, lambda io: io.state == State.HOLDING, 30)
-        assert system.loop.submit(Command.LOAD, traj)[0]
-        assert system.loop.submit(Command.START)[0]
+        assert system.loop.submit(Command.LOAD, traj, timeout=30)[0]
+        assert system.loop.submit(Command.START, system.start_arg(), timeout=30)[0]
         _wait(system, lambda io: io.state == State.MOVING, 30)
         _wait(system, lambda io: io.state in (State.HOLDING, State.SAFE_STOPPED)
               or (stop_after is not None and io.cycle >= stop_after))
         if system.loop.io.state == State.HOLDING:
-            assert system.loop.submit(Command.DISABLE)[0]
+            assert system.loop.submit(Command.DISABLE, timeout=30)[0]
             _wait(system, lambda io: io.state == State.IDLE, 30)
         else:
             _wait(system, lambda io: io.state == State.SAFE_STOPPED, 30)
@@ -138,7 +138,7 @@ def test_preload_as_configured(tmp_path):
     system.start()
     try:
         _wait(system, lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est), 30)
-        assert system.loop.submit(Command.ENABLE)[0]
+        assert system.loop.submit(Command.ENABLE, timeout=30)[0]
         _wait(system, lambda io: io.state == State.HOLDING and io.state_cycles > 200, 30)
         io = system.loop.io
         J = np.array(KIN.jacobian(*io.x_est))

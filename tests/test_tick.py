@@ -56,6 +56,8 @@ def simulate(n, script, traj=None, fault=None):
         cmd = script.get(k, 0)
         if cmd == Command.LOAD:
             tick.pending_load = traj
+        elif cmd == Command.START and tick.loaded is not None:
+            tick.pending_start = tick.plan_move(tick.x_hold, tick.loaded.start)
         fresh, flags, late = (1, 1, 1, 1), 0, 0
         if fault is not None:
             fresh, flags, *rest = fault(k)
@@ -84,14 +86,15 @@ def run():
 
 
 def _replay(recs, traj, start=0):
+    """A fresh tick fed the logged inputs (the LOAD replays the same trajectory)."""
     tick = Tick(APP.robot, APP.controller)
-    tick.loaded = traj
+    tick.rerun_trajectory = traj
     if start:
+        if recs[start - 1]["traj_phase"]:
+            tick.loaded = traj   # what replay's rebuild from the log's trajectory text does
         tick.restore(recs[start - 1])
     out = []
     for rec in recs[start:]:
-        if rec["command"] == Command.LOAD:
-            tick.pending_load = traj
         io = tick.rerun_step(rec)
         out.append(io_to_record(io))
     return np.array(out)
@@ -196,3 +199,98 @@ def test_misses_during_a_stall_are_bridged_until_the_stall_limit():
     _, recs = simulate(400, {3: Command.ENABLE}, None, stall)
     stop = int(np.flatnonzero(recs["reason"] != 0)[0]) + 1
     assert recs["reason"][stop - 1] == Reason.FEEDBACK_LOST and stop == 300 + limit
+
+
+def _drive(tick, mech, states, k, cmd=0, fresh=(1, 1, 1, 1), flags=0, late=0, arg=None):
+    io = TickIO()
+    if cmd == Command.LOAD:
+        tick.pending_load = arg
+    _inputs(io, k, mech, states, cmd, fresh, flags)
+    io.lateness_ns = late
+    tick.step(io)
+    return io
+
+
+def test_enable_right_after_reset_is_refused_and_supervision_stays_on():
+    tick = Tick(APP.robot, APP.controller)
+    mech = Mechanism(APP.robot, APP.robot.home)
+    off = [DriveState.SWITCH_ON_DISABLED] * 4
+    on = [DriveState.OPERATION_ENABLED] * 4
+    _drive(tick, mech, off, 1)
+    _drive(tick, mech, off, 2, Command.ENABLE)
+    _drive(tick, mech, on, 3)
+    io = _drive(tick, mech, on, 4, flags=int(Flag.EMCY))
+    assert io.reason == Reason.EMCY_FAULT
+    k = 5
+    while tick.state != State.SAFE_STOPPED:
+        _drive(tick, mech, off, k)
+        k += 1
+    io = _drive(tick, mech, off, k, Command.RESET)
+    assert tick.reply[0] and io.request == DriveRequest.FAULT_RESET
+    _drive(tick, mech, off, k + 1, Command.ENABLE)
+    assert not tick.reply[0] and "reset" in tick.reply[1]
+    k += 2
+    while tick._resetting:
+        _drive(tick, mech, off, k)
+        k += 1
+    _drive(tick, mech, off, k, Command.ENABLE)
+    assert tick.reply[0]
+    _drive(tick, mech, on, k + 1)
+    io = _drive(tick, mech, on, k + 2, flags=int(Flag.HEARTBEAT))
+    assert io.reason == Reason.HEARTBEAT_LOST and io.request == DriveRequest.QUICK_STOP
+
+
+def test_load_refused_while_paused_and_first_reason_kept():
+    traj = load_trajectory(LINE_ARC, TS)
+    tick, recs = simulate(300, {3: Command.ENABLE, 10: Command.LOAD, 12: Command.START,
+                                200: Command.PAUSE}, traj)
+    assert recs["state"][-1] == State.PAUSED
+    mech = Mechanism(APP.robot, recs["x_true"][-1] if np.isfinite(recs["x_true"][-1]).all()
+                     else APP.robot.home)
+    on = [DriveState.OPERATION_ENABLED] * 4
+    _drive(tick, mech, on, 301, Command.LOAD, arg=traj)
+    assert not tick.reply[0]
+    # a valid-feedback fault brakes; a later one does not replace the reason
+    tick._safe_stop(Reason.FOLLOWING_ERROR)
+    tick._safe_stop(Reason.SIGNAL)
+    assert tick.reason == Reason.FOLLOWING_ERROR and tick.state == State.STOPPING and not tick.quick
+    tick._safe_stop(Reason.FEEDBACK_LOST)          # but an untrusted feedback escalates
+    assert tick.reason == Reason.FOLLOWING_ERROR and tick.quick and tick.state == State.DISABLING
+
+
+def test_disable_during_enabling_never_enables():
+    tick = Tick(APP.robot, APP.controller)
+    mech = Mechanism(APP.robot, APP.robot.home)
+    off = [DriveState.SWITCH_ON_DISABLED] * 4
+    _drive(tick, mech, off, 1)
+    _drive(tick, mech, off, 2, Command.ENABLE)
+    on = [DriveState.SWITCHED_ON] * 4
+    _drive(tick, mech, on, 3, Command.DISABLE)
+    for k in range(4, 20):
+        io = _drive(tick, mech, on, k)
+        assert io.request != DriveRequest.ENABLE and io.tau_cmd == [0.0] * 4
+
+
+def test_restore_from_every_record_with_misses_faults_and_reset():
+    """Every record restores the tick exactly, also in the cycles around missing frames, a
+    fault, the stop and the reset."""
+    traj = load_trajectory(LINE_ARC, TS)
+
+    def fault(k):
+        if 120 <= k < 122:
+            return (1, 0, 1, 1), 0
+        if 300 <= k < 304:
+            return (1, 1, 1, 1), int(Flag.EMCY)
+        return (1, 1, 1, 1), 0
+
+    script = {3: Command.ENABLE, 10: Command.LOAD, 12: Command.START, 360: Command.RESET}
+    _, recs = simulate(420, script, traj, fault)
+    assert Reason.EMCY_FAULT in recs["reason"] and State.SAFE_STOPPED in recs["state"]
+    for k in range(1, len(recs)):
+        tick = Tick(APP.robot, APP.controller)
+        tick.rerun_trajectory = traj
+        if (recs["command"][:k] == Command.LOAD).any():
+            tick.loaded = traj
+        tick.restore(recs[k - 1])
+        io = tick.rerun_step(recs[k])
+        _same(recs[k:k + 1], np.array([io_to_record(io)]))

@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         _submit(system, Command.ENABLE)
         _wait(system, lambda io: io.state == State.HOLDING, 20.0, "enable")
         _submit(system, Command.LOAD, traj)
-        _submit(system, Command.START)
+        _submit(system, Command.START, system.start_arg())
         _wait(system, lambda io: io.state == State.MOVING, 5.0, "start")
         _wait(system, lambda io: io.state == State.HOLDING, args.timeout, "trajectory")
         time.sleep(0.2)  # a moment of holding at the end, in the log

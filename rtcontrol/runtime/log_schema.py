@@ -46,11 +46,12 @@ KEY_FIELDS = ("cycle", "t_ns")
 _CHANNEL_FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "/cycle": ("Cycle", ("wall_ns", "lateness_ns", "phase_ns", "overruns", "skipped", "compute_ns",
                          "command", "fault_flags", "state", "reason", "request", "missed",
-                         "state_cycles", "sat_cycles")),
+                         "missed_on_time", "state_cycles", "sat_cycles", "initialised", "resetting",
+                         "startup_retry", "quick", "shutdown")),
     "/drives": ("Drives", ("counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                            "statusword", "controlword", "fresh", "drive_state")),
     "/estimate": ("Estimate", ("x_est", "xd_est", "residual", "residual_n", "dk_iterations",
-                               "dk_error")),
+                               "dk_error", "q_used")),
     "/reference": ("Reference", ("traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
                                  "x_hold")),
     "/control": ("Control", ("err", "wrench", "preload", "saturated", "scale")),
@@ -104,6 +105,13 @@ _FIELD_DOC = {
     "x_hold": "pose held when not moving (m, m, rad)",
     "state_cycles": "cycles spent in the current state",
     "sat_cycles": "consecutive cycles with saturated torques",
+    "missed_on_time": "of the consecutive misses, those in cycles the loop woke on time",
+    "q_used": "drive angles the estimator used, predicted where a frame was missing (rad)",
+    "initialised": "1 once a start-up pose was found since the last reset",
+    "resetting": "cycles left of the fault-reset hold",
+    "startup_retry": "cycles until the next start-up pose attempt",
+    "quick": "1 when the stop in progress is a quick stop",
+    "shutdown": "1 once a shutdown was requested",
 }
 
 

@@ -194,7 +194,9 @@ class Loop:
         self._stop = threading.Event()
         self.running = False
         self.exit_reason: str = ""
-        self.stall_hook: Any = None          # test hook: run once in the loop thread
+        self.stall_hook: Any = None
+        self._tx_seen = 0
+        self._tx_burst = 0.0          # test hook: run once in the loop thread
 
     # -- other threads ------------------------------------------------------------------------
     def submit(self, command: Command, arg: Any = None, timeout: float = 2.0) -> tuple[bool, str]:
@@ -234,8 +236,20 @@ class Loop:
         self.running = True
         try:
             self._run()
+        except BaseException:
+            # whatever broke, the drives must not keep the last torque: zero it and quick-stop
+            try:
+                self.transport.send([0.0] * 4, DriveRequest.QUICK_STOP, self.fb)
+            except Exception:  # noqa: BLE001 - the drives' own supervision is the backstop
+                pass
+            raise
         finally:
             self.running = False
+            with self._lock:
+                while self._pending:
+                    p = self._pending.popleft()
+                    p.reply = (False, "control loop stopped")
+                    p.done.set()
 
     def _run(self) -> None:
         clock, tick, tr, io, fb = self.clock, self.tick, self.transport, self.io, self.fb
@@ -249,7 +263,6 @@ class Loop:
             late = wake - next_t
             if late >= period:
                 skip = late // period
-                self.overruns += 1
                 self.skipped += skip
                 next_t += skip * period
                 self.recent_events.append((self.cycles + 1, Level.WARNING, EventCode.OVERRUN, 0, int(skip)))
@@ -280,7 +293,11 @@ class Loop:
                 flags |= Flag.HEARTBEAT
             if fb.bus_off:
                 flags |= Flag.BUS_OFF
-            if fb.tx_errors > 3:
+            # transmit errors: a burst (more than 3 within about 100 cycles), not a lifetime total
+            new_tx = fb.tx_errors - self._tx_seen
+            self._tx_seen = fb.tx_errors
+            self._tx_burst = self._tx_burst * 0.99 + new_tx
+            if self._tx_burst > 3.0:
                 flags |= Flag.TX_ERRORS
             if fb.enable_failed:
                 flags |= Flag.ENABLE_FAILED
@@ -298,6 +315,8 @@ class Loop:
                     tick.pending_load = pending.arg[0]
                     if rec is not None and pending.arg[1]:
                         rec.mark_text(pending.arg[1], cyc, next_t)
+                elif pending.command == Command.START:
+                    tick.pending_start = pending.arg   # the checked move to the start, or None
             tick.step(io)
             p3 = perf()
             if pending is not None:
@@ -335,6 +354,8 @@ class Loop:
                 hook, self.stall_hook = self.stall_hook, None
                 hook()
             next_t += period
+            if clock.now_ns() > next_t:
+                self.overruns += 1   # this cycle's work ran past the next deadline
         # answer anything still waiting so no caller hangs
         with self._lock:
             while self._pending:

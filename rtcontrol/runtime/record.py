@@ -72,6 +72,12 @@ RECORD_DTYPE = np.dtype([
     ("state_cycles", "<u4"),      # cycles spent in the current state
     ("sat_cycles", "<u4"),        # consecutive cycles with saturated torques
     ("missed_on_time", "<u2"),    # of the consecutive misses, those in cycles the loop woke on time
+    ("q_used", "<f8", (4,)),      # drive angles the estimator used (predicted where a frame was missing)
+    ("initialised", "u1"),        # a start-up pose has been found since the last reset
+    ("resetting", "<u2"),         # cycles left of the fault-reset hold
+    ("startup_retry", "<i2"),     # cycles until the next start-up pose attempt
+    ("quick", "u1"),              # the stop in progress is a quick stop (feedback not trusted)
+    ("shutdown", "u1"),           # a shutdown was requested
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -90,7 +96,8 @@ INPUT_FIELDS = ("cycle", "t_ns", "lateness_ns", "command", "q1M", "tau_actual", 
 OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "x_est", "xd_est",
                  "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
-                 "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time")
+                 "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time", "q_used",
+                 "initialised", "resetting", "startup_retry", "quick", "shutdown")
 
 
 def _build_io_class() -> tuple[Any, struct.Struct, Any, Any]:

@@ -76,7 +76,8 @@ _F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
 _NAN3 = (math.nan, math.nan, math.nan)
 ENABLE_TIMEOUT_S = 2.0
 DISABLE_TIMEOUT_S = 1.0
-RESET_CYCLES = 5
+RESET_MIN_CYCLES = 5          # fault reset (bit 7) is held at least this long ...
+RESET_MAX_S = 1.0             # ... and at most this long, or until no drive is in FAULT
 STARTUP_RETRY_CYCLES = 250
 
 
@@ -153,6 +154,11 @@ def ref_table(traj: Any) -> RefTable:
         except AttributeError:
             pass
     return table
+
+
+def _near(a: Any, b: Any, tol: float, tol_psi: float) -> bool:
+    return (math.hypot(float(a[0]) - float(b[0]), float(a[1]) - float(b[1])) <= tol
+            and abs(float(a[2]) - float(b[2])) <= tol_psi)
 
 
 def _restore_estimator(est: Any, x: list[float], q_prev: list[float]) -> None:
@@ -235,6 +241,8 @@ class Tick:
         self.sat_cycles = 0
         self.shutdown = False
         self.startup_retry = 0
+        self.quick = False
+        self._resetting = 0
 
     def restore(self, rec: Any) -> None:
         """Continue from a logged cycle (a TickIO or a numpy record of RECORD_DTYPE)."""
@@ -242,11 +250,14 @@ class Tick:
 
         io = rec if isinstance(rec, TickIO) else record_to_io(rec)
         self.t_prev_ns = int(io.t_ns)
-        self.q_prev = list(io.q1M)
+        self.q_prev = list(io.q_used)
         self.qd_prev = list(io.q1M_dot)
         self.x = list(io.x_est)
         self.xd = list(io.xd_est)
-        self.initialised = all(math.isfinite(v) for v in self.x)
+        self.initialised = bool(io.initialised) and all(math.isfinite(v) for v in self.x)
+        self._resetting = int(io.resetting)
+        self.startup_retry = int(io.startup_retry)
+        self.quick = bool(io.quick)
         if self.initialised:
             _restore_estimator(self.estimator, self.x, self.q_prev)
         self.tau_prev = list(io.tau_cmd)
@@ -260,9 +271,9 @@ class Tick:
         self.x_hold = list(io.x_hold)
         self.state_cycles = int(io.state_cycles)
         self.sat_cycles = int(io.sat_cycles)
-        self.shutdown = self.reason == Reason.SIGNAL
+        self.shutdown = bool(io.shutdown)
         if self.traj_phase == 1 and self.loaded is not None:
-            self.move = ref_table(self._plan_move(self.x_hold, self.loaded.start))
+            self.move = ref_table(self.plan_move(self.x_hold, self.loaded.start))
             self._set_rate_slope(self.move)
         elif self.traj_phase == 2 and self.loaded is not None:
             self.active = ref_table(self.loaded)
@@ -284,29 +295,33 @@ class Tick:
             self._event(Level.INFO, EventCode.STATE_CHANGE, 0, int(state))
 
     def _safe_stop(self, reason: Reason) -> None:
-        if self.reason != Reason.NONE and self.state in (State.DISABLING, State.SAFE_STOPPED):
-            return  # already stopping for a reason; keep the first
-        if self.state in (State.IDLE, State.SAFE_STOPPED):
-            if self.reason == Reason.NONE or reason == Reason.SIGNAL:
-                self.reason = reason
-                self._event(Level.ERROR if reason != Reason.SIGNAL else Level.INFO,
-                            EventCode.SAFE_STOP, 0, int(reason))
-            if self.state == State.IDLE and reason != Reason.SIGNAL:
-                self._enter(State.SAFE_STOPPED)
-            elif reason == Reason.SIGNAL:
-                self._enter(State.SAFE_STOPPED)
+        """Start a staged stop for `reason`. The first reason is kept; a later one can only make
+        it a quick stop (feedback no longer trusted)."""
+        quick = int(reason) in QUICK_STOP_REASONS
+        st = self.state
+        if self.reason != Reason.NONE:
+            if quick and not self.quick and st in (State.STOPPING, State.DISABLING):
+                self.quick = True
+                self._event(Level.ERROR, EventCode.SAFE_STOP, 0, int(reason))
+                self._enter(State.DISABLING)
             return
         self.reason = reason
-        self._event(Level.ERROR if reason not in (Reason.SIGNAL,) else Level.INFO,
-                    EventCode.SAFE_STOP, 0, int(reason))
-        if reason in QUICK_STOP_REASONS or self.state == State.ENABLING:
+        self._event(Level.INFO if reason == Reason.SIGNAL else Level.ERROR, EventCode.SAFE_STOP, 0,
+                    int(reason))
+        if st in (State.IDLE, State.SAFE_STOPPED):
+            self._enter(State.SAFE_STOPPED)
+            return
+        # drives only partly enabled: no controlled braking possible, quick stop them
+        self.quick = quick or st == State.ENABLING
+        if self.quick:
             self._enter(State.DISABLING)
-        elif self.state in (State.MOVING, State.PAUSED, State.HOLDING):
+        elif st in (State.MOVING, State.PAUSED, State.HOLDING):
             self._enter(State.STOPPING)
-        elif self.state == State.STOPPING:
-            pass
+        # STOPPING / DISABLING (operator stop or disable in progress) carry on with the reason now
 
-    def _plan_move(self, x_from: list[float], x_to: Any) -> Any:
+    def plan_move(self, x_from: Any, x_to: Any) -> Any:
+        """The move to a trajectory's start (planned off the loop thread, and checked, by whoever
+        submits START; the tick only verifies it fits)."""
         from rtcontrol.core.trajectory import plan_point_to_point  # noqa: PLC0415
 
         return plan_point_to_point(list(x_from), [float(v) for v in x_to], self.Ts,
@@ -357,15 +372,17 @@ class Tick:
             self.pending_load = None
             if traj is None:
                 return False, "no trajectory given"
-            if st in (State.MOVING, State.STOPPING, State.DISABLING, State.ENABLING):
-                return False, f"cannot load while {st.name}"
+            if st not in (State.IDLE, State.HOLDING, State.SAFE_STOPPED):
+                return False, f"load needs IDLE, HOLDING or SAFE_STOPPED, state is {st.name}"
             self.loaded = traj
             ref_table(traj)
             return True, f"trajectory loaded ({traj.duration:.3f} s)"
         if cmd == Command.ENABLE:
             if st != State.IDLE:
                 return False, f"enable needs IDLE, state is {st.name}"
-            if not self.initialised:
+            if self._resetting:
+                return False, "fault reset in progress"
+            if not self.initialised or not self._dk_ok_now:
                 return False, "no valid start-up pose from the encoders"
             if not all(io.fresh):
                 return False, "feedback from all four drives is required"
@@ -386,11 +403,19 @@ class Tick:
             if self.loaded is None:
                 return False, "no trajectory loaded"
             start = [float(v) for v in self.loaded.start]
-            d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
-            dpsi = abs(start[2] - self.x_hold[2])
             s = self.cfg.safety
-            if d > s.start_tolerance or dpsi > s.start_tolerance_psi:
-                self.move = ref_table(self._plan_move(self.x_hold, start))
+            move = self.pending_start
+            self.pending_start = None
+            if not _near(start, self.x_hold, s.start_tolerance, s.start_tolerance_psi):
+                if move is None:
+                    d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
+                    return False, (f"the trajectory starts {d * 1e3:.1f} mm / "
+                                   f"{abs(start[2] - self.x_hold[2]):.3f} rad from the held pose "
+                                   "and no checked move to its start was given")
+                if not (_near(move.start, self.x_hold, s.start_tolerance, s.start_tolerance_psi)
+                        and _near(move.end, start, 1e-9, 1e-9)):
+                    return False, "the move to the start does not join the held pose to the trajectory"
+                self.move = ref_table(move)
                 self._set_rate_slope(self.move)
                 self.traj_phase = 1
             else:
@@ -420,6 +445,7 @@ class Tick:
         if cmd == Command.DISABLE:
             if st not in (State.HOLDING, State.ENABLING):
                 return False, f"disable needs HOLDING (stop first), state is {st.name}"
+            self.quick = st == State.ENABLING   # not yet holding anything: straight off
             self._enter(State.DISABLING)
             return True, "disabling"
         if cmd == Command.RESET:
@@ -429,15 +455,17 @@ class Tick:
                 return False, "shutting down"
             self._enter(State.IDLE)
             self.reason = Reason.NONE
+            self.quick = False
             self.initialised = False  # fresh start-up pose after a fault
             self.startup_retry = 0
             self.state_cycles = 0
-            self._resetting = RESET_CYCLES
+            self._resetting = max(RESET_MIN_CYCLES, round(RESET_MAX_S / self.Ts))
             return True, "fault reset"
         return False, f"unknown command {int(cmd)}"
 
-    _resetting = 0
     _residual_n = 0.0
+    _dk_ok_now = True
+    pending_start: Any = None      # set by the loop together with Command.START (a planned move)
     rerun_trajectory: Any = None   # the logged trajectory text, planned again (replay)
 
     # -- the cycle ----------------------------------------------------------------------------
@@ -473,21 +501,31 @@ class Tick:
         if not self.initialised:
             if all_fresh and self.startup_retry <= 0:
                 self._startup_pose(q_used)
-            else:
+            elif self.startup_retry > 0:
                 self.startup_retry -= 1
             qdot = [0.0] * 4
         else:
             inv = 1.0 / dt
-            qdot = [(q_used[i] - self.q_prev[i]) * inv for i in range(4)]
+            qp = self.q_prev
+            qdot = [(q_used[i] - qp[i]) * inv for i in range(4)]
+            # the estimator integrates its rate over one nominal period: after skipped periods
+            # it must get the whole displacement, the velocity stays displacement / elapsed time
+            per_sample = qdot if dt == Ts else [(q_used[i] - qp[i]) / Ts for i in range(4)]
             try:
-                self.x = self.estimator.step(q_used, qdot)
+                self.x = self.estimator.step(q_used, per_sample)
                 xd_raw = self.estimator.xd
+                if dt != Ts:
+                    xd_raw = [v * (Ts / dt) for v in xd_raw]
                 a = self.vel_alpha
-                self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
+                if a == 1.0:
+                    self.xd = list(xd_raw)
+                else:
+                    self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
             except (Unreachable, ZeroDivisionError, ValueError, ArithmeticError):
                 dk_ok = False
         self.q_prev = list(q_used)
         self.qd_prev = qdot
+        self._dk_ok_now = dk_ok
 
         residual = [0.0] * 4
         residual_n = 0.0
@@ -536,14 +574,15 @@ class Tick:
             elif self.initialised and not dk_ok:
                 reason = Reason.DK_FAILURE
         if reason != Reason.NONE and (self.state != State.IDLE or reason == Reason.DRIVE_FAULT):
-            if self.state != State.SAFE_STOPPED and not self._resetting:
+            # during a fault reset the drives are still leaving FAULT: only that is expected
+            if not (reason == Reason.DRIVE_FAULT and self._resetting) and self.state != State.SAFE_STOPPED:
                 self._safe_stop(reason)
 
         if io.command:
             self._command(io.command, io)
 
         enabled = self.state in _ENABLED_STATES or (
-            self.state == State.DISABLING and self.reason not in QUICK_STOP_REASONS)
+            self.state == State.DISABLING and not self.quick and self.state_cycles < self._hold_cycles())
         if enabled and self.initialised and dk_ok and J1 is not None and all_fresh:
             # checks that need a valid estimate, while the drives carry the platform
             r = safety.check_residual(self.safety, residual_n)
@@ -554,10 +593,10 @@ class Tick:
                                               sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, qdot, self.xd)
-            if r:
+            if r and self.reason == Reason.NONE:
                 self._safe_stop(Reason(r))
-            elif self.state in _HOLD_MOVE_PAUSE and (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED
-                                                      or ds[2] != _OP_ENABLED or ds[3] != _OP_ENABLED):
+            elif (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
+                  or ds[3] != _OP_ENABLED):
                 self._safe_stop(Reason.DRIVE_DISABLED)
 
         # reference and state progression
@@ -571,7 +610,7 @@ class Tick:
         saturated = False
         request = DriveRequest.DISABLE
         st = self.state
-        control_on = st in _ENABLED_STATES or (st == State.DISABLING and self.reason not in QUICK_STOP_REASONS
+        control_on = st in _ENABLED_STATES or (st == State.DISABLING and not self.quick
                                                and self.state_cycles < self._hold_cycles())
         if st == State.ENABLING:
             request = DriveRequest.ENABLE
@@ -598,10 +637,12 @@ class Tick:
             else:
                 request = DriveRequest.QUICK_STOP
         elif st == State.DISABLING:
-            request = DriveRequest.QUICK_STOP if self.reason in QUICK_STOP_REASONS else DriveRequest.DISABLE
+            request = DriveRequest.QUICK_STOP if self.quick else DriveRequest.DISABLE
         elif st == State.IDLE and self._resetting:
             request = DriveRequest.FAULT_RESET
             self._resetting -= 1
+            if self.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
+                self._resetting = 0
         elif st == State.SAFE_STOPPED:
             request = DriveRequest.DISABLE
 
@@ -609,10 +650,15 @@ class Tick:
         if control_on and J1 is not None:
             self.sat_cycles = self.sat_cycles + 1 if saturated else 0
             r = 0
-            if self.sat_cycles > self.safety.max_saturation_cycles:
-                r = safety.SATURATION
-            elif self.state_cycles > 1 and safety.check_torque_rate(self.safety, tau, self.tau_prev, dt):
+            if safety.check_torque_rate(self.safety, tau, self.tau_prev, dt):
+                # never send the step itself: limit it to the allowed rate, and stop
+                lim = self.safety.max_torque_rate * dt
+                tp = self.tau_prev
+                tau = [min(max(tau[i], tp[i] - lim), tp[i] + lim) for i in range(4)]
+                saturated = True
                 r = safety.TORQUE_RATE
+            elif self.sat_cycles > self.safety.max_saturation_cycles:
+                r = safety.SATURATION
             elif st in (State.MOVING, State.HOLDING, State.PAUSED):
                 err = [ref_x[j] - self.x[j] for j in range(3)]
                 r = safety.check_following(self.safety, err)
@@ -630,6 +676,12 @@ class Tick:
         io.request = int(request)
         io.missed = self.missed
         io.missed_on_time = self.missed_on_time
+        io.q_used[:] = q_used
+        io.initialised = int(self.initialised)
+        io.resetting = self._resetting
+        io.startup_retry = self.startup_retry
+        io.quick = int(self.quick)
+        io.shutdown = int(self.shutdown)
         io.q1M_dot[:] = qdot
         io.tau_cmd[:] = tau
         io.x_est[:] = self.x
@@ -760,7 +812,7 @@ class Tick:
     def _progress_disable(self, io: Any) -> None:
         if self.state != State.DISABLING:
             return
-        quick = self.reason in QUICK_STOP_REASONS
+        quick = self.quick
         if not quick and self.state_cycles < self._hold_cycles():
             return
         off = all(s not in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
@@ -802,5 +854,8 @@ class Tick:
         io = record_to_io(rec_in, TickIO())
         if io.command == Command.LOAD:
             self.pending_load = self.rerun_trajectory
+        elif io.command == Command.START and self.loaded is not None and self.state == State.HOLDING:
+            # the move to the start is planned from the held pose, as the live system did
+            self.pending_start = self.plan_move(self.x_hold, self.loaded.start)
         self.step(io)
         return io

@@ -65,10 +65,10 @@ def lockstep_run(controller: str, trajectory: Path = PAPER, deviation: dict | No
                     time.sleep(0.002)
             wait(lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est))
             traj = system.load_trajectory(trajectory)
-            system.loop.submit(Command.ENABLE)
+            system.loop.submit(Command.ENABLE, timeout=30)
             wait(lambda io: io.state == State.HOLDING)
-            system.loop.submit(Command.LOAD, traj)
-            system.loop.submit(Command.START)
+            system.loop.submit(Command.LOAD, traj, timeout=30)
+            system.loop.submit(Command.START, system.start_arg(), timeout=30)
             wait(lambda io: io.state == State.MOVING)
             wait(lambda io: io.state in (State.HOLDING, State.SAFE_STOPPED) and io.traj_phase == 0)
         finally:
