@@ -211,6 +211,9 @@ class Daemon:
             "pings": self.watchdog_pings,
         }
         out["stopping"] = self._stopping
+        bus_info = getattr(self.system, "bus_info", None) if self.system is not None else None
+        if bus_info is not None:
+            out["bus"] = _jsonable(bus_info.as_dict())
         recorder = self.system.recorder if self.system is not None else None
         if recorder is not None:
             out["log_file"] = recorder.current_file()

@@ -114,6 +114,8 @@ class System:
             # the controller choice was overridden: log the effective controller.toml
             meta["config"]["controller.toml"] = _override_controller(app.texts["controller.toml"],
                                                                      self.controller_config.controller)
+        if self.bus_info is not None:
+            meta["bus"] = {k: str(v) for k, v in self.bus_info.as_dict().items()}
         if self.startup_report is not None:
             meta["drives"] = {k: str(v) for k, v in self.startup_report.as_dict().items()}
         return meta

@@ -228,6 +228,9 @@ class Loop:
             "cycle": self.cycles, "overruns": self.overruns, "skipped": self.skipped,
             "x_est": list(io.x_est), "drive_state": [DriveState(int(s)).name for s in io.drive_state],
             "loaded": self.tick.loaded is not None, "rt": self.rt_report.summary(),
+            "frames": {"foreign_frames": self.fb.foreign_frames, "error_frames": self.fb.error_frames,
+                       "emcy_count": self.fb.emcy_count, "tx_errors": self.fb.tx_errors,
+                       "late_frames": getattr(self.transport, "late_frames", None)},
         }
 
     # -- the loop thread ----------------------------------------------------------------------

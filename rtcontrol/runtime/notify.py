@@ -128,7 +128,8 @@ class Notifier:
             if self._sock is None:
                 return False
             try:
-                self._sock.sendto(payload.encode(), self.address)  # type: ignore[arg-type]
+                # never block: a notify socket nobody reads must not hang the service
+                self._sock.sendto(payload.encode(), socket.MSG_DONTWAIT, self.address)  # type: ignore[arg-type]
             except OSError as exc:
                 self.errors += 1
                 if not self._failed:  # say it once, not at every watchdog ping
