@@ -7,13 +7,13 @@ VM with a 100-200 ms period) is just another config: `BusConfig.scaled(period_us
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from rtcontrol.core.validate import ConfigError, Table
+from rtcontrol.runtime.tomlfile import read_toml
 
 
 @dataclass(frozen=True)
@@ -66,15 +66,8 @@ class BusConfig:
 
     @staticmethod
     def from_toml(path: str | Path) -> BusConfig:
-        p = Path(path)
-        try:
-            with p.open("rb") as f:
-                data = tomllib.load(f)
-        except OSError as exc:
-            raise ConfigError("<file>", f"cannot read: {exc.strerror}", str(p)) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from None
-        return BusConfig.from_dict(data, str(p))
+        data, _ = read_toml(path)
+        return BusConfig.from_dict(data, str(path))
 
     @staticmethod
     def from_dict(data: Mapping[str, Any], source: str = "bus.toml") -> BusConfig:

@@ -8,7 +8,6 @@ check prints is exactly what the daemon would use.
 from __future__ import annotations
 
 import hashlib
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError, Table
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.loop import RealtimeSettings
+from rtcontrol.runtime.tomlfile import read_toml
 
 REQUIRED = ("robot.toml", "controller.toml", "bus.toml")
 OPTIONAL = ("service.toml", "emulator.toml")
@@ -89,19 +89,6 @@ class AppConfig:
         for name in sorted(self.texts):
             h.update(name.encode() + b"\0" + self.texts[name].encode() + b"\0")
         return h.hexdigest()
-
-
-def read_toml(path: Path) -> tuple[dict[str, Any], str]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(path.name, "file not found", str(path)) from None
-    except OSError as exc:
-        raise ConfigError(path.name, f"cannot read: {exc.strerror}", str(path)) from None
-    try:
-        return tomllib.loads(text), text
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path.name, f"TOML syntax error: {exc}", str(path)) from None
 
 
 def load_config_dir(directory: str | Path) -> AppConfig:

@@ -2,27 +2,15 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 from rtcontrol.core.trajectory import Trajectory, trajectory_from_dict
-from rtcontrol.core.validate import ConfigError
+from rtcontrol.runtime.tomlfile import read_toml
 
 
 def read_trajectory_toml(path: str | Path) -> tuple[dict, str]:
     """(parsed dict, file text); unreadable files and TOML syntax errors become ConfigError."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError("<file>", f"cannot read: {exc.strerror or exc}", str(p)) from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError("<file>", f"not UTF-8 text: {exc}", str(p)) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("<syntax>", f"invalid TOML: {exc}", str(p)) from None
-    return data, text
+    return read_toml(path)
 
 
 def load_trajectory(path: str | Path, Ts: float = 0.002) -> Trajectory:

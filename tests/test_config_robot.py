@@ -130,7 +130,7 @@ def test_missing_table_is_named(tmp_path: Path, table: str) -> None:
 def test_wrong_type_or_shape_is_named(tmp_path: Path, path: str, value: Any, key: str) -> None:
     err = load_error(tmp_path, edited(path, value))
     # an element of a nested list may be named more precisely than the expected key
-    assert err.key == key or err.key.startswith(key + "."), str(err)
+    assert err.key == key or err.key.startswith((key + ".", key + "[")), str(err)
 
 
 @pytest.mark.parametrize(("path", "value", "key"), [

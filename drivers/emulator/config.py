@@ -4,7 +4,6 @@ error between the emulated mechanism and the controller's model, and a fault scr
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,6 +12,7 @@ from typing import Any
 from drivers.emulator.faults import FaultSpec, parse_faults
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError, Table
+from rtcontrol.runtime.tomlfile import read_toml
 
 Vec2 = tuple[float, float]
 
@@ -68,15 +68,8 @@ class EmulatorConfig:
 
     @staticmethod
     def from_toml(path: str | Path) -> EmulatorConfig:
-        p = Path(path)
-        try:
-            with p.open("rb") as f:
-                data = tomllib.load(f)
-        except OSError as exc:
-            raise ConfigError("<file>", f"cannot read: {exc.strerror}", str(p)) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from None
-        return EmulatorConfig.from_dict(data, str(p))
+        data, _ = read_toml(path)
+        return EmulatorConfig.from_dict(data, str(path))
 
     @staticmethod
     def from_dict(data: Mapping[str, Any], source: str = "emulator.toml") -> EmulatorConfig:

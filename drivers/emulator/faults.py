@@ -23,13 +23,13 @@ Kinds, their keys (defaults) and effects:
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rtcontrol.core.validate import ConfigError
+from rtcontrol.runtime.tomlfile import read_toml
 
 if TYPE_CHECKING:
     from drivers.emulator.drive import Drive
@@ -133,15 +133,8 @@ def parse_faults(items: Any, source: str = "faults", where: str = "fault") -> li
 
 
 def load_fault_file(path: str | Path) -> list[FaultSpec]:
-    p = Path(path)
-    try:
-        with p.open("rb") as f:
-            data = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError("<file>", f"cannot read: {exc.strerror}", str(p)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("<file>", f"not valid TOML: {exc}", str(p)) from None
-    return parse_faults(data.get("fault", []), str(p))
+    data, _ = read_toml(path)
+    return parse_faults(data.get("fault", []), str(path))
 
 
 def parse_cli_fault(text: str) -> FaultSpec:
