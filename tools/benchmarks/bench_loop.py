@@ -13,6 +13,7 @@ run produced, so the branch mix is the real one.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 import re
 import shutil
@@ -65,10 +66,15 @@ def lockstep_run(controller: str, trajectory: Path = PAPER, deviation: dict | No
                     time.sleep(0.002)
             wait(lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est))
             traj = system.load_trajectory(trajectory)
-            system.loop.submit(Command.ENABLE, timeout=30)
+
+            def submit(cmd, arg=None):
+                ok, msg = system.loop.submit(cmd, arg, timeout=30)
+                if not ok:
+                    raise RuntimeError(f"{controller}: {cmd.name.lower()} refused: {msg}")
+            submit(Command.ENABLE)
             wait(lambda io: io.state == State.HOLDING)
-            system.loop.submit(Command.LOAD, traj, timeout=30)
-            system.loop.submit(Command.START, system.start_arg(), timeout=30)
+            submit(Command.LOAD, traj)
+            submit(Command.START, system.start_arg())
             wait(lambda io: io.state == State.MOVING)
             wait(lambda io: io.state in (State.HOLDING, State.SAFE_STOPPED) and io.traj_phase == 0)
         finally:
@@ -97,6 +103,8 @@ def tick_bench(n_rep: int = 3) -> None:
 
             traj = load_trajectory(PAPER, ctl.period_s)
             ios = [record_to_io(r) for r in recs]
+            gc.collect()
+            gc.freeze()   # as the loop does after start-up
             perf = time.perf_counter_ns
             for io in ios:
                 if io.command == 8:
@@ -111,12 +119,14 @@ def tick_bench(n_rep: int = 3) -> None:
 def tracking_bench() -> None:
     app = load_config_dir(CONFIGS)
     lim = app.robot.drive.torque_limit
-    dev = {"drive_axes": [[1e-4, 0.0], [0.0, -1e-4], [-1e-4, 0.0], [0.0, 1e-4]],
-           "proximal_length": [2e-4, -1e-4, 1e-4, -2e-4],
-           "distal_length": [1e-4, 1e-4, -1e-4, -1e-4],
+    # arm-length errors only: a drive-axis offset of 0.1 mm already moves the fourth-encoder
+    # residual to ~3 counts, and the controller (rightly) refuses to enable on such a robot
+    dev = {"drive_axes": [[0.0, 0.0]] * 4,
+           "proximal_length": [2e-4, -1e-4, 0.0, 3e-4],
+           "distal_length": [0.0, 2e-4, -3e-4, 1e-4],
            "attachments": [[0.0, 0.0]] * 4}
     print("\ntracking while MOVING (lockstep over the virtual bus; true = emulator's mechanism)")
-    print("calibration error: drive axes 0.1 mm, arm lengths 0.1-0.2 mm (emulator only)")
+    print("calibration error: arm lengths off by 0.1-0.3 mm in the emulated mechanism, not in the model")
     hdr = (f"{'trajectory':<10} {'controller':<11} {'calib':<5} {'true-des RMS/max um':>20} "
            f"{'psi RMS/max mrad':>17} {'est-des RMS um':>14} {'est-true RMS um':>15} {'peak tau':>9}")
     print(hdr)
