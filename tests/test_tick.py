@@ -294,3 +294,18 @@ def test_restore_from_every_record_with_misses_faults_and_reset():
         tick.restore(recs[k - 1])
         io = tick.rerun_step(recs[k])
         _same(recs[k:k + 1], np.array([io_to_record(io)]))
+
+
+def test_counters_saturate_instead_of_overflowing_the_record():
+    """A drive silent for hours in SAFE_STOPPED must not overflow the u16 miss counters."""
+    _, recs = simulate(20, {}, None)
+    rec = recs[-1].copy()
+    rec["missed"] = rec["missed_on_time"] = 65534
+    rec["state"] = State.SAFE_STOPPED
+    tick = Tick(APP.robot, APP.controller)
+    tick.restore(rec)
+    mech = Mechanism(APP.robot, APP.robot.home)
+    for k in range(21, 24):
+        io = _drive(tick, mech, [DriveState.SWITCH_ON_DISABLED] * 4, k, fresh=(0, 0, 0, 0))
+        io_to_record(io)   # packs: no struct error
+    assert io.missed == 65535 and io.missed_on_time == 65535

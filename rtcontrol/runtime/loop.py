@@ -28,6 +28,7 @@ from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
 from rtcontrol.runtime.tick import Command, Flag, Tick
 
 NS = 1_000_000_000
+_I32 = 2**31 - 1
 
 
 class Clock(Protocol):
@@ -329,12 +330,13 @@ class Loop:
             p4 = perf()
             io.controlword[:] = fb.controlword
             io.tau_raw[:] = fb.tau_raw
-            io.phase_ns[0] = p1 - w0
-            io.phase_ns[1] = p2 - w0
-            io.phase_ns[2] = p3 - w0
-            io.phase_ns[3] = p3 - w0
-            io.phase_ns[4] = p4 - w0
-            io.compute_ns = p3 - p2
+            # int32 fields: a phase stalled for seconds (a debugger, a VM) saturates, never crashes
+            io.phase_ns[0] = min(p1 - w0, _I32)
+            io.phase_ns[1] = min(p2 - w0, _I32)
+            io.phase_ns[2] = min(p3 - w0, _I32)
+            io.phase_ns[3] = min(p3 - w0, _I32)
+            io.phase_ns[4] = min(p4 - w0, _I32)
+            io.compute_ns = min(p3 - p2, _I32)
             io.overruns = self.overruns
             io.skipped = self.skipped
             if self.truth is not None:

@@ -488,9 +488,10 @@ class Tick:
             self.missed_on_time = 0
             q_used = q
         else:
-            self.missed += 1
+            # (u16 in the record: saturate, a drive can stay silent for hours in SAFE_STOPPED)
+            self.missed = min(self.missed + 1, 65535)
             if io.lateness_ns <= self.late_wake_ns:
-                self.missed_on_time += 1
+                self.missed_on_time = min(self.missed_on_time + 1, 65535)
             q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
             if self.missed == 1 or self.missed % 100 == 0:
                 node = next(i for i in range(4) if not fresh[i]) + 1
@@ -702,7 +703,8 @@ class Tick:
         io.traj_rate = self.traj_rate
         io.traj_phase = self.traj_phase
         io.x_hold[:] = self.x_hold
-        self.state_cycles += 1
+        if self.state_cycles < 0xFFFFFFFF:   # u32 in the record (99 days at 2 ms)
+            self.state_cycles += 1
         io.state_cycles = self.state_cycles
         io.sat_cycles = self.sat_cycles
         self.tau_prev = tau
