@@ -41,13 +41,17 @@ def _pct(a: np.ndarray) -> str:
 
 
 def lockstep_run(controller: str, trajectory: Path = PAPER, deviation: dict | None = None,
-                 noise: float = 0.0) -> np.ndarray:
+                 noise: float = 0.0, max_residual_counts: float | None = None) -> np.ndarray:
     """One lockstep run over the virtual bus with the emulator; the records of its MCAP log."""
     from rtcontrol.runtime.replay import read_log
     from rtcontrol.runtime.tick import Command
     from rtcontrol.system import System
 
     app = load_config_dir(CONFIGS)
+    if max_residual_counts is not None:
+        ctl = app.controller
+        app = dataclasses.replace(app, controller=dataclasses.replace(
+            ctl, safety=dataclasses.replace(ctl.safety, max_residual_counts=max_residual_counts)))
     emu = dict(app.emulator or {})
     if deviation:
         emu["deviation"] = deviation
@@ -119,14 +123,16 @@ def tick_bench(n_rep: int = 3) -> None:
 def tracking_bench() -> None:
     app = load_config_dir(CONFIGS)
     lim = app.robot.drive.torque_limit
-    # arm-length errors only: a drive-axis offset of 0.1 mm already moves the fourth-encoder
-    # residual to ~3 counts, and the controller (rightly) refuses to enable on such a robot
+    # 0.1 mm arm-length errors: the fourth-encoder residual of this robot is ~6.5 counts, above
+    # the default fault threshold (3): the controller refuses to enable such a robot, as it should.
+    # A user who knows the robot is miscalibrated raises the threshold; so does this benchmark.
     dev = {"drive_axes": [[0.0, 0.0]] * 4,
-           "proximal_length": [2e-4, -1e-4, 0.0, 3e-4],
-           "distal_length": [0.0, 2e-4, -3e-4, 1e-4],
+           "proximal_length": [1e-4, -1e-4, 0.0, 1e-4],
+           "distal_length": [0.0, 1e-4, -1e-4, 1e-4],
            "attachments": [[0.0, 0.0]] * 4}
     print("\ntracking while MOVING (lockstep over the virtual bus; true = emulator's mechanism)")
-    print("calibration error: arm lengths off by 0.1-0.3 mm in the emulated mechanism, not in the model")
+    print("calibration error: arm lengths off by 0.1 mm in the emulated mechanism, not in the model "
+          "(max_residual_counts raised to 20 for those runs)")
     hdr = (f"{'trajectory':<10} {'controller':<11} {'calib':<5} {'true-des RMS/max um':>20} "
            f"{'psi RMS/max mrad':>17} {'est-des RMS um':>14} {'est-true RMS um':>15} {'peak tau':>9}")
     print(hdr)
@@ -134,7 +140,8 @@ def tracking_bench() -> None:
         for calib in (False, True):
             for controller in ("p", "pd_ff", "predictive"):
                 try:
-                    recs = lockstep_run(controller, tpath, dev if calib else None)
+                    recs = lockstep_run(controller, tpath, dev if calib else None,
+                                        max_residual_counts=20.0 if calib else None)
                 except Exception as exc:
                     print(f"{tname:<10} {controller:<11} {str(calib):<5} not run: {exc}")
                     continue
