@@ -40,13 +40,15 @@ def _wait(system, pred, timeout=120.0):
         time.sleep(0.002)
 
 
-def run(tmp_path, *, controller=None, faults=(), trajectory=PAPER, stop_after=None, emulator=None):
+def run(tmp_path, *, controller=None, faults=(), trajectory=PAPER, stop_after=None, emulator=None,
+        app=None):
     """Enable, follow the trajectory, disable; returns (records, system)."""
+    app = app or APP
     emu = dict(APP.emulator or {})
     emu.update(emulator or {})
     if faults:
         emu["fault"] = [dict(f) for f in faults]
-    system = System(APP, emulator=True, lockstep=True, log_dir=tmp_path, emulator_config=emu,
+    system = System(app, emulator=True, lockstep=True, log_dir=tmp_path, emulator_config=emu,
                     controller=controller)
     system.start()
     try:

@@ -125,7 +125,8 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     params = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))
 
-    mech = Mechanism(params, params.home, substeps=2)
+    substeps = tomllib.loads((ROOT / "configs/emulator.toml").read_text())["mechanism"]["substeps"]
+    mech = Mechanism(params, params.home, substeps=substeps)
     step_ns = []
     for k in range(500):
         tau = [0.05 * math.sin(0.01 * k + i) for i in range(4)]
@@ -134,7 +135,8 @@ def main(argv: list[str]) -> int:
         step_ns.append(time.perf_counter_ns() - t0)
 
     channel = f"bench-emulator-{time.monotonic_ns()}"
-    emu = Emulator(params, EmulatorConfig(), lambda: can.Bus(interface="virtual", channel=channel))
+    emu = Emulator(params, EmulatorConfig.from_toml(ROOT / "configs/emulator.toml"),
+                   lambda: can.Bus(interface="virtual", channel=channel))
     emu.sync_cost_ns = []
     emu.period_cost_ns = []
     emu.physics_cost_ns = []
@@ -159,7 +161,7 @@ def main(argv: list[str]) -> int:
 
     period_us = TS * 1e6
     rows = [
-        ("mechanism.step (RK4, 2 sub-steps)", step_ns),
+        (f"mechanism.step (RK4, {substeps} sub-step(s))", step_ns),
         ("emulator SYNC processing", sync_ns),
         ("  of which mechanism.step", physics_ns),
         ("  of which the four drives (SYNC - step)", protocol_ns),
