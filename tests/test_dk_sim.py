@@ -20,7 +20,6 @@ ROBOT = str(ROOT / "configs" / "robot.toml")
 V = 0.1          # m/s cruise speed of the test motion
 TS = 0.002
 
-pytest.importorskip("rtcontrol.core.direct_kinematics")
 
 
 @pytest.fixture(scope="module")

@@ -240,3 +240,22 @@ def test_bad_input_is_refused():
 
     with pytest.raises(Unreachable):
         DYN.mass_matrix([0.5, 0.0, 0.0])
+
+
+def test_inverse_with_friction_at_another_velocity():
+    """Friction taken at Xd itself gives the ordinary inverse dynamics; at zero velocity, none."""
+    import tomllib
+    from pathlib import Path
+
+    from rtcontrol.core.dynamics import Dynamics
+    from rtcontrol.core.geometry import RobotParams
+
+    p = RobotParams.from_dict(tomllib.loads((Path(__file__).resolve().parents[1] /
+                                             "configs/robot.toml").read_text()))
+    d = Dynamics(p)
+    X, Xd, Xdd = [0.03, -0.02, 0.1], [0.1, -0.2, 0.5], [1.0, 0.5, -2.0]
+    F, J = d.inverse_friction_at(X, Xd, Xdd, Xd)
+    np.testing.assert_allclose(F, d.inverse(X, Xd, Xdd, friction=True), rtol=1e-12, atol=1e-12)
+    F0, _ = d.inverse_friction_at(X, Xd, Xdd, None)
+    np.testing.assert_allclose(F0, d.inverse(X, Xd, Xdd, friction=False), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(J, d.terms(X, Xd).J1, rtol=1e-12)

@@ -57,8 +57,9 @@ def line(to, psi=0.0, start=(0.0, 0.0, 0.0), duration=1.0):
 
 
 def dynamics_or_skip(params, kin):
-    mod = pytest.importorskip("rtcontrol.core.dynamics")
-    return mod.Dynamics(params, kin)
+    from rtcontrol.core.dynamics import Dynamics
+
+    return Dynamics(params, kin)
 
 
 # ---------------------------------------------------------------------------------------------

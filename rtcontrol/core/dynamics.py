@@ -292,6 +292,22 @@ class Dynamics:
                 F[j] += J[0][j] * tf[0] + J[1][j] * tf[1] + J[2][j] * tf[2] + J[3][j] * tf[3]
         return F
 
+    def inverse_friction_at(self, X: Sequence[float], Xd: Sequence[float], Xdd: Sequence[float],
+                            Xd_friction: Sequence[float] | None) -> tuple[list[float], list[list[float]]]:
+        """(F, J1) with F = Mx Xdd + C(X, Xd) Xd + J1^T tau_f(J1 Xd_friction): inverse dynamics with
+        the friction taken at another velocity (a controller feeds friction forward at the
+        reference velocity; tanh of a quantised measured one would chatter). None = no friction."""
+        t = self.evaluate(X[0], X[1], X[2], Xd[0], Xd[1], Xd[2], need_q=False)
+        F = self.inverse_scalar(t, Xdd, friction=False)
+        J = t.J1
+        if Xd_friction is not None:
+            v = Xd_friction
+            qd = [J[i][0] * v[0] + J[i][1] * v[1] + J[i][2] * v[2] for i in range(4)]
+            tf = self.friction_scalar(qd)
+            for j in range(3):
+                F[j] += J[0][j] * tf[0] + J[1][j] * tf[1] + J[2][j] * tf[2] + J[3][j] * tf[3]
+        return F, J
+
     # -- linearisation ---------------------------------------------------------------------------
     def state_derivative(self, z: Vector, tau: Vector,
                          friction: bool | None = None) -> np.ndarray:

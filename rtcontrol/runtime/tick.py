@@ -343,16 +343,7 @@ class Tick:
         self.rate_slope = slope
 
     def _inverse_dynamics(self, x: Any, xd: Any, xdd: Any, xd_friction: Any) -> list[float]:
-        t = self.dyn.evaluate(x[0], x[1], x[2], xd[0], xd[1], xd[2], need_q=False)
-        F = self.dyn.inverse_scalar(t, xdd, friction=False)
-        if xd_friction is not None:
-            J = t.J1
-            qd = [J[i][0] * xd_friction[0] + J[i][1] * xd_friction[1] + J[i][2] * xd_friction[2]
-                  for i in range(4)]
-            tf = self.dyn.friction_scalar(qd)
-            for j in range(3):
-                F[j] += J[0][j] * tf[0] + J[1][j] * tf[1] + J[2][j] * tf[2] + J[3][j] * tf[3]
-        return F
+        return self.dyn.inverse_friction_at(x, xd, xdd, xd_friction)[0]
 
     # -- commands -----------------------------------------------------------------------------
     def _command(self, cmd: int, io: Any) -> None:
