@@ -4,6 +4,8 @@ Tests marked ``socketcan`` need a real SocketCAN interface that is up (``vcan0``
 machine after ``modprobe vcan``, or inside the VM that ``tools/vcan-vm`` boots). Without one they
 are skipped with a reason saying how to get one; ``tools/test`` runs them as a separate stage and
 fails when it was told they are mandatory (docs/socketcan.md).
+
+``HYPOTHESIS_PROFILE=ci`` (set by ``.ci/run``) makes the property tests deterministic.
 """
 
 from __future__ import annotations
@@ -12,6 +14,14 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests: random examples by default (failures are kept in .hypothesis/ and replayed
+# first); HYPOTHESIS_PROFILE=ci draws the same examples on every run, so a CI verdict can be
+# reproduced bit for bit on a developer machine with the same variable.
+settings.register_profile("dev", print_blob=True)
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
 ARPHRD_CAN = 280  # include/uapi/linux/if_arp.h
 IFF_UP = 0x1

@@ -1,7 +1,7 @@
 """Fixed-size scalar linear algebra against numpy (independent reference)."""
 
 import numpy as np
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -13,12 +13,17 @@ mats = arrays(np.float64, (4, 3), elements=st.floats(-5, 5))
 
 @settings(max_examples=300, deadline=None)
 @given(mats, st.floats(0.0, 3.0))
+@example(np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]) + 1.5e-35, 0.0)
+@example(np.diag([2.0, 2.0, 2.0, 0.0])[:, :3] + np.eye(4, 3) * 1e-9, 2.0)
 def test_sigma_min_and_threshold_test(J, t):
     s = np.linalg.svd(J, compute_uv=False)[-1]
-    # closed-form eigenvalue of J^T J: accurate to rounding of ||J^T J|| in sigma^2
-    scale = 1 + np.abs(J).max() ** 2
-    assert abs(sigma_min43(J.tolist()) ** 2 - s ** 2) <= 1e-9 * scale
-    assume(abs(s * s - t * t) > 1e-9 * scale)
+    # closed-form eigenvalue of J^T J: at a (near-)double smallest eigenvalue acos() is at its
+    # branch point, so the error bound is a few sqrt(eps) ||J^T J|| in sigma^2 (eps ||.|| elsewhere)
+    scale = 1 + float(np.sum(J * J))  # trace(J^T J) >= ||J^T J||
+    tol = 4 * np.sqrt(np.finfo(float).eps) * scale
+    assert abs(sigma_min43(J.tolist()) ** 2 - s ** 2) <= tol
+    # Sylvester's minors of J^T J - t^2 I lose their sign within ~sqrt(eps) of a double root too
+    assume(abs(s * s - t * t) > tol)
     assert sigma_min_at_least43(J.tolist(), t) == (s >= t)
 
 

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rtcontrol.core.kinematics import TWO_PI, Kinematics, Unreachable
-from rtcontrol.core.smallmath import jt_v, null_jt
+from rtcontrol.core.smallmath import jt_v, jtj, mat3_v, null_jt, pinv_apply, pinv_apply2
 
 METHODS = ("feedback_consistent", "feedback_literal", "feedback_gn", "eq26", "eq27", "newton")
 
@@ -211,13 +211,13 @@ def newton_rates(kin: Kinematics, x: Sequence[float], q1M_dot: Sequence[float],
     least-squares sense with the left pseudo-inverse (eq. 25). Returns (xd, xdd or None).
     """
     sol = kin.solve(float(x[0]), float(x[1]), float(x[2]))
-    M = _normal_inverse(sol.J1, 0.0)
-    xd = _mat3_v(M, jt_v(sol.J1, q1M_dot))
+    M = normal_inverse(sol.J1, 0.0)
+    xd = mat3_v(M, jt_v(sol.J1, q1M_dot))
     if q1M_ddot is None:
         return xd, None
     Jd = kin.jacobian_dot(sol, xd[0], xd[1], xd[2])
     rhs = [q1M_ddot[i] - (Jd[i][0] * xd[0] + Jd[i][1] * xd[1] + Jd[i][2] * xd[2]) for i in range(4)]
-    return xd, _mat3_v(M, jt_v(sol.J1, rhs))
+    return xd, mat3_v(M, jt_v(sol.J1, rhs))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -385,7 +385,7 @@ def _dist(a: Sequence[float], b: Sequence[float]) -> float:
 # Feedback estimators
 # ---------------------------------------------------------------------------------------------
 
-def _normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list[float]]:
+def normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list[float]]:
     """(J^T J)^-1 for the left pseudo-inverse (eq. 25), refusing near-singular J.
 
     Guard without an eigenvalue solve: with lambda_1 >= lambda_2 >= lambda_3 of J^T J, the sum
@@ -393,15 +393,7 @@ def _normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list
     det / m <= lambda_3 <= 3 det / m. Refusing det / m < min_sigma^2 trips no later than
     sigma_min(J) < min_sigma and no earlier than sigma_min(J) < sqrt(3) min_sigma.
     """
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for r in J:
-        r0, r1, r2 = r[0], r[1], r[2]
-        a00 += r0 * r0
-        a01 += r0 * r1
-        a02 += r0 * r2
-        a11 += r1 * r1
-        a12 += r1 * r2
-        a22 += r2 * r2
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = jtj(J)
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -424,46 +416,6 @@ def _normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list
     c01 *= inv
     c02 *= inv
     return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
-
-
-def _mat3_v(M: Sequence[Sequence[float]], v: Sequence[float]) -> list[float]:
-    return [M[0][0] * v[0] + M[0][1] * v[1] + M[0][2] * v[2],
-            M[1][0] * v[0] + M[1][1] * v[1] + M[1][2] * v[2],
-            M[2][0] * v[0] + M[2][1] * v[1] + M[2][2] * v[2]]
-
-
-def _pinv_apply(J: Sequence[Sequence[float]], M: Sequence[Sequence[float]],
-                v: Sequence[float]) -> list[float]:
-    """J^+ v = (J^T J)^-1 J^T v with M = (J^T J)^-1."""
-    s0 = s1 = s2 = 0.0
-    for r, vi in zip(J, v, strict=False):
-        s0 += r[0] * vi
-        s1 += r[1] * vi
-        s2 += r[2] * vi
-    return [M[0][0] * s0 + M[0][1] * s1 + M[0][2] * s2,
-            M[1][0] * s0 + M[1][1] * s1 + M[1][2] * s2,
-            M[2][0] * s0 + M[2][1] * s1 + M[2][2] * s2]
-
-
-def _pinv_apply2(J: Sequence[Sequence[float]], M: Sequence[Sequence[float]], v: Sequence[float],
-                 w: Sequence[float]) -> tuple[list[float], list[float]]:
-    """(J^+ v, J^+ w) in one pass over J."""
-    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
-    for i in range(4):
-        r = J[i]
-        r0, r1, r2 = r[0], r[1], r[2]
-        vi, wi = v[i], w[i]
-        s0 += r0 * vi
-        s1 += r1 * vi
-        s2 += r2 * vi
-        t0 += r0 * wi
-        t1 += r1 * wi
-        t2 += r2 * wi
-    m0, m1, m2 = M
-    return ([m0[0] * s0 + m0[1] * s1 + m0[2] * s2, m1[0] * s0 + m1[1] * s1 + m1[2] * s2,
-             m2[0] * s0 + m2[1] * s1 + m2[2] * s2],
-            [m0[0] * t0 + m0[1] * t1 + m0[2] * t2, m1[0] * t0 + m1[1] * t1 + m1[2] * t2,
-             m2[0] * t0 + m2[1] * t1 + m2[2] * t2])
 
 
 def check_sample_time(Ts: float) -> float:
@@ -539,7 +491,7 @@ class Estimator:
             raise DKFault("unreachable", f"initial pose {x}: {exc}") from None
         except ZeroDivisionError:
             raise DKFault("singular", f"initial pose {x} is at a leg singularity") from None
-        self._M = _normal_inverse(J, self.min_sigma)
+        self._M = normal_inverse(J, self.min_sigma)
         self._J = J
         self._check_reach(x)
         self.x = x
@@ -579,7 +531,7 @@ class Estimator:
         except (ValueError, OverflowError):
             # unwrapping towards a NaN/inf measurement
             raise DKFault("nonfinite", f"non-finite measurement {list(q_ref)}") from None
-        return q, J, _normal_inverse(J, self.min_sigma)
+        return q, J, normal_inverse(J, self.min_sigma)
 
     def _commit(self, x: list[float], xd: list[float], e: list[float], J: list[list[float]],
                 M: list[list[float]], q1M: list[float], iterations: int) -> list[float]:
@@ -624,7 +576,16 @@ class Estimator:
         raise NotImplementedError
 
 
-class FeedbackLiteral(Estimator):
+class _FeedbackEstimator(Estimator):
+    """An estimator with a position-feedback gain K (scalar or per drive, 0 < k Ts < 2)."""
+
+    def __init__(self, kin: Kinematics, gain: float | Sequence[float], Ts: float, x0: Sequence[float],
+                 min_sigma: float | None = None) -> None:
+        self.K = check_gain(gain, Ts)
+        super().__init__(kin, Ts, x0, min_sigma)
+
+
+class FeedbackLiteral(_FeedbackEstimator):
     """Eq. (35) as printed: x_k = x_{k-1} + J1^+(x_{k-1}) [q1M_dot(t_k) + K (q1M(t_k) - q1(x_{k-1}))] Ts.
 
     residual = q1M(t_k) - q1(x(t_{k-1})), the printed feedback term. In steady motion it goes to
@@ -633,24 +594,19 @@ class FeedbackLiteral(Estimator):
 
     name = "feedback_literal"
 
-    def __init__(self, kin: Kinematics, gain: float | Sequence[float], Ts: float, x0: Sequence[float],
-                 min_sigma: float | None = None) -> None:
-        self.K = check_gain(gain, Ts)
-        super().__init__(kin, Ts, x0, min_sigma)
-
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         x0, x1, x2 = self.x
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
         q, J, M = self._linearise(x0, x1, x2, qm)
         K = self.K
         e = [qm[0] - q[0], qm[1] - q[1], qm[2] - q[2], qm[3] - q[3]]
-        xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
+        xd, c = pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
         Ts = self.Ts
         return self._commit([x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts],
                             xd, e, J, M, qm, 1)
 
 
-class FeedbackConsistent(Estimator):
+class FeedbackConsistent(_FeedbackEstimator):
     """Eq. (35) with consistent indices (robot.md 6), the controller's default:
 
         x_k = x_{k-1} + J1^+(x_{k-1}) [q1M_dot(t_k) Ts + K Ts (q1M(t_{k-1}) - q1(x_{k-1}))].
@@ -664,11 +620,6 @@ class FeedbackConsistent(Estimator):
     """
 
     name = "feedback_consistent"
-
-    def __init__(self, kin: Kinematics, gain: float | Sequence[float], Ts: float, x0: Sequence[float],
-                 min_sigma: float | None = None) -> None:
-        self.K = check_gain(gain, Ts)
-        super().__init__(kin, Ts, x0, min_sigma)
 
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         Ts = self.Ts
@@ -684,7 +635,7 @@ class FeedbackConsistent(Estimator):
             q, J, M = self._linearise(x0, x1, x2, qp)
         K = self.K
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
-        xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
+        xd, c = pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
         x = [x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts]
         # The next step needs q1(x_k), J1(x_k) (unwrapped towards q1M(t_k)): compute them now, so
         # a caller gets the residual and J1 at the current estimate for free (`at_estimate`).
@@ -701,7 +652,7 @@ class FeedbackConsistent(Estimator):
         return lin[1], lin[2]
 
 
-class FeedbackGaussNewton(Estimator):
+class FeedbackGaussNewton(_FeedbackEstimator):
     """Prediction plus one damped Gauss-Newton correction on the current sample:
 
         x_pred = x_{k-1} + J1^+ q1M_dot(t_k) Ts          (J1 of the previous step)
@@ -715,20 +666,15 @@ class FeedbackGaussNewton(Estimator):
 
     name = "feedback_gn"
 
-    def __init__(self, kin: Kinematics, gain: float | Sequence[float], Ts: float, x0: Sequence[float],
-                 min_sigma: float | None = None) -> None:
-        self.K = check_gain(gain, Ts)
-        super().__init__(kin, Ts, x0, min_sigma)
-
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         Ts = self.Ts
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
-        p = _pinv_apply(self._J, self._M, q1M_dot)
+        p = pinv_apply(self._J, self._M, q1M_dot)
         x0, x1, x2 = self.x[0] + p[0] * Ts, self.x[1] + p[1] * Ts, self.x[2] + p[2] * Ts
         q, J, M = self._linearise(x0, x1, x2, qm)
         K = self.K
         e = [qm[0] - q[0], qm[1] - q[1], qm[2] - q[2], qm[3] - q[3]]
-        xd, c = _pinv_apply2(J, M, q1M_dot, [K[0] * Ts * e[0], K[1] * Ts * e[1], K[2] * Ts * e[2],
+        xd, c = pinv_apply2(J, M, q1M_dot, [K[0] * Ts * e[0], K[1] * Ts * e[1], K[2] * Ts * e[2],
                                              K[3] * Ts * e[3]])
         return self._commit([x0 + c[0], x1 + c[1], x2 + c[2]], xd, e, J, M, qm, 1)
 
@@ -750,7 +696,7 @@ class OpenLoop(Estimator):
         x0, x1, x2 = self.x
         q, J, M = self._linearise(x0, x1, x2, qp)
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
-        xd = _pinv_apply(J, M, q1M_dot)
+        xd = pinv_apply(J, M, q1M_dot)
         return self._commit([x0 + xd[0] * Ts, x1 + xd[1] * Ts, x2 + xd[2] * Ts], xd, e, J, M, qm, 0)
 
 
@@ -781,7 +727,7 @@ class OpenLoopDesired(Estimator):
         except (ValueError, OverflowError):
             raise DKFault("nonfinite", f"non-finite measurement {list(qp)}") from None
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
-        xd = _pinv_apply(J, M, q1M_dot)
+        xd = pinv_apply(J, M, q1M_dot)
         return self._commit([x0 + xd[0] * Ts, x1 + xd[1] * Ts, x2 + xd[2] * Ts], xd, e, J, M, qm, 0)
 
 
@@ -808,7 +754,7 @@ class NewtonEstimator(Estimator):
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
         start = self.x
         if self.predict:
-            p = _pinv_apply(self._J, self._M, q1M_dot)
+            p = pinv_apply(self._J, self._M, q1M_dot)
             Ts = self.Ts
             start = [start[0] + p[0] * Ts, start[1] + p[1] * Ts, start[2] + p[2] * Ts]
         res = newton(self.kin, qm, start, self.tol, self.max_iter)
@@ -818,7 +764,7 @@ class NewtonEstimator(Estimator):
         x0, x1, x2 = res.x
         q, J, M = self._linearise(x0, x1, x2, qm)
         e = [qm[0] - q[0], qm[1] - q[1], qm[2] - q[2], qm[3] - q[3]]
-        xd = _pinv_apply(J, M, q1M_dot)
+        xd = pinv_apply(J, M, q1M_dot)
         return self._commit([x0, x1, x2], xd, e, J, M, qm, res.iterations)
 
 

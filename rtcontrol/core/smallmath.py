@@ -62,15 +62,41 @@ def inv3(A: Mat33) -> Mat33:
     ]
 
 
-def mat3_v(A: Mat33, v: Sequence[float]) -> list[float]:
+def mat3_v(A: Sequence[Sequence[float]], v: Sequence[float]) -> list[float]:
     return [A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
             A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
             A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2]]
 
 
+def pinv_apply(J: Mat43, M: Mat33, v: Sequence[float]) -> list[float]:
+    """J^+ v = (J^T J)^-1 J^T v with M = (J^T J)^-1 already at hand."""
+    return mat3_v(M, jt_v(J, v))
+
+
+def pinv_apply2(J: Mat43, M: Mat33, v: Sequence[float],
+                w: Sequence[float]) -> tuple[list[float], list[float]]:
+    """(J^+ v, J^+ w) in one pass over J (the estimators' hot path: velocity and feedback)."""
+    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+    for i in range(4):
+        r = J[i]
+        r0, r1, r2 = r[0], r[1], r[2]
+        vi, wi = v[i], w[i]
+        s0 += r0 * vi
+        s1 += r1 * vi
+        s2 += r2 * vi
+        t0 += r0 * wi
+        t1 += r1 * wi
+        t2 += r2 * wi
+    m0, m1, m2 = M
+    return ([m0[0] * s0 + m0[1] * s1 + m0[2] * s2, m1[0] * s0 + m1[1] * s1 + m1[2] * s2,
+             m2[0] * s0 + m2[1] * s1 + m2[2] * s2],
+            [m0[0] * t0 + m0[1] * t1 + m0[2] * t2, m1[0] * t0 + m1[1] * t1 + m1[2] * t2,
+             m2[0] * t0 + m2[1] * t1 + m2[2] * t2])
+
+
 def lstsq43(J: Mat43, v: Sequence[float]) -> list[float]:
     """Left pseudo-inverse applied to v: (J^T J)^-1 J^T v (eq. 25)."""
-    return mat3_v(inv3(jtj(J)), jt_v(J, v))
+    return pinv_apply(J, inv3(jtj(J)), v)
 
 
 def min_norm43(J: Mat43, F: Sequence[float]) -> list[float]:
@@ -99,7 +125,13 @@ def null_jt(J: Mat43) -> list[float]:
 
 
 def sym3_min_eig(A: Mat33) -> float:
-    """Smallest eigenvalue of a symmetric 3x3 matrix (closed form, trigonometric)."""
+    """Smallest eigenvalue of a symmetric 3x3 matrix (closed form, trigonometric).
+
+    Accurate to rounding of ||A|| where the eigenvalues are well apart; where the two smallest
+    (nearly) coincide, acos() sits at its branch point and the error grows to ~sqrt(eps) ||A||
+    (~1e-8 relative). The callers compare against singularity margins, for which that is far
+    below anything that matters; an SVD would cost ~10x more per tick.
+    """
     p1 = A[0][1] ** 2 + A[0][2] ** 2 + A[1][2] ** 2
     q = (A[0][0] + A[1][1] + A[2][2]) / 3.0
     if p1 == 0.0:

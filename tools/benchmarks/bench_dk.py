@@ -26,6 +26,7 @@ if str(ROOT) not in sys.path:
 from rtcontrol.core import direct_kinematics as dk  # noqa: E402
 from rtcontrol.core.geometry import RobotParams  # noqa: E402
 from rtcontrol.core.kinematics import Kinematics  # noqa: E402
+from rtcontrol.core.smallmath import pinv_apply  # noqa: E402
 
 
 def quintic(tp: float) -> float:
@@ -130,7 +131,7 @@ def main(argv: list[str]) -> int:
                 t0 = time.perf_counter_ns()
                 start = x_prev
                 if predict and J is not None and M is not None:
-                    p = dk._pinv_apply(J, M, qd[k])
+                    p = pinv_apply(J, M, qd[k])
                     start = [x_prev[0] + p[0] * Ts, x_prev[1] + p[1] * Ts, x_prev[2] + p[2] * Ts]
                 res = dk.newton(kin, q, start, tol=1e-9)
                 ns.append(time.perf_counter_ns() - t0)
@@ -142,7 +143,7 @@ def main(argv: list[str]) -> int:
                 xs.append(res.x)
                 if predict:   # J1 for the next prediction (not timed: the estimator keeps it)
                     _, J = kin.ik_jacobian(*res.x)
-                    M = dk._normal_inverse(J, 0.0)
+                    M = dk.normal_inverse(J, 0.0)
             med, p99 = percentiles(ns)
             its_sorted = sorted(its)
             note = (f"|dX| <= 1e-9; iterations median {its_sorted[len(its) // 2]}, max {its_sorted[-1]}"
