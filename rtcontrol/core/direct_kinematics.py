@@ -572,6 +572,16 @@ class Estimator:
             margin = min(margin, m)
         self._margin = margin
 
+    def _measurement_before(self, qm: list[float], q1M_dot: Sequence[float]) -> list[float]:
+        """q1M(t_{k-1}) for the index-consistent forms: the stored one, or right after a reset
+        (none stored) q1M(t_k) - q1M_dot(t_k) Ts."""
+        qp = self._q_prev
+        if qp is None:
+            Ts = self.Ts
+            qp = [qm[0] - q1M_dot[0] * Ts, qm[1] - q1M_dot[1] * Ts, qm[2] - q1M_dot[2] * Ts,
+                  qm[3] - q1M_dot[3] * Ts]
+        return qp
+
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:  # pragma: no cover
         raise NotImplementedError
 
@@ -624,9 +634,7 @@ class FeedbackConsistent(_FeedbackEstimator):
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         Ts = self.Ts
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
-        qp = self._q_prev
-        if qp is None:
-            qp = [qm[i] - q1M_dot[i] * Ts for i in range(4)]
+        qp = self._measurement_before(qm, q1M_dot)
         x0, x1, x2 = self.x
         lin = self._lin
         if lin is not None and lin[0] is self.x:   # linearised at this estimate by the last step
@@ -690,9 +698,7 @@ class OpenLoop(Estimator):
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         Ts = self.Ts
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
-        qp = self._q_prev
-        if qp is None:
-            qp = [qm[i] - q1M_dot[i] * Ts for i in range(4)]
+        qp = self._measurement_before(qm, q1M_dot)
         x0, x1, x2 = self.x
         q, J, M = self._linearise(x0, x1, x2, qp)
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
@@ -715,9 +721,7 @@ class OpenLoopDesired(Estimator):
             raise ValueError("eq. (26) needs the desired pose x_desired(t_k) at every step")
         Ts = self.Ts
         qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
-        qp = self._q_prev
-        if qp is None:
-            qp = [qm[i] - q1M_dot[i] * Ts for i in range(4)]
+        qp = self._measurement_before(qm, q1M_dot)
         _, J, M = self._linearise(float(x_desired[0]), float(x_desired[1]), float(x_desired[2]), qp)
         x0, x1, x2 = self.x
         try:
