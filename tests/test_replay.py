@@ -214,6 +214,22 @@ def test_summary_matches_hand_computed_values(tmp_path: Path) -> None:
     assert "none (real robot or not recorded)" in text and "feedback lost" in text
 
 
+def test_summary_lists_an_ordered_shutdown_apart_from_fault_stops(tmp_path: Path) -> None:
+    recs = _summary_records()
+    recs["reason"][800:] = 0
+    recs["state"][800:900] = int(State.IDLE)         # moved, disabled, then shut down
+    recs["reason"][900:] = int(Reason.SIGNAL)
+    with Recorder(RecorderConfig(directory=tmp_path)) as rec:
+        for i in range(len(recs)):
+            rec.push(recs[i:i + 1].reshape(()))
+    s = replay.summarize(replay.read_log(next(tmp_path.glob("*.mcap"))))
+    assert s["safe_stops"] == []
+    assert [x["cycle"] for x in s["shutdown"]] == [900]
+    text = replay.format_summary(s)
+    assert [line.split()[-1] for line in text.splitlines() if line.startswith("safe stops")] == ["none"]
+    assert any(line.startswith("shutdown requested") and "cycle 900" in line for line in text.splitlines())
+
+
 def test_summary_with_ground_truth(tmp_path: Path) -> None:
     recs = _summary_records()
     recs["x_true"] = [0.1005, 0.2, 0.0]               # estimate 0.5 mm off in x

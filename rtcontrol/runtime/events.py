@@ -60,7 +60,7 @@ class Reason(IntEnum):
 REASON_TEXT = {
     Reason.NONE: "none",
     Reason.OPERATOR_STOP: "operator stop",
-    Reason.SIGNAL: "signal (SIGTERM/SIGINT)",
+    Reason.SIGNAL: "shutdown (signal SIGTERM/SIGINT or stop request)",
     Reason.FEEDBACK_LOST: "feedback lost",
     Reason.EMCY_FAULT: "drive EMCY fault",
     Reason.DRIVE_FAULT: "drive fault (statusword)",

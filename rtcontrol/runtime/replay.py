@@ -31,6 +31,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from rtcontrol.runtime import log_schema as ls
+from rtcontrol.runtime.events import REASON_TEXT, Reason, State
 from rtcontrol.runtime.record import OUTPUT_FIELDS, RECORD_DTYPE, RECORD_SIZE, pack_io
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -487,8 +488,6 @@ def read_log(path: str | Path, progress: Callable[[int, int], None] | None = Non
 
 # --- summary ----------------------------------------------------------------------------------
 def _state_name(v: int) -> str:
-    from rtcontrol.runtime.events import State
-
     try:
         return State(v).name
     except ValueError:
@@ -496,8 +495,6 @@ def _state_name(v: int) -> str:
 
 
 def _reason_text(v: int) -> str:
-    from rtcontrol.runtime.events import REASON_TEXT, Reason
-
     try:
         return REASON_TEXT[Reason(v)]
     except (ValueError, KeyError):
@@ -525,8 +522,6 @@ def period_of(log: LogData) -> float:
 
 def summarize(log: LogData) -> dict[str, Any]:
     """Numbers of a run, as a flat-ish dict (the table printed by `format_summary`)."""
-    from rtcontrol.runtime.events import State
-
     r = log.records
     n = len(r)
     out: dict[str, Any] = {"file": str(log.path), "complete": log.complete, "chunks": log.chunks,
@@ -585,8 +580,13 @@ def summarize(log: LogData) -> dict[str, Any]:
     reason = r["reason"].astype(np.int64)
     prev = np.concatenate([[int(log.snapshot["reason"]) if log.snapshot is not None else 0], reason[:-1]])
     starts = np.nonzero((reason != 0) & (reason != prev))[0]
-    out["safe_stops"] = [{"cycle": int(r["cycle"][i]), "t_s": (int(t[i]) - int(t[0])) / 1e9,
-                          "reason": _reason_text(int(reason[i]))} for i in starts.tolist()]
+    stops = [{"cycle": int(r["cycle"][i]), "t_s": (int(t[i]) - int(t[0])) / 1e9,
+              "reason": _reason_text(int(reason[i]))} for i in starts.tolist()]
+    # an ordered shutdown (signal, service stop, end of a demo) is not a fault: listed apart
+    out["safe_stops"] = [x for i, x in zip(starts.tolist(), stops, strict=True)
+                         if int(reason[i]) != Reason.SIGNAL]
+    out["shutdown"] = [x for i, x in zip(starts.tolist(), stops, strict=True)
+                       if int(reason[i]) == Reason.SIGNAL]
     levels = [int(e.get("level", 0)) for e in log.events]
     out["events"] = {"total": len(levels), "warnings": sum(1 for v in levels if v == 3),
                      "errors": sum(1 for v in levels if v >= 4)}
@@ -646,8 +646,10 @@ def format_summary(s: dict[str, Any]) -> str:
                                      f"{dk['iterations_max']})")
         add("torque saturation", f"{s['saturated_cycles']} cycles (min scale {s['min_scale']:.3f})")
         stops = s["safe_stops"]
-        add("safe stops", "none" if not stops else "; ".join(
+        add("safe stops (faults)", "none" if not stops else "; ".join(
             f"cycle {x['cycle']} (t={x['t_s']:.3f} s): {x['reason']}" for x in stops))
+        for x in s.get("shutdown", []):
+            add("shutdown requested", f"cycle {x['cycle']} (t={x['t_s']:.3f} s)")
         ev = s["events"]
         add("events", f"{ev['total']} ({ev['warnings']} warnings, {ev['errors']} errors)")
         for line in s["notable_events"]:
