@@ -27,6 +27,7 @@ from typing import Any
 from drivers.bus import open_bus
 from drivers.master import DriveMaster
 from rtcontrol import __version__
+from rtcontrol.checker import TrajectoryChecker
 from rtcontrol.config import AppConfig, load_config_dir
 from rtcontrol.core.validate import ConfigError
 from rtcontrol.runtime.events import Reason
@@ -89,6 +90,9 @@ class System:
         self.thread: threading.Thread | None = None
         self.startup_report: Any = None
         self.clock: Any = None
+        # checks of loaded trajectories: in a worker process while the loop runs in real time
+        # (they would hold the interpreter lock against it), inline in lockstep (no timing to keep)
+        self.checker = TrajectoryChecker(app.robot, in_process=lockstep)
         self._shutdown_lock = threading.Lock()
         self._shut = False
         self.shutdown_problems: list[str] = []
@@ -125,6 +129,7 @@ class System:
         """Bus up, emulator (if any), drive start-up, log, loop thread. Drives stay disabled."""
         app = self.app
         self.clock = LockstepClock() if self.lockstep else MonotonicClock(app.service.spin_us * 1000)
+        self.checker.warm_up()   # its imports run while the drives start up
         self.bus, self.bus_info = open_bus(app.bus)
         try:
             if self.emulator_in_process:
@@ -197,18 +202,16 @@ class System:
         self.recorder.start()
 
     def load_trajectory(self, path: str | Path) -> tuple[Any, int]:
-        """Read, plan and check a trajectory file (off the loop thread); the result is what
-        `loop.submit(Command.LOAD, ...)` takes. Raises ConfigError naming the problem."""
-        from rtcontrol.core.dynamics import Dynamics  # noqa: PLC0415
-        from rtcontrol.core.kinematics import Kinematics  # noqa: PLC0415
+        """Read, plan and check a trajectory file (off the loop thread, the check in the worker
+        process of `checker`); the result is what `loop.submit(Command.LOAD, ...)` takes.
+        Raises ConfigError naming the problem."""
         from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import check_trajectory, format_violations  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
         from rtcontrol.trajectory_file import read_trajectory_toml  # noqa: PLC0415
 
         data, text = read_trajectory_toml(path)
         traj = trajectory_from_dict(data, str(path), self.controller_config.period_s)
-        kin = Kinematics(self.app.robot)
-        violations = check_trajectory(traj, kin, Dynamics(self.app.robot, kin), self.app.robot)
+        violations = self.checker.check(traj)
         if violations:
             raise ConfigError("trajectory", format_violations(violations, traj.name or Path(path).name),
                               str(path))
@@ -220,9 +223,7 @@ class System:
         """What `loop.submit(Command.START, ...)` takes: the move from the held pose to the loaded
         trajectory's start, planned and checked here (off the loop thread), or None when the
         robot already holds the start pose. Raises ConfigError when the move is not feasible."""
-        from rtcontrol.core.dynamics import Dynamics  # noqa: PLC0415
-        from rtcontrol.core.kinematics import Kinematics  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import check_trajectory, format_violations  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
 
         tick, loop = self.tick, self.loop
         if tick is None or loop is None or tick.loaded is None:
@@ -236,8 +237,7 @@ class System:
                 and abs(start[2] - hold[2]) <= s.start_tolerance_psi):
             return None
         move = tick.plan_move(hold, start)
-        kin = Kinematics(self.app.robot)
-        violations = check_trajectory(move, kin, Dynamics(self.app.robot, kin), self.app.robot)
+        violations = self.checker.check(move)
         if violations:
             raise ConfigError("move to start", format_violations(violations, "move to the start pose"))
         ref_table(move)
@@ -295,6 +295,10 @@ class System:
             except Exception as exc:
                 problems.append(f"bus: {exc}")
             self.bus = None
+        try:
+            self.checker.close()
+        except Exception as exc:
+            problems.append(f"trajectory checker: {exc}")
 
 
 def _override_controller(text: str, controller: str) -> str:
