@@ -580,13 +580,13 @@ def summarize(log: LogData) -> dict[str, Any]:
     reason = r["reason"].astype(np.int64)
     prev = np.concatenate([[int(log.snapshot["reason"]) if log.snapshot is not None else 0], reason[:-1]])
     starts = np.nonzero((reason != 0) & (reason != prev))[0]
-    stops = [{"cycle": int(r["cycle"][i]), "t_s": (int(t[i]) - int(t[0])) / 1e9,
-              "reason": _reason_text(int(reason[i]))} for i in starts.tolist()]
+    def stop_at(i: int) -> dict[str, Any]:
+        return {"cycle": int(r["cycle"][i]), "t_s": (int(t[i]) - int(t[0])) / 1e9,
+                "reason": _reason_text(int(reason[i]))}
+
     # an ordered shutdown (signal, service stop, end of a demo) is not a fault: listed apart
-    out["safe_stops"] = [x for i, x in zip(starts.tolist(), stops, strict=True)
-                         if int(reason[i]) != Reason.SIGNAL]
-    out["shutdown"] = [x for i, x in zip(starts.tolist(), stops, strict=True)
-                       if int(reason[i]) == Reason.SIGNAL]
+    out["safe_stops"] = [stop_at(i) for i in starts.tolist() if reason[i] != Reason.SIGNAL]
+    out["shutdown"] = [stop_at(i) for i in starts.tolist() if reason[i] == Reason.SIGNAL]
     levels = [int(e.get("level", 0)) for e in log.events]
     out["events"] = {"total": len(levels), "warnings": sum(1 for v in levels if v == 3),
                      "errors": sum(1 for v in levels if v >= 4)}
