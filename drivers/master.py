@@ -20,11 +20,11 @@ import canopen
 from canopen.objectdictionary import ObjectDictionary
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers import cia402 as c
-from drivers.bus import BusInfo, open_bus
-from drivers.config import BusConfig
-from drivers.transport import CanTransport, NodeSetup
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.drivers import cia402 as c
+from rtcontrol.drivers.bus import BusInfo, open_bus
+from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.transport import CanTransport, NodeSetup
 from rtcontrol.runtime.io import DriveState
 
 _FMT = {"u8": "<B", "i8": "<b", "u16": "<H", "i16": "<h", "u32": "<I", "i32": "<i"}

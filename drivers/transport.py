@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import can
 
-from drivers import cia402 as c
-from drivers.bus import drive_filters
-from drivers.config import BusConfig
-from drivers.emcy import COMM_TABLE, POLICY_TABLE, Policy, error_frame_stops
+from rtcontrol.drivers import cia402 as c
+from rtcontrol.drivers.bus import drive_filters
+from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.emcy import COMM_TABLE, POLICY_TABLE, Policy, error_frame_stops
 from rtcontrol.runtime.io import DriveRequest, DriveState, Feedback
 
 _KIND_EMCY = 0

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.config import BusConfig
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError, Table
+from rtcontrol.drivers.config import BusConfig
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.loop import RealtimeSettings
 from rtcontrol.runtime.tomlfile import read_toml

@@ -532,7 +532,7 @@ def rt_summary(report: Any) -> str:
 def check_emulator_allowed(config_dir: Path) -> None:
     """--emulator runs simulated drives inside the daemon on python-can's in-process virtual bus;
     refuse it for any real interface (including vcan0, where a separate emulator process belongs)."""
-    from drivers.config import BusConfig
+    from rtcontrol.drivers.config import BusConfig
 
     bus = BusConfig.from_toml(Path(config_dir) / "bus.toml")
     if bus.interface != "virtual":

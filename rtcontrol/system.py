@@ -24,12 +24,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from drivers.bus import open_bus
-from drivers.master import DriveMaster
 from rtcontrol import __version__
 from rtcontrol.checker import TrajectoryChecker
 from rtcontrol.config import AppConfig, load_config_dir
 from rtcontrol.core.validate import ConfigError
+from rtcontrol.drivers.bus import open_bus
+from rtcontrol.drivers.master import DriveMaster
 from rtcontrol.runtime.events import Reason
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
 from rtcontrol.runtime.tick import Command, Tick, ref_table
@@ -180,7 +180,7 @@ class System:
     def _start_emulator(self) -> None:
         import can  # noqa: PLC0415
 
-        from drivers.emulator import Emulator, EmulatorConfig  # noqa: PLC0415
+        from rtcontrol.drivers.emulator import Emulator, EmulatorConfig  # noqa: PLC0415
 
         channel = self.app.bus.channel
         cfg = EmulatorConfig.from_dict(self.emulator_config, str(self.app.directory / "emulator.toml"))

@@ -13,8 +13,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers import cia402 as c
-from drivers import emcy
+from rtcontrol.drivers import cia402 as c
+from rtcontrol.drivers import emcy
 from rtcontrol.runtime.io import DriveRequest, DriveState
 
 

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_integration import CONFIGS, run
 
 from rtcontrol.runtime.events import State
-
-from test_integration import CONFIGS, run
 
 pytestmark = pytest.mark.slow
 

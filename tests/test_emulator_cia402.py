@@ -15,8 +15,8 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.emulator import Emulator, EmulatorConfig, FaultSpec
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.drivers.emulator import Emulator, EmulatorConfig, FaultSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))

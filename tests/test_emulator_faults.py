@@ -17,7 +17,9 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.emulator import (
+from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.validate import ConfigError
+from rtcontrol.drivers.emulator import (
     Emulator,
     EmulatorConfig,
     FaultScript,
@@ -26,8 +28,6 @@ from drivers.emulator import (
     parse_cli_fault,
     parse_faults,
 )
-from rtcontrol.core.geometry import RobotParams
-from rtcontrol.core.validate import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))

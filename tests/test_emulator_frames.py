@@ -17,9 +17,9 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.emulator import Emulator, EmulatorConfig, FaultSpec, read_truth
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics
+from rtcontrol.drivers.emulator import Emulator, EmulatorConfig, FaultSpec, read_truth
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))

@@ -17,8 +17,8 @@ import canopen
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers.emulator import EDS_PATH, Emulator, EmulatorConfig, FaultSpec
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.drivers.emulator import EDS_PATH, Emulator, EmulatorConfig, FaultSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.master import StartupError
 from rtcontrol.config import load_config_dir
 from rtcontrol.core.kinematics import Kinematics
+from rtcontrol.drivers.master import StartupError
 from rtcontrol.runtime.events import Reason, State
 from rtcontrol.runtime.io import DriveState
 from rtcontrol.runtime.replay import read_log

@@ -21,10 +21,10 @@ from canopen.objectdictionary import ObjectDictionary, ODRecord, ODVariable
 from canopen.objectdictionary import datatypes as dt
 from canopen.sdo.exceptions import SdoAbortedError
 
-from drivers.config import BusConfig
-from drivers.master import DriveMaster, StartupError
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError
+from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.master import DriveMaster, StartupError
 
 ROOT = Path(__file__).resolve().parent.parent
 U8, U16, U32 = dt.UNSIGNED8, dt.UNSIGNED16, dt.UNSIGNED32
@@ -358,8 +358,8 @@ def test_config_scaled_profile():
 
 # --- against the project's drive emulator (drivers/emulator) -------------------------------------------
 def start_emulator(channel: str, **cfg):
-    from drivers.emulator.config import EmulatorConfig
-    from drivers.emulator.emulator import Emulator
+    from rtcontrol.drivers.emulator.config import EmulatorConfig
+    from rtcontrol.drivers.emulator.emulator import Emulator
 
     emu_cfg = EmulatorConfig(channel=channel, **cfg)
     emu = Emulator.from_config(robot_params(), emu_cfg)

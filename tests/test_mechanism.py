@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.emulator.mechanism import Mechanism, MechanismError
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics
 from rtcontrol.core.smallmath import null_jt
+from rtcontrol.drivers.emulator.mechanism import Mechanism, MechanismError
 
 ROOT = Path(__file__).resolve().parents[1]
 TS = 0.002

@@ -5,8 +5,7 @@ from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from rtcontrol.core.smallmath import (inv3, lstsq43, min_norm43, null_jt, sigma_min43,
-                                      sigma_min_at_least43)
+from rtcontrol.core.smallmath import inv3, lstsq43, min_norm43, null_jt, sigma_min43, sigma_min_at_least43
 
 mats = arrays(np.float64, (4, 3), elements=st.floats(-5, 5))
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.emulator.mechanism import Mechanism
 from rtcontrol.config import load_config_dir
+from rtcontrol.drivers.emulator.mechanism import Mechanism
 from rtcontrol.runtime.events import Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.record import OUTPUT_FIELDS, TickIO, io_to_record

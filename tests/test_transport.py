@@ -19,9 +19,9 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.cia402 import DriveScaling
-from drivers.config import BusConfig
-from drivers.transport import CanTransport, NodeSetup
+from rtcontrol.drivers.cia402 import DriveScaling
+from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.transport import CanTransport, NodeSetup
 from rtcontrol.runtime.io import DriveRequest, DriveState, Feedback
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -137,7 +137,7 @@ COMM = ((0x1006, 0, bytes.fromhex("00000000")), (0x1019, 0, bytes.fromhex("10"))
 
 class Rig:
     def __init__(self, heartbeat_every: int = 25, channel: str | None = None, **cfg) -> None:
-        from drivers.bus import open_bus
+        from rtcontrol.drivers.bus import open_bus
 
         ch = channel or f"transport-{next(_channel)}"
         self.cfg = bus_config(ch, **cfg)
@@ -494,11 +494,11 @@ class SteppedClock:
 
 class EmulatorRig:
     def __init__(self, faults=(), **emu_cfg) -> None:
-        from drivers.emulator.config import EmulatorConfig
-        from drivers.emulator.emulator import Emulator
-        from drivers.emulator.faults import FaultSpec
-        from drivers.master import DriveMaster
         from rtcontrol.core.geometry import RobotParams
+        from rtcontrol.drivers.emulator.config import EmulatorConfig
+        from rtcontrol.drivers.emulator.emulator import Emulator
+        from rtcontrol.drivers.emulator.faults import FaultSpec
+        from rtcontrol.drivers.master import DriveMaster
 
         ch = f"transport-emu-{next(_channel)}"
         with open(ROOT / "configs" / "robot.toml", "rb") as f:
@@ -633,7 +633,7 @@ def test_emulator_comm_fault_reset():
 def test_receive_buffer_raised_and_read_back():
     import socket
 
-    from drivers.bus import set_receive_buffer
+    from rtcontrol.drivers.bus import set_receive_buffer
 
     want = 8 * 1024 * 1024
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -648,7 +648,7 @@ def test_receive_buffer_raised_and_read_back():
 
 
 def test_open_virtual_bus_and_error():
-    from drivers.bus import BusError, open_bus
+    from rtcontrol.drivers.bus import BusError, open_bus
 
     cfg = bus_config(f"transport-{next(_channel)}")
     bus, info = open_bus(cfg)

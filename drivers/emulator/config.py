@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.emulator.faults import FaultSpec, parse_faults
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError, Table
+from rtcontrol.drivers.emulator.faults import FaultSpec, parse_faults
 from rtcontrol.runtime.tomlfile import read_toml
 
 Vec2 = tuple[float, float]

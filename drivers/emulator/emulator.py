@@ -45,11 +45,11 @@ from typing import IO, Any
 
 import can
 
-from drivers.emulator.config import EmulatorConfig
-from drivers.emulator.drive import Drive, DrivePhysics
-from drivers.emulator.faults import FaultScript, FaultSpec
-from drivers.emulator.mechanism import MechanismError
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.drivers.emulator.config import EmulatorConfig
+from rtcontrol.drivers.emulator.drive import Drive, DrivePhysics
+from rtcontrol.drivers.emulator.faults import FaultScript, FaultSpec
+from rtcontrol.drivers.emulator.mechanism import MechanismError
 
 log = logging.getLogger(__name__)
 
@@ -197,7 +197,7 @@ class Emulator:
         if self._mechanism_factory is not None:
             self.mechanism = self._mechanism_factory(self.true_params, X0, Xd0)
         else:
-            from drivers.emulator.mechanism import Mechanism
+            from rtcontrol.drivers.emulator.mechanism import Mechanism
 
             self.mechanism = Mechanism(self.true_params, X0, Xd0, substeps=self.cfg.substeps,
                                        friction=self.cfg.friction)

@@ -32,7 +32,7 @@ from rtcontrol.core.validate import ConfigError
 from rtcontrol.runtime.tomlfile import read_toml
 
 if TYPE_CHECKING:
-    from drivers.emulator.drive import Drive
+    from rtcontrol.drivers.emulator.drive import Drive
 
 KINDS: dict[str, dict[str, Any]] = {
     # key -> default (... = required)

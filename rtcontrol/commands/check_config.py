@@ -81,7 +81,7 @@ def describe(cfg: Any) -> list[str]:
 
 def describe_emulator(cfg: Any) -> str:
     """emulator.toml is read only by `run --emulator` / `emulate`, but parsed here all the same."""
-    from drivers.emulator.config import EmulatorConfig
+    from rtcontrol.drivers.emulator.config import EmulatorConfig
 
     if cfg.emulator is None:
         return "emulator.toml: absent (emulator defaults)"

@@ -35,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
 
     import can
 
-    from drivers.emulator import Emulator, EmulatorConfig, load_fault_file, parse_cli_fault
     from rtcontrol.core.validate import ConfigError
+    from rtcontrol.drivers.emulator import Emulator, EmulatorConfig, load_fault_file, parse_cli_fault
     from rtcontrol.robot import Robot
 
     try:

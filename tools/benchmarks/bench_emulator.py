@@ -32,9 +32,9 @@ if str(ROOT) not in sys.path:
 import can  # noqa: E402
 import canopen  # noqa: E402
 
-from drivers.emulator import EDS_PATH, Emulator, EmulatorConfig  # noqa: E402
-from drivers.emulator.mechanism import Mechanism  # noqa: E402
 from rtcontrol.core.geometry import RobotParams  # noqa: E402
+from rtcontrol.drivers.emulator import EDS_PATH, Emulator, EmulatorConfig  # noqa: E402
+from rtcontrol.drivers.emulator.mechanism import Mechanism  # noqa: E402
 
 TS = 0.002
 

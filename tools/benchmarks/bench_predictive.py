@@ -27,7 +27,6 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from drivers.emulator.mechanism import Mechanism  # noqa: E402
 from rtcontrol.core.control import ComputedTorqueController, PDGains  # noqa: E402
 from rtcontrol.core.direct_kinematics import make_estimator  # noqa: E402
 from rtcontrol.core.distribution import distribute  # noqa: E402
@@ -37,6 +36,7 @@ from rtcontrol.core.kinematics import Kinematics  # noqa: E402
 from rtcontrol.core.predictive import PredictiveController  # noqa: E402
 from rtcontrol.core.smallmath import null_jt  # noqa: E402
 from rtcontrol.core.trajectory import Trajectory, trajectory_from_dict  # noqa: E402
+from rtcontrol.drivers.emulator.mechanism import Mechanism  # noqa: E402
 
 TS = 0.002
 

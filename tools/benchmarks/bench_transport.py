@@ -28,9 +28,9 @@ if str(ROOT) not in sys.path:
 
 import can  # noqa: E402
 
-from drivers import cia402 as c  # noqa: E402
-from drivers.config import BusConfig  # noqa: E402
-from drivers.transport import CanTransport, NodeSetup  # noqa: E402
+from rtcontrol.drivers import cia402 as c  # noqa: E402
+from rtcontrol.drivers.config import BusConfig  # noqa: E402
+from rtcontrol.drivers.transport import CanTransport, NodeSetup  # noqa: E402
 from rtcontrol.runtime.io import DriveRequest, Feedback  # noqa: E402
 
 

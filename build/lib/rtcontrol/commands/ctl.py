@@ -1,0 +1,82 @@
+"""`rtcontrol ctl`: send one command to the running daemon over its control socket."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+HELP = "send a command to the running daemon (status, load FILE, enable, start, pause, resume, stop, ...)"
+
+COMMANDS = ("status", "load", "enable", "start", "pause", "resume", "stop", "reset", "disable", "help")
+
+EXIT_OK = 0
+EXIT_REFUSED = 1      # the daemon answered "error ..."
+EXIT_USAGE = 2
+EXIT_UNREACHABLE = 3  # no daemon on the socket, or no answer in time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--socket", metavar="PATH",
+                        help="control socket (default: $RTCONTROL_SOCKET or /run/rtcontrol/control.sock)")
+    parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                        help="seconds to wait for the reply (default 10)")
+    parser.add_argument("--json", action="store_true", help="print the status reply as JSON")
+    parser.add_argument("command", choices=COMMANDS, help="what to ask the daemon")
+    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'")
+
+
+def _format_status(payload: str) -> str:
+    try:
+        status = json.loads(payload)
+    except json.JSONDecodeError:
+        return payload
+    if not isinstance(status, dict):
+        return payload
+    lines = []
+    for key, value in status.items():
+        if isinstance(value, dict):
+            lines.append(f"{key}:")
+            lines.extend(f"  {k}: {v}" for k, v in value.items())
+        else:
+            lines.append(f"{key}: {value}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rtcontrol.runtime.control_socket import client_socket_path, request
+
+    if args.command == "load":
+        if not args.file:
+            print("rtcontrol ctl: 'load' needs a trajectory FILE", file=sys.stderr)
+            return EXIT_USAGE
+        # The daemon has its own working directory: send an absolute path.
+        line = f"load {os.path.abspath(args.file)}"
+    elif args.file:
+        print(f"rtcontrol ctl: '{args.command}' takes no argument", file=sys.stderr)
+        return EXIT_USAGE
+    else:
+        line = args.command
+    path = args.socket or client_socket_path()
+    try:
+        reply = request(path, line, timeout=args.timeout)
+    except TimeoutError:
+        print(f"rtcontrol ctl: no reply from {path} within {args.timeout:g} s", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except OSError as exc:
+        print(f"rtcontrol ctl: cannot reach the daemon at {path}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    word, _, text = reply.partition(" ")
+    if word == "ok":
+        try:
+            if args.command == "status" and not args.json:
+                print(_format_status(text))
+            elif text:
+                print(text)
+            sys.stdout.flush()
+        except BrokenPipeError:  # `rtcontrol ctl status | head`
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
+    print(f"rtcontrol ctl: {args.command}: {text or reply}", file=sys.stderr)
+    return EXIT_REFUSED

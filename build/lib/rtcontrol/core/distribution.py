@@ -1,0 +1,95 @@
+"""Torque distribution over the four redundant drives (robot.md 5.3).
+
+tau = J1 (J1^T J1)^-1 F + n lambda, with n the unit null vector of J1^T: the minimum-norm torques
+plus an internal preload that moves nothing. With one redundant drive lambda is a scalar, so the
+feasible preloads inside |tau_i| <= limit form one interval, computed in closed form. When the
+interval is empty the wrench itself is scaled down (largest feasible scale, again closed form) and
+saturation is flagged: the direction of the wrench is kept, which a per-drive clip would not do.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from rtcontrol.core.smallmath import min_norm43, null_jt
+
+_EPS = 1e-12
+
+
+@dataclass(slots=True)
+class Distribution:
+    tau: list[float]        # (4,) N m
+    preload: float          # lambda actually applied, N m
+    scale: float            # wrench scale in (0, 1]; 1 = the full wrench fits
+    saturated: bool         # wrench scaled, or preload clamped away from its target
+    null: list[float]       # n, unit null vector of J1^T
+
+
+def preload_interval(tau0: Sequence[float], n: Sequence[float], limit: float) -> tuple[float, float]:
+    """Interval of lambda with |tau0_i + n_i lambda| <= limit for all i (lo > hi when empty)."""
+    lo, hi = -float("inf"), float("inf")
+    for t, ni in zip(tau0, n, strict=True):
+        if abs(ni) < _EPS:
+            if abs(t) > limit:
+                return 1.0, -1.0
+            continue
+        a = (-limit - t) / ni
+        b = (limit - t) / ni
+        if a > b:
+            a, b = b, a
+        lo = max(lo, a)
+        hi = min(hi, b)
+    return lo, hi
+
+
+def max_scale(tau0: Sequence[float], n: Sequence[float], limit: float) -> float:
+    """Largest s in [0, 1] for which some lambda gives |s tau0_i + n_i lambda| <= limit.
+
+    Each drive bounds lambda between (-L - s t_i)/n_i and (L - s t_i)/n_i (ordered by the sign of
+    n_i); the intersection is non-empty iff every lower bound is below every upper bound, a set of
+    pairwise conditions linear in s.
+    """
+    s_max = 1.0
+    lows: list[tuple[float, float]] = []   # lower_i(s) = c + d s
+    ups: list[tuple[float, float]] = []    # upper_j(s) = e + f s
+    for t, ni in zip(tau0, n, strict=True):
+        if abs(ni) < _EPS:
+            if abs(t) > _EPS:  # lambda cannot help this drive: |s t| <= L
+                s_max = min(s_max, limit / abs(t))
+            continue
+        a = (-limit / ni, -t / ni)
+        b = (limit / ni, -t / ni)
+        lo, up = (a, b) if ni > 0 else (b, a)
+        lows.append(lo)
+        ups.append(up)
+    for c, d in lows:
+        for e, f in ups:
+            # c + d s <= e + f s  <=>  (d - f) s <= e - c, where e - c >= 0 since limit > 0
+            k = d - f
+            if k > _EPS:
+                s_max = min(s_max, (e - c) / k)
+    return max(0.0, s_max)
+
+
+def distribute(J1: Sequence[Sequence[float]], F: Sequence[float], preload: float,
+               limit: float, null: list[float] | None = None) -> Distribution:
+    """Torques for wrench F with the preload target `preload`, inside |tau_i| <= limit.
+    `null`: the unit null vector of J1^T when the caller has it already (smallmath.null_jt)."""
+    n = null if null is not None else null_jt(J1)
+    tau0 = min_norm43(J1, F)
+    lo, hi = preload_interval(tau0, n, limit)
+    scale = 1.0
+    saturated = False
+    if lo > hi:
+        scale = max_scale(tau0, n, limit)
+        tau0 = [t * scale for t in tau0]
+        lo, hi = preload_interval(tau0, n, limit * (1.0 + 1e-12))
+        if lo > hi:  # numerical corner: take the midpoint of the crossing bounds
+            lo = hi = 0.5 * (lo + hi)
+        saturated = True
+    lam = min(max(preload, lo), hi)
+    if lam != preload:
+        saturated = True
+    tau = [tau0[i] + n[i] * lam for i in range(4)]
+    return Distribution(tau, lam, scale, saturated, n)

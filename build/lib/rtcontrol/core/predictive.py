@@ -1,0 +1,443 @@
+"""Model-based predictive control in operational space (issue 9, robot.md 3 and 5).
+
+Prediction model
+    The rigid-body model of `dynamics.py`, Mx Xdd + C Xd = J1^T (u - tau_f), written for the
+    error e = z - z_ref, z = [X; Xd], about the planned reference (known over the horizon):
+
+        d/dt e_X = e_Xd,   d/dt e_Xd = G u - Mx^-1 F_drift - Xdd_ref,   G = Mx^-1 J1^T,
+        F_drift = C(X_ref, Xd_ref) Xd_ref + J1^T tau_f(J1 Xd_ref)
+
+    The drift (velocity terms, friction at the reference joint speeds, the reference
+    acceleration) is evaluated at every horizon sample: the full model (`Dynamics.evaluate`) at
+    a few reference samples ("linearisation nodes", default 2: first and last) interpolated
+    linearly, the Coulomb tanh at every sample. The input matrix G is held at its value over the
+    first decision interval: it changes by ~1 % over a 50 ms horizon, which moves only the far
+    predictions (no measurable effect on tracking, see docs/predictive.md) and makes the
+    Hessian a sum of Kronecker products of constant block patterns with 4x4 matrices. Not
+    linearised: the position dependence of Mx, J1, C about the reference (errors are
+    micrometres, ~1e-5 of the inertial force) and the friction slope d tau_f / d qd (modelled
+    in a first version: no difference in tracking, at four times the cost). Each period is
+    integrated exactly for a zero-order-hold torque, the drift averaged over the period
+    (trapezoid), so the reference is followed without a lag of half a period.
+
+Timing (one-cycle torque delay)
+    At cycle k the estimate is at t_k and the drives already hold tau_prev for [t_k, t_{k+1}];
+    the torque computed now acts over [t_{k+1}, t_{k+2}]. ref_X[j] is the reference at
+    t_{k+1+j}, j = 0..N-1. The prediction starts from (X_est, Xd_est) at t_k, applies tau_prev
+    over the first period, and the decision variables u_0..u_{N-2} (grouped into blocks of
+    constant torque, "move blocking") act on the remaining N - 1 periods. `velocity_lag`
+    (default 0.5) says by how many periods Xd_est lags the true velocity: the estimators
+    difference the counts, so Xd_est is the mean over the last period (half a period old); the
+    reference acceleration times that lag is added.
+
+Cost (incremental form)
+    sum_{j=1}^{N-1} ||W_p e_X(t_{k+1+j})||^2 + ||W_v e_Xd||^2
+      + sum_b ||W_du (u_b - u_{b-1})||^2          (u_{-1} = tau_prev: penalises the torque change)
+      + w_n sum_b len_b (n^T u_b - lambda*)^2      (preload along the null space n of J1^T)
+      + w_u sum_b len_b ||u_b||^2                  (optional; 0 by default)
+    The four torques are the decision variables, so the split over the redundant drive is the
+    optimiser's: the range part of u is set by tracking, the null-space part by the preload term,
+    and the torque limits may trade the two.
+
+Constraints and solver
+    |u_i| <= torque_limit on every block. The condensed problem is a small box-constrained QP
+    (4 x blocks variables, 24 by default) with a positive-definite Hessian (the torque-change
+    term alone makes it so). It is solved by a primal active-set method for simple bounds (the
+    textbook method, Nocedal & Wright section 16.5, specialised to bounds): each iteration is one
+    solve on the free variables; it terminates finitely, needs no tuning, and the usual case
+    costs nothing extra (the unconstrained optimum is feasible: zero iterations). Every iterate
+    is feasible and the cost never increases, so reaching the iteration cap still gives torques
+    inside the limits. A general QP solver (or scipy's bvls, ~1.4 ms here) buys nothing for box
+    constraints; a primal-dual active set (semismooth Newton) was tried first and can cycle on
+    dense Hessians.
+
+Determinism
+    `update` is a pure function of its arguments: no warm start, no state from earlier cycles
+    (`reset` only clears the read-outs). A log replays bit for bit on the same numpy/BLAS.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
+
+from rtcontrol.core.dynamics import Dynamics
+from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.kinematics import Kinematics, Unreachable
+from rtcontrol.core.smallmath import inv3, null_jt
+from rtcontrol.core.validate import ConfigError, Table
+
+__all__ = ["PredictiveController", "PredictiveError", "default_blocks"]
+
+CONFIG_KEY = "controller.predictive"
+
+
+class PredictiveError(ValueError):
+    """The controller cannot compute a torque (bad input or a reference it cannot model)."""
+
+
+def default_blocks(n_intervals: int) -> list[int]:
+    """Move blocking: fine steps first (they decide the applied torque), coarser later."""
+    pattern = [1, 1, 2, 4, 8, 8]
+    out: list[int] = []
+    rest = n_intervals
+    for b in pattern:
+        if rest <= 0:
+            break
+        out.append(min(b, rest))
+        rest -= out[-1]
+    while rest > 0:
+        out.append(min(8, rest))
+        rest -= out[-1]
+    return out
+
+
+class PredictiveController:
+    """Predictive torque control of the 4-RRR; see the module docstring.
+
+    Config keys (table `[controller.predictive]`, all optional): horizon (samples, 25),
+    blocks (block lengths summing to horizon - 1), position_weight [x, y, psi] (1/m, 1/rad),
+    velocity_weight [x, y, psi], torque_change_weight (1/(N m), one or four), preload_weight,
+    torque_weight, linearisation_nodes (>= 2), velocity_lag (periods), friction (bool),
+    torque_limit (N m, at most the drive's), max_iterations.
+    """
+
+    name = "predictive"
+
+    def __init__(self, params: RobotParams, dynamics: Dynamics | None, kinematics: Kinematics | None,
+                 Ts: float, config: Mapping[str, Any] | None = None, source: str = "controller.toml") -> None:
+        if not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts > 0.0):
+            raise ValueError(f"Ts: expected a positive sample time in s, got {Ts!r}")
+        self.params = params
+        self.kin = kinematics if kinematics is not None else Kinematics(params)
+        self.dyn = dynamics if dynamics is not None else Dynamics(params, self.kin)
+        self.Ts = float(Ts)
+        t = Table(dict(config or {}), CONFIG_KEY, source)
+        N = t.integer("horizon", 25, min=3, max=200)
+        n_int = N - 1
+        blocks_raw = t.raw("blocks", None)
+        if blocks_raw is None:
+            blocks = default_blocks(n_int)
+        else:
+            if (not isinstance(blocks_raw, list) or not blocks_raw
+                    or any(isinstance(b, bool) or not isinstance(b, int) or b < 1 for b in blocks_raw)):
+                raise t.error("blocks", f"expected a list of positive integers, got {blocks_raw!r}")
+            if sum(blocks_raw) != n_int:
+                raise t.error("blocks", f"block lengths must sum to horizon - 1 = {n_int}, "
+                                        f"got {sum(blocks_raw)}")
+            blocks = [int(b) for b in blocks_raw]
+        self.horizon = N
+        self.blocks = blocks
+        self.position_weight = t.vector("position_weight", 3, [1.0e4, 1.0e4, 1.0e3], nonnegative=True)
+        self.velocity_weight = t.vector("velocity_weight", 3, [10.0, 10.0, 0.3], nonnegative=True)
+        self.torque_change_weight = t.vector("torque_change_weight", 4, 10.0, broadcast=True, positive=True)
+        self.preload_weight = t.number("preload_weight", 10.0, nonnegative=True)
+        self.torque_weight = t.number("torque_weight", 0.0, nonnegative=True)
+        n_nodes = t.integer("linearisation_nodes", 2, min=2, max=N)
+        self.velocity_lag = t.number("velocity_lag", 0.5, min=0.0, max=2.0)
+        self.friction = t.boolean("friction", True)
+        drive_limit = params.drive.torque_limit
+        self.torque_limit = t.number("torque_limit", drive_limit, positive=True)
+        if self.torque_limit > drive_limit:
+            raise t.error("torque_limit", f"{self.torque_limit} exceeds the drive limit {drive_limit} N m")
+        self.max_iterations = t.integer("max_iterations", 20, min=1, max=1000)
+        unknown = t.unknown_keys()
+        if unknown:
+            raise ConfigError(unknown[0], "unknown key (allowed: horizon, blocks, position_weight, "
+                              "velocity_weight, torque_change_weight, preload_weight, torque_weight, "
+                              "linearisation_nodes, velocity_lag, friction, torque_limit, max_iterations)",
+                              source)
+        self._precompute(n_nodes)
+        self.reset()
+
+    # -- constant parts of the problem -------------------------------------------------------
+    def _precompute(self, n_nodes: int) -> None:
+        N = self.horizon
+        nb = len(self.blocks)
+        self.nu = 4 * nb
+        # linearisation nodes (reference samples) and linear interpolation weights (N, nodes)
+        nodes = sorted({round(i * (N - 1) / (n_nodes - 1)) for i in range(n_nodes)})
+        self.nodes = nodes
+        W = np.zeros((N, len(nodes)))
+        for j in range(N):
+            for a in range(len(nodes) - 1):
+                lo, hi = nodes[a], nodes[a + 1]
+                if lo <= j <= hi:
+                    f = (j - lo) / (hi - lo)
+                    W[j, a] = 1.0 - f
+                    W[j, a + 1] = f
+                    break
+        self._interp = W
+        # which block each decision interval belongs to (intervals 0..N-2 after the known one)
+        nI = N - 1
+        block_of = np.repeat(np.arange(nb), self.blocks)
+        self._block_len = np.array(self.blocks, dtype=float)
+        # torque-change term: D U - d0 with d0 = [tau_prev, 0, ...]
+        D = np.eye(self.nu)
+        for b in range(1, nb):
+            D[4 * b:4 * b + 4, 4 * (b - 1):4 * b] = -np.eye(4)
+        r = np.tile(np.array(self.torque_change_weight) ** 2, nb)
+        self._r_du0 = np.array(self.torque_change_weight) ** 2
+        self._H_fixed = D.T @ (r[:, None] * D) + self.torque_weight * np.kron(np.diag(self._block_len),
+                                                                               np.eye(4))
+        self._qp = np.array(self.position_weight) ** 2
+        self._qv = np.array(self.velocity_weight) ** 2
+        # errors at samples j = 1..N-1 from the accelerations a_i of intervals i = 0..N-2:
+        # e_v(j) = e_v(0) + Ts sum_{i<j} a_i,  e_p(j) = e_p(0) + j Ts e_v(0) + Ts^2 sum_{i<j} (j-i-1/2) a_i
+        jj = np.arange(1, nI + 1)[:, None]
+        ii = np.arange(nI)[None, :]
+        L1 = self.Ts * (ii < jj).astype(float)
+        L2 = self.Ts * self.Ts * np.where(ii < jj, jj - ii - 0.5, 0.0)
+        jTs = self.Ts * np.arange(1, nI + 1, dtype=float)
+        Bsel = np.zeros((nI, nb))
+        Bsel[np.arange(nI), block_of] = 1.0
+        Lam1 = L1 @ Bsel                      # (nI, nb): response of e_v(j) to block b's acceleration
+        Lam2 = L2 @ Bsel
+        self._L1, self._L2, self._jTs = L1, L2, jTs
+        self._A1 = Lam1.T @ Lam1              # Kronecker factors of the tracking Hessian
+        self._A2 = Lam2.T @ Lam2
+        # gradient pieces: Lam^T c with c_p = e_p0 + jTs e_v0 - L2 w, c_v = e_v0 - L1 w
+        self._g2_p = Lam2.sum(axis=0)
+        self._g2_v = Lam2.T @ jTs
+        self._g2_w = Lam2.T @ L2
+        self._g1_v = Lam1.sum(axis=0)
+        self._g1_w = Lam1.T @ L1
+        self._Lam1, self._Lam2 = Lam1, Lam2
+        self._A1k = self._A1[:, None, :, None]
+        self._A2k = self._A2[:, None, :, None]
+        self._wl = self.preload_weight * self._block_len
+        self._Dwk = np.diag(self._wl)[:, None, :, None]
+        # [Lam2^T c_p; Lam1^T c_v] = Pc [e_p0; e_v0] - Wc w
+        self._Pc = np.vstack([np.column_stack([self._g2_p, self._g2_v]),
+                              np.column_stack([np.zeros(nb), self._g1_v])])
+        self._Wc = np.vstack([self._g2_w, self._g1_w])
+        self._lo = -self.torque_limit
+        self._hi = self.torque_limit
+
+    def reset(self, X: Sequence[float] | None = None, Xd: Sequence[float] | None = None,
+              tau_prev: Sequence[float] | None = None) -> None:
+        """Clear the read-outs. The controller keeps no state between cycles, so (X, Xd, tau_prev)
+        are accepted for the interface and only validated."""
+        if X is not None:
+            _vec(X, 3, "X")
+        if Xd is not None:
+            _vec(Xd, 3, "Xd")
+        if tau_prev is not None:
+            _vec(tau_prev, 4, "tau_prev")
+        self.wrench = np.zeros(3)
+        self.preload = 0.0
+        self.saturated = False
+        self.iterations = 0
+        self.converged = True
+        self.plan = np.zeros((len(self.blocks), 4))
+        self._last: tuple[np.ndarray, ...] | None = None
+
+    @property
+    def predicted_error(self) -> np.ndarray:
+        """(N, 6) predicted [X - X_ref, Xd - Xd_ref] at t_{k+1} .. t_{k+N} for the last plan."""
+        N = self.horizon
+        pe = np.zeros((N, 6))
+        if self._last is None:
+            return pe
+        U, G, ep, ev, wi = self._last
+        Ub = U.reshape(len(self.blocks), 4) @ G.T                   # block accelerations (nb, 3)
+        pe[0, 0:3] = ep
+        pe[0, 3:6] = ev
+        pe[1:, 0:3] = ep + self._jTs[:, None] * ev + self._Lam2 @ Ub - self._L2 @ wi
+        pe[1:, 3:6] = ev + self._Lam1 @ Ub - self._L1 @ wi
+        return pe
+
+    # -- the model along the reference -------------------------------------------------------
+    def _reference_model(self, RX: np.ndarray, RV: np.ndarray) -> np.ndarray:
+        """Model terms at the nodes, interpolated to every sample: (N, 40) rows of
+        [Mx^-1 (9), Mx^-1 J1^T (12), J1 (12), C Xd (3), n (4)]."""
+        dyn = self.dyn
+        rows = []
+        for j in self.nodes:
+            x = RX[j]
+            v = RV[j]
+            try:
+                tm = dyn.evaluate(float(x[0]), float(x[1]), float(x[2]),
+                                  float(v[0]), float(v[1]), float(v[2]), need_q=False)
+                Mi = inv3(tm.M)
+                n = null_jt(tm.J1)
+            except Unreachable as exc:
+                raise PredictiveError(f"reference sample {j} ({x[0]:.5f}, {x[1]:.5f}, {x[2]:.5f}) "
+                                      f"is out of reach: {exc}") from None
+            except ZeroDivisionError:
+                raise PredictiveError(f"reference sample {j} is at a singularity") from None
+            J = tm.J1
+            G = [Mi[r][0] * J[i][0] + Mi[r][1] * J[i][1] + Mi[r][2] * J[i][2]
+                 for r in range(3) for i in range(4)]
+            rows.append(Mi[0] + Mi[1] + Mi[2] + G + J[0] + J[1] + J[2] + J[3] + tm.h + n)
+        return self._interp @ np.array(rows)
+
+    # -- one cycle -----------------------------------------------------------------------------
+    def update(self, X_est: Sequence[float], Xd_est: Sequence[float], tau_prev: Sequence[float],
+               ref_X: Any, ref_Xd: Any, ref_Xdd: Any, preload_target: float = 0.0) -> np.ndarray:
+        """Joint torques (4,) for the next SYNC; see the module docstring for the timing."""
+        N = self.horizon
+        Ts = self.Ts
+        x0 = _vec(X_est, 3, "X_est")
+        v0 = _vec(Xd_est, 3, "Xd_est")
+        u_prev = _vec(tau_prev, 4, "tau_prev")
+        RX = _ref(ref_X, N, "ref_X")
+        RV = _ref(ref_Xd, N, "ref_Xd")
+        RA = _ref(ref_Xdd, N, "ref_Xdd")
+        lam = float(preload_target)
+        if not math.isfinite(lam):
+            raise PredictiveError(f"preload_target: expected a finite number, got {preload_target!r}")
+
+        model = self._reference_model(RX, RV)
+        Minv = model[:, 0:9].reshape(N, 3, 3)
+        J = model[:, 21:33].reshape(N, 4, 3)
+        F_drift = model[:, 33:36]
+        if self.friction:
+            f = self.dyn
+            qd = np.einsum("nij,nj->ni", J, RV)
+            tf = f.b_v * qd + f.tau_c * np.tanh(qd * (1.0 / f.v_s))
+            F_drift = F_drift + np.einsum("nji,nj->ni", J, tf)
+        # drift acceleration plus the reference's, per sample, then per interval (trapezoid)
+        w = np.einsum("nij,nj->ni", Minv, F_drift) + RA
+        wi = 0.5 * (w[:-1] + w[1:])
+        mid = 0.5 * (model[0] + model[1])                           # the first decision interval
+        G = mid[9:21].reshape(3, 4)
+        n = mid[36:40]
+        n = n * (1.0 / math.sqrt(float(n @ n)))
+
+        # error at t_k against the reference extrapolated back one period, then the first period
+        # with the torque already sent -> error at sample 0 (t_{k+1}); scalar: 3-vectors
+        rx, rv, ra = RX[0].tolist(), RV[0].tolist(), RA[0].tolist()
+        G0 = model[0, 9:21].tolist()                                # acceleration per torque at t_{k+1}
+        w0 = w[0].tolist()
+        h2 = 0.5 * Ts * Ts
+        lag = self.velocity_lag * Ts
+        ep, ev = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        for i in range(3):
+            e_x = x0[i] - (rx[i] - rv[i] * Ts + h2 * ra[i])
+            if i == 2:
+                e_x = _wrap(e_x)
+            e_v = v0[i] + lag * ra[i] - (rv[i] - ra[i] * Ts)
+            a = (G0[4 * i] * u_prev[0] + G0[4 * i + 1] * u_prev[1] + G0[4 * i + 2] * u_prev[2]
+                 + G0[4 * i + 3] * u_prev[3] - w0[i])
+            ep[i] = e_x + Ts * e_v + h2 * a
+            ev[i] = e_v + Ts * a
+
+        # normal equations; with the input matrix G held over the horizon the Hessian is a sum
+        # of Kronecker products (constant block pattern x 4x4), the drift stays sample by sample
+        nu = self.nu
+        Bp = (G.T * self._qp) @ G
+        Bv = (G.T * self._qv) @ G
+        H = (self._A2k * Bp[None, :, None, :] + self._A1k * Bv[None, :, None, :]
+             + self._Dwk * np.outer(n, n)[None, :, None, :]).reshape(nu, nu) + self._H_fixed
+        # Lam^T c for positions (first nb rows) and velocities (last nb rows)
+        C = self._Pc @ np.array([ep, ev]) - self._Wc @ wi
+        nb = len(self.blocks)
+        g = ((C[:nb] * self._qp + C[nb:] * self._qv) @ G - np.outer(self._wl * lam, n)).reshape(nu)
+        g[0:4] -= self._r_du0 * np.array(u_prev)
+        U, iters, converged = _box_qp(H, g, self._lo, self._hi, self.max_iterations)
+
+        tau = U[0:4].copy()
+        # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
+        self.wrench = tau @ J[0]
+        n0 = model[0, 36:40]
+        self.preload = float(n0 @ tau) / math.sqrt(float(n0 @ n0))
+        self.saturated = float(np.abs(tau).max()) >= self.torque_limit * (1.0 - 1e-9)
+        self.iterations = iters
+        self.converged = converged
+        self.plan = U.reshape(len(self.blocks), 4)
+        self._last = (U, G, np.array(ep), np.array(ev), wi)
+        return tau
+
+
+def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,
+            max_iter: int) -> tuple[np.ndarray, int, bool]:
+    """min 1/2 U^T H U + g^T U subject to lo <= U <= hi (H symmetric positive definite).
+
+    Primal active-set method for simple bounds: start from the unconstrained minimiser clipped
+    to the box, then per iteration solve the equality-constrained problem on the free variables,
+    step towards it until a bound blocks (that bound joins the working set) or, at its minimiser,
+    release the bound whose multiplier has the wrong sign. Every iterate is feasible and the cost
+    never increases, so stopping at the cap still gives torques inside the limits. Returns
+    (U, iterations, converged); iterations = 0 when the unconstrained minimiser is feasible.
+    """
+    U = _spd_solve(H, -g)
+    if float(U.min()) >= lo and float(U.max()) <= hi:
+        return U, 0, True
+    n = len(g)
+    at_hi = U >= hi
+    at_lo = U <= lo
+    x = np.clip(U, lo, hi)
+    tol = 1e-12 * max(1.0, float(np.abs(g).max()))
+    for it in range(1, max_iter + 1):
+        work = at_hi | at_lo
+        free = ~work
+        if np.any(free):
+            xf = _spd_solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, work)] @ x[work]))
+            p = np.zeros(n)
+            p[free] = xf - x[free]
+        else:
+            p = np.zeros(n)
+        if float(np.abs(p).max()) <= 1e-15 * max(1.0, float(np.abs(x).max())):
+            grad = H @ x + g
+            # optimal at an upper bound needs grad <= 0, at a lower bound grad >= 0
+            viol = np.where(at_hi, grad, 0.0) - np.where(at_lo, grad, 0.0)
+            k = int(np.argmax(viol))
+            if viol[k] <= tol:
+                return x, it, True
+            at_hi[k] = False
+            at_lo[k] = False
+            continue
+        # longest feasible step along p (at most 1)
+        alpha = 1.0
+        block = -1
+        for i in np.flatnonzero(free & (p != 0.0)):
+            bound = hi if p[i] > 0.0 else lo
+            a_i = (bound - x[i]) / p[i]
+            if a_i < alpha:
+                alpha, block = a_i, int(i)
+        x = x + alpha * p
+        if block >= 0:
+            if p[block] > 0.0:
+                at_hi[block] = True
+                x[block] = hi
+            else:
+                at_lo[block] = True
+                x[block] = lo
+    return np.clip(x, lo, hi), max_iter, False
+
+
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A x = b for symmetric positive definite A: LAPACK dposv (Cholesky), several times cheaper
+    than numpy's general solver at this size; the general solver if A is not numerically SPD."""
+    _, x, info = _dposv(A, b)
+    if info != 0:
+        return np.asarray(np.linalg.solve(A, b))
+    return np.asarray(x)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _vec(v: Any, n: int, name: str) -> list[float]:
+    try:
+        out = [float(e) for e in v]
+    except (TypeError, ValueError):
+        raise PredictiveError(f"{name}: expected {n} numbers, got {v!r}") from None
+    if len(out) != n or not all(math.isfinite(e) for e in out):
+        raise PredictiveError(f"{name}: expected {n} finite numbers, got {v!r}")
+    return out
+
+
+def _ref(a: Any, N: int, name: str) -> np.ndarray:
+    arr = np.asarray(a, dtype=float)
+    if arr.shape != (N, 3):
+        raise PredictiveError(f"{name}: expected shape ({N}, 3) (the horizon), got {arr.shape}")
+    if not math.isfinite(float(arr.sum())):     # a NaN or inf anywhere makes the sum non-finite
+        raise PredictiveError(f"{name}: non-finite reference values")
+    return arr

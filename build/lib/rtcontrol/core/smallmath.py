@@ -1,0 +1,169 @@
+"""Fixed-size linear algebra for 4x3 Jacobians in scalar Python.
+
+At these sizes plain floats beat numpy several times over (call overhead dominates), and the
+real-time tick calls these every 2 ms. Matrices are row lists: J[i][j], i = drive, j = (x, y, psi).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+Mat43 = Sequence[Sequence[float]]
+Mat33 = list[list[float]]
+
+
+def jtj(J: Mat43) -> Mat33:
+    """J^T J (3x3, symmetric)."""
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for r in J:
+        r0, r1, r2 = r[0], r[1], r[2]
+        a00 += r0 * r0
+        a01 += r0 * r1
+        a02 += r0 * r2
+        a11 += r1 * r1
+        a12 += r1 * r2
+        a22 += r2 * r2
+    return [[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]]
+
+
+def jt_v(J: Mat43, v: Sequence[float]) -> list[float]:
+    """J^T v (3,)."""
+    s0 = s1 = s2 = 0.0
+    for r, vi in zip(J, v, strict=True):
+        s0 += r[0] * vi
+        s1 += r[1] * vi
+        s2 += r[2] * vi
+    return [s0, s1, s2]
+
+
+def j_v(J: Mat43, x: Sequence[float]) -> list[float]:
+    """J x (4,)."""
+    x0, x1, x2 = x[0], x[1], x[2]
+    return [r[0] * x0 + r[1] * x1 + r[2] * x2 for r in J]
+
+
+def inv3(A: Mat33) -> Mat33:
+    """Inverse of a 3x3 matrix by cofactors; raises ZeroDivisionError when singular."""
+    a, b, c = A[0]
+    d, e, f = A[1]
+    g, h, k = A[2]
+    c00 = e * k - f * h
+    c01 = f * g - d * k
+    c02 = d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not math.isfinite(det):
+        raise ZeroDivisionError("singular 3x3 matrix")
+    inv = 1.0 / det
+    return [
+        [c00 * inv, (c * h - b * k) * inv, (b * f - c * e) * inv],
+        [c01 * inv, (a * k - c * g) * inv, (c * d - a * f) * inv],
+        [c02 * inv, (b * g - a * h) * inv, (a * e - b * d) * inv],
+    ]
+
+
+def mat3_v(A: Sequence[Sequence[float]], v: Sequence[float]) -> list[float]:
+    return [A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
+            A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
+            A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2]]
+
+
+def pinv_apply(J: Mat43, M: Mat33, v: Sequence[float]) -> list[float]:
+    """J^+ v = (J^T J)^-1 J^T v with M = (J^T J)^-1 already at hand."""
+    return mat3_v(M, jt_v(J, v))
+
+
+def pinv_apply2(J: Mat43, M: Mat33, v: Sequence[float],
+                w: Sequence[float]) -> tuple[list[float], list[float]]:
+    """(J^+ v, J^+ w) in one pass over J (the estimators' hot path: velocity and feedback)."""
+    s0 = s1 = s2 = t0 = t1 = t2 = 0.0
+    for i in range(4):
+        r = J[i]
+        r0, r1, r2 = r[0], r[1], r[2]
+        vi, wi = v[i], w[i]
+        s0 += r0 * vi
+        s1 += r1 * vi
+        s2 += r2 * vi
+        t0 += r0 * wi
+        t1 += r1 * wi
+        t2 += r2 * wi
+    m0, m1, m2 = M
+    return ([m0[0] * s0 + m0[1] * s1 + m0[2] * s2, m1[0] * s0 + m1[1] * s1 + m1[2] * s2,
+             m2[0] * s0 + m2[1] * s1 + m2[2] * s2],
+            [m0[0] * t0 + m0[1] * t1 + m0[2] * t2, m1[0] * t0 + m1[1] * t1 + m1[2] * t2,
+             m2[0] * t0 + m2[1] * t1 + m2[2] * t2])
+
+
+def lstsq43(J: Mat43, v: Sequence[float]) -> list[float]:
+    """Left pseudo-inverse applied to v: (J^T J)^-1 J^T v (eq. 25)."""
+    return pinv_apply(J, inv3(jtj(J)), v)
+
+
+def min_norm43(J: Mat43, F: Sequence[float]) -> list[float]:
+    """Minimum-norm solution tau of J^T tau = F: tau = J (J^T J)^-1 F."""
+    return j_v(J, mat3_v(inv3(jtj(J)), F))
+
+
+def null_jt(J: Mat43) -> list[float]:
+    """Unit vector n with J^T n = 0 (the 1-D null space of J^T for a rank-3 4x3 J).
+
+    n_i = (-1)^i det(J without row i): the generalised cross product of J's three columns.
+    Sign fixed so that n[0] >= 0, which keeps it continuous along a path away from n[0] = 0.
+    """
+    r0, r1, r2, r3 = J[0], J[1], J[2], J[3]
+
+    def det3(a: Sequence[float], b: Sequence[float], c: Sequence[float]) -> float:
+        return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                + a[2] * (b[0] * c[1] - b[1] * c[0]))
+
+    n = [det3(r1, r2, r3), -det3(r0, r2, r3), det3(r0, r1, r3), -det3(r0, r1, r2)]
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
+    if norm == 0.0:
+        raise ZeroDivisionError("J1 has rank < 3: no unique null direction")
+    s = 1.0 / norm if n[0] >= 0.0 else -1.0 / norm
+    return [n[0] * s, n[1] * s, n[2] * s, n[3] * s]
+
+
+def sym3_min_eig(A: Mat33) -> float:
+    """Smallest eigenvalue of a symmetric 3x3 matrix (closed form, trigonometric).
+
+    Accurate to rounding of ||A|| where the eigenvalues are well apart; where the two smallest
+    (nearly) coincide, acos() sits at its branch point and the error grows to ~sqrt(eps) ||A||
+    (~1e-8 relative). The callers compare against singularity margins, for which that is far
+    below anything that matters; an SVD would cost ~10x more per tick.
+    """
+    p1 = A[0][1] ** 2 + A[0][2] ** 2 + A[1][2] ** 2
+    q = (A[0][0] + A[1][1] + A[2][2]) / 3.0
+    if p1 == 0.0:
+        return min(A[0][0], A[1][1], A[2][2])
+    p2 = (A[0][0] - q) ** 2 + (A[1][1] - q) ** 2 + (A[2][2] - q) ** 2 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    B = [[(A[i][j] - (q if i == j else 0.0)) / p for j in range(3)] for i in range(3)]
+    detb = (B[0][0] * (B[1][1] * B[2][2] - B[1][2] * B[2][1])
+            - B[0][1] * (B[1][0] * B[2][2] - B[1][2] * B[2][0])
+            + B[0][2] * (B[1][0] * B[2][1] - B[1][1] * B[2][0]))
+    r = max(-1.0, min(1.0, detb / 2.0))
+    phi = math.acos(r) / 3.0
+    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+def sigma_min43(J: Mat43) -> float:
+    """Smallest singular value of a 4x3 matrix."""
+    return math.sqrt(max(0.0, sym3_min_eig(jtj(J))))
+
+
+def sigma_min_at_least43(J: Mat43, t: float) -> bool:
+    """sigma_min(J) >= t without an eigenvalue solve: J^T J - t^2 I must be positive
+    semi-definite, i.e. (Sylvester) its leading principal minors are >= 0 ... checked as > 0 on
+    the 1x1 and 2x2 minors and >= 0 on the determinant."""
+    A = jtj(J)
+    t2 = t * t
+    a, b, c = A[0][0] - t2, A[0][1], A[0][2]
+    d, e = A[1][1] - t2, A[1][2]
+    f = A[2][2] - t2
+    if a <= 0.0:
+        return False
+    m2 = a * d - b * b
+    if m2 <= 0.0:
+        return False
+    return a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c) >= 0.0

@@ -1,0 +1,106 @@
+"""Open the python-can bus named in bus.toml and set up its socket (design.md section 3).
+
+SO_RCVBUF is silently capped by net.core.rmem_max, so SO_RCVBUFFORCE (CAP_NET_ADMIN) is tried
+first and the value the kernel granted is read back; txqueuelen of a real interface is read and
+reported (ENOBUFS on a short queue is counted by the transport).
+"""
+
+from __future__ import annotations
+
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+from rtcontrol.drivers.cia402 import COB_EMCY, COB_HEARTBEAT, COB_SDO_TX, COB_TPDO1, COB_TPDO2
+from rtcontrol.drivers.config import BusConfig
+
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+class BusError(RuntimeError):
+    """The bus cannot be opened or set up; the message names interface and channel."""
+
+
+@dataclass
+class BusInfo:
+    interface: str
+    channel: str
+    receive_buffer_requested: int = 0
+    receive_buffer_granted: int = 0     # as read back (Linux reports twice the usable size)
+    receive_buffer_forced: bool = False  # SO_RCVBUFFORCE accepted (CAP_NET_ADMIN)
+    txqueuelen: int | None = None
+    warnings: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "interface": self.interface, "channel": self.channel,
+            "receive_buffer_requested": self.receive_buffer_requested,
+            "receive_buffer_granted": self.receive_buffer_granted,
+            "receive_buffer_forced": self.receive_buffer_forced,
+            "txqueuelen": self.txqueuelen, "warnings": list(self.warnings),
+        }
+
+
+def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
+    """A python-can bus for `cfg` with the socket options applied. Extra keyword arguments go to
+    `can.Bus` (e.g. receive_own_messages for tests)."""
+    kwargs: dict[str, object] = {"interface": cfg.interface, "channel": cfg.channel}
+    if cfg.interface not in ("virtual", "socketcan"):
+        kwargs["bitrate"] = cfg.bitrate
+    kwargs.update(extra)
+    try:
+        bus = can.Bus(**kwargs)  # type: ignore[arg-type]
+    except (can.CanError, OSError, ValueError) as exc:
+        raise BusError(f"cannot open CAN bus interface={cfg.interface!r} "
+                       f"channel={cfg.channel!r}: {exc}") from None
+    info = BusInfo(cfg.interface, cfg.channel)
+    warnings: list[str] = []
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket) and cfg.receive_buffer_bytes:
+        info.receive_buffer_requested = cfg.receive_buffer_bytes
+        info.receive_buffer_forced, info.receive_buffer_granted = set_receive_buffer(
+            sock, cfg.receive_buffer_bytes)
+        # Linux doubles the value for bookkeeping; less than requested means rmem_max capped it.
+        if info.receive_buffer_granted < cfg.receive_buffer_bytes:
+            warnings.append(
+                f"SO_RCVBUF: requested {cfg.receive_buffer_bytes} B, granted {info.receive_buffer_granted} B "
+                "(no CAP_NET_ADMIN and net.core.rmem_max too small: raise it with sysctl)")
+    if cfg.interface == "socketcan":
+        info.txqueuelen = read_txqueuelen(cfg.channel)
+        if (info.txqueuelen is not None and not cfg.channel.startswith("vcan")
+                and info.txqueuelen < cfg.min_txqueuelen):
+            warnings.append(
+                f"{cfg.channel}: txqueuelen {info.txqueuelen} < {cfg.min_txqueuelen}; raise it "
+                f"(ip link set {cfg.channel} txqueuelen {cfg.min_txqueuelen}) or expect ENOBUFS")
+    info.warnings = tuple(warnings)
+    return bus, info
+
+
+def set_receive_buffer(sock: socket.socket, size: int) -> tuple[bool, int]:
+    """Try SO_RCVBUFFORCE, fall back to SO_RCVBUF; -> (forced, granted size read back)."""
+    forced = True
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size)
+    except OSError:
+        forced = False
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+        except OSError:
+            pass
+    return forced, sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+def read_txqueuelen(channel: str) -> int | None:
+    try:
+        return int(Path(f"/sys/class/net/{channel}/tx_queue_len").read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def drive_filters(node_ids: tuple[int, ...], with_sdo: bool = False) -> list[dict[str, object]]:
+    """Acceptance filters for what the loop reads: EMCY, TPDO1, TPDO2, heartbeat (and SDO responses
+    while a node is being reconfigured) of the configured nodes. Error frames are not filtered."""
+    bases = [COB_EMCY, COB_TPDO1, COB_TPDO2, COB_HEARTBEAT] + ([COB_SDO_TX] if with_sdo else [])
+    return [{"can_id": base + n, "can_mask": 0x7FF, "extended": False} for base in bases for n in node_ids]

@@ -1,0 +1,544 @@
+"""Four emulated CiA 402 drives and the robot's mechanism on one python-can bus, driven by SYNC.
+
+One thread owns one bus object: it sends the boot-up messages, serves SDO, and on every SYNC
+- applies the fault script for this SYNC,
+- samples the encoders (the mechanism's state at this SYNC) and sends the TPDOs that are due
+  (late or held frames later),
+- latches the RPDOs received since the previous SYNC (the new torques act until the next SYNC),
+- records the true pose at this SYNC,
+- advances the mechanism by one communication cycle period 0x1006 (the default period while
+  0x1006 = 0) under the torques just latched, and releases `wait_answered(k)`.
+Answering before integrating keeps the TPDO latency to the drive logic alone; the physics then
+runs while the controller computes.
+
+The mechanism advances per SYNC. With an injected (fake) clock it advances exactly one period per
+SYNC (deterministic lockstep); in real time a SYNC that comes late first integrates the time beyond
+the period under the torques still applied (up to 50 periods), so a stalled controller's robot
+moves on as a real one would. When SYNC stops altogether the mechanism stops with it; the drives'
+heartbeat consumer and RPDO event timer still run on the clock and take the torque away.
+
+Time: an injected clock (callable returning ns, default `time.monotonic_ns`) judges the sync
+window, the event timer and the heartbeats. How a received frame is stamped (`rx_time`):
+- "clock": the clock when the emulator thread takes the frame off the bus (the default with the
+  monotonic clock: what a real drive sees).
+- "timestamp": the frame's own timestamp (seconds; e.g. a virtual bus with
+  `preserve_timestamps=True` whose sender stamps frames in the same clock).
+- "lockstep" (the default with an injected clock): the clock, except that the sync window is not
+  applied to RPDOs. With a fake clock the emulator cannot tell when a frame was sent (the clock may
+  have jumped to the next period before this thread reads the frame), and in lockstep an RPDO that
+  arrives before the next SYNC is in time by construction. Use "timestamp" to test the window
+  in lockstep.
+An injected clock that is real time (e.g. the controller's monotonic clock object) is declared with
+`realtime=True`: the thread then sleeps exactly until the next timer and stamps frames with "clock".
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import IO, Any
+
+import can
+
+from rtcontrol.core.geometry import RobotParams
+from rtcontrol.drivers.emulator.config import EmulatorConfig
+from rtcontrol.drivers.emulator.drive import Drive, DrivePhysics
+from rtcontrol.drivers.emulator.faults import FaultScript, FaultSpec
+from rtcontrol.drivers.emulator.mechanism import MechanismError
+
+log = logging.getLogger(__name__)
+
+BusFactory = Callable[[], can.BusABC]
+Clock = Callable[[], int]
+
+TRUTH_COLUMNS = ("cycle", "t", "x", "y", "psi", "xd", "yd", "psid",
+                 "q1", "q2", "q3", "q4", "tau1", "tau2", "tau3", "tau4")
+
+
+class TruthWriter:
+    """Ground truth per SYNC as CSV: cycle, physics time (s), X (m, m, rad), Xd, joint angles q (rad)
+    and the joint torques (N m) applied from this SYNC to the next. Flushed every `flush_every`
+    lines; readers of a growing file should use complete lines only (`read_truth`)."""
+
+    def __init__(self, path: str | Path, flush_every: int = 50) -> None:
+        self.path = Path(path)
+        self._f: IO[str] = self.path.open("w", encoding="ascii", buffering=1 << 16)
+        self._f.write(",".join(TRUTH_COLUMNS) + "\n")
+        self._n = 0
+        self._flush_every = flush_every
+
+    def write(self, k: int, t: float, X: Sequence[float], Xd: Sequence[float], q: Sequence[float],
+              tau: Sequence[float]) -> None:
+        vals = (*X, *Xd, *q, *tau)
+        self._f.write(f"{k},{t:.6f}," + ",".join(repr(float(v)) for v in vals) + "\n")
+        self._n += 1
+        if self._n % self._flush_every == 0:
+            self._f.flush()
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self._f.close()
+
+
+def read_truth(path: str | Path) -> dict[str, Any]:
+    """Columns of a truth file as numpy arrays (incomplete last line ignored)."""
+    import numpy as np
+
+    text = Path(path).read_text(encoding="ascii")
+    lines = text.split("\n")
+    if not lines or lines[0].split(",") != list(TRUTH_COLUMNS):
+        raise ValueError(f"{path}: not an emulator truth file")
+    rows = [ln.split(",") for ln in lines[1:] if ln and len(ln.split(",")) == len(TRUTH_COLUMNS)]
+    if text and not text.endswith("\n") and rows:
+        rows.pop()
+    data = np.array(rows, dtype=float).reshape(-1, len(TRUTH_COLUMNS))
+    out: dict[str, Any] = {name: data[:, i] for i, name in enumerate(TRUTH_COLUMNS)}
+    out["cycle"] = out["cycle"].astype(int)
+    return out
+
+
+class Emulator:
+    """The drives and the mechanism on one bus; see the module docstring for the cycle."""
+
+    def __init__(self, params: RobotParams, cfg: EmulatorConfig | Mapping[str, Any] | None = None,
+                 bus_factory: BusFactory | None = None, *, clock: Clock | None = None,
+                 faults: Iterable[FaultSpec] | None = None, truth: str | Path | None = None,
+                 mechanism_factory: Callable[..., Any] | None = None,
+                 rx_time: str | None = None, poll_s: float | None = None, realtime: bool | None = None,
+                 history: int = 20000, bus_cfg: Any = None) -> None:
+        if cfg is None:
+            cfg = EmulatorConfig()
+        elif isinstance(cfg, Mapping):
+            cfg = EmulatorConfig.from_dict(cfg)
+        if bus_cfg is not None and getattr(bus_cfg, "node_ids", None) is not None:
+            cfg = replace(cfg, node_ids=tuple(bus_cfg.node_ids))
+        self.cfg = cfg
+        self.model_params = params
+        self.true_params = cfg.deviation.apply(params)
+        self._bus_factory = bus_factory or (lambda: can.Bus(interface=cfg.interface, channel=cfg.channel))
+        self._clock: Clock = clock or time.monotonic_ns
+        self._realtime = clock is None if realtime is None else bool(realtime)
+        self._poll_s = poll_s if poll_s is not None else (0.05 if self._realtime else 0.002)
+        rx_time = rx_time or ("clock" if self._realtime else "lockstep")
+        if rx_time not in ("clock", "timestamp", "lockstep"):
+            raise ValueError(f"rx_time must be clock, timestamp or lockstep, got {rx_time!r}")
+        self.rx_time = rx_time
+        specs = list(cfg.faults) + list(faults or ())
+        self.faults = FaultScript(specs, cfg.node_ids)
+        self._truth_path = truth
+        self._mechanism_factory = mechanism_factory
+        tp = self.true_params
+        rated = cfg.rated_torque_for(tp)
+        offsets = cfg.offsets_for(params)
+        self.drives: list[Drive] = []
+        for i, nid in enumerate(cfg.node_ids):
+            phys = DrivePhysics(
+                node_id=nid,
+                increments_per_motor_rev=tp.drive.encoder_lines * tp.drive.encoder_quadrature,
+                gear_ratio=tp.drive.gear_ratio, rated_torque_mNm=rated,
+                rated_current_mA=cfg.rated_current_mA, power_on_offset=int(offsets[i]),
+                noise_counts=cfg.noise_counts, seed=cfg.seed, vendor_id=cfg.vendor_id,
+                product_code=cfg.product_code, revision=cfg.revision, serial=cfg.serial_base + i)
+            drive = Drive(phys, self._send)
+            drive.apply_sync_window = rx_time != "lockstep"
+            self.drives.append(drive)
+        self.by_node = {d.node_id: d for d in self.drives}
+        self.mechanism: Any = None
+        self._bus: can.BusABC | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._booted = threading.Event()
+        self._cond = threading.Condition()
+        self._sync_rx = 0
+        self._dead = False
+        self.error: BaseException | None = None
+        self._pending: list[tuple[int, int, bytes]] = []
+        self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
+        self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
+        self._truth: TruthWriter | None = None
+        self._physics_t = 0.0
+        self._inline = False
+        self._last_sync_t: int | None = None
+        self._wall_to_clock = 0
+        self._acc = 0
+        # statistics
+        self.frames_rx = 0
+        self.frames_tx = 0
+        self.frames_suppressed = 0
+        self.tx_errors = 0
+        self.mechanism_errors = 0
+        self.last_mechanism_error = ""
+        # cost measurement (benchmarks): set both to [] before start()
+        self.sync_cost_ns: list[int] | None = None      # SYNC processing incl. physics, ns
+        self.period_cost_ns: list[int] | None = None    # every frame handled in one period, ns
+        self.physics_cost_ns: list[int] | None = None   # mechanism.step alone, ns
+
+    @classmethod
+    def from_config(cls, robot_params: RobotParams, emulator_cfg: EmulatorConfig | Mapping[str, Any] | None,
+                    bus_factory: BusFactory | None = None, **kwargs: Any) -> Emulator:
+        return cls(robot_params, emulator_cfg, bus_factory, **kwargs)
+
+    # -- life cycle ----------------------------------------------------------------------------------
+    def start(self, X0: Sequence[float] | None = None, Xd0: Sequence[float] = (0.0, 0.0, 0.0),
+              timeout: float = 10.0) -> None:
+        """Build the mechanism at X0 (default: emulator.toml start_pose, else robot.toml home), open
+        the bus, power on the drives (boot-up messages) and start the thread. Returns once the
+        boot-up messages are on the bus."""
+        if self._thread is not None:
+            raise RuntimeError("emulator already started")
+        if X0 is None:
+            X0 = self.cfg.start_pose if self.cfg.start_pose is not None else self.model_params.home
+        if self._mechanism_factory is not None:
+            self.mechanism = self._mechanism_factory(self.true_params, X0, Xd0)
+        else:
+            from rtcontrol.drivers.emulator.mechanism import Mechanism
+
+            self.mechanism = Mechanism(self.true_params, X0, Xd0, substeps=self.cfg.substeps,
+                                       friction=self.cfg.friction)
+        if self._truth_path is not None:
+            self._truth = TruthWriter(self._truth_path)
+        self._bus = self._bus_factory()
+        self._set_pose(0)
+        self._thread = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
+        self._thread.start()
+        if not self._booted.wait(timeout):
+            self.stop()
+            raise RuntimeError("emulator thread did not boot the drives in time")
+        if self.error is not None:
+            err = self.error
+            self.stop()
+            raise RuntimeError(f"emulator failed at start: {err}") from err
+
+    def stop(self) -> None:
+        """Stop the thread, shut the bus down and close the truth record."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        if self._bus is not None:
+            try:
+                self._bus.shutdown()
+            except Exception:  # noqa: BLE001 - shutting down anyway
+                log.debug("bus shutdown failed", exc_info=True)
+            self._bus = None
+        if self._truth is not None:
+            self._truth.close()
+        with self._cond:
+            self._dead = True
+            self._cond.notify_all()
+
+    def __enter__(self) -> Emulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # -- barrier and ground truth ------------------------------------------------------------------
+    @property
+    def sync_count(self) -> int:
+        """SYNC frames fully processed since start."""
+        return self._sync_rx
+
+    def wait_answered(self, k: int, timeout: float) -> bool:
+        """True once the k-th SYNC since start (1-based) has been fully processed: its TPDOs and
+        EMCY sent (or dropped/held by the fault script), its RPDO latch done."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._sync_rx >= k or self._dead, timeout)
+            return self._sync_rx >= k
+
+    def wait_received(self, n: int, timeout: float) -> bool:
+        """True once the emulator has taken n frames off the bus and handled them (tests)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.frames_rx >= n or self._dead, timeout)
+            return self.frames_rx >= n
+
+    def true_pose(self) -> tuple[Any, Any]:
+        """(X (3,), Xd (3,)) of the mechanism at the last processed SYNC (m, m, rad; m/s, rad/s)."""
+        import numpy as np
+
+        X, Xd = self._pose
+        return np.array(X), np.array(Xd)
+
+    def pose_at(self, k: int) -> tuple[Any, Any]:
+        """(X, Xd) at SYNC k (0 = start), from a bounded history; KeyError when not held."""
+        import numpy as np
+
+        for kk, X, Xd in reversed(self._history):
+            if kk == k:
+                return np.array(X), np.array(Xd)
+            if kk < k:
+                break
+        raise KeyError(f"pose of SYNC {k} not in the history")
+
+    def _set_pose(self, k: int) -> None:
+        m = self.mechanism
+        X = tuple(_floats(m.X))
+        Xd = tuple(_floats(m.Xd))
+        self._pose = (X, Xd)
+        self._history.append((k, X, Xd))
+
+    # -- the thread ------------------------------------------------------------------------------------
+    def _now(self) -> int:
+        return self._clock()
+
+    def _run(self, boot: bool = True) -> None:
+        bus = self._bus
+        assert bus is not None
+        try:
+            if boot:
+                t = self._now()
+                q = [float(v) for v in self.mechanism.q]
+                qd = [float(v) for v in self.mechanism.qd]
+                for i, d in enumerate(self.drives):
+                    d.boot(t)
+                    d.sample(q[i], qd[i])
+            self._booted.set()
+            self._acc = 0
+            while not self._stop.is_set():
+                self._handle(bus.recv(self._timeout()))
+        except Exception as exc:  # noqa: BLE001 - reported through .error and the barrier
+            log.exception("drive emulator stopped by an error")
+            self.error = exc
+        finally:
+            self._booted.set()
+            with self._cond:
+                self._dead = True
+                self._cond.notify_all()
+
+    def _handle(self, msg: can.Message | None) -> None:
+        perf = time.perf_counter_ns
+        c0 = perf()
+        t = self._now()
+        self._poll(t)
+        if msg is not None:
+            self.frames_rx += 1
+            if self.rx_time == "timestamp":
+                t = int(round(msg.timestamp * 1e9))
+            k = self._sync_rx
+            self._dispatch(msg, t)
+            self._notify_rx()
+            if self.period_cost_ns is not None:
+                self._acc += perf() - c0
+                if self._sync_rx != k:      # a SYNC closed the period
+                    self.period_cost_ns.append(self._acc)
+                    self._acc = 0
+
+    # -- inline service (no thread of its own) ---------------------------------------------------
+    def go_inline(self) -> None:
+        """Stop the emulator's own thread: from now on `pump` serves the bus from the caller's
+        thread. In one Python process two busy threads share one interpreter lock and hand it back
+        and forth on every frame; served from the control loop's thread, the emulated drives answer
+        a SYNC in their compute time instead (used by the in-process demo in real time)."""
+        if self._thread is None:
+            raise RuntimeError("emulator not started")
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        if self.error is not None:
+            raise RuntimeError(f"emulator failed: {self.error}") from self.error
+        self._stop.clear()
+        with self._cond:
+            self._dead = False
+        # frames are handled when pumped, but as of when they were sent: python-can stamps them
+        # with the wall clock at send; this maps that onto the emulator's clock
+        self._wall_to_clock = self._now() - time.time_ns()
+        self._inline = True
+
+    def go_threaded(self) -> None:
+        """Back to the emulator's own thread after `go_inline` (e.g. to answer the master's
+        shut-down SDO once the control loop has stopped pumping)."""
+        if not self._inline or self._bus is None:
+            return
+        self.pump()
+        self._inline = False
+        self._thread = threading.Thread(target=self._run, args=(False,), name="drive-emulator",
+                                        daemon=True)
+        self._thread.start()
+
+    def pump(self, k: int | None = None, timeout: float = 1.0) -> bool:
+        """Handle the frames queued on the emulator's bus and its timers, in the caller's thread;
+        with k, go on receiving until the k-th SYNC is answered. False when it was not (timeout)."""
+        bus = self._bus
+        if bus is None or not self._inline:
+            return False
+        recv = bus.recv
+        handle = self._handle_sent
+        msg = recv(0.0)
+        while msg is not None:
+            handle(msg)
+            msg = recv(0.0)
+        if k is None or self._sync_rx >= k:
+            self._poll(self._now())
+            return k is None or self._sync_rx >= k
+        end = time.monotonic() + timeout
+        while self._sync_rx < k:
+            left = end - time.monotonic()
+            if left <= 0.0:
+                return False
+            msg = recv(left)
+            if msg is not None:
+                handle(msg)
+        self._poll(self._now())
+        return True
+
+    def _handle_sent(self, msg: can.Message) -> None:
+        """Handle a frame (inline service) at the instant it was sent: the drives' timers run up
+        to it first, as a drive on the bus would have seen them."""
+        t = int(msg.timestamp * 1e9) + self._wall_to_clock
+        self._poll(t)
+        self.frames_rx += 1
+        self._dispatch(msg, t)
+        self._notify_rx()
+
+    def _timeout(self) -> float:
+        if not self._realtime:
+            return self._poll_s
+        due = [t for t in (d.next_timer_ns() for d in self.drives) if t is not None]
+        due.extend(p[0] for p in self._pending)
+        if not due:
+            return self._poll_s
+        return min(self._poll_s, max(0.0, (min(due) - self._now()) * 1e-9))
+
+    def _poll(self, t: int) -> None:
+        if self._pending:
+            ready = [p for p in self._pending if p[0] <= t]
+            if ready:
+                self._pending = [p for p in self._pending if p[0] > t]
+                for _, cob, data in sorted(ready, key=lambda p: p[0]):
+                    self._send(cob, data)
+        for d in self.drives:
+            d.poll(t)
+
+    def _send(self, cob: int, data: bytes) -> None:
+        if self.faults.silent:
+            self.frames_suppressed += 1
+            return
+        bus = self._bus
+        if bus is None:
+            return
+        try:
+            bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+            self.frames_tx += 1
+        except can.CanError:
+            self.tx_errors += 1
+
+    def _rebuild_routes(self) -> None:
+        routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        for d in self.drives:
+            for cob, handler in d.routes().items():
+                routes.setdefault(cob, []).append(handler)
+        self._routes = routes
+
+    def _dispatch(self, msg: can.Message, t: int) -> None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return
+        cob = msg.arbitration_id
+        data = bytes(msg.data)
+        if cob == 0x000:
+            if len(data) >= 2:
+                for d in self.drives:
+                    if data[1] in (0, d.node_id):
+                        d.on_nmt(data[0], t)
+            return
+        if cob == self.drives[0].sync_cob or any(cob == d.sync_cob for d in self.drives[1:]):
+            self._on_sync(cob, data, t)
+            return
+        if 0x701 <= cob <= 0x77F:
+            for d in self.drives:
+                d.on_heartbeat(cob - 0x700, t)
+            return
+        if any(d.routes_changed for d in self.drives):
+            self._rebuild_routes()
+        handlers = self._routes.get(cob)
+        if handlers:
+            for h in handlers:
+                h(data, t)
+
+    def _notify_rx(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def _period_s(self) -> float:
+        for d in self.drives:
+            if d.period_us:
+                return d.period_us * 1e-6
+        return self.cfg.default_period_us * 1e-6
+
+    def _step_mechanism(self, tau: list[float], dt: float) -> None:
+        mech = self.mechanism
+        try:
+            mech.step(tau, dt)
+        except MechanismError as exc:   # a hard stop: the platform stays where it is
+            self.mechanism_errors += 1
+            self.last_mechanism_error = str(exc)
+            mech.set_state(mech.X, (0.0, 0.0, 0.0))
+        self._physics_t += dt
+
+    def _on_sync(self, cob: int, data: bytes, t: int) -> None:
+        perf = time.perf_counter_ns
+        t0 = perf() if self.sync_cost_ns is not None else 0
+        k = self._sync_rx + 1
+        drives = self.drives
+        accepted = [d.sync_cob == cob and d.sync_accept(data, t) for d in drives]
+        mech = self.mechanism
+        period_ns = round(self._period_s() * 1e9)
+        if self._realtime and self._last_sync_t is not None:
+            # In real time the mechanism does not wait for a late SYNC: integrate the time beyond
+            # the period (already integrated after the previous SYNC) under the same torques.
+            extra = t - self._last_sync_t - period_ns
+            if extra > period_ns // 2:
+                self._step_mechanism([d.tau_joint for d in drives], min(extra, 50 * period_ns) * 1e-9)
+        self._last_sync_t = t
+        if self.faults.specs:
+            self.faults.apply(k, self.by_node, t)
+        # Answer first: the state at this SYNC was integrated at the end of the previous one, so
+        # the TPDOs leave at once and the physics runs while the controller computes.
+        q = _floats(mech.q)
+        qd = _floats(mech.qd)
+        send = self._send
+        for i, d in enumerate(drives):
+            d.sample(q[i], qd[i])
+            if accepted[i]:
+                for due, out_cob, payload in d.sync_transmit(k, t):
+                    if due <= t:
+                        send(out_cob, payload)
+                    else:
+                        self._pending.append((due, out_cob, payload))
+        for i, d in enumerate(drives):
+            if accepted[i]:
+                d.sync_latch()
+        self._set_pose(k)
+        if self._truth is not None:
+            X, Xd = self._pose
+            self._truth.write(k, self._physics_t, X, Xd, q, [d.tau_joint for d in drives])
+        # Then the mechanism to the next SYNC under the torques just latched.
+        p0 = perf()
+        self._step_mechanism([d.tau_joint for d in drives], period_ns * 1e-9)
+        if self.physics_cost_ns is not None:
+            self.physics_cost_ns.append(perf() - p0)
+        if self.sync_cost_ns is not None:
+            self.sync_cost_ns.append(perf() - t0)
+        with self._cond:
+            self._sync_rx = k
+            self._cond.notify_all()
+
+
+def _floats(v: Any) -> list[float]:
+    """A numpy vector or a sequence as a list of Python floats."""
+    tolist = getattr(v, "tolist", None)
+    return [float(e) for e in (tolist() if tolist is not None else v)]
+
+
+def make_virtual_bus_factory(channel: str, **kwargs: Any) -> BusFactory:
+    """A factory of python-can virtual buses on one channel (in-process tests and the demo)."""
+    return lambda: can.Bus(interface="virtual", channel=channel, **kwargs)
+

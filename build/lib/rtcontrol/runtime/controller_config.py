@@ -1,0 +1,105 @@
+"""configs/controller.toml: loop period, estimator, controller choice and gains, safety limits."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from rtcontrol.core.control import PDGains, PGains
+from rtcontrol.core.validate import Table
+
+ESTIMATORS = ("feedback_consistent", "feedback_literal", "feedback_gn", "eq26", "eq27", "newton")
+CONTROLLERS = ("p", "pd_ff", "predictive")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    max_missed_feedback: int
+    max_stall_s: float
+    late_wake_s: float
+    max_residual_counts: float
+    max_following_error: float
+    max_following_error_psi: float
+    max_torque_rate: float
+    max_saturation_s: float
+    braking_deceleration: float
+    braking_angular_deceleration: float
+    hold_before_disable_s: float
+    workspace_margin: float
+    start_tolerance: float
+    start_tolerance_psi: float
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    period_s: float
+    estimator: str
+    estimator_gain: float
+    velocity_filter_hz: float
+    controller: str
+    p: PGains
+    pd_ff: PDGains
+    predictive: dict[str, Any]
+    preload: float
+    safety: SafetyConfig
+    move_speed: float = 0.05          # m/s for the planned move-to-start
+    move_rate: float = 0.2            # rad/s
+    raw: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @staticmethod
+    def from_dict(data: Mapping[str, Any], source: str = "controller.toml") -> ControllerConfig:
+        root = Table(data, "", source)
+        loop = root.table("loop")
+        period = loop.number("period_s", positive=True, max=1.0)
+        est = root.table("estimator")
+        method = est.string("method", "feedback_consistent", choices=ESTIMATORS)
+        gain = est.number("gain", 10.0, positive=True)
+        if method.startswith("feedback") and not 0.0 < gain * period < 2.0:
+            raise est.error("gain", f"k Ts = {gain * period:g} outside (0, 2): the feedback DK would be "
+                                    "unstable (k Ts = 1 is deadbeat)")
+        vf = est.number("velocity_filter_hz", 0.0, nonnegative=True)
+        if vf > 0.0 and vf >= 0.5 / period:
+            raise est.error("velocity_filter_hz", f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        ctl = root.table("controller")
+        kind = ctl.string("type", "p", choices=CONTROLLERS)
+        p = ctl.table("p")
+        pd = ctl.table("pd_ff")
+        predictive = dict(ctl.raw("predictive", {}))
+        dist = root.table("distribution")
+        s = root.table("safety")
+        move = root.table("move_to_start", {})
+        return ControllerConfig(
+            period_s=period,
+            estimator=method,
+            estimator_gain=gain,
+            velocity_filter_hz=vf,
+            controller=kind,
+            p=PGains(stiffness=p.vector("stiffness", 3, nonnegative=True),  # type: ignore[arg-type]
+                     damping=p.vector("damping", 3, nonnegative=True)),  # type: ignore[arg-type]
+            pd_ff=PDGains(natural_frequency_hz=pd.number("natural_frequency_hz", positive=True),
+                          damping_ratio=pd.number("damping_ratio", positive=True),
+                          friction_feedforward=pd.boolean("friction_feedforward", True),
+                          delay_compensation=pd.boolean("delay_compensation", True)),
+            predictive=predictive,
+            preload=dist.number("preload", 0.0),
+            safety=SafetyConfig(
+                max_missed_feedback=s.integer("max_missed_feedback", 2, min=0, max=100),
+                max_stall_s=s.number("max_stall_s", 0.05, positive=True),
+                late_wake_s=s.number("late_wake_s", 0.0005, positive=True),
+                max_residual_counts=s.number("max_residual_counts", 3.0, positive=True),
+                max_following_error=s.number("max_following_error", 0.005, positive=True),
+                max_following_error_psi=s.number("max_following_error_psi", 0.05, positive=True),
+                max_torque_rate=s.number("max_torque_rate", 2000.0, positive=True),
+                max_saturation_s=s.number("max_saturation_s", 0.1, positive=True),
+                braking_deceleration=s.number("braking_deceleration", 2.0, positive=True),
+                braking_angular_deceleration=s.number("braking_angular_deceleration", 10.0, positive=True),
+                hold_before_disable_s=s.number("hold_before_disable_s", 0.2, nonnegative=True),
+                workspace_margin=s.number("workspace_margin", 0.005, nonnegative=True),
+                start_tolerance=s.number("start_tolerance", 0.001, positive=True),
+                start_tolerance_psi=s.number("start_tolerance_psi", 0.01, positive=True),
+            ),
+            move_speed=move.number("speed", 0.05, positive=True),
+            move_rate=move.number("rate", 0.2, positive=True),
+            raw=dict(data),
+        )

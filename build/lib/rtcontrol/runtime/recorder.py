@@ -1,0 +1,485 @@
+"""Loop-side recorder: a shared-memory ring of fixed-size records feeding the MCAP writer process.
+
+The loop thread calls `push(rec)` once per cycle: it copies RECORD_SIZE bytes into the next slot
+of a single-producer / single-consumer ring and publishes the new write index. It never blocks,
+never allocates, never encodes; when the ring is full (the writer is more than `ring_s` behind) the
+record is dropped and counted. Events go through a second ring of small fixed tuples
+(`push_event`). Everything else (metadata, texts, log messages) comes from non-real-time threads
+over a pipe to the writer (`set_metadata`, `attach_text`, `log_message`).
+
+The writer (`rtcontrol.runtime.mcap_writer`) is a separate Python process, so it cannot hold the
+loop's GIL. It shares the ring through a memfd (anonymous shared memory passed as a file
+descriptor): nothing is left behind in /dev/shm when the whole process group is SIGKILLed, and
+no resource-tracker process is involved.
+
+Ordering: the producer writes the slot, then the index; the consumer reads the index, then the
+slot, then publishes its read index. Each index is one aligned 8-byte store, and x86-64 keeps
+stores in program order (TSO), which is all this ring needs. On weakly ordered CPUs (ARM) a
+torn record is possible in principle; the robot controller is x86-64.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import mmap
+import os
+import select
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, pack_io
+
+# --- shared-memory layout (both processes import these) ---------------------------------------
+HEADER_WORDS = 32
+HEADER_BYTES = HEADER_WORDS * 8
+PATH_BYTES = 1024            # current file path, written by the writer (NUL-terminated)
+MAGIC = 0x52544C4F47310001   # "RTLOG1" + layout version
+
+# header word indices; "P" words are written only by the producer, "C" words only by the writer
+H_MAGIC = 0
+H_CAPACITY = 1               # record slots
+H_EV_CAPACITY = 2            # event slots
+H_WRITE = 3                  # P: records published
+H_DROPPED = 4                # P: records dropped, ring full
+H_EV_WRITE = 5               # P: events published
+H_EV_DROPPED = 6             # P: events dropped, ring full
+H_ROTATE_REQ = 7             # P: rotation requests (a counter; the writer compares)
+H_READ = 8                   # C: records consumed
+H_EV_READ = 9                # C: events consumed
+H_WRITTEN = 10               # C: records handed to the MCAP writer
+H_FLUSHED = 11               # C: records in chunks that reached the file
+H_DISK_DROPPED = 12          # C: records lost because the file could not be written
+H_BYTES = 13                 # C: bytes written, all files of this session
+H_FILES = 14                 # C: files opened
+H_ERRNO = 15                 # C: errno of the last write failure (0 = none since)
+H_STATE = 16                 # C: writer state, see W_*
+H_ROTATE_DONE = 17           # C: rotation requests handled
+H_HEARTBEAT = 18             # C: writer's monotonic time of its last pass, ns
+H_PATH_SEQ = 19              # C: bumped after the path area is rewritten
+H_WRITE_ERRORS = 20          # C: write failures
+
+W_STARTING, W_RUNNING, W_FAILED, W_STOPPED = 0, 1, 2, 3
+WRITER_STATE_TEXT = {W_STARTING: "starting", W_RUNNING: "running", W_FAILED: "failed (retrying)",
+                     W_STOPPED: "stopped"}
+
+EVENT_DTYPE = np.dtype([("cycle", "<u8"), ("t_ns", "<i8"), ("value", "<i8"), ("code", "<u2"),
+                        ("level", "u1"), ("node", "u1")], align=False)
+
+# Event codes the recorder reserves (outside runtime.events.EventCode).
+EV_TEXT_EFFECTIVE = 0xFF00   # value = text id from attach_text; the text applies from this cycle
+
+# pipe message: u32 length + JSON
+_LEN = struct.Struct("<I")
+
+
+def layout(capacity: int, ev_capacity: int) -> tuple[int, int, int]:
+    """(offset of record slots, offset of event slots, total size) of the shared area."""
+    rec_off = HEADER_BYTES + PATH_BYTES
+    ev_off = rec_off + capacity * RECORD_SIZE
+    ev_off = (ev_off + 63) // 64 * 64
+    total = ev_off + ev_capacity * EVENT_DTYPE.itemsize
+    return rec_off, ev_off, (total + mmap.PAGESIZE - 1) // mmap.PAGESIZE * mmap.PAGESIZE
+
+
+class RecorderError(RuntimeError):
+    """The recorder or its writer process could not be started or driven."""
+
+
+@dataclass
+class RecorderConfig:
+    """Where and how the log is written. Sizes in bytes, times in seconds."""
+
+    directory: Path
+    prefix: str = "rtcontrol"
+    period_s: float = 0.002          # loop period: sizes the ring and is written to the metadata
+    ring_s: float = 10.0             # seconds of records the ring holds when the writer stalls
+    event_slots: int = 4096
+    chunk_s: float = 1.0             # a chunk is closed at least this often ...
+    chunk_bytes: int = 4 << 20       # ... or when it holds this much uncompressed data
+    rotate_s: float | None = 3600.0
+    rotate_bytes: int | None = 512 << 20
+    max_total_bytes: int | None = 8 << 30   # cap on all files with this prefix in `directory`
+    poll_s: float = 0.05             # writer's wake-up period
+    stats_s: float = 1.0             # period of /log_stats messages
+    retry_s: float = 5.0             # after a write failure, try a new file this much later
+    zstd_level: int = 3
+    writer_nice: int = 5
+    writer_cpus: tuple[int, ...] | None = None
+    fsync_on_close: bool = True
+    start_timeout_s: float = 60.0
+
+    def validate(self) -> None:
+        def positive(name: str, value: float | None, optional: bool = False) -> None:
+            if value is None and optional:
+                return
+            if value is None or not value > 0:
+                raise RecorderError(f"recorder: {name} must be > 0 (got {value!r})")
+        positive("period_s", self.period_s)
+        positive("ring_s", self.ring_s)
+        positive("event_slots", self.event_slots)
+        positive("chunk_s", self.chunk_s)
+        positive("chunk_bytes", self.chunk_bytes)
+        positive("rotate_s", self.rotate_s, optional=True)
+        positive("rotate_bytes", self.rotate_bytes, optional=True)
+        positive("max_total_bytes", self.max_total_bytes, optional=True)
+        positive("poll_s", self.poll_s)
+        positive("stats_s", self.stats_s)
+        positive("retry_s", self.retry_s)
+        if not self.prefix or "/" in self.prefix:
+            raise RecorderError(f"recorder: bad file prefix {self.prefix!r}")
+
+    @property
+    def capacity(self) -> int:
+        return max(16, int(round(self.ring_s / self.period_s)))
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["directory"] = str(self.directory)
+        return json.dumps(d)
+
+    @classmethod
+    def from_json(cls, text: str) -> RecorderConfig:
+        d = json.loads(text)
+        d["directory"] = Path(d["directory"])
+        if d.get("writer_cpus") is not None:
+            d["writer_cpus"] = tuple(d["writer_cpus"])
+        return cls(**d)
+
+
+@dataclass
+class RecorderStats:
+    pushed: int                  # records accepted into the ring
+    dropped: int                 # records dropped because the ring was full
+    events_pushed: int
+    events_dropped: int
+    written: int                 # records the writer has encoded
+    flushed: int                 # records in chunks that reached the file
+    disk_dropped: int            # records lost to write failures (full disk, ...)
+    lag: int                     # records waiting in the ring
+    lag_s: float
+    bytes_written: int
+    files: int
+    write_errors: int
+    last_errno: int
+    writer_state: str
+    writer_alive: bool
+    current_file: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def config_metadata(texts: Mapping[str, str]) -> dict[str, str]:
+    """The `config` metadata record: every config file's full text plus a SHA-256 over all of
+    them (name and text, in name order), so two runs with the same configuration share a hash."""
+    h = hashlib.sha256()
+    for name in sorted(texts):
+        h.update(name.encode() + b"\0" + texts[name].encode() + b"\0")
+    out = dict(texts)
+    out["sha256"] = h.hexdigest()
+    return out
+
+
+class Recorder:
+    """The loop's handle on the log. Create it, `start()` the writer, `push()` every cycle,
+    `stop()` at the end (a clean stop leaves a fully indexed file).
+
+    `push` and `push_event`/`mark_text` are for the loop thread only (single producer).
+    `set_metadata`, `attach_text`, `log_message` are for other threads (they may block briefly on
+    the pipe to the writer). `rotate()` never blocks and is safe in a signal handler.
+    """
+
+    def __init__(self, config: RecorderConfig, metadata: Mapping[str, Mapping[str, str]] | None = None,
+                 *, emulator_in_process: bool = False) -> None:
+        config.validate()
+        self.config = config
+        self._metadata = {k: dict(v) for k, v in (metadata or {}).items()}
+        self._emulator = bool(emulator_in_process)
+        self._cap = config.capacity
+        self._ev_cap = int(config.event_slots)
+        rec_off, ev_off, total = layout(self._cap, self._ev_cap)
+        self._fd = os.memfd_create("rtcontrol-log", os.MFD_CLOEXEC)
+        os.ftruncate(self._fd, total)
+        self._mm = mmap.mmap(self._fd, total)
+        # touch every page now: a first-touch page fault on the loop thread costs microseconds
+        np.frombuffer(self._mm, np.uint8)[:] = 0
+        self._hdr = np.frombuffer(self._mm, np.uint64, HEADER_WORDS, 0)
+        self._h = memoryview(self._mm)[:HEADER_BYTES].cast("Q")   # plain ints on the hot path
+        self._hdr[H_MAGIC] = MAGIC
+        self._hdr[H_CAPACITY] = self._cap
+        self._hdr[H_EV_CAPACITY] = self._ev_cap
+        self._mv = memoryview(self._mm)
+        self._rec_off = rec_off
+        self._events = np.frombuffer(self._mm, EVENT_DTYPE, self._ev_cap, ev_off)
+        # producer-private copies of the indices it owns (no read-modify-write of shared words)
+        self._w = 0
+        self._r_seen = 0             # the writer's read index as last seen (only ever grows)
+        self._dropped = 0
+        self._ev_w = 0
+        self._ev_dropped = 0
+        self._rotations = 0
+        self._src_obj: object = None
+        self._src_mv: memoryview | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._pipe_lock = threading.Lock()
+        self._text_ids = 0
+        self._closed = False
+        self._pipe_error = ""
+
+    # --- loop thread ----------------------------------------------------------------------
+    def push(self, rec: np.ndarray | np.void) -> bool:
+        """Copy one record (RECORD_DTYPE, 0-d array or np.void) into the ring. Returns False, and
+        counts a drop, when the ring is full. Never blocks."""
+        w = self._w
+        if w - self._r_seen >= self._cap:
+            # looks full with the last read index seen: look at the writer's current one
+            h = self._h
+            self._r_seen = h[H_READ]
+            if w - self._r_seen >= self._cap:
+                self._dropped += 1
+                h[H_DROPPED] = self._dropped
+                return False
+        if rec is not self._src_obj:
+            self._src_mv = self._bytes_of(rec)
+            self._src_obj = rec
+        off = self._rec_off + (w % self._cap) * RECORD_SIZE
+        self._mv[off:off + RECORD_SIZE] = self._src_mv  # type: ignore[index,assignment]
+        w += 1
+        self._w = w
+        self._h[H_WRITE] = w
+        return True
+
+    def push_io(self, io: Any) -> bool:
+        """Pack a `record.TickIO` straight into the next slot (one struct.pack_into, no record
+        array needed). Same rules as `push`."""
+        w = self._w
+        if w - self._r_seen >= self._cap:
+            h = self._h
+            self._r_seen = h[H_READ]
+            if w - self._r_seen >= self._cap:
+                self._dropped += 1
+                h[H_DROPPED] = self._dropped
+                return False
+        pack_io(self._mm, self._rec_off + (w % self._cap) * RECORD_SIZE, io)
+        w += 1
+        self._w = w
+        self._h[H_WRITE] = w
+        return True
+
+    @staticmethod
+    def _bytes_of(rec: np.ndarray | np.void) -> memoryview:
+        if not isinstance(rec, (np.ndarray, np.void)) or rec.dtype != RECORD_DTYPE:
+            raise TypeError("Recorder.push expects a RECORD_DTYPE record (see runtime.record)")
+        arr = rec if isinstance(rec, np.ndarray) else np.asarray(rec)
+        if arr.size != 1:
+            raise TypeError(f"Recorder.push expects one record, got shape {arr.shape}")
+        if not arr.flags.c_contiguous:
+            raise TypeError("Recorder.push expects a contiguous record")
+        return memoryview(arr.reshape(1).view(np.uint8))  # type: ignore[arg-type]
+
+    def push_event(self, cycle: int, t_ns: int, level: int, code: int, node: int = 0,
+                   value: int = 0) -> bool:
+        """Queue one event (runtime.events codes). Loop thread only; never blocks."""
+        w = self._ev_w
+        h = self._h
+        if w - h[H_EV_READ] >= self._ev_cap:
+            self._ev_dropped += 1
+            h[H_EV_DROPPED] = self._ev_dropped
+            return False
+        self._events[w % self._ev_cap] = (cycle, t_ns, value, code, level, node)
+        w += 1
+        self._ev_w = w
+        h[H_EV_WRITE] = w
+        return True
+
+    def mark_text(self, text_id: int, cycle: int, t_ns: int) -> bool:
+        """Tell the log that the text `attach_text` returned `text_id` for (e.g. a trajectory)
+        takes effect in `cycle`. Loop thread only; never blocks."""
+        return self.push_event(cycle, t_ns, 1, EV_TEXT_EFFECTIVE, 0, text_id)
+
+    def rotate(self) -> None:
+        """Ask the writer to start a new file at the next record (e.g. on SIGHUP)."""
+        self._rotations += 1
+        self._h[H_ROTATE_REQ] = self._rotations
+
+    # --- other threads --------------------------------------------------------------------
+    def set_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Add or replace a metadata record (config, drive identity, SDO read-back, ...). It is
+        written into the current file and repeated at the start of every later file."""
+        clean = {str(k): str(v) for k, v in data.items()}
+        self._metadata[name] = clean
+        if self._proc is not None:
+            self._send({"op": "metadata", "name": name, "data": clean})
+
+    def attach_text(self, name: str, text: str) -> int:
+        """Store a text (e.g. name "trajectory", the TOML) in the log now; returns its id for
+        `mark_text`. The file gets it as an attachment at once; when marked, a /text message at
+        that cycle, and a metadata record of the same name at the start of every later file."""
+        with self._pipe_lock:
+            self._text_ids += 1
+            text_id = self._text_ids
+        self._send({"op": "text", "id": text_id, "name": name, "text": text,
+                    "wall_ns": time.time_ns()})
+        return text_id
+
+    def log_message(self, level: int, message: str, name: str = "rtcontrol") -> None:
+        """A free-text foxglove.Log line on /events from a non-real-time thread."""
+        self._send({"op": "log", "level": int(level), "message": message, "name": name,
+                    "wall_ns": time.time_ns()})
+
+    def _send(self, msg: dict[str, Any]) -> None:
+        if self._proc is None or self._proc.stdin is None:
+            raise RecorderError("recorder: the writer is not running")
+        data = json.dumps(msg).encode()
+        with self._pipe_lock:
+            try:
+                self._proc.stdin.write(_LEN.pack(len(data)) + data)
+                self._proc.stdin.flush()
+            except (BrokenPipeError, ValueError, OSError) as exc:
+                self._pipe_error = f"writer pipe: {exc}"
+                raise RecorderError(f"recorder: the writer process is gone ({exc})") from exc
+
+    # --- life cycle -----------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the writer process and wait until it has opened its first file."""
+        if self._proc is not None:
+            raise RecorderError("recorder: already started")
+        self.config.directory.mkdir(parents=True, exist_ok=True)
+        init = {"config": json.loads(self.config.to_json()), "metadata": self._metadata,
+                "emulator_in_process": self._emulator}
+        pkg_root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        cmd = [sys.executable, "-m", "rtcontrol.runtime.mcap_writer", "--fd", str(self._fd)]
+        try:
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                          pass_fds=(self._fd,), env=env)
+        except OSError as exc:
+            raise RecorderError(f"recorder: cannot start the writer process: {exc}") from exc
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        data = json.dumps(init).encode()
+        self._proc.stdin.write(_LEN.pack(len(data)) + data)
+        self._proc.stdin.flush()
+        line = self._read_line(self._proc.stdout.fileno(), self.config.start_timeout_s)
+        if not line.startswith("ready"):
+            self._proc.kill()
+            self._proc.wait()
+            self._proc = None
+            raise RecorderError("recorder: the writer did not start: " + (line or "no answer"))
+
+    @staticmethod
+    def _read_line(fd: int, timeout_s: float) -> str:
+        buf = b""
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in buf:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            ready, _, _ = select.select([fd], [], [], left)
+            if not ready:
+                break
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                break
+            buf += chunk
+        return buf.decode(errors="replace").strip()
+
+    def stop(self, timeout_s: float = 30.0) -> RecorderStats:
+        """Let the writer drain the ring, finish the file (summary, index) and exit."""
+        stats = self.stats()
+        proc = self._proc
+        if proc is not None:
+            try:
+                self._send({"op": "stop"})
+            except RecorderError:
+                pass
+            if proc.stdin is not None:
+                try:
+                    proc.stdin.close()
+                except OSError:
+                    pass
+            try:
+                proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                self._pipe_error = f"writer did not finish within {timeout_s} s and was killed"
+            if proc.stdout is not None:
+                proc.stdout.close()
+            stats = self.stats()
+            self._proc = None
+        return stats
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.stop()
+        self._closed = True
+        self._src_mv = None
+        self._src_obj = None
+        del self._hdr, self._events
+        self._h.release()
+        self._mv.release()
+        self._mm.close()
+        os.close(self._fd)
+
+    def __enter__(self) -> Recorder:
+        if self._proc is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- monitoring -----------------------------------------------------------------------
+    @property
+    def writer_pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def current_file(self) -> str:
+        for _ in range(3):
+            seq = int(self._hdr[H_PATH_SEQ])
+            raw = bytes(self._mm[HEADER_BYTES:HEADER_BYTES + PATH_BYTES])
+            if seq == int(self._hdr[H_PATH_SEQ]):
+                return raw.split(b"\0", 1)[0].decode(errors="replace")
+        return ""
+
+    def files(self) -> list[Path]:
+        """All log files with this prefix in the directory, oldest first."""
+        return sorted(self.config.directory.glob(f"{self.config.prefix}-*.mcap"))
+
+    def stats(self) -> RecorderStats:
+        h = self._hdr
+        read = int(h[H_READ])
+        lag = self._w - read
+        alive = self._proc is not None and self._proc.poll() is None
+        state = WRITER_STATE_TEXT.get(int(h[H_STATE]), "?")
+        extra = {"pipe_error": self._pipe_error} if self._pipe_error else {}
+        if self._proc is not None and not alive:
+            state = f"exited ({self._proc.returncode})"
+        return RecorderStats(
+            pushed=self._w, dropped=self._dropped, events_pushed=self._ev_w,
+            events_dropped=self._ev_dropped, written=int(h[H_WRITTEN]), flushed=int(h[H_FLUSHED]),
+            disk_dropped=int(h[H_DISK_DROPPED]), lag=lag, lag_s=lag * self.config.period_s,
+            bytes_written=int(h[H_BYTES]), files=int(h[H_FILES]), write_errors=int(h[H_WRITE_ERRORS]),
+            last_errno=int(h[H_ERRNO]), writer_state=state, writer_alive=alive,
+            current_file=self.current_file(), extra=extra)
+
+
+def record_dtype_json() -> str:
+    """RECORD_DTYPE as JSON (name, type, shape), for the metadata."""
+    out = []
+    for name in RECORD_DTYPE.names or ():
+        dt = RECORD_DTYPE.fields[name][0]  # type: ignore[index]
+        sub = dt.subdtype
+        base, shape = (sub[0], list(sub[1])) if sub else (dt, [])
+        out.append([name, base.str, shape])
+    return json.dumps(out)

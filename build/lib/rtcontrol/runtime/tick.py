@@ -1,0 +1,854 @@
+"""One control cycle as a pure function of (state, inputs, t, Ts).
+
+`Tick.step(io)` reads the input fields of a `TickIO` (measured drive angles, freshness, drive
+states, supervision flags, the operator command) and writes the outputs (estimate, reference,
+wrench, torques, drive request, state). All state carried from one cycle to the next is also in the
+record, so `restore(record)` puts a fresh Tick exactly where the logged one was: that is what makes
+a log replay bit for bit and lets each rotated log file start from a snapshot.
+
+State machine (design.md 4):
+    IDLE --enable--> ENABLING --all drives enabled--> HOLDING --start--> MOVING (--pause--> PAUSED)
+    MOVING --end--> HOLDING;  stop: MOVING -> STOPPING (brake along the path) -> HOLDING
+    disable: HOLDING -> DISABLING -> IDLE;  fault: -> STOPPING/DISABLING -> SAFE_STOPPED --reset--> IDLE
+Faults that leave the feedback valid brake in operational space along the path (the reference is
+time-scaled down to rest, so the platform stays on the path), hold, then disable. Faults that make
+the feedback invalid quick-stop the drives at once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from enum import IntEnum, IntFlag
+from typing import Any
+
+from rtcontrol.core import safety
+from rtcontrol.core.control import ComputedTorqueController, ProportionalController
+from rtcontrol.core.distribution import distribute
+from rtcontrol.core.dynamics import Dynamics
+from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.kinematics import Kinematics, Unreachable
+from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
+from rtcontrol.runtime.controller_config import ControllerConfig
+from rtcontrol.runtime.events import EventCode, Level, Reason, State
+from rtcontrol.runtime.io import DriveRequest, DriveState
+
+
+class Command(IntEnum):
+    NONE = 0
+    ENABLE = 1
+    START = 2
+    PAUSE = 3
+    RESUME = 4
+    STOP = 5
+    RESET = 6
+    DISABLE = 7
+    LOAD = 8
+    SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
+
+
+class Flag(IntFlag):
+    """Supervision inputs of the tick (record field `fault_flags`)."""
+
+    EMCY = 1
+    HEARTBEAT = 2
+    BUS_OFF = 4
+    TX_ERRORS = 8
+    ENABLE_FAILED = 16
+    STALL = 32
+
+
+# Reasons after which the feedback cannot be trusted: quick stop instead of braking.
+# (plain ints: IntEnum hashes in Python, far too slow for a per-cycle set lookup)
+QUICK_STOP_REASONS = frozenset(int(r) for r in (
+    Reason.FEEDBACK_LOST, Reason.EMCY_FAULT, Reason.DRIVE_FAULT, Reason.HEARTBEAT_LOST,
+    Reason.BUS_OFF, Reason.TX_ERRORS, Reason.DK_RESIDUAL, Reason.DK_FAILURE, Reason.STALL,
+    Reason.ENABLE_TIMEOUT, Reason.DRIVE_DISABLED))
+_ENABLED_STATES = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED, State.STOPPING))
+_HOLD_MOVE_PAUSE = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED))
+_FAULT = int(DriveState.FAULT)
+_FAULT_REACTION = int(DriveState.FAULT_REACTION_ACTIVE)
+_OP_ENABLED = int(DriveState.OPERATION_ENABLED)
+_QUICK_STOP_ACTIVE = int(DriveState.QUICK_STOP_ACTIVE)
+_F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
+    int(Flag.BUS_OFF), int(Flag.EMCY), int(Flag.HEARTBEAT), int(Flag.TX_ERRORS), int(Flag.STALL),
+    int(Flag.ENABLE_FAILED))
+_NAN3 = (math.nan, math.nan, math.nan)
+ENABLE_TIMEOUT_S = 2.0
+DISABLE_TIMEOUT_S = 1.0
+RESET_MIN_CYCLES = 5          # fault reset (bit 7) is held at least this long ...
+RESET_MAX_S = 1.0             # ... and at most this long, or until no drive is in FAULT
+STARTUP_RETRY_CYCLES = 250
+
+
+class RefTable:
+    """A trajectory's samples at Ts as plain lists, evaluated in O(1) per cycle.
+
+    On the sampling grid it returns the planner's samples of the time law exactly; between grid
+    points (only while the time scaling brakes or resumes) positions are cubic Hermite from the
+    sampled positions and velocities, velocities and accelerations linear. The time law itself
+    (`Trajectory.sample`) is exact everywhere but costs about a millisecond per call for a spiral,
+    too much for the 2 ms tick.
+    """
+
+    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "aX", "aXd", "aXdd", "duration", "start", "end")
+
+    def __init__(self, traj: Any) -> None:
+        import numpy as np  # noqa: PLC0415
+
+        self.Ts = float(traj.Ts)
+        # numpy copies for horizons (predictive control), padded with the final pose at rest
+        pad = 512
+        self.aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
+        self.aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
+        self.aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
+        self.X = traj.X.tolist()
+        self.Xd = traj.Xd.tolist()
+        self.Xdd = traj.Xdd.tolist()
+        self.n = len(self.X)
+        self.duration = float(traj.duration)
+        self.start = [float(v) for v in traj.start]
+        self.end = [float(v) for v in traj.end]
+
+    def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        if t <= 0.0:
+            return list(self.X[0]), list(self.Xd[0]), list(self.Xdd[0])
+        if t >= self.duration:
+            return list(self.end), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        u = t / self.Ts
+        k = int(u)
+        f = u - k
+        if f > 1.0 - 1e-9:
+            k, f = k + 1, 0.0
+        if f < 1e-9 or k + 1 >= self.n:
+            k = min(k, self.n - 1)
+            return list(self.X[k]), list(self.Xd[k]), list(self.Xdd[k])
+        X0, X1 = self.X[k], self.X[k + 1]
+        V0, V1 = self.Xd[k], self.Xd[k + 1]
+        A0, A1 = self.Xdd[k], self.Xdd[k + 1]
+        h = self.Ts
+        f2, f3 = f * f, f * f * f
+        h00, h10, h01, h11 = 2 * f3 - 3 * f2 + 1, f3 - 2 * f2 + f, -2 * f3 + 3 * f2, f3 - f2
+        X = [h00 * X0[j] + h10 * h * V0[j] + h01 * X1[j] + h11 * h * V1[j] for j in range(3)]
+        V = [V0[j] + f * (V1[j] - V0[j]) for j in range(3)]
+        A = [A0[j] + f * (A1[j] - A0[j]) for j in range(3)]
+        return X, V, A
+
+
+    def window(self, t: float, n: int) -> tuple[Any, Any, Any] | None:
+        """Samples at t + Ts, ..., t + n Ts as (n, 3) arrays when t is on the grid, else None."""
+        u = t / self.Ts
+        k = round(u)
+        if abs(u - k) > 1e-9 or k + n >= len(self.aX):
+            return None
+        return self.aX[k + 1:k + 1 + n], self.aXd[k + 1:k + 1 + n], self.aXdd[k + 1:k + 1 + n]
+
+
+def ref_table(traj: Any) -> RefTable:
+    """The RefTable of a trajectory, built once and kept on it (call off the loop thread)."""
+    table = getattr(traj, "_ref_table", None)
+    if table is None:
+        table = RefTable(traj)
+        try:
+            traj._ref_table = table
+        except AttributeError:
+            pass
+    return table
+
+
+def _near(a: Any, b: Any, tol: float, tol_psi: float) -> bool:
+    return (math.hypot(float(a[0]) - float(b[0]), float(a[1]) - float(b[1])) <= tol
+            and abs(float(a[2]) - float(b[2])) <= tol_psi)
+
+
+def _restore_estimator(est: Any, x: list[float], q_prev: list[float]) -> None:
+    """Put an estimator at pose x with q_prev as the last measurement it has seen."""
+    est.reset(x, q1M_prev=list(q_prev))
+
+
+class Tick:
+    """The controller of one robot: estimator, reference, control, distribution, safety."""
+
+    def __init__(self, params: RobotParams, cfg: ControllerConfig) -> None:
+        from rtcontrol.core.direct_kinematics import make_estimator  # noqa: PLC0415
+
+        self.params = params
+        self.cfg = cfg
+        self.Ts = cfg.period_s
+        self.kin = Kinematics(params)
+        self.dyn = Dynamics(params, self.kin)
+        self.limit = params.drive.torque_limit
+        self.rad_per_count = params.drive.rad_per_count
+        self.estimator = make_estimator(cfg.estimator, self.kin, cfg.estimator_gain, self.Ts,
+                                        list(params.home))
+        # q1(x), J1(x) at the current estimate when the estimator computes them anyway
+        self._at_estimate = getattr(self.estimator, "at_estimate", None)
+        s = cfg.safety
+        lim = params.limits
+        self.safety = safety.SafetyLimits(
+            x=lim.x, y=lim.y, psi=lim.psi, workspace_margin=s.workspace_margin,
+            min_leg_singularity=lim.min_leg_singularity, min_jacobian_sigma=lim.min_jacobian_sigma,
+            max_joint_velocity=lim.max_joint_velocity, max_platform_speed=lim.max_platform_speed,
+            max_platform_rate=lim.max_platform_rate, max_residual_counts=s.max_residual_counts,
+            max_following_error=s.max_following_error, max_following_error_psi=s.max_following_error_psi,
+            max_torque_rate=s.max_torque_rate,
+            max_saturation_cycles=max(1, round(s.max_saturation_s / self.Ts)),
+            max_missed_feedback=s.max_missed_feedback)
+        self.controller_name = cfg.controller
+        self.ref_lead = 0.0
+        self.predictive: Any = None
+        if cfg.controller == "p":
+            self.controller: Any = ProportionalController(cfg.p)
+        elif cfg.controller == "pd_ff":
+            self.controller = ComputedTorqueController(cfg.pd_ff, self._inverse_dynamics, self.Ts)
+            self.ref_lead = self.Ts if cfg.pd_ff.delay_compensation else 0.0
+        else:
+            from rtcontrol.core.predictive import PredictiveController  # noqa: PLC0415
+
+            self.controller = None
+            self.predictive = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
+        self.late_wake_ns = round(s.late_wake_s * 1e9)
+        self.max_stall_cycles = max(self.safety.max_missed_feedback, round(s.max_stall_s / self.Ts))
+        fc = cfg.velocity_filter_hz
+        self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
+        self.loaded: Any = None          # Trajectory waiting for START
+        self.active: Any = None          # trajectory being followed (phase 2)
+        self.move: Any = None            # planned move-to-start (phase 1)
+        self.pending_load: Any = None    # set by the loop together with Command.LOAD
+        self.rate_slope = 1.0
+        self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
+        self.reply: tuple[bool, str] = (True, "")
+        self._reset_state()
+
+    # -- state --------------------------------------------------------------------------------
+    def _reset_state(self) -> None:
+        self.initialised = False
+        self.t_prev_ns: int | None = None
+        self.q_prev = [0.0] * 4
+        self.qd_prev = [0.0] * 4
+        self.x = list(_NAN3)
+        self.xd = [0.0, 0.0, 0.0]
+        self.tau_prev = [0.0] * 4
+        self.state = State.IDLE
+        self.reason = Reason.NONE
+        self.missed = 0
+        self.missed_on_time = 0
+        self.traj_t = 0.0
+        self.traj_rate = 0.0
+        self.traj_phase = 0
+        self.x_hold = list(_NAN3)
+        self.state_cycles = 0
+        self.sat_cycles = 0
+        self.shutdown = False
+        self.startup_retry = 0
+        self.quick = False
+        self._resetting = 0
+
+    def restore(self, rec: Any) -> None:
+        """Continue from a logged cycle (a TickIO or a numpy record of RECORD_DTYPE)."""
+        from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
+
+        io = rec if isinstance(rec, TickIO) else record_to_io(rec)
+        self.t_prev_ns = int(io.t_ns)
+        self.q_prev = list(io.q_used)
+        self.qd_prev = list(io.q1M_dot)
+        self.x = list(io.x_est)
+        self.xd = list(io.xd_est)
+        self.initialised = bool(io.initialised) and all(math.isfinite(v) for v in self.x)
+        self._resetting = int(io.resetting)
+        self.startup_retry = int(io.startup_retry)
+        self.quick = bool(io.quick)
+        if self.initialised:
+            _restore_estimator(self.estimator, self.x, self.q_prev)
+        self.tau_prev = list(io.tau_cmd)
+        self.state = State(int(io.state))
+        self.reason = Reason(int(io.reason))
+        self.missed = int(io.missed)
+        self.missed_on_time = int(io.missed_on_time)
+        self.traj_t = float(io.traj_t)
+        self.traj_rate = float(io.traj_rate)
+        self.traj_phase = int(io.traj_phase)
+        self.x_hold = list(io.x_hold)
+        self.state_cycles = int(io.state_cycles)
+        self.sat_cycles = int(io.sat_cycles)
+        self.shutdown = bool(io.shutdown)
+        if self.traj_phase == 1 and self.loaded is not None:
+            self.move = ref_table(self.plan_move(self.x_hold, self.loaded.start))
+            self._set_rate_slope(self.move)
+        elif self.traj_phase == 2 and self.loaded is not None:
+            self.active = ref_table(self.loaded)
+            self._set_rate_slope(self.active)
+
+    @property
+    def finished(self) -> bool:
+        """True once a shutdown request has brought the robot to rest with the drives off."""
+        return self.shutdown and self.state in (State.IDLE, State.SAFE_STOPPED)
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _event(self, level: int, code: int, node: int = 0, value: int = 0) -> None:
+        self.events.append((level, code, node, value))
+
+    def _enter(self, state: State) -> None:
+        if state != self.state:
+            self.state = state
+            self.state_cycles = 0
+            self._event(Level.INFO, EventCode.STATE_CHANGE, 0, int(state))
+
+    def _safe_stop(self, reason: Reason) -> None:
+        """Start a staged stop for `reason`. The first reason is kept; a later one can only make
+        it a quick stop (feedback no longer trusted)."""
+        quick = int(reason) in QUICK_STOP_REASONS
+        st = self.state
+        if self.reason != Reason.NONE:
+            if quick and not self.quick and st in (State.STOPPING, State.DISABLING):
+                self.quick = True
+                self._event(Level.ERROR, EventCode.SAFE_STOP, 0, int(reason))
+                self._enter(State.DISABLING)
+            return
+        self.reason = reason
+        self._event(Level.INFO if reason == Reason.SIGNAL else Level.ERROR, EventCode.SAFE_STOP, 0,
+                    int(reason))
+        if st in (State.IDLE, State.SAFE_STOPPED):
+            self._enter(State.SAFE_STOPPED)
+            return
+        # drives only partly enabled: no controlled braking possible, quick stop them
+        self.quick = quick or st == State.ENABLING
+        if self.quick:
+            self._enter(State.DISABLING)
+        elif st in (State.MOVING, State.PAUSED, State.HOLDING):
+            self._enter(State.STOPPING)
+        # STOPPING / DISABLING (operator stop or disable in progress) carry on with the reason now
+
+    def plan_move(self, x_from: Any, x_to: Any) -> Any:
+        """The move to a trajectory's start (planned off the loop thread, and checked, by whoever
+        submits START; the tick only verifies it fits)."""
+        from rtcontrol.core.trajectory import plan_point_to_point  # noqa: PLC0415
+
+        return plan_point_to_point(list(x_from), [float(v) for v in x_to], self.Ts,
+                                   self.cfg.move_speed, self.cfg.move_rate)
+
+    def _set_rate_slope(self, traj: Any) -> None:
+        """How fast the time scaling may go to zero so braking stays within the limits."""
+        import numpy as np  # noqa: PLC0415
+
+        Xd = np.asarray(traj.Xd, dtype=float).reshape(-1, 3)
+        v = float(np.max(np.hypot(Xd[:, 0], Xd[:, 1]))) if len(Xd) else 0.0
+        w = float(np.max(np.abs(Xd[:, 2]))) if len(Xd) else 0.0
+        s = self.cfg.safety
+        slope = 50.0  # never faster than 20 ms from full speed to rest
+        if v > 0.0:
+            slope = min(slope, s.braking_deceleration / v)
+        if w > 0.0:
+            slope = min(slope, s.braking_angular_deceleration / w)
+        self.rate_slope = slope
+
+    def _inverse_dynamics(self, x: Any, xd: Any, xdd: Any, xd_friction: Any) -> list[float]:
+        return self.dyn.inverse_friction_at(x, xd, xdd, xd_friction)[0]
+
+    # -- commands -----------------------------------------------------------------------------
+    def _command(self, cmd: int, io: Any) -> None:
+        ok, msg = self._apply_command(Command(cmd), io)
+        self.reply = (ok, msg)
+        self._event(Level.INFO if ok else Level.WARNING,
+                    EventCode.COMMAND_ACCEPTED if ok else EventCode.COMMAND_REFUSED, 0, int(cmd))
+
+    def _apply_command(self, cmd: Command, io: Any) -> tuple[bool, str]:
+        st = self.state
+        if cmd == Command.SHUTDOWN:
+            self.shutdown = True
+            self._safe_stop(Reason.SIGNAL)
+            return True, "stopping"
+        if cmd == Command.LOAD:
+            traj = self.pending_load
+            self.pending_load = None
+            if traj is None:
+                return False, "no trajectory given"
+            if st not in (State.IDLE, State.HOLDING, State.SAFE_STOPPED):
+                return False, f"load needs IDLE, HOLDING or SAFE_STOPPED, state is {st.name}"
+            self.loaded = traj
+            ref_table(traj)
+            return True, f"trajectory loaded ({traj.duration:.3f} s)"
+        if cmd == Command.ENABLE:
+            if st != State.IDLE:
+                return False, f"enable needs IDLE, state is {st.name}"
+            if self._resetting:
+                return False, "fault reset in progress"
+            if not self.initialised or not self._dk_ok_now:
+                return False, "no valid start-up pose from the encoders"
+            if not all(io.fresh):
+                return False, "feedback from all four drives is required"
+            if io.fault_flags:
+                return False, f"supervision flags active (0x{int(io.fault_flags):02X})"
+            if any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
+                return False, "a drive is in FAULT: reset first"
+            if abs(self._residual_n) > self.safety.max_residual_counts:
+                return False, (f"fourth-encoder residual {self._residual_n:.2f} counts exceeds "
+                               f"{self.safety.max_residual_counts}: encoder fault or wrong calibration")
+            if safety.check_pose(self.safety, self.x):
+                return False, "estimated pose outside the workspace"
+            self._enter(State.ENABLING)
+            return True, "enabling"
+        if cmd == Command.START:
+            if st != State.HOLDING:
+                return False, f"start needs HOLDING, state is {st.name}"
+            if self.loaded is None:
+                return False, "no trajectory loaded"
+            start = [float(v) for v in self.loaded.start]
+            s = self.cfg.safety
+            move = self.pending_start
+            self.pending_start = None
+            if not _near(start, self.x_hold, s.start_tolerance, s.start_tolerance_psi):
+                if move is None:
+                    d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
+                    return False, (f"the trajectory starts {d * 1e3:.1f} mm / "
+                                   f"{abs(start[2] - self.x_hold[2]):.3f} rad from the held pose "
+                                   "and no checked move to its start was given")
+                if not (_near(move.start, self.x_hold, s.start_tolerance, s.start_tolerance_psi)
+                        and _near(move.end, start, 1e-9, 1e-9)):
+                    return False, "the move to the start does not join the held pose to the trajectory"
+                self.move = ref_table(move)
+                self._set_rate_slope(self.move)
+                self.traj_phase = 1
+            else:
+                self.active = ref_table(self.loaded)
+                self._set_rate_slope(self.active)
+                self.traj_phase = 2
+            self.traj_t = 0.0
+            self.traj_rate = 1.0
+            self._enter(State.MOVING)
+            self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, self.traj_phase)
+            return True, "moving to the start pose" if self.traj_phase == 1 else "trajectory started"
+        if cmd == Command.PAUSE:
+            if st != State.MOVING:
+                return False, f"pause needs MOVING, state is {st.name}"
+            self._enter(State.PAUSED)
+            return True, "pausing"
+        if cmd == Command.RESUME:
+            if st != State.PAUSED:
+                return False, f"resume needs PAUSED, state is {st.name}"
+            self._enter(State.MOVING)
+            return True, "resuming"
+        if cmd == Command.STOP:
+            if st not in (State.MOVING, State.PAUSED):
+                return False, f"stop needs MOVING or PAUSED, state is {st.name}"
+            self._enter(State.STOPPING)
+            return True, "stopping"
+        if cmd == Command.DISABLE:
+            if st not in (State.HOLDING, State.ENABLING):
+                return False, f"disable needs HOLDING (stop first), state is {st.name}"
+            self.quick = st == State.ENABLING   # not yet holding anything: straight off
+            self._enter(State.DISABLING)
+            return True, "disabling"
+        if cmd == Command.RESET:
+            if st != State.SAFE_STOPPED:
+                return False, f"reset needs SAFE_STOPPED, state is {st.name}"
+            if self.shutdown:
+                return False, "shutting down"
+            self._enter(State.IDLE)
+            self.reason = Reason.NONE
+            self.quick = False
+            self.initialised = False  # fresh start-up pose after a fault
+            self.startup_retry = 0
+            self.state_cycles = 0
+            self._resetting = max(RESET_MIN_CYCLES, round(RESET_MAX_S / self.Ts))
+            return True, "fault reset"
+        return False, f"unknown command {int(cmd)}"
+
+    _residual_n = 0.0
+    _dk_ok_now = True
+    pending_start: Any = None      # set by the loop together with Command.START (a planned move)
+    rerun_trajectory: Any = None   # the logged trajectory text, planned again (replay)
+
+    # -- the cycle ----------------------------------------------------------------------------
+    def step(self, io: Any) -> None:
+        self.events.clear()
+        Ts = self.Ts
+        dt = (io.t_ns - self.t_prev_ns) * 1e-9 if self.t_prev_ns is not None else Ts
+        if dt <= 0.0:
+            dt = Ts
+        self.t_prev_ns = io.t_ns
+        fresh = io.fresh
+        all_fresh = fresh[0] and fresh[1] and fresh[2] and fresh[3]
+
+        # feedback: measured where fresh, predicted from the last velocity where missing. A miss in
+        # a cycle the loop woke late may be the process's own stall (design.md 4): it is bridged
+        # like any miss but counts towards the stall limit, not the lost-frame limit.
+        q = io.q1M
+        if all_fresh:
+            self.missed = 0
+            self.missed_on_time = 0
+            q_used = q
+        else:
+            # (u16 in the record: saturate, a drive can stay silent for hours in SAFE_STOPPED)
+            self.missed = min(self.missed + 1, 65535)
+            if io.lateness_ns <= self.late_wake_ns:
+                self.missed_on_time = min(self.missed_on_time + 1, 65535)
+            q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
+            if self.missed == 1 or self.missed % 100 == 0:
+                node = next(i for i in range(4) if not fresh[i]) + 1
+                self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, self.missed)
+
+        # estimate
+        dk_ok = True
+        if not self.initialised:
+            if all_fresh and self.startup_retry <= 0:
+                self._startup_pose(q_used)
+            elif self.startup_retry > 0:
+                self.startup_retry -= 1
+            qdot = [0.0] * 4
+        else:
+            inv = 1.0 / dt
+            qp = self.q_prev
+            qdot = [(q_used[i] - qp[i]) * inv for i in range(4)]
+            # the estimator integrates its rate over one nominal period: after skipped periods
+            # it must get the whole displacement, the velocity stays displacement / elapsed time
+            per_sample = qdot if dt == Ts else [(q_used[i] - qp[i]) / Ts for i in range(4)]
+            try:
+                self.x = self.estimator.step(q_used, per_sample)
+                xd_raw = self.estimator.xd
+                if dt != Ts:
+                    xd_raw = [v * (Ts / dt) for v in xd_raw]
+                a = self.vel_alpha
+                if a == 1.0:
+                    self.xd = list(xd_raw)
+                else:
+                    self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
+            except (Unreachable, ZeroDivisionError, ValueError, ArithmeticError):
+                dk_ok = False
+        self.q_prev = list(q_used)
+        self.qd_prev = qdot
+        self._dk_ok_now = dk_ok
+
+        residual = [0.0] * 4
+        residual_n = 0.0
+        J1: list[list[float]] | None = None
+        n_null: list[float] | None = None
+        if self.initialised and dk_ok:
+            x = self.x
+            try:
+                lin = self._at_estimate() if self._at_estimate is not None else None
+                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
+                residual = [q_used[i] - q_model[i] for i in range(4)]
+                n = n_null = null_jt(J1)
+                residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
+                              + n[3] * residual[3]) / self.rad_per_count
+            except (Unreachable, ZeroDivisionError, ValueError):
+                dk_ok = False
+                J1 = None
+            if not all(math.isfinite(v) for v in x):
+                dk_ok = False
+                J1 = None
+        self._residual_n = residual_n
+
+        # supervision inputs -> faults (checked before commands so a fault wins)
+        flags = int(io.fault_flags)
+        ds = io.drive_state
+        reason = Reason.NONE
+        if flags:
+            if flags & _F_BUS_OFF:
+                reason = Reason.BUS_OFF
+            elif flags & _F_EMCY:
+                reason = Reason.EMCY_FAULT
+            elif flags & _F_HEARTBEAT:
+                reason = Reason.HEARTBEAT_LOST
+            elif flags & _F_TX:
+                reason = Reason.TX_ERRORS
+            elif flags & _F_STALL:
+                reason = Reason.STALL
+            elif flags & _F_ENABLE and self.state == State.ENABLING:
+                reason = Reason.ENABLE_TIMEOUT
+        if reason == Reason.NONE:
+            if _FAULT in ds or _FAULT_REACTION in ds:
+                reason = Reason.DRIVE_FAULT
+            elif (self.missed_on_time > self.safety.max_missed_feedback
+                  or self.missed > self.max_stall_cycles):
+                reason = Reason.FEEDBACK_LOST
+            elif self.initialised and not dk_ok:
+                reason = Reason.DK_FAILURE
+        if reason != Reason.NONE and (self.state != State.IDLE or reason == Reason.DRIVE_FAULT):
+            # during a fault reset the drives are still leaving FAULT: only that is expected
+            if not (reason == Reason.DRIVE_FAULT and self._resetting) and self.state != State.SAFE_STOPPED:
+                self._safe_stop(reason)
+
+        if io.command:
+            self._command(io.command, io)
+
+        enabled = self.state in _ENABLED_STATES or (
+            self.state == State.DISABLING and not self.quick and self.state_cycles < self._hold_cycles())
+        if enabled and self.initialised and dk_ok and J1 is not None and all_fresh:
+            # checks that need a valid estimate, while the drives carry the platform
+            r = safety.check_residual(self.safety, residual_n)
+            if not r:
+                r = safety.check_pose(self.safety, self.x)
+            if not r:
+                r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
+                                              sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
+            if not r:
+                r = safety.check_velocity(self.safety, qdot, self.xd)
+            if r and self.reason == Reason.NONE:
+                self._safe_stop(Reason(r))
+            elif (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
+                  or ds[3] != _OP_ENABLED):
+                self._safe_stop(Reason.DRIVE_DISABLED)
+
+        # reference and state progression
+        ref_x, ref_xd, ref_xdd = self._reference(io)
+
+        # control
+        tau = [0.0, 0.0, 0.0, 0.0]
+        wrench = [0.0, 0.0, 0.0]
+        preload = 0.0
+        scale = 1.0
+        saturated = False
+        request = DriveRequest.DISABLE
+        st = self.state
+        control_on = st in _ENABLED_STATES or (st == State.DISABLING and not self.quick
+                                               and self.state_cycles < self._hold_cycles())
+        if st == State.ENABLING:
+            request = DriveRequest.ENABLE
+        elif control_on:
+            request = DriveRequest.ENABLE
+            if J1 is not None:
+                x_c, xd_c = self.x, self.xd
+                if self.predictive is not None:
+                    tau = self._predictive(x_c, xd_c)
+                    p = self.predictive
+                    wrench = list(p.wrench)
+                    preload = float(p.preload)
+                    saturated = bool(p.saturated)
+                else:
+                    if self.ref_lead:  # the torque acts from the next SYNC: aim one period ahead
+                        rx, rxd, rxdd = self._sample_ahead(self.ref_lead)
+                    else:
+                        rx, rxd, rxdd = ref_x, ref_xd, ref_xdd
+                    wrench = self.controller.update(x_c, xd_c, rx, rxd, rxdd)
+                    d = distribute(J1, wrench, self.cfg.preload, self.limit, n_null)
+                    tau, preload, scale, saturated = d.tau, d.preload, d.scale, d.saturated
+                    if scale != 1.0:
+                        wrench = [w * scale for w in wrench]
+            else:
+                request = DriveRequest.QUICK_STOP
+        elif st == State.DISABLING:
+            request = DriveRequest.QUICK_STOP if self.quick else DriveRequest.DISABLE
+        elif st == State.IDLE and self._resetting:
+            request = DriveRequest.FAULT_RESET
+            self._resetting -= 1
+            if self.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
+                self._resetting = 0
+        elif st == State.SAFE_STOPPED:
+            request = DriveRequest.DISABLE
+
+        # limits on the output
+        if control_on and J1 is not None:
+            self.sat_cycles = self.sat_cycles + 1 if saturated else 0
+            r = 0
+            if safety.check_torque_rate(self.safety, tau, self.tau_prev, dt):
+                # never send the step itself: limit it to the allowed rate, and stop
+                lim = self.safety.max_torque_rate * dt
+                tp = self.tau_prev
+                tau = [min(max(tau[i], tp[i] - lim), tp[i] + lim) for i in range(4)]
+                saturated = True
+                r = safety.TORQUE_RATE
+            elif self.sat_cycles > self.safety.max_saturation_cycles:
+                r = safety.SATURATION
+            elif st in (State.MOVING, State.HOLDING, State.PAUSED):
+                err = [ref_x[j] - self.x[j] for j in range(3)]
+                r = safety.check_following(self.safety, err)
+            if r and self.reason == Reason.NONE:
+                self._safe_stop(Reason(r))
+        else:
+            self.sat_cycles = 0
+
+        # drives confirmed off -> final state
+        self._progress_disable(io)
+
+        # outputs
+        io.state = int(self.state)
+        io.reason = int(self.reason)
+        io.request = int(request)
+        io.missed = self.missed
+        io.missed_on_time = self.missed_on_time
+        io.q_used[:] = q_used
+        io.initialised = int(self.initialised)
+        io.resetting = self._resetting
+        io.startup_retry = self.startup_retry
+        io.quick = int(self.quick)
+        io.shutdown = int(self.shutdown)
+        io.q1M_dot[:] = qdot
+        io.tau_cmd[:] = tau
+        io.x_est[:] = self.x
+        io.xd_est[:] = self.xd
+        io.residual[:] = residual
+        io.residual_n = residual_n
+        io.dk_iterations = int(getattr(self.estimator, "iterations", 0))
+        io.dk_error = float(getattr(self.estimator, "error_norm", 0.0))
+        io.traj_t = self.traj_t
+        io.x_ref[:] = ref_x
+        io.xd_ref[:] = ref_xd
+        io.xdd_ref[:] = ref_xdd
+        io.err[:] = [ref_x[j] - self.x[j] for j in range(3)]
+        io.wrench[:] = wrench
+        io.preload = preload
+        io.saturated = int(saturated)
+        io.scale = scale
+        io.traj_rate = self.traj_rate
+        io.traj_phase = self.traj_phase
+        io.x_hold[:] = self.x_hold
+        if self.state_cycles < 0xFFFFFFFF:   # u32 in the record (99 days at 2 ms)
+            self.state_cycles += 1
+        io.state_cycles = self.state_cycles
+        io.sat_cycles = self.sat_cycles
+        self.tau_prev = tau
+
+    def _hold_cycles(self) -> int:
+        return round(self.cfg.safety.hold_before_disable_s / self.Ts)
+
+    def _startup_pose(self, q: list[float]) -> None:
+        from rtcontrol.core.direct_kinematics import startup_pose  # noqa: PLC0415
+
+        res = startup_pose(self.kin, q)
+        if res.ok and res.x is not None:
+            self.x = [float(v) for v in res.x]
+            self.xd = [0.0, 0.0, 0.0]
+            _restore_estimator(self.estimator, self.x, list(q))
+            self.initialised = True
+            self.x_hold = list(self.x)
+        else:
+            self.startup_retry = STARTUP_RETRY_CYCLES
+
+    def _predictive(self, x: list[float], xd: list[float]) -> list[float]:
+        import numpy as np  # noqa: PLC0415
+
+        p = self.predictive
+        N = p.horizon
+        Ts = self.Ts
+        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        win = None
+        if (traj is not None and self.traj_rate == 1.0
+                and self.state in (State.MOVING, State.PAUSED, State.STOPPING)):
+            win = traj.window(self.traj_t, N)
+        if win is None:  # holding, or the time scaling is braking / resuming
+            refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
+            win = (np.array([r[0] for r in refs]), np.array([r[1] for r in refs]),
+                   np.array([r[2] for r in refs]))
+        RX, RXd, RXdd = win
+        return [float(v) for v in p.update(x, xd, self.tau_prev, RX, RXd, RXdd, self.cfg.preload)]
+
+    def _sample_ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
+        """Reference `lead` seconds ahead at the current time scaling (rate held)."""
+        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        if traj is None or self.state not in (State.MOVING, State.PAUSED, State.STOPPING):
+            return list(self.x_hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        r = self.traj_rate
+        X, Xd, Xdd = traj.sample(min(self.traj_t + r * lead, traj.duration))
+        return ([float(v) for v in X], [r * float(v) for v in Xd], [r * r * float(v) for v in Xdd])
+
+    def _reference(self, io: Any) -> tuple[list[float], list[float], list[float]]:
+        st = self.state
+        zero = [0.0, 0.0, 0.0]
+        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        if st in (State.MOVING, State.PAUSED, State.STOPPING) and traj is not None:
+            target = 1.0 if st == State.MOVING else 0.0
+            step = self.rate_slope * self.Ts
+            r_old = self.traj_rate
+            r = min(target, r_old + step) if target > r_old else max(target, r_old - step)
+            rdot = (r - r_old) / self.Ts
+            self.traj_rate = r
+            self.traj_t = min(self.traj_t + r * self.Ts, traj.duration)
+            X, Xd, Xdd = traj.sample(self.traj_t)
+            ref_x = [float(v) for v in X]
+            ref_xd = [r * float(v) for v in Xd]
+            ref_xdd = [r * r * float(Xdd[j]) + rdot * float(Xd[j]) for j in range(3)]
+            if self.traj_t >= traj.duration:
+                if self.traj_phase == 1:
+                    self.traj_phase = 2
+                    self.active = ref_table(self.loaded)
+                    self._set_rate_slope(self.active)
+                    self.traj_t = 0.0
+                    self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, 2)
+                else:
+                    self._finish_motion(ref_x, done=True)
+            elif st == State.STOPPING and r == 0.0:
+                self._finish_motion(ref_x, done=False)
+            elif st == State.PAUSED and r == 0.0:
+                ref_xd, ref_xdd = list(zero), list(zero)
+            return ref_x, ref_xd, ref_xdd
+        if st == State.STOPPING:  # nothing to brake along: hold where we are
+            self._finish_motion(list(self.x_hold) if self._hold_valid() else list(self.x), done=False)
+        if st == State.ENABLING:
+            self.x_hold = list(self.x)
+            if all(s == DriveState.OPERATION_ENABLED for s in io.drive_state):
+                self._enter(State.HOLDING)
+                self._event(Level.INFO, EventCode.ENABLED)
+            elif self.state_cycles * self.Ts > ENABLE_TIMEOUT_S:
+                self._safe_stop(Reason.ENABLE_TIMEOUT)
+        if not self._hold_valid():
+            self.x_hold = list(self.x)
+        return list(self.x_hold), list(zero), list(zero)
+
+    def _hold_valid(self) -> bool:
+        return all(math.isfinite(v) for v in self.x_hold)
+
+    def _finish_motion(self, pose: list[float], done: bool) -> None:
+        self.x_hold = list(pose)
+        self.traj_phase = 0
+        self.traj_rate = 0.0
+        self.active = None
+        self.move = None
+        if done:
+            self._event(Level.INFO, EventCode.TRAJECTORY_DONE)
+        if self.state == State.STOPPING and self.reason != Reason.NONE:
+            self._enter(State.DISABLING)
+        else:
+            self._enter(State.HOLDING)
+
+    def _progress_disable(self, io: Any) -> None:
+        if self.state != State.DISABLING:
+            return
+        quick = self.quick
+        if not quick and self.state_cycles < self._hold_cycles():
+            return
+        off = all(s not in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
+                  for s in io.drive_state)
+        timeout = self.state_cycles * self.Ts > DISABLE_TIMEOUT_S + self.cfg.safety.hold_before_disable_s
+        if (off and self.state_cycles > 0) or timeout:
+            if self.reason == Reason.NONE:
+                self._enter(State.IDLE)
+                self._event(Level.INFO, EventCode.DISABLED)
+            else:
+                self._enter(State.SAFE_STOPPED)
+                self._event(Level.INFO, EventCode.DISABLED)
+
+    # -- replay -------------------------------------------------------------------------------
+    @classmethod
+    def from_metadata(cls, metadata: Mapping[str, Mapping[str, str]]) -> Tick:
+        """Rebuild the tick from a log's metadata (the config texts the run used)."""
+        import tomllib  # noqa: PLC0415
+
+        cfg = metadata.get("config", {})
+        robot = RobotParams.from_dict(tomllib.loads(cfg["robot.toml"]), "robot.toml (log)")
+        ctl = ControllerConfig.from_dict(tomllib.loads(cfg["controller.toml"]), "controller.toml (log)")
+        tick = cls(robot, ctl)
+        text = metadata.get("trajectory", {}).get("text")
+        if text:
+            # the trajectory in effect: a LOAD in the log re-loads it; a restore resumes it
+            from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+
+            traj = trajectory_from_dict(tomllib.loads(text), "trajectory (log)", ctl.period_s)
+            ref_table(traj)
+            tick.rerun_trajectory = traj
+            tick.loaded = traj
+        return tick
+
+    def rerun_step(self, rec_in: Any, rec_out: Any | None = None) -> Any:
+        """Feed a logged record's inputs through the tick; returns a TickIO with the outputs."""
+        from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
+
+        io = record_to_io(rec_in, TickIO())
+        if io.command == Command.LOAD:
+            self.pending_load = self.rerun_trajectory
+        elif io.command == Command.START and self.loaded is not None and self.state == State.HOLDING:
+            # the move to the start is planned from the held pose, as the live system did
+            self.pending_start = self.plan_move(self.x_hold, self.loaded.start)
+        self.step(io)
+        return io

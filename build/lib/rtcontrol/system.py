@@ -1,0 +1,307 @@
+"""The assembled controller: bus, drives, tick, loop, log (cf. ros2_control's controller manager).
+
+`System` wires the pieces together in the order of design.md 3 and owns their lifetimes:
+
+    system = System.from_config_dir("configs", emulator=True)
+    system.start()                 # bus up, drives configured (not enabled), log open, loop running
+    system.loop.submit(Command.ENABLE)
+    system.loop.submit(Command.LOAD, system.load_trajectory("configs/trajectories/x.toml"))
+    system.loop.submit(Command.START, system.start_arg())   # with the checked move to the start
+    ...
+    system.shutdown()              # staged safe stop, drives off, log closed
+
+With `emulator=True` four emulated drives run in this process on python-can's virtual bus (tests,
+demo); `lockstep=True` additionally replaces the deadline wait by a barrier on the emulator and
+the monotonic clock by a fake one, so runs do not depend on the machine's timing (design.md 9).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from rtcontrol import __version__
+from rtcontrol.checker import TrajectoryChecker
+from rtcontrol.config import AppConfig, load_config_dir
+from rtcontrol.core.validate import ConfigError
+from rtcontrol.drivers.bus import open_bus
+from rtcontrol.drivers.master import DriveMaster
+from rtcontrol.runtime.events import Reason
+from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
+from rtcontrol.runtime.tick import Command, Tick, ref_table
+
+
+class LockstepClock(FakeClock):
+    """Real monotonic time until the loop starts, then time that advances only by the loop's
+    sleeps: start-up (SDO, NMT) runs on real timeouts, the cyclic part in lockstep."""
+
+    def __init__(self) -> None:
+        super().__init__(time.monotonic_ns())
+        self.free = True
+
+    def now_ns(self) -> int:
+        if self.free:
+            return time.monotonic_ns()
+        return self.t
+
+    def freeze(self) -> None:
+        self.t = time.monotonic_ns()
+        self.free = False
+
+
+class System:
+    def __init__(self, app: AppConfig, *, emulator: bool = False, log_dir: str | Path | None = None,
+                 lockstep: bool = False, record: bool = True,
+                 wrap_transport: Callable[[Any], Any] | None = None,
+                 emulator_config: dict[str, Any] | None = None,
+                 realtime: RealtimeSettings | None = None,
+                 controller: str | None = None) -> None:
+        self.app = app
+        self.emulator_in_process = emulator
+        if emulator and app.bus.interface != "virtual":
+            raise ConfigError("bus.interface", f"the in-process emulator needs interface = \"virtual\", "
+                              f"bus.toml names {app.bus.interface!r} (a real bus)", "bus.toml")
+        if lockstep and not emulator:
+            raise ValueError("lockstep needs the in-process emulator")
+        self.lockstep = lockstep
+        self.log_dir = Path(log_dir) if log_dir is not None else app.service.log.directory
+        self.record = record
+        self.wrap_transport = wrap_transport
+        self.emulator_config = emulator_config if emulator_config is not None else (app.emulator or {})
+        self.realtime = realtime
+        ctl = app.controller
+        if controller is not None and controller != ctl.controller:
+            from dataclasses import replace  # noqa: PLC0415
+
+            ctl = replace(ctl, controller=controller)
+        self.controller_config = ctl
+        self.bus: Any = None
+        self.bus_info: Any = None
+        self.emulator: Any = None
+        self.master: DriveMaster | None = None
+        self.transport: Any = None
+        self.recorder: Any = None
+        self.tick: Tick | None = None
+        self.loop: Loop | None = None
+        self.thread: threading.Thread | None = None
+        self.startup_report: Any = None
+        self.clock: Any = None
+        # checks of loaded trajectories: in a worker process while the loop runs in real time
+        # (they would hold the interpreter lock against it), inline in lockstep (no timing to keep)
+        self.checker = TrajectoryChecker(app.robot, in_process=lockstep)
+        self._shutdown_lock = threading.Lock()
+        self._shut = False
+        self.shutdown_problems: list[str] = []
+
+    @classmethod
+    def from_config_dir(cls, config_dir: str | Path, **kwargs: Any) -> System:
+        return cls(load_config_dir(config_dir), **kwargs)
+
+    # -- metadata for the log -----------------------------------------------------------------
+    @property
+    def metadata(self) -> dict[str, dict[str, str]]:
+        app = self.app
+        meta = {
+            "config": dict(app.texts),
+            "rtcontrol": {"version": __version__, "config_hash": app.hash,
+                          "config_dir": str(app.directory.resolve()),
+                          "controller": self.controller_config.controller,
+                          "estimator": self.controller_config.estimator,
+                          "emulator_in_process": str(self.emulator_in_process).lower(),
+                          "lockstep": str(self.lockstep).lower()},
+        }
+        if self.controller_config is not app.controller:
+            # the controller choice was overridden: log the effective controller.toml
+            meta["config"]["controller.toml"] = _override_controller(app.texts["controller.toml"],
+                                                                     self.controller_config.controller)
+        if self.bus_info is not None:
+            meta["bus"] = {k: str(v) for k, v in self.bus_info.as_dict().items()}
+        if self.startup_report is not None:
+            meta["drives"] = {k: str(v) for k, v in self.startup_report.as_dict().items()}
+        return meta
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> None:
+        """Bus up, emulator (if any), drive start-up, log, loop thread. Drives stay disabled."""
+        app = self.app
+        self.clock = LockstepClock() if self.lockstep else MonotonicClock(app.service.spin_us * 1000)
+        self.checker.warm_up()   # its imports run while the drives start up
+        self.bus, self.bus_info = open_bus(app.bus)
+        try:
+            if self.emulator_in_process:
+                self._start_emulator()
+            self.master = DriveMaster(self.bus, app.bus, app.robot, self.bus_info)
+            self.startup_report = self.master.startup()
+            barrier = None
+            emu = self.emulator
+            if self.lockstep:
+                def barrier(k: int) -> None:
+                    if not emu.wait_answered(k, 10.0):
+                        raise RuntimeError(f"emulator did not answer SYNC {k} within 10 s")
+            elif emu is not None:
+                # Real time with the emulator in this process: it answers each SYNC inside the
+                # loop thread (its thread would trade the interpreter lock with the loop on every
+                # frame); the drives' response time is then the emulator's compute time.
+                emu.go_inline()
+
+                def barrier(k: int) -> None:
+                    emu.pump(k, 0.05)
+            transport = self.master.transport(barrier=barrier)
+            self.transport = self.wrap_transport(transport) if self.wrap_transport else transport
+            self.tick = Tick(app.robot, self.controller_config)
+            if self.record:
+                self._start_recorder()
+            rt = self.realtime if self.realtime is not None else (
+                RealtimeSettings(freeze_gc=False, switch_interval_s=0.0) if self.lockstep
+                else app.service.realtime)
+            truth = self.emulator.true_pose if self.emulator is not None else None
+            self.loop = Loop(self.tick, self.transport, self.clock, app.bus.period_ns,
+                             app.bus.feedback_deadline_ns, self.recorder, rt, truth=truth)
+            if self.lockstep:
+                self.clock.freeze()
+            self.thread = threading.Thread(target=self._run_loop, name="rtcontrol-loop", daemon=True)
+            self.thread.start()
+        except BaseException:
+            self._teardown()
+            raise
+
+    def _run_loop(self) -> None:
+        assert self.loop is not None
+        try:
+            self.loop.run()
+        except BaseException as exc:  # a crash in the loop must still leave the drives off
+            self.loop.exit_reason = f"loop crashed: {type(exc).__name__}: {exc}"
+            raise
+
+    def _start_emulator(self) -> None:
+        import can  # noqa: PLC0415
+
+        from rtcontrol.drivers.emulator import Emulator, EmulatorConfig  # noqa: PLC0415
+
+        channel = self.app.bus.channel
+        cfg = EmulatorConfig.from_dict(self.emulator_config, str(self.app.directory / "emulator.toml"))
+        self.emulator = Emulator.from_config(
+            self.app.robot, cfg, lambda: can.Bus(interface="virtual", channel=channel),
+            clock=self.clock.now_ns if self.lockstep else None)
+        self.emulator.start()
+
+    def _start_recorder(self) -> None:
+        from rtcontrol.runtime.recorder import Recorder, RecorderConfig  # noqa: PLC0415
+
+        lg = self.app.service.log
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        cfg = RecorderConfig(directory=self.log_dir, prefix=lg.prefix,
+                             period_s=self.controller_config.period_s, ring_s=lg.ring_s,
+                             chunk_s=lg.chunk_s, rotate_s=lg.rotate_s, rotate_bytes=lg.rotate_bytes,
+                             max_total_bytes=lg.max_total_bytes)
+        self.recorder = Recorder(cfg, self.metadata, emulator_in_process=self.emulator_in_process)
+        self.recorder.start()
+
+    def load_trajectory(self, path: str | Path) -> tuple[Any, int]:
+        """Read, plan and check a trajectory file (off the loop thread, the check in the worker
+        process of `checker`); the result is what `loop.submit(Command.LOAD, ...)` takes.
+        Raises ConfigError naming the problem."""
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+        from rtcontrol.trajectory_file import read_trajectory_toml  # noqa: PLC0415
+
+        data, text = read_trajectory_toml(path)
+        traj = trajectory_from_dict(data, str(path), self.controller_config.period_s)
+        violations = self.checker.check(traj)
+        if violations:
+            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(path).name),
+                              str(path))
+        ref_table(traj)
+        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
+        return traj, text_id
+
+    def start_arg(self) -> Any:
+        """What `loop.submit(Command.START, ...)` takes: the move from the held pose to the loaded
+        trajectory's start, planned and checked here (off the loop thread), or None when the
+        robot already holds the start pose. Raises ConfigError when the move is not feasible."""
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+
+        tick, loop = self.tick, self.loop
+        if tick is None or loop is None or tick.loaded is None:
+            return None
+        hold = list(loop.io.x_hold)
+        start = [float(v) for v in tick.loaded.start]
+        s = self.controller_config.safety
+        if not all(math.isfinite(v) for v in hold):
+            return None
+        if (math.hypot(start[0] - hold[0], start[1] - hold[1]) <= s.start_tolerance
+                and abs(start[2] - hold[2]) <= s.start_tolerance_psi):
+            return None
+        move = tick.plan_move(hold, start)
+        violations = self.checker.check(move)
+        if violations:
+            raise ConfigError("move to start", format_violations(violations, "move to the start pose"))
+        ref_table(move)
+        return move
+
+    def wait_finished(self, timeout: float | None = None) -> bool:
+        if self.thread is None:
+            return True
+        self.thread.join(timeout)
+        return not self.thread.is_alive()
+
+    def shutdown(self, reason: Reason = Reason.SIGNAL, timeout: float = 10.0) -> list[str]:
+        """Staged safe stop (brake, hold, disable), then drives, log and bus closed. Idempotent;
+        returns the problems met (never raises)."""
+        with self._shutdown_lock:
+            if self._shut:
+                return self.shutdown_problems
+            self._shut = True
+        problems = self.shutdown_problems
+        if self.loop is not None and self.thread is not None and self.thread.is_alive():
+            self.loop.post(Command.SHUTDOWN)
+            self.thread.join(timeout)
+            if self.thread.is_alive():
+                problems.append(f"staged stop did not finish within {timeout:g} s; stopping cyclic traffic")
+                self.loop.abort()
+                self.thread.join(2.0)
+        self._teardown(problems)
+        return problems
+
+    def _teardown(self, problems: list[str] | None = None) -> None:
+        problems = problems if problems is not None else self.shutdown_problems
+        if self.emulator is not None:
+            self.emulator.go_threaded()   # the loop no longer serves it; the master's SDO needs it
+        if self.master is not None:
+            try:
+                problems.extend(self.master.shutdown())
+            except Exception as exc:  # best effort: the drives' own supervision is the backstop
+                problems.append(f"drive shutdown: {exc}")
+            self.master = None
+        if self.recorder is not None:
+            try:
+                self.recorder.stop()
+            except Exception as exc:
+                problems.append(f"log writer: {exc}")
+            self.recorder = None
+        if self.emulator is not None:
+            try:
+                self.emulator.stop()
+            except Exception as exc:
+                problems.append(f"emulator: {exc}")
+            self.emulator = None
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:
+                problems.append(f"bus: {exc}")
+            self.bus = None
+        try:
+            self.checker.close()
+        except Exception as exc:
+            problems.append(f"trajectory checker: {exc}")
+
+
+def _override_controller(text: str, controller: str) -> str:
+    import re  # noqa: PLC0415
+
+    return re.sub(r'(?m)^(\s*type\s*=\s*)"[^"]*"', rf'\g<1>"{controller}"', text, count=1)
