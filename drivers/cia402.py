@@ -66,8 +66,8 @@ def mapping_entry(index: int, subindex: int, bits: int) -> int:
 
 
 def sync_frame(counter: int) -> bytes:
-    """SYNC payload with counter (0x1019 > 0): one byte, 1..overflow."""
-    return bytes((counter,))
+    """SYNC payload: one counter byte 1..overflow (0x1019 > 0), or none for counter 0."""
+    return bytes((counter,)) if counter else b""
 
 
 def next_sync_counter(counter: int, overflow: int) -> int:
@@ -206,12 +206,14 @@ class DriveScaling:
 
     position: 0x6064 user units, `units_per_rev` per joint revolution (0x6092 feed / shaft revs);
     torque: per mille of the rated motor torque 0x6076 (mN m), times the gear ratio at the joint.
+    zero_units: added to 0x6064 before scaling, for drives without a home-offset object.
     """
 
     units_per_rev: float
     gear_ratio: float
     rated_torque_mnm: int
     max_permille: int
+    zero_units: int = 0
 
     @property
     def rad_per_unit(self) -> float:

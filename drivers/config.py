@@ -17,6 +17,17 @@ from rtcontrol.runtime.tomlfile import read_toml
 
 
 @dataclass(frozen=True)
+class NodeDrive:
+    """bus.toml [drives]: which drive sits at a node. eds "" = the profile's own EDS file; match:
+    refuse to start when 0x1018 does not fit the profile's vendor/product code."""
+
+    node_id: int
+    profile: str = "rtdrive"
+    eds: str = ""
+    match: bool = True
+
+
+@dataclass(frozen=True)
 class BusConfig:
     # [bus]
     interface: str
@@ -54,7 +65,19 @@ class BusConfig:
     quick_stop_option: int
     max_torque_permille: int
     max_current_permille: int
+    drives: tuple[NodeDrive, ...] = ()
     source: str = "bus.toml"
+
+    def drive(self, node_id: int) -> NodeDrive:
+        """The drive description of a node (the rtdrive profile when bus.toml names none)."""
+        for d in self.drives:
+            if d.node_id == node_id:
+                return d
+        return NodeDrive(node_id)
+
+    def with_profile(self, profile: str) -> BusConfig:
+        """Every node described by `profile` with its own EDS (demo/tests against the emulator)."""
+        return replace(self, drives=tuple(NodeDrive(n, profile, "", True) for n in self.node_ids))
 
     @property
     def period_ns(self) -> int:
@@ -115,6 +138,7 @@ class BusConfig:
             quick_stop_option=s.integer("quick_stop_option", min=0, max=8),
             max_torque_permille=s.integer("max_torque_permille", min=1, max=32767),
             max_current_permille=s.integer("max_current_permille", min=1, max=65535),
+            drives=_drives(root, ids_raw, source),
             source=source,
         )
         for table in (root, b, n, t, s):
@@ -185,3 +209,57 @@ class BusConfig:
         )
         cfg.check()
         return cfg
+
+
+def _drives(root: Table, ids: list[int], source: str) -> tuple[NodeDrive, ...]:
+    """[drives] profile/eds/match for every node, [drives.nodes] "<id>" = {...} per node."""
+    from rtcontrol.drivers.profile import load_profile  # noqa: PLC0415
+
+    d = root.table("drives", {})
+    base = NodeDrive(0, d.string("profile", "rtdrive"), d.string("eds", ""), d.boolean("match", True))
+    per = d.table("nodes", {})
+    raw_nodes = d.raw("nodes", {})
+    out = []
+    for key in raw_nodes:
+        if not key.isdigit() or int(key) not in ids:
+            raise per.error(key, f"not one of the node ids {ids}")
+    search = Path(source).parent if source else None
+    for nid in ids:
+        spec = replace(base, node_id=nid)
+        if str(nid) in raw_nodes:
+            t = per.table(str(nid))
+            spec = NodeDrive(nid, t.string("profile", base.profile), t.string("eds", base.eds),
+                             t.boolean("match", base.match))
+            extra = t.unknown_keys()
+            if extra:
+                raise ConfigError(extra[0], "unknown key (misspelt?)", source)
+        try:
+            load_profile(spec.profile, search)
+        except ConfigError as exc:
+            raise ConfigError(d.key("profile") if str(nid) not in raw_nodes else per.key(f"{nid}.profile"),
+                              exc.args[0] if exc.args else str(exc), source) from None
+        if spec.eds and not _eds_path(spec.eds, search).is_file():
+            raise ConfigError(d.key("eds"), f"node {nid}: no EDS/DCF file {spec.eds!r}", source)
+        out.append(spec)
+    extra = [k for k in d.unknown_keys() if k != "nodes"]
+    if extra:
+        raise ConfigError(extra[0], "unknown key (misspelt?)", source)
+    return tuple(out)
+
+
+def _eds_path(name: str, search: Path | None) -> Path:
+    p = Path(name)
+    if not p.is_absolute() and search is not None and (search / p).is_file():
+        return search / p
+    return p
+
+
+def eds_path(bus: BusConfig, node_id: int) -> Path:
+    """The EDS/DCF file that describes a node: bus.toml's, else the profile's."""
+    from rtcontrol.drivers.profile import load_profile  # noqa: PLC0415
+
+    spec = bus.drive(node_id)
+    search = Path(bus.source).parent if bus.source else None
+    if spec.eds:
+        return _eds_path(spec.eds, search)
+    return load_profile(spec.profile, search).eds

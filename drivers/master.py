@@ -7,12 +7,12 @@ GIL against the loop, and SDO is never used in the loop. Enabling is never done 
 
 from __future__ import annotations
 
-import math
+import functools
 import struct
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from fractions import Fraction
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import can
@@ -23,7 +23,19 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.drivers import cia402 as c
 from rtcontrol.drivers.bus import BusInfo, open_bus
-from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.config import BusConfig, eds_path
+from rtcontrol.drivers.profile import DriveProfile, load_profile
+from rtcontrol.drivers.startup_plan import (
+    DEVICE_PROFILE_402,
+    NodePlan,
+    PlanError,
+    Step,
+    build_plan,
+    check_eds,
+    read_key,
+    required_reads,
+    sync_counter_for,
+)
 from rtcontrol.drivers.transport import CanTransport, NodeSetup
 from rtcontrol.runtime.io import DriveState
 
@@ -32,16 +44,46 @@ ABORT_NOT_IN_OD = 0x06020000
 ABORT_NO_SUBINDEX = 0x06090011
 
 
-class StartupError(RuntimeError):
-    """A start-up step failed: which node, which object, what happened."""
+StartupError = PlanError     # a start-up step failed: which node, which object, what happened
+ABORT_READ_ONLY = 0x06010002
+ABORTS_ABSENT = (ABORT_NOT_IN_OD, ABORT_NO_SUBINDEX)
+ABORTS_RANGE = (0x06090030, 0x06090031, 0x06090032, 0x06090036)
 
-    def __init__(self, node: int, index: int, subindex: int, text: str) -> None:
-        self.node = node
-        self.index = index
-        self.subindex = subindex
-        self.text = text
-        where = f"node {node}" + (f", object 0x{index:04X}:{subindex:02X}" if index else "")
-        super().__init__(f"{where}: {text}")
+
+class _Refused(Exception):
+    """An SDO write the drive aborted (the plan decides what that means)."""
+
+    def __init__(self, error: SdoAbortedError) -> None:
+        super().__init__(str(error))
+        self.error = error
+        self.code = int(error.code)
+
+
+@functools.lru_cache(maxsize=32)
+def _import_od_cached(path: str, node_id: int, mtime: float) -> ObjectDictionary:
+    return canopen.import_od(path, node_id)
+
+
+def _import_od(path: Path, node_id: int) -> ObjectDictionary:
+    try:
+        return _import_od_cached(str(path), node_id, path.stat().st_mtime)
+    except Exception as exc:  # noqa: BLE001 - canopen raises many kinds for a bad file
+        raise StartupError(node_id, 0, 0, f"EDS/DCF {path} not readable: {exc}") from None
+
+
+def _configured_supervision(done: list[Step], plan: NodePlan) -> list[str]:
+    keys = {(s.index, s.sub) for s in done}
+    out = []
+    if (0x1016, 1) in keys:
+        out.append("heartbeat")
+    if (0x100D, 0) in keys:
+        out.append("guarding")
+    if (0x1400, 5) in keys:
+        out.append("rpdo_timer")
+    vendor = plan.profile.supervision.vendor
+    if vendor and all((v.index, v.sub) in keys for v in vendor):
+        out.append("vendor")
+    return out
 
 
 @dataclass
@@ -54,7 +96,10 @@ class StartupReport:
     scaling: dict[int, dict[str, float]] = field(default_factory=dict)
     bus: dict[str, object] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    plan: dict[int, list[str]] = field(default_factory=dict)
+    supervision: dict[int, list[str]] = field(default_factory=dict)
     duration_s: float = 0.0
+    sdo_requests: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -63,6 +108,8 @@ class StartupReport:
             "unsupported": {str(k): v for k, v in self.unsupported.items()},
             "scaling": {str(k): v for k, v in self.scaling.items()},
             "bus": self.bus, "warnings": self.warnings, "duration_s": self.duration_s,
+            "plan": {str(k): v for k, v in self.plan.items()},
+            "supervision": {str(k): v for k, v in self.supervision.items()},
         }
 
 
@@ -80,6 +127,7 @@ class _Node:
         self.cfg = cfg
         self.readback = report.readback.setdefault(self.id, {})
         self.comm_writes: list[tuple[int, int, bytes]] = []
+        self.writes = 0
         self.unsupported = report.unsupported.setdefault(self.id, [])
         remote.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
         remote.sdo.MAX_RETRIES = cfg.sdo_retries
@@ -116,26 +164,24 @@ class _Node:
         assert value is not None
         return value
 
-    def write(self, index: int, sub: int, kind: str, value: int, *, optional: bool = False,
-              verify: bool = True) -> bool:
-        """Write and read back; -> False when optional and the drive lacks the object."""
+    def write(self, index: int, sub: int, kind: str, value: int, *, verify: bool = True,
+              mask: int = 0xFFFFFFFF) -> None:
+        """Write and read back (compared under `mask`); an SDO abort raises _Refused."""
         try:
             payload = struct.pack(_FMT[kind], value)
             self.remote.sdo.download(index, sub, payload)
         except SdoAbortedError as exc:
-            if optional and exc.code in (ABORT_NOT_IN_OD, ABORT_NO_SUBINDEX):
-                self.unsupported.append(_key(index, sub))
-                return False
-            raise self._fail(index, sub, exc, f"write {value:#x}") from None
+            raise _Refused(exc) from None
         except (SdoCommunicationError, can.CanError, struct.error) as exc:
             raise self._fail(index, sub, exc, f"write {value:#x}") from None
+        self.writes += 1
         if index < 0x2000:
             self.comm_writes.append((index, sub, payload))
         if verify:
             back = self.must_read(index, sub, kind)
-            if back != value:
-                raise StartupError(self.id, index, sub, f"read back {back:#x} after writing {value:#x}")
-        return True
+            if (back ^ value) & mask:
+                raise StartupError(self.id, index, sub, f"read back {back:#x} after writing {value:#x}"
+                                   + (f" (compared under mask 0x{mask:08X})" if mask != 0xFFFFFFFF else ""))
 
 
 class DriveMaster:
@@ -157,6 +203,8 @@ class DriveMaster:
         self.network: canopen.Network | None = None
         self.nodes: dict[int, _Node] = {}
         self.setups: list[NodeSetup] = []
+        self.plans: list[NodePlan] = []
+        self.sync_counter = 0
         self.report = StartupReport()
         self._transport: CanTransport | None = None
 
@@ -183,6 +231,11 @@ class DriveMaster:
         report.duration_s = time.monotonic() - t0
         return report
 
+    @property
+    def effective_cfg(self) -> BusConfig:
+        """bus.toml with the SYNC counter the drives accept (0: SYNC without a counter byte)."""
+        return replace(self.cfg, sync_counter_overflow=self.sync_counter)
+
     def _startup(self, report: StartupReport) -> None:
         cfg = self.cfg
         net = self.network
@@ -190,17 +243,59 @@ class DriveMaster:
         for nid in cfg.node_ids:
             self.nodes[nid] = _Node(nid, net.add_node(nid, ObjectDictionary()), cfg, report)
         self._check_node_list()
+        # Everything is planned (and refused) before the first write on any node.
+        self.plans = self.plan(report)
         for nid in cfg.node_ids:
             self._read_diagnostics(self.nodes[nid])
         for nid in cfg.node_ids:
             self._nmt(c.NMT_PRE_OPERATIONAL, nid)
         self.setups = []
-        for i, nid in enumerate(cfg.node_ids):
-            self.setups.append(self._configure(i, self.nodes[nid]))
+        for plan in self.plans:
+            self.setups.append(self._configure(plan, self.nodes[plan.node]))
         for nid in cfg.node_ids:
             self._nmt(c.NMT_START, nid)
         for nid in cfg.node_ids:
             self._wait_nmt_state(nid, c.HB_OPERATIONAL, "NMT start")
+        for plan in self.plans:
+            node = self.nodes[plan.node]
+            for step in plan.post_start:
+                self._run_step(plan, node, step)
+        report.bus["sync_counter_overflow"] = self.sync_counter
+
+    def plan(self, report: StartupReport | None = None) -> list[NodePlan]:
+        """EDS + profile + config + the read-only checks -> one plan per node. Writes nothing;
+        PlanError (a StartupError) naming node and reason when a drive cannot be started."""
+        cfg = self.cfg
+        report = report if report is not None else self.report
+        search = Path(cfg.source).parent if cfg.source else None
+        profiles: list[DriveProfile] = []
+        ods: list[ObjectDictionary] = []
+        for nid in cfg.node_ids:
+            spec = cfg.drive(nid)
+            profile = load_profile(spec.profile, search)
+            ident = report.identity.get(nid)
+            if spec.match and ident is not None and profile.has_match and not profile.matches(
+                    ident["vendor_id"], ident["product_code"]):
+                raise PlanError(nid, 0x1018, 1,
+                                f"identity vendor 0x{ident['vendor_id']:08X} product "
+                                f"0x{ident['product_code']:08X} does not fit profile {profile.name} "
+                                f"(bus.toml [drives]; match = false to override)")
+            od = _import_od(eds_path(cfg, nid), nid)
+            check_eds(nid, od, profile)
+            profiles.append(profile)
+            ods.append(od)
+        self.sync_counter = sync_counter_for(ods, profiles, cfg)
+        plans = []
+        for i, nid in enumerate(cfg.node_ids):
+            node = self.nodes[nid]
+            readings = {read_key(index, sub): node.read(index, sub, kind, optional=True)
+                        for index, sub, kind in required_reads(ods[i], profiles[i])}
+            plans.append(build_plan(nid, i, ods[i], profiles[i], cfg, self.robot, readings,
+                                    self.sync_counter))
+        for p in plans:
+            report.warnings.extend(p.warnings)
+            report.plan[p.node] = p.lines()
+        return plans
 
     def _read_diagnostics(self, node: _Node) -> None:
         """Drive state and fault history as found (for the log; a fault is never reset here)."""
@@ -253,9 +348,11 @@ class DriveMaster:
                 raise StartupError(nid, 0x1000, 0, f"device type: expected 4 bytes, got {len(data)}")
             device_type = struct.unpack_from("<I", data)[0]
             node.readback[_key(0x1000, 0)] = device_type
-            if cfg.device_type and device_type != cfg.device_type:
+            # Only the low word is the device profile; the upper word is the vendor's to fill.
+            if device_type & 0xFFFF != DEVICE_PROFILE_402:
                 raise StartupError(nid, 0x1000, 0,
-                                   f"device type 0x{device_type:08X}, expected 0x{cfg.device_type:08X}")
+                                   f"device type 0x{device_type:08X}: device profile "
+                                   f"{device_type & 0xFFFF} is not CiA 402")
             ident = {"device_type": device_type,
                      "vendor_id": node.must_read(0x1018, 1, "u32"),
                      "product_code": node.must_read(0x1018, 2, "u32")}
@@ -271,101 +368,83 @@ class DriveMaster:
                                                    f"expected 0x{cfg.product_code:08X}")
             self.report.identity[nid] = ident
 
-    def _map_pdo(self, node: _Node, comm: int, mapping: int, cob: int,
-                 entries: tuple[tuple[int, int, int], ...], transmission: int) -> None:
-        """CiA 301 mapping procedure: disable (bit 31), sub0 = 0, entries, sub0 = n, type, enable."""
-        node.write(comm, 1, "u32", c.PDO_COB_INVALID | cob)
-        node.write(mapping, 0, "u8", 0)
-        for k, (index, sub, bits) in enumerate(entries, start=1):
-            node.write(mapping, k, "u32", c.mapping_entry(index, sub, bits))
-        node.write(mapping, 0, "u8", len(entries))
-        node.write(comm, 2, "u8", transmission)
-        node.write(comm, 1, "u32", cob)
-
-    def _disable_pdo(self, node: _Node, comm: int) -> None:
-        cob = node.read(comm, 1, "u32", optional=True)
-        if cob is not None and not cob & c.PDO_COB_INVALID:
-            node.write(comm, 1, "u32", cob | c.PDO_COB_INVALID)
-
-    def _configure(self, i: int, node: _Node) -> NodeSetup:
-        cfg = self.cfg
-        drive = self.robot.drive
+    def _configure(self, plan: NodePlan, node: _Node) -> NodeSetup:
         nid = node.id
-        # Communication cycle and SYNC counter: 0x1019 is writable only while 0x1006 = 0.
-        node.write(0x1006, 0, "u32", 0)
-        node.write(0x1019, 0, "u8", cfg.sync_counter_overflow)
-        node.write(0x1006, 0, "u32", cfg.period_us)
-        node.write(0x1007, 0, "u32", cfg.sync_window_us)
-        node.write(0x60C2, 1, "u8", cfg.interpolation_period_ms)
-        node.write(0x60C2, 2, "i8", -3)
-        # PDOs: RPDO1 / TPDO1 / TPDO2 as design.md section 3; all others off (bus load).
-        self._map_pdo(node, 0x1400, 0x1600, c.COB_RPDO1 + nid, c.RPDO1_MAP, 1)
-        for comm in (0x1401, 0x1402, 0x1403):
-            self._disable_pdo(node, comm)
-        rpdo_timer = False
-        if cfg.rpdo_timeout_ms:
-            rpdo_timer = node.write(0x1400, 5, "u16", cfg.rpdo_timeout_ms, optional=True)
-            if not rpdo_timer:
-                self.report.warnings.append(
-                    f"node {nid}: no RPDO event timer (0x1400:05); the drive stops on heartbeat loss only")
-        self._map_pdo(node, 0x1800, 0x1A00, c.COB_TPDO1 + nid, c.TPDO1_MAP, 1)
-        self._map_pdo(node, 0x1801, 0x1A01, c.COB_TPDO2 + nid, c.TPDO2_MAP, cfg.tpdo2_every)
-        for comm in (0x1802, 0x1803):
-            self._disable_pdo(node, comm)
-        # Heartbeat producer, then the consumer of the controller's heartbeat.
-        node.write(0x1017, 0, "u16", cfg.drive_heartbeat_ms)
-        self._wait_nmt_state(nid, c.HB_PRE_OPERATIONAL, "NMT pre-operational")
-        node.write(0x1016, 1, "u32", (cfg.controller_id << 16) | cfg.controller_heartbeat_timeout_ms)
-        # Drive-side reactions and limits.
-        node.write(0x6007, 0, "i16", cfg.abort_connection_option)
-        node.write(0x605A, 0, "i16", cfg.quick_stop_option)
-        node.write(0x6072, 0, "u16", cfg.max_torque_permille)
-        node.write(0x6073, 0, "u16", cfg.max_current_permille)
-        # Rated torque: what "rated" means differs by vendor, so it must match the model exactly.
-        rated = node.must_read(0x6076, 0, "u32")
-        want = round(drive.rated_torque_motor * 1000.0)
-        if rated != want:
-            raise StartupError(nid, 0x6076, 0,
-                               f"rated torque {rated} mN m, but robot.toml drive.rated_torque_motor = "
-                               f"{drive.rated_torque_motor:g} N m ({want} mN m): refusing to command torque")
-        units_per_rev = self._check_factor_group(node)
-        home = -round(drive.zero_counts[i] * units_per_rev / drive.counts_per_rev)
-        node.write(0x607C, 0, "i32", home)
-        # Cyclic synchronous torque, confirmed by the mode display.
-        node.write(0x6060, 0, "i8", c.MODE_CST)
-        self._wait_mode(node, c.MODE_CST)
-        scaling = c.DriveScaling(units_per_rev=units_per_rev, gear_ratio=drive.gear_ratio,
-                                 rated_torque_mnm=rated, max_permille=cfg.max_torque_permille)
-        joint_limit = cfg.max_torque_permille * scaling.nm_per_permille
+        self._done: list[Step] = []
+        for step in plan.steps:
+            self._run_step(plan, node, step)
+        guarded = any(s.index == 0x100C and s.action == "write" for s in self._done)
+        if guarded and not plan.guard_time_ms:
+            # node guarding came in as the fallback of a refused method
+            plan.guard_time_ms = plan.profile.supervision.guard_time_ms
+            plan.post_start.append(Step("write", 0x1017, 0, "u16", 0, why="heartbeat producer off "
+                                        "so the drive answers node guarding"))
+        plan.supervision = _configured_supervision(self._done, plan)
+        if not plan.supervision and not plan.profile.supervision.waiver:
+            raise StartupError(nid, 0, 0, "every drive-side supervision of the controller was refused "
+                                          "by the drive: refusing to start")
+        scaling = plan.scaling
+        joint_limit = scaling.max_permille * scaling.nm_per_permille
+        drive = self.robot.drive
         if joint_limit < drive.torque_limit * (1.0 - 1e-9):
             self.report.warnings.append(
-                f"node {nid}: 0x6072 = {cfg.max_torque_permille} per mille limits the joint torque to "
+                f"node {nid}: {'0x6072 = ' if plan.profile.limits == 'cia402' else 'a clamp of '}"
+                f"{scaling.max_permille} per mille limits the joint torque to "
                 f"{joint_limit:g} N m, below robot.toml drive.torque_limit = {drive.torque_limit:g} N m")
-        self.report.scaling[nid] = {"units_per_rev": units_per_rev, "rad_per_unit": scaling.rad_per_unit,
-                                    "nm_per_permille": scaling.nm_per_permille, "home_offset": home}
-        return NodeSetup(node_id=nid, scaling=scaling, rpdo_timer=rpdo_timer,
-                         comm_writes=tuple(node.comm_writes))
+        self.report.scaling[nid] = {"units_per_rev": scaling.units_per_rev,
+                                    "rad_per_unit": scaling.rad_per_unit,
+                                    "nm_per_permille": scaling.nm_per_permille,
+                                    "zero_units": scaling.zero_units}
+        self.report.supervision[nid] = list(plan.supervision)
+        return NodeSetup(node_id=nid, scaling=scaling, rpdo_timer="rpdo_timer" in plan.supervision,
+                         comm_writes=tuple(node.comm_writes), guard_time_ms=plan.guard_time_ms,
+                         tpdo2_error_code=plan.tpdo2_error_code)
 
-    def _check_factor_group(self, node: _Node) -> float:
-        """0x608F / 0x6091 against robot.toml's encoder and gear; -> user units per joint revolution."""
-        drive = self.robot.drive
-        inc = node.must_read(0x608F, 1, "u32")
-        motor_revs = node.must_read(0x608F, 2, "u32")
-        if motor_revs == 0 or Fraction(inc, motor_revs) != drive.encoder_lines * drive.encoder_quadrature:
-            raise StartupError(node.id, 0x608F, 1,
-                               f"position encoder resolution {inc}/{motor_revs} increments per motor rev, "
-                               f"robot.toml: {drive.encoder_lines * drive.encoder_quadrature}")
-        g_motor = node.must_read(0x6091, 1, "u32")
-        g_shaft = node.must_read(0x6091, 2, "u32")
-        if g_shaft == 0 or not math.isclose(g_motor / g_shaft, drive.gear_ratio, rel_tol=1e-9):
-            raise StartupError(node.id, 0x6091, 1,
-                               f"gear ratio {g_motor}/{g_shaft}, "
-                               f"robot.toml drive.gear_ratio = {drive.gear_ratio:g}")
-        feed = node.must_read(0x6092, 1, "u32")
-        shaft = node.must_read(0x6092, 2, "u32")
-        if feed == 0 or shaft == 0:
-            raise StartupError(node.id, 0x6092, 1, f"feed constant {feed}/{shaft} is not usable")
-        return feed / shaft
+    def _run_step(self, plan: NodePlan, node: _Node, step: Step) -> None:
+        """One step, each SDO abort code on its own terms: object absent -> skip if optional;
+        value out of range -> the step's fallback; read-only -> the value read back must be it."""
+        if step.action == "skip":
+            if step.index:
+                node.unsupported.append(step.key)
+            return
+        if step.action == "wait_preop":
+            self._wait_nmt_state(node.id, c.HB_PRE_OPERATIONAL, "NMT pre-operational")
+            return
+        if step.action == "wait_mode":
+            self._wait_mode(node, step.value)
+            return
+        try:
+            node.write(step.index, step.sub, step.kind, step.value, verify=step.verify, mask=step.mask)
+            self._done.append(step)
+        except _Refused as exc:
+            code = exc.code
+            if code in ABORTS_ABSENT and step.optional:
+                node.unsupported.append(step.key)
+                self.report.warnings.append(f"node {node.id}: {step.key} refused as absent "
+                                            f"(0x{code:08X}) though in the EDS; skipped")
+                return
+            if code in ABORTS_RANGE and step.fallback:
+                self.report.warnings.append(f"node {node.id}: {step.key} = {step.value:#x} refused "
+                                            f"(0x{code:08X}, value range); using the fallback")
+                for f in step.fallback:
+                    self._run_step(plan, node, f)
+                return
+            if code == ABORT_READ_ONLY:
+                back = node.must_read(step.index, step.sub, step.kind)
+                if (back ^ step.value) & step.mask == 0:
+                    self._done.append(step)
+                    return
+                if step.optional:
+                    self.report.warnings.append(f"node {node.id}: {step.key} is read-only with "
+                                                f"{back:#x} (wanted {step.value:#x}); skipped")
+                    return
+                raise StartupError(node.id, step.index, step.sub,
+                                   f"read-only with {back:#x}, start-up needs {step.value:#x}") from None
+            if code in ABORTS_RANGE and step.optional:
+                self.report.warnings.append(f"node {node.id}: {step.key} = {step.value:#x} refused "
+                                            f"(0x{code:08X}, value range); left as it is")
+                return
+            raise node._fail(step.index, step.sub, exc.error, f"write {step.value:#x}") from None
 
     def _wait_mode(self, node: _Node, mode: int) -> None:
         deadline = time.monotonic() + self.cfg.mode_confirm_timeout_s
@@ -410,8 +489,8 @@ class DriveMaster:
         if not self.setups:
             raise RuntimeError("transport() before a successful startup()")
         self._stop_notifier()
-        self._transport = CanTransport(bus if bus is not None else self.bus, self.cfg, self.setups,
-                                       barrier=barrier)
+        self._transport = CanTransport(bus if bus is not None else self.bus, self.effective_cfg,
+                                       self.setups, barrier=barrier)
         return self._transport
 
     def _stop_notifier(self) -> None:
@@ -433,7 +512,8 @@ class DriveMaster:
                     send(can.Message(arbitration_id=c.COB_RPDO1 + nid, data=c.encode_rpdo1(word, 0),
                                      is_extended_id=False))
                 # Synchronous RPDOs are applied at the next SYNC.
-                send(can.Message(arbitration_id=c.COB_SYNC, data=c.sync_frame(1), is_extended_id=False))
+                send(can.Message(arbitration_id=c.COB_SYNC, data=c.sync_frame(1 if self.sync_counter else 0),
+                                 is_extended_id=False))
             for nid in self.cfg.node_ids:
                 send(can.Message(arbitration_id=c.COB_NMT, data=c.nmt_frame(c.NMT_PRE_OPERATIONAL, nid),
                                  is_extended_id=False))
@@ -446,11 +526,12 @@ class DriveMaster:
             if net.notifier is None:
                 net.notifier = can.Notifier(self.bus, net.listeners, net.NOTIFIER_CYCLE)
             for nid, node in self.nodes.items():
-                if _key(0x1016, 1) not in node.readback:
-                    continue            # never configured: nothing to switch off
-                try:
-                    node.remote.sdo.download(0x1016, 1, struct.pack("<I", 0))
-                except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
-                    problems.append(f"node {nid}: 0x1016:01 not cleared: {exc}")
+                for index, sub, fmt in ((0x1016, 1, "<I"), (0x100C, 0, "<H")):
+                    if _key(index, sub) not in node.readback:
+                        continue            # never configured: nothing to switch off
+                    try:
+                        node.remote.sdo.download(index, sub, struct.pack(fmt, 0))
+                    except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
+                        problems.append(f"node {nid}: 0x{index:04X}:{sub:02X} not cleared: {exc}")
             self._stop_notifier()
         return problems

@@ -22,6 +22,7 @@ writes after NMT reset-communication (canopen's client blocks and needs the Noti
 
 from __future__ import annotations
 
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -54,6 +55,7 @@ _ENABLE = int(DriveRequest.ENABLE)
 _FAULT_RESET = int(DriveRequest.FAULT_RESET)
 
 EMCY_HISTORY = 64
+_TPDO2_SHORT = struct.Struct("<ib")   # 0x606C velocity actual, 0x6061 mode display
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,8 @@ class NodeSetup:
     rpdo_timer: bool = False
     # Communication-area writes of start-up, in order: replayed after NMT reset-communication.
     comm_writes: tuple[tuple[int, int, bytes], ...] = ()
+    guard_time_ms: int = 0          # node guarding: a remote frame to 0x700 + id this often
+    tpdo2_error_code: bool = True   # False: TPDO2 is 0x606C + 0x6061 (0x603F not mappable)
 
 
 def _msg(cob: int, size: int) -> can.Message:
@@ -96,7 +100,15 @@ class CanTransport:
         self._send = bus.send
         self._monotonic_ns = time.monotonic_ns
 
-        self._sync_msg = _msg(c.COB_SYNC, 1)
+        # CiA 301: a SYNC carries a counter byte only when 0x1019 > 0 on the drives
+        self._sync_msg = _msg(c.COB_SYNC, 1 if cfg.sync_counter_overflow else 0)
+        self._zero_units = [s.scaling.zero_units for s in setups]
+        self._tpdo2_short = [not s.tpdo2_error_code for s in setups]
+        guarded = [s for s in setups if s.guard_time_ms]
+        self._guard_msgs = [can.Message(arbitration_id=c.COB_HEARTBEAT + s.node_id, is_remote_frame=True,
+                                        is_extended_id=False, dlc=1) for s in guarded]
+        self._guard_period_ns = min((s.guard_time_ms for s in guarded), default=0) * 1_000_000
+        self._last_guard = 0
         self._hb_msg = _msg(c.COB_HEARTBEAT + cfg.controller_id, 1)
         self._hb_msg.data[0] = c.HB_OPERATIONAL
         self._rpdo_msgs = [_msg(c.COB_RPDO1 + n, 4) for n in self.node_ids]
@@ -200,14 +212,19 @@ class CanTransport:
         fresh[0] = fresh[1] = fresh[2] = fresh[3] = False
         self._n_fresh = 0
         self._in_cycle = True
-        counter = c.next_sync_counter(self.sync_counter, self.cfg.sync_counter_overflow)
-        self.sync_counter = counter
-        self._sync_msg.data[0] = counter
+        if self.cfg.sync_counter_overflow:
+            counter = c.next_sync_counter(self.sync_counter, self.cfg.sync_counter_overflow)
+            self.sync_counter = counter
+            self._sync_msg.data[0] = counter
         self._tx(self._sync_msg)
         self.syncs_sent += 1
         if t_ns - self._last_hb_sent >= self._hb_period_ns:
             self._last_hb_sent = t_ns
             self._tx(self._hb_msg)
+        if self._guard_msgs and t_ns - self._last_guard >= self._guard_period_ns:
+            self._last_guard = t_ns
+            for m in self._guard_msgs:
+                self._tx(m)
 
     def collect(self, deadline_ns: int, fb: Feedback) -> None:
         if self._closed:
@@ -402,10 +419,17 @@ class CanTransport:
                 self.emcy_warnings += 1
                 self.emcy_warning[i] = code
         elif kind == _KIND_TPDO2:
-            if msg.dlc < 7:
+            if self._tpdo2_short[i]:
+                if msg.dlc < 5:
+                    self.foreign_frames += 1
+                    return
+                vel, mode = _TPDO2_SHORT.unpack_from(data)
+                err = 0
+            elif msg.dlc < 7:
                 self.foreign_frames += 1
                 return
-            vel, err, mode = self._tpdo2_unpack(data)
+            else:
+                vel, err, mode = self._tpdo2_unpack(data)
             self.velocity[i] = vel * self._rad_per_unit[i]
             self.error_code[i] = err
             self.mode_display[i] = mode
@@ -445,7 +469,7 @@ class CanTransport:
             fb.fresh[i] = self.fresh[i]
             if self.fresh[i]:
                 fb.counts[i] = self.raw_position[i]
-                fb.q[i] = self.position_units[i] * rpu[i]
+                fb.q[i] = (self.position_units[i] + self._zero_units[i]) * rpu[i]
                 fb.tau_actual[i] = self.torque_permille[i] * npp[i]
                 fb.statusword[i] = self.statusword[i]
                 fb.state[i] = self.state[i]

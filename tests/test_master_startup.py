@@ -67,6 +67,7 @@ def drive_objects(nid: int, rated_mnm: int) -> dict[tuple[int, int], tuple[int, 
         (0x6091, 0): (U8, 2), (0x6091, 1): (U32, 10), (0x6091, 2): (U32, 1),
         (0x6092, 0): (U8, 2), (0x6092, 1): (U32, 80000), (0x6092, 2): (U32, 1),
         (0x60C2, 0): (U8, 2), (0x60C2, 1): (U8, 1), (0x60C2, 2): (I8, -3),
+        (0x6502, 0): (U32, 0x00000200),
     }
     for k, base in enumerate((0x200, 0x300, 0x400, 0x500)):
         objs[(0x1400 + k, 0)] = (U8, 5)
@@ -211,9 +212,10 @@ def test_startup_configures_and_reads_back(channel):
             assert drives.entries(nid, 0x1A00, 3) == [3, 0x60410010, 0x60640020, 0x60770010]
             assert v(nid, 0x1801, 1, "<I") == 0x280 + nid and v(nid, 0x1801, 2, "<B") == 10
             assert drives.entries(nid, 0x1A01, 3) == [3, 0x606C0020, 0x603F0010, 0x60610008]
-            for comm, base in ((0x1401, 0x300), (0x1402, 0x400), (0x1403, 0x500), (0x1802, 0x380),
-                               (0x1803, 0x480)):
-                assert v(nid, comm, 1, "<I") == 0x80000000 | (base + nid)   # unused PDOs off
+            # unused PDOs the EDS (rtdrive.eds) lists are off; the others are not touched
+            assert v(nid, 0x1401, 1, "<I") == 0x80000000 | (0x300 + nid)
+            for comm, base in ((0x1402, 0x400), (0x1403, 0x500), (0x1802, 0x380), (0x1803, 0x480)):
+                assert v(nid, comm, 1, "<I") == base + nid
             assert v(nid, 0x1017, 0, "<H") == 50
             assert v(nid, 0x1016, 1, "<I") == 0x007F0064                    # node 0x7F, 100 ms
             assert v(nid, 0x6007, 0, "<h") == 3 and v(nid, 0x605A, 0, "<h") == 2
@@ -309,16 +311,20 @@ def test_sdo_timeout_names_node_and_object(channel):
         drives.close()
 
 
-def test_wrong_device_type(channel):
+def test_device_type_low_word_only(channel):
+    """0x1000: the low word is the device profile (402); the upper word is the vendor's."""
     drives = LocalDrives(channel)
+    for nid in (1, 2, 3, 4):
+        drives.nodes[nid].set_data(0x1000, 0, struct.pack("<I", 0x00060192))
+    drives.nodes[3].set_data(0x1000, 0, struct.pack("<I", 0x00020191))
+    drives.writes.clear()
     drives.boot()
-    d = bus_dict()
-    d["bus"]["channel"] = channel
-    d["nodes"]["device_type"] = 0x00040192
     try:
         with pytest.raises(StartupError) as err:
-            run_startup(channel, drives, BusConfig.from_dict(d))
-        assert err.value.index == 0x1000 and "0x00020192" in str(err.value)
+            run_startup(channel, drives)
+        assert (err.value.node, err.value.index) == (3, 0x1000)
+        assert "0x00020191" in str(err.value) and "not CiA 402" in str(err.value)
+        assert not drives.writes                 # nothing written on any node
     finally:
         drives.close()
 
