@@ -59,7 +59,15 @@ class System:
                  wrap_transport: Callable[[Any], Any] | None = None,
                  emulator_config: dict[str, Any] | None = None,
                  realtime: RealtimeSettings | None = None,
-                 controller: str | None = None) -> None:
+                 controller: str | None = None, drive_profile: str | None = None) -> None:
+        if drive_profile is not None:
+            # every node described by this drive profile (and the emulator impersonating it)
+            from dataclasses import replace as _replace  # noqa: PLC0415
+
+            app = _replace(app, bus=app.bus.with_profile(drive_profile))
+            emu_cfg = dict(emulator_config if emulator_config is not None else (app.emulator or {}))
+            emu_cfg["drive"] = {**emu_cfg.get("drive", {}), "profile": drive_profile}
+            emulator_config = emu_cfg
         self.app = app
         self.emulator_in_process = emulator
         if emulator and app.bus.interface != "virtual":

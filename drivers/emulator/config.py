@@ -49,8 +49,9 @@ class EmulatorConfig:
     interface: str = "virtual"
     channel: str = "rtcontrol"
     node_ids: tuple[int, int, int, int] = (1, 2, 3, 4)
-    vendor_id: int = 0
-    product_code: int = 0x00000402
+    vendor_id: int | None = None                 # None: the profile's (0 for rtdrive)
+    product_code: int | None = None              # None: the profile's (0x402 for rtdrive)
+    profile: str = "rtdrive"                     # configs/drives/NAME.toml the drives impersonate
     revision: int = 0x00010000
     serial_base: int = 1
     rated_torque_mNm: int | None = None          # None: robot.toml drive.rated_torque_motor
@@ -112,8 +113,10 @@ class EmulatorConfig:
             interface=bus.string("interface", "virtual"),
             channel=bus.string("channel", "rtcontrol"),
             node_ids=tuple(ids_raw),  # type: ignore[arg-type]
-            vendor_id=drive.integer("vendor_id", 0, min=0, max=0xFFFFFFFF),
-            product_code=drive.integer("product_code", 0x402, min=0, max=0xFFFFFFFF),
+            vendor_id=drive.integer("vendor_id", min=0, max=0xFFFFFFFF) if drive.has("vendor_id") else None,
+            product_code=(drive.integer("product_code", min=0, max=0xFFFFFFFF)
+                          if drive.has("product_code") else None),
+            profile=_profile_name(drive, source),
             revision=drive.integer("revision", 0x00010000, min=0, max=0xFFFFFFFF),
             serial_base=drive.integer("serial_base", 1, min=0, max=0xFFFFFFFF - 4),
             rated_torque_mNm=None if rated == "robot" else int(rated),
@@ -135,6 +138,17 @@ class EmulatorConfig:
                 raise ConfigError(extra[0], "unknown key", source)
         return cfg
 
+    def identity(self) -> tuple[int, int]:
+        """0x1018 vendor id and product code: emulator.toml's, else the profile's match."""
+        from rtcontrol.drivers.profile import load_profile  # noqa: PLC0415
+
+        prof = load_profile(self.profile, Path(self.source).parent if self.source else None)
+        vendor = self.vendor_id if self.vendor_id is not None else (prof.vendor_id or 0)
+        default_product = 0x402 if prof.name == "rtdrive" else 0
+        product = self.product_code if self.product_code is not None else (
+            prof.product_code if prof.product_code is not None else default_product)
+        return vendor, product
+
     def rated_torque_for(self, params: RobotParams) -> int:
         if self.rated_torque_mNm is not None:
             return self.rated_torque_mNm
@@ -144,6 +158,17 @@ class EmulatorConfig:
         if self.power_on_offset is not None:
             return self.power_on_offset
         return params.drive.zero_counts
+
+
+def _profile_name(t: Table, source: str) -> str:
+    from rtcontrol.drivers.profile import load_profile  # noqa: PLC0415
+
+    name = t.string("profile", "rtdrive")
+    try:
+        load_profile(name, Path(source).parent if source else None)
+    except ConfigError as exc:
+        raise t.error("profile", str(exc)) from None
+    return name
 
 
 def _points(t: Table, name: str) -> tuple[Vec2, Vec2, Vec2, Vec2]:

@@ -35,6 +35,19 @@ Behaviour worth knowing (CiA 301 / CiA 402 where they leave a choice):
   EMCY 0x0000: the code that cleared). Faults and errors enter 0x1003 (newest at sub 1, 8 deep).
 - 0x6064 = raw increments x factor group (0x6092 feed / (0x608F resolution x 0x6091 gear)) +
   0x607C, int32 wrap-around. 0x606C is in the same user units per second.
+
+Impersonating a real drive (`profile`, configs/drives/NAME.toml): the object dictionary is that
+profile's EDS and nothing else, so every object it lacks is refused with abort 0x06020000 (canopen's
+SDO server), read-only objects with 0x06010002, values outside the EDS LowLimit/HighLimit with
+0x06090031/0x06090032. Without a factor group 0x6064 counts encoder increments (times 0x6093
+where the drive has the older position factor); without 0x607C the profile's home object (or
+none) offsets it; 0x6076 is in the profile's unit; bits the profile says the drive forces are set
+in every TPDO COB-ID it stores. A SYNC whose length does not fit 0x1019 (absent = 0) is ignored
+with EMCY 0x8240, or taken anyway when the profile says length_error = "ignore". Without 0x1006
+the physics step per SYNC is the interpolation period 0x60C2. Node guarding (0x100C/0x100D):
+a remote frame on 0x700 + id is answered with the NMT state and the toggle bit; once the first
+one came, life guarding runs while the heartbeat producer 0x1017 is 0, and a missing guard request
+for 0x100C x 0x100D ms is EMCY 0x8130 and the 0x6007 reaction.
 """
 
 from __future__ import annotations
@@ -50,6 +63,8 @@ from pathlib import Path
 import canopen
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 from canopen.sdo import SdoAbortedError
+
+from rtcontrol.drivers.profile import DriveProfile
 
 EDS_PATH = Path(__file__).resolve().parent.parent / "eds" / "rtdrive.eds"
 
@@ -116,6 +131,7 @@ ABORT_PARAMETER_INCOMPATIBLE = 0x06040043
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_VALUE_TOO_HIGH = 0x06090031
 ABORT_VALUE_TOO_LOW = 0x06090032
+ABORT_NOT_IN_OD = 0x06020000
 ABORT_DEVICE_STATE = 0x08000022
 
 FAULT_HISTORY_DEPTH = 8
@@ -229,10 +245,17 @@ class Drive:
     """One CiA 402 drive. `tx(cob_id, data)` puts a frame on the bus (the emulator decides
     whether it really goes out, e.g. during an injected bus silence)."""
 
-    def __init__(self, phys: DrivePhysics, tx: Transmit, eds: str | Path = EDS_PATH) -> None:
+    def __init__(self, phys: DrivePhysics, tx: Transmit, eds: str | Path | None = None,
+                 profile: DriveProfile | None = None) -> None:
         if not 1 <= phys.node_id <= 127:
             raise ValueError(f"node id must be 1..127, got {phys.node_id}")
         self.phys = phys
+        self.profile = profile
+        if eds is None:
+            eds = profile.eds if profile is not None else EDS_PATH
+        self.forced_cob_bits = profile.forced_cob_bits if profile is not None else 0
+        self.sync_length_tolerant = profile is not None and profile.sync_length_error == "ignore"
+        self._mnm_per_unit = profile.mnm_per_torque_unit if profile is not None else 1.0
         self.node_id = phys.node_id
         self._tx = tx
         od = canopen.import_od(str(eds), phys.node_id)
@@ -251,6 +274,8 @@ class Drive:
         self.rpdo_window_drops = 0
         self.tpdo_window_drops = 0
         self.sync_rejected = 0
+        self.sdo_writes = 0                # SDO download requests served (scan must send none)
+        self.sdo_requests = 0
         self.apply_sync_window = True      # False: RPDOs are never judged late (lockstep)
         self.nmt = Nmt.INITIALISING
         self._power_on_state()
@@ -264,18 +289,22 @@ class Drive:
             feed_num, feed_den = feed, gear[1]
         else:
             feed_num, feed_den = feed // gear[1], 1
+        rated_units = round(p.rated_torque_mNm / self._mnm_per_unit)
         values = {
             (0x608F, 1): p.increments_per_motor_rev, (0x608F, 2): 1,
             (0x6091, 1): gear[0], (0x6091, 2): gear[1],
             (0x6092, 1): feed_num, (0x6092, 2): feed_den,
-            (0x6075, 0): p.rated_current_mA, (0x6076, 0): p.rated_torque_mNm,
+            (0x6075, 0): p.rated_current_mA, (0x6076, 0): rated_units,
             (0x1018, 1): p.vendor_id, (0x1018, 2): p.product_code,
             (0x1018, 3): p.revision, (0x1018, 4): p.serial,
         }
+        prof = self.profile
+        if prof is not None and prof.position_object is not None:
+            values[prof.position_object] = p.increments_per_motor_rev
         for (index, sub), value in values.items():
-            obj = od[index]
-            var = obj if isinstance(obj, ODVariable) else obj[sub]
-            var.default = int(value)
+            var = _od_var(od, index, sub)
+            if var is not None:
+                var.default = int(value)
 
     def _power_on_state(self) -> None:
         self.state = S.NOT_READY_TO_SWITCH_ON
@@ -306,45 +335,61 @@ class Drive:
         self._hb_next: int | None = None
         self._last_sync_ns: int | None = None
         self._sync_len_error = False
+        self._guard_last: int | None = None
+        self._guard_lost = False
+        self._guard_toggle = 0
         self._load_config()
 
     def _load_config(self, pdos: bool = True) -> None:
         """Re-read the cached configuration values (and the PDO layouts) from the object dictionary."""
-        v = self._val
-        self.sync_cob = v(0x1005) & 0x7FF
-        self.emcy_cob = v(0x1014) & 0x7FF
-        self.emcy_enabled = not v(0x1014) & 0x80000000
-        self.period_us = v(0x1006)
-        self.window_us = v(0x1007)
-        self.sync_overflow = v(0x1019)
-        self.hb_ms = v(0x1017)
-        self.abort_option = v(0x6007)
-        self.qs_option = v(0x605A)
-        self.max_torque = v(0x6072)
-        self.max_current = v(0x6073)
-        self.rated_torque_mNm = v(0x6076)
-        self.home_offset = v(0x607C)
-        self._mode = v(0x6060)
-        enc = (v(0x608F, 1), v(0x608F, 2))
-        gear = (v(0x6091, 1), v(0x6091, 2))
-        feed = (v(0x6092, 1), v(0x6092, 2))
-        # user units per increment = feed/shaft rev / (increments/motor rev * motor revs/shaft rev)
-        self._fac_num = feed[0] * enc[1] * gear[1]
-        self._fac_den = feed[1] * enc[0] * gear[0]
+        v = self._opt
+        self.sync_cob = v(0x1005, 0, 0x80) & 0x7FF
+        self.emcy_cob = v(0x1014, 0, 0x80 + self.node_id) & 0x7FF
+        self.emcy_enabled = not v(0x1014, 0, 0) & 0x80000000
+        self.period_us = v(0x1006, 0, 0)
+        if not self.has(0x1006) and self.has(0x60C2, 1):
+            # no cycle period object: the interpolation period is the cycle
+            self.period_us = round(v(0x60C2, 1, 0) * 10.0 ** (v(0x60C2, 2, -3) + 6))
+        self.window_us = v(0x1007, 0, 0)
+        self.sync_overflow = v(0x1019, 0, 0)
+        self.hb_ms = v(0x1017, 0, 0)
+        self.guard_ms = v(0x100C, 0, 0)
+        self.life_factor = v(0x100D, 0, 0)
+        self.abort_option = v(0x6007, 0, 1)
+        self.qs_option = v(0x605A, 0, 2)
+        self.max_torque = v(0x6072, 0, 0x7FFF)
+        self.max_current = v(0x6073, 0, 0x7FFF)
+        if self.has(0x6076) and (self.profile is None or self.profile.torque_unit != "config"):
+            self.rated_torque_mNm = v(0x6076, 0, 0) * self._mnm_per_unit
+        else:
+            self.rated_torque_mNm = float(self.phys.rated_torque_mNm)
+        home = self.profile.home_offset if self.profile is not None else (0x607C, 0)
+        self.home_offset = v(home[0], home[1], 0) if home is not None else 0
+        self._mode = v(0x6060, 0, 0)
+        inc = self.phys.increments_per_motor_rev
+        enc = (v(0x608F, 1, inc), v(0x608F, 2, 1))
+        gear = (v(0x6091, 1, 1), v(0x6091, 2, 1))
+        feed = (v(0x6092, 1, inc), v(0x6092, 2, 1))
+        # user units per increment = feed/shaft rev / (increments/motor rev * motor revs/shaft rev);
+        # the older position factor 0x6093 converts user units to increments (num / divisor)
+        self._fac_num = feed[0] * enc[1] * gear[1] * v(0x6093, 2, 1)
+        self._fac_den = feed[1] * enc[0] * gear[0] * v(0x6093, 1, 1)
         if not pdos:
             return
         old = {c[0]: c for c in self._consumers}
         consumers: list[list[int | None]] = []
         for sub in range(1, 5):
-            raw = v(0x1016, sub)
+            if not self.has(0x1016, sub):
+                continue
+            raw = v(0x1016, sub, 0)
             node, ms = (raw >> 16) & 0xFF, raw & 0xFFFF
             if node and ms:
                 prev = old.get(node)
                 last = prev[2] if prev is not None and prev[1] == ms * 1_000_000 else None
                 consumers.append([node, ms * 1_000_000, last, 0])
         self._consumers = consumers
-        self.rpdos = [self._build_pdo(n, tx=False) for n in (1, 2)]
-        self.tpdos = [self._build_pdo(n, tx=True) for n in (1, 2)]
+        self.rpdos = [self._build_pdo(n, tx=False) for n in (1, 2) if self.has(0x1400 + n - 1, 1)]
+        self.tpdos = [self._build_pdo(n, tx=True) for n in (1, 2) if self.has(0x1800 + n - 1, 1)]
         self.routes_changed = True
         # reconfiguring a supervision restarts it: its error is gone with it
         if not any(c[3] for c in consumers):
@@ -362,7 +407,7 @@ class Drive:
         cob_raw = self._val(comm, 1)
         pdo = _Pdo(number=n, comm=comm, mapping=mapping, tx=tx, cob=cob_raw & 0x7FF,
                    valid=not cob_raw & 0x80000000, ttype=self._val(comm, 2),
-                   event_ms=self._val(comm, 5))
+                   event_ms=self._opt(comm, 5, 0))
         count = self._val(mapping, 0)
         codes = "<"
         for sub in range(1, count + 1):
@@ -389,6 +434,14 @@ class Drive:
     def _val(self, index: int, sub: int = 0) -> int:
         var = self._var(index, sub)
         return int(var.decode_raw(self.node.get_data(index, sub)))  # type: ignore[arg-type]
+
+    def has(self, index: int, sub: int = 0) -> bool:
+        """True when this drive's object dictionary (its EDS) has the object."""
+        return _od_var(self.od, index, sub) is not None
+
+    def _opt(self, index: int, sub: int, default: int) -> int:
+        """The object's value, or `default` when this drive has no such object."""
+        return self._val(index, sub) if self.has(index, sub) else default
 
     def value(self, index: int, sub: int = 0) -> int:
         """Current value of an object (as an SDO read would return it)."""
@@ -493,6 +546,10 @@ class Drive:
     # -- SDO writes: validation happens before the value is stored -----------------------------
     def _on_write(self, index: int, subindex: int, od: ODVariable, data: bytes) -> None:
         value = int(od.decode_raw(data))  # type: ignore[arg-type]
+        if od.min is not None and value < od.min:
+            raise SdoAbortedError(ABORT_VALUE_TOO_LOW)
+        if od.max is not None and value > od.max:
+            raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
         if index == 0x1003:
             if subindex != 0 or value != 0:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -505,7 +562,7 @@ class Drive:
         elif index == 0x1006:
             pass
         elif index == 0x1019:
-            if self._val(0x1006) != 0:
+            if self._opt(0x1006, 0, 0) != 0:
                 raise SdoAbortedError(ABORT_DEVICE_STATE)
             if value == 1 or value > 240:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
@@ -515,7 +572,7 @@ class Drive:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
             if node and ms:
                 for sub in range(1, 5):
-                    other = self._val(0x1016, sub)
+                    other = self._opt(0x1016, sub, 0)
                     if sub != subindex and (other >> 16) & 0xFF == node and other & 0xFFFF:
                         raise SdoAbortedError(ABORT_PARAMETER_INCOMPATIBLE)
         elif index in (0x1400, 0x1401, 0x1800, 0x1801):
@@ -571,7 +628,8 @@ class Drive:
             raise SdoAbortedError(ABORT_UNSUPPORTED_ACCESS)
         count = self._val(index, 0)
         if sub == 0:
-            if value > 8:
+            entries = sum(1 for s in range(1, 65) if self.has(index, s))
+            if value > entries:
                 raise SdoAbortedError(ABORT_VALUE_TOO_HIGH)
             bits = 0
             for s in range(1, value + 1):
@@ -592,11 +650,26 @@ class Drive:
             return
         self._dirty = False
         hb_before = self.hb_ms
+        self.sdo_requests += 1
+        if data[0] >> 5 == 1:               # initiate download (client command specifier 1)
+            self.sdo_writes += 1
         self.node.sdo.on_request(0x600 + self.node_id, data, 0.0)
         if self._dirty:
+            self._force_bits()
             self._load_config()
             if self.hb_ms != hb_before:      # a new producer time restarts the heartbeat timer
                 self._hb_next = t_ns + self.hb_ms * 1_000_000 if self.hb_ms else None
+
+    def _force_bits(self) -> None:
+        """Bits the real drive forces in its TPDO COB-IDs (e.g. bit 30, no RTR)."""
+        if not self.forced_cob_bits:
+            return
+        for comm in (0x1800, 0x1801, 0x1802, 0x1803):
+            if self.has(comm, 1):
+                raw = self._val(comm, 1)
+                if raw & self.forced_cob_bits != self.forced_cob_bits:
+                    self.node.data_store.setdefault(comm, {})[1] = struct.pack(
+                        "<I", raw | self.forced_cob_bits)
 
     # -- NMT ----------------------------------------------------------------------------------------
     def boot(self, t_ns: int) -> None:
@@ -639,6 +712,24 @@ class Drive:
         if self.nmt == Nmt.OPERATIONAL and self.state in POWER_ON:
             self._abort_connection(t_ns, None)
 
+    def on_guard(self, t_ns: int) -> None:
+        """A node-guarding request (remote frame on 0x700 + id): NMT state with the toggle bit."""
+        if self.nmt == Nmt.INITIALISING:
+            return
+        self._tx(0x700 + self.node_id, bytes((int(self.nmt) | self._guard_toggle,)))
+        self._guard_toggle ^= 0x80
+        self._guard_last = t_ns
+        if self._guard_lost:
+            self._guard_lost = False
+            if not any(c[3] for c in self._consumers):
+                self._clear_error(EMCY_HEARTBEAT)
+
+    def _guard_deadline(self) -> int | None:
+        if (self._guard_last is None or self._guard_lost or self.hb_ms
+                or not self.guard_ms or not self.life_factor):
+            return None
+        return self._guard_last + self.guard_ms * self.life_factor * 1_000_000
+
     def on_heartbeat(self, node: int, t_ns: int) -> None:
         for c in self._consumers:
             if c[0] == node:
@@ -666,6 +757,11 @@ class Drive:
                 c[3] = 1
                 self._add_error(EMCY_HEARTBEAT, c[0] or 0)  # type: ignore[arg-type]
                 self._abort_connection(t_ns, EMCY_HEARTBEAT)
+        guard_due = self._guard_deadline()
+        if guard_due is not None and t_ns > guard_due:
+            self._guard_lost = True                 # life guarding: the controller went silent
+            self._add_error(EMCY_HEARTBEAT, 0)
+            self._abort_connection(t_ns, EMCY_HEARTBEAT)
         if self.nmt == Nmt.OPERATIONAL:
             for p in self.rpdos:
                 if (p.valid and p.event_ms and p.last_rx_ns is not None and not p.timed_out
@@ -685,6 +781,9 @@ class Drive:
     def next_timer_ns(self) -> int | None:
         """Earliest time poll() has something to do (for sleeping in real time)."""
         times = [self._hb_next] if self._hb_next is not None else []
+        guard_due = self._guard_deadline()
+        if guard_due is not None:
+            times.append(guard_due + 1)
         for c in self._consumers:
             if c[2] is not None and not c[3]:
                 times.append(c[2] + c[1])  # type: ignore[operator]
@@ -803,7 +902,7 @@ class Drive:
                 self._torque_off()
 
     def _fault_reset(self) -> None:
-        if self.faults.fault_cause or any(c[3] for c in self._consumers) or any(
+        if self.faults.fault_cause or self._guard_lost or any(c[3] for c in self._consumers) or any(
                 p.timed_out for p in self.rpdos):
             return
         self.state = S.SWITCH_ON_DISABLED                        # 15
@@ -819,7 +918,7 @@ class Drive:
         if self.nmt != Nmt.OPERATIONAL:
             return False
         expected = 1 if self.sync_overflow else 0
-        if len(data) != expected:
+        if len(data) != expected and not (self.sync_length_tolerant and len(data) <= 1):
             self.sync_rejected += 1
             if not self._sync_len_error:
                 self._sync_len_error = True
@@ -960,6 +1059,20 @@ class Drive:
 
     def consumer_nodes(self) -> list[int]:
         return [int(c[0]) for c in self._consumers]  # type: ignore[arg-type]
+
+
+def _od_var(od: ObjectDictionary, index: int, sub: int) -> ODVariable | None:
+    """(index, sub) of an object dictionary, or None when absent."""
+    if index not in od:
+        return None
+    obj = od[index]
+    if isinstance(obj, ODVariable):
+        return obj if sub == 0 else None
+    try:
+        var = obj[sub]
+    except KeyError:
+        return None
+    return var if isinstance(var, ODVariable) else None
 
 
 def _ratio(value: float) -> tuple[int, int]:

@@ -136,15 +136,19 @@ class Emulator:
         rated = cfg.rated_torque_for(tp)
         offsets = cfg.offsets_for(params)
         self.drives: list[Drive] = []
+        from rtcontrol.drivers.profile import load_profile  # noqa: PLC0415
+
+        self.profile = load_profile(cfg.profile, Path(cfg.source).parent if cfg.source else None)
+        vendor_id, product_code = cfg.identity()
         for i, nid in enumerate(cfg.node_ids):
             phys = DrivePhysics(
                 node_id=nid,
                 increments_per_motor_rev=tp.drive.encoder_lines * tp.drive.encoder_quadrature,
                 gear_ratio=tp.drive.gear_ratio, rated_torque_mNm=rated,
                 rated_current_mA=cfg.rated_current_mA, power_on_offset=int(offsets[i]),
-                noise_counts=cfg.noise_counts, seed=cfg.seed, vendor_id=cfg.vendor_id,
-                product_code=cfg.product_code, revision=cfg.revision, serial=cfg.serial_base + i)
-            drive = Drive(phys, self._send)
+                noise_counts=cfg.noise_counts, seed=cfg.seed, vendor_id=vendor_id,
+                product_code=product_code, revision=cfg.revision, serial=cfg.serial_base + i)
+            drive = Drive(phys, self._send, profile=self.profile)
             drive.apply_sync_window = rx_time != "lockstep"
             self.drives.append(drive)
         self.by_node = {d.node_id: d for d in self.drives}
@@ -243,6 +247,11 @@ class Emulator:
         return self._thread is not None and self._thread.is_alive()
 
     # -- barrier and ground truth ------------------------------------------------------------------
+    @property
+    def sdo_writes(self) -> int:
+        """SDO download requests the drives have served since start."""
+        return sum(d.sdo_writes for d in self.drives)
+
     @property
     def sync_count(self) -> int:
         """SYNC frames fully processed since start."""
@@ -439,6 +448,11 @@ class Emulator:
         self._routes = routes
 
     def _dispatch(self, msg: can.Message, t: int) -> None:
+        if msg.is_remote_frame and not msg.is_extended_id and 0x701 <= msg.arbitration_id <= 0x77F:
+            guarded = self.by_node.get(msg.arbitration_id - 0x700)
+            if guarded is not None:
+                guarded.on_guard(t)          # node guarding request
+            return
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return
         cob = msg.arbitration_id
