@@ -35,6 +35,8 @@ COB_RESERVED_BIT30 = 0x40000000      # CiA 301: "no RTR allowed"; a drive may fo
 CST_BIT = 1 << 9                     # 0x6502 bit 9: cyclic synchronous torque
 DEVICE_PROFILE_402 = 0x0192
 
+SUPERVISION_OBJECT = {"heartbeat": (0x1016, 1), "guarding": (0x100C, 0), "rpdo_timer": (0x1400, 5)}
+
 # (index, sub, what, needs mapping as "rx"/"tx"/"")
 MANDATORY: tuple[tuple[int, int, str, str], ...] = (
     (0x6040, 0, "controlword", "rx"),
@@ -103,7 +105,7 @@ class Step:
 
 
 def _fmt(value: int, kind: str) -> str:
-    return f"0x{value & FULL:0{int(kind[1:]) // 4}X}" if kind[0] == "u" and value > 9 else str(value)
+    return f"0x{value & FULL:08X}" if kind == "u32" and value > 9 else str(value)
 
 
 @dataclass
@@ -264,7 +266,7 @@ def _w(index: int, sub: int, kind: str, value: int, od: ObjectDictionary, group:
        why: str = "", optional: bool = True, mask: int = FULL,
        fallback: tuple[Step, ...] = ()) -> Step:
     var = eds_var(od, index, sub)
-    if var is not None and var.max is not None and value > var.max and not fallback:
+    if var is not None and var.max is not None and value > var.max:
         why = (why + "; " if why else "") + f"above the EDS HighLimit {var.max}: the drive may refuse"
     return Step("write", index, sub, kind, value, mask=mask, optional=optional, why=why,
                 fallback=fallback, group=group)
@@ -380,6 +382,10 @@ def build_plan(node: int, index_in_robot: int, od: ObjectDictionary, profile: Dr
             counts = profile.counts_per_motor_rev or counts_motor
             where = f"profile {profile.name}" if profile.counts_per_motor_rev else "robot.toml"
             if profile.position_source != "configured":
+                missing = (0x608F, 0) if profile.position_source == "factor_group" else (
+                    profile.position_object or (0, 0))
+                steps.append(_skip(*missing, f"position source {profile.position_source} not in the "
+                                             "EDS: 0x6064 taken as encoder increments", "checks"))
                 warnings.append(f"node {node}: profile {profile.name} names position source "
                                 f"{profile.position_source}, which {profile.eds.name} lacks; "
                                 f"0x6064 taken as encoder increments")
@@ -452,7 +458,8 @@ def build_plan(node: int, index_in_robot: int, od: ObjectDictionary, profile: Dr
     for m in sup.methods:
         why = _supervision_available(od, m, profile)
         if why:
-            steps.append(_skip(0, 0, f"supervision {m}: {why}", "supervision"))
+            obj = SUPERVISION_OBJECT.get(m, (0, 0))
+            steps.append(_skip(obj[0], obj[1], f"supervision {m} not possible: {why}", "supervision"))
     primary = [m for m in usable if m != "rpdo_timer"]
     chosen: list[str] = []
     guard_ms = 0
@@ -473,7 +480,7 @@ def build_plan(node: int, index_in_robot: int, od: ObjectDictionary, profile: Dr
     elif cfg.rpdo_timeout_ms and has(od, 0x1400, 5) and "rpdo_timer" not in sup.methods:
         steps.append(_skip(0x1400, 5, f"profile {profile.name} does not use the RPDO event timer",
                            "supervision"))
-    if "guarding" in primary:
+    if primary and primary[0] == "guarding":
         guard_ms = sup.guard_time_ms
         if has(od, 0x1017):
             # CiA 301: a node with a heartbeat producer time does not answer node guarding.

@@ -20,6 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-dir", default="logs/demo", help="where the MCAP log goes (default: logs/demo)")
     p.add_argument("--lockstep", action="store_true",
                    help="fake clock in lockstep with the emulator instead of real time")
+    p.add_argument("--drive-profile", metavar="NAME",
+                   help="drives of this profile (configs/drives/NAME.toml): the emulator impersonates "
+                   "it and the controller starts it up as such")
     p.add_argument("--plot", metavar="DIR", help="also write the replay plots to DIR")
     p.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds")
 
@@ -61,13 +64,15 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         system = System.from_config_dir(args.config, emulator=True, log_dir=args.log_dir,
-                                        lockstep=args.lockstep, controller=args.controller)
+                                        lockstep=args.lockstep, controller=args.controller,
+                                        drive_profile=args.drive_profile)
     except ConfigError as exc:
         print(f"rtcontrol demo: configuration error: {exc}", file=sys.stderr)
         return 2
     print(f"rtcontrol demo: emulator + controller on the virtual bus "
           f"({'lockstep' if args.lockstep else 'real time'}, controller "
-          f"{system.controller_config.controller}, estimator {system.controller_config.estimator})",
+          f"{system.controller_config.controller}, estimator {system.controller_config.estimator}"
+          + (f", drives {args.drive_profile}" if args.drive_profile else "") + ")",
           flush=True)
     rc = 0
     t0 = time.monotonic()

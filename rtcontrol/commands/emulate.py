@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault", metavar="SPEC", action="append", default=[],
                         help="one fault, kind:key=value,... e.g. tpdo_drop:node=2,cycle=500,cycles=3 "
                         "(repeatable; kinds in drivers/emulator/faults.py)")
+    parser.add_argument("--drive-profile", metavar="NAME",
+                        help="impersonate this drive profile (configs/drives/NAME.toml; default: "
+                        "emulator.toml [drive] profile)")
     parser.add_argument("--truth", metavar="FILE", help="write the true pose per SYNC to this CSV file")
     parser.add_argument("--quiet", action="store_true", help="no status line at the end")
 
@@ -42,6 +45,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         robot = Robot.from_toml(args.robot).params
         cfg = EmulatorConfig.from_toml(args.config)
+        if args.drive_profile:
+            from dataclasses import replace  # noqa: PLC0415
+
+            from rtcontrol.drivers.profile import load_profile  # noqa: PLC0415
+
+            load_profile(args.drive_profile)
+            cfg = replace(cfg, profile=args.drive_profile)
         faults = list(load_fault_file(args.faults)) if args.faults else []
         faults += [parse_cli_fault(text) for text in args.fault]
         interface = args.interface or cfg.interface
@@ -68,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     except (can.CanError, OSError, ValueError, ImportError, RuntimeError) as exc:
         print(f"emulate: cannot start on {interface} {channel}: {exc}", file=sys.stderr)
         return EXIT_BUS
-    print(f"emulate: drives {list(cfg.node_ids)} on {interface} {channel}"
+    print(f"emulate: drives {list(cfg.node_ids)} ({cfg.profile}) on {interface} {channel}"
           + (f", {len(faults)} fault(s) scripted" if faults else ""), file=sys.stderr, flush=True)
     while not done.wait(0.5):
         if not emu.running:
