@@ -209,6 +209,9 @@ def _plan_all(found: list[dict[str, Any]], remotes: dict[int, Any], app: Any) ->
             else:
                 entry["note"] = (f"bus.toml names profile {named.name}; the identity matches "
                                  f"{profile.name}: fix bus.toml [drives] before start-up")
+        if profile is None or eds is None:
+            entry["verdict"] = "no drive profile matches this identity (add one: docs/drives.md)"
+            continue
         entry["profile"] = profile.name
         entry["profile_from"] = how
         entry["eds"] = str(eds)
