@@ -400,8 +400,9 @@ def build_plan(node: int, index_in_robot: int, od: ObjectDictionary, profile: Dr
     g = "sync"
     period_why = "communication cycle period, us"
     if sync_counter:
-        steps.append(_w(0x1006, 0, "u32", 0, od, g, optional=False,
-                        why="0x1019 is writable only while 0x1006 = 0"))
+        if has(od, 0x1006):
+            steps.append(_w(0x1006, 0, "u32", 0, od, g, optional=False,
+                            why="0x1019 is writable only while 0x1006 = 0"))
         steps.append(_w(0x1019, 0, "u8", sync_counter, od, g, optional=False,
                         why="SYNC counter overflow: SYNC carries a counter byte"))
     elif has(od, 0x1019):

@@ -413,7 +413,12 @@ class Drive:
         for sub in range(1, count + 1):
             entry = self._val(mapping, sub)
             index, subindex = entry >> 16, (entry >> 8) & 0xFF
-            var = self._mappable(index, subindex, entry & 0xFF, tx)
+            try:
+                var = self._mappable(index, subindex, entry & 0xFF, tx)
+            except SdoAbortedError:
+                # a factory mapping naming an object this dictionary lacks: the PDO is unusable
+                pdo.valid = False
+                break
             codes += _STRUCT_CODE[int(var.data_type or 0)]
             pdo.entries.append((index, subindex))
             if tx:
