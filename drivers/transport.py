@@ -204,6 +204,7 @@ class CanTransport:
             self._started = True
             self._last_hb = [t_ns] * 4    # drive heartbeat supervision starts with the loop
             self._last_hb_sent = t_ns - self._hb_period_ns
+            self._last_guard = t_ns - self._guard_period_ns
         self._t_ns = t_ns
         # Whatever is queued now was sent before this SYNC: supervision data, or late TPDOs.
         self._in_cycle = False
