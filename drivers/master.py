@@ -32,6 +32,7 @@ from rtcontrol.drivers.startup_plan import (
     Step,
     build_plan,
     check_eds,
+    guard_time_ms,
     read_key,
     required_reads,
     sync_counter_for,
@@ -376,7 +377,7 @@ class DriveMaster:
         guarded = any(s.index == 0x100C and s.action == "write" for s in self._done)
         if guarded and not plan.guard_time_ms:
             # node guarding came in as the fallback of a refused method
-            plan.guard_time_ms = plan.profile.supervision.guard_time_ms
+            plan.guard_time_ms = guard_time_ms(plan.profile, self.cfg)
             plan.post_start.append(Step("write", 0x1017, 0, "u16", 0, why="heartbeat producer off "
                                         "so the drive answers node guarding"))
         plan.supervision = _configured_supervision(self._done, plan)

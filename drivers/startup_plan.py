@@ -295,6 +295,11 @@ def _pdo(od: ObjectDictionary, comm: int, mapping: int, cob: int,
     return steps
 
 
+def guard_time_ms(profile: DriveProfile, cfg: BusConfig) -> int:
+    """The profile's guard time, but never shorter than a cycle: the loop sends the requests."""
+    return max(profile.supervision.guard_time_ms, math.ceil(cfg.period_us / 1000))
+
+
 def _supervision_steps(method: str, od: ObjectDictionary, profile: DriveProfile, cfg: BusConfig,
                        fallback: tuple[Step, ...]) -> list[Step]:
     g = "supervision"
@@ -305,11 +310,12 @@ def _supervision_steps(method: str, od: ObjectDictionary, profile: DriveProfile,
                        f"{cfg.controller_heartbeat_timeout_ms} ms)")]
     if method == "guarding":
         sup = profile.supervision
-        return [_w(0x100C, 0, "u16", sup.guard_time_ms, od, g, optional=False,
+        guard = guard_time_ms(profile, cfg)
+        return [_w(0x100C, 0, "u16", guard, od, g, optional=False,
                    why="guard time, ms (node guarding by the controller)"),
                 _w(0x100D, 0, "u8", sup.life_time_factor, od, g, optional=False, fallback=fallback,
                    why=f"life time factor: the drive stops after "
-                       f"{sup.guard_time_ms * sup.life_time_factor} ms without a guard request")]
+                       f"{guard * sup.life_time_factor} ms without a guard request")]
     if method == "rpdo_timer":
         return [_w(0x1400, 5, "u16", cfg.rpdo_timeout_ms, od, g, optional=True,
                    why="RPDO event timer, ms (RPDO timeout -> EMCY 0x8250)")]
@@ -482,7 +488,7 @@ def build_plan(node: int, index_in_robot: int, od: ObjectDictionary, profile: Dr
         steps.append(_skip(0x1400, 5, f"profile {profile.name} does not use the RPDO event timer",
                            "supervision"))
     if primary and primary[0] == "guarding":
-        guard_ms = sup.guard_time_ms
+        guard_ms = guard_time_ms(profile, cfg)
         if has(od, 0x1017):
             # CiA 301: a node with a heartbeat producer time does not answer node guarding.
             post.append(_w(0x1017, 0, "u16", 0, od, "supervision", optional=False,
