@@ -67,6 +67,8 @@ def describe(cfg: Any) -> list[str]:
         f"  SYNC {b.period_us} us, feedback deadline {b.feedback_deadline_us} us, drive heartbeat "
         f"{b.drive_heartbeat_ms} ms (timeout {b.drive_heartbeat_timeout_ms} ms), controller heartbeat "
         f"{b.controller_heartbeat_ms} ms (drives stop after {b.controller_heartbeat_timeout_ms} ms)",
+        "  drives: " + ", ".join(f"node {d.node_id} {d.profile}" + (f" ({d.eds})" if d.eds else "")
+                                 for d in (b.drive(n) for n in b.node_ids)) + " (docs/drives.md)",
         "service:",
         f"  log {s.log.directory}/{s.log.prefix}-*.mcap, chunks {s.log.chunk_s:g} s, rotate "
         f"{_fmt(s.log.rotate_s)} s / {_fmt(s.log.rotate_bytes)} B, cap {_fmt(s.log.max_total_bytes)} B",
@@ -87,7 +89,8 @@ def describe_emulator(cfg: Any) -> str:
         return "emulator.toml: absent (emulator defaults)"
     emu = EmulatorConfig.from_dict(cfg.emulator, str(cfg.directory / "emulator.toml"))
     deviation = "no model deviation" if emu.deviation.is_zero else "model deviation configured"
-    return (f"emulator.toml: valid: start pose {_fmt(list(emu.start_pose or cfg.robot.home))}, "
+    return (f"emulator.toml: valid: drives impersonate {emu.profile}, "
+            f"start pose {_fmt(list(emu.start_pose or cfg.robot.home))}, "
             f"{len(emu.faults)} fault(s) scripted, {deviation}, noise {emu.noise_counts:g} counts")
 
 
