@@ -205,6 +205,7 @@ class DriveMaster:
         self.nodes: dict[int, _Node] = {}
         self.setups: list[NodeSetup] = []
         self.plans: list[NodePlan] = []
+        self._done: list[Step] = []        # steps carried out on the node being configured
         self.sync_counter = 0
         self.report = StartupReport()
         self._transport: CanTransport | None = None
@@ -259,8 +260,12 @@ class DriveMaster:
             self._wait_nmt_state(nid, c.HB_OPERATIONAL, "NMT start")
         for plan in self.plans:
             node = self.nodes[plan.node]
+            self._done = []
             for step in plan.post_start:
                 self._run_step(plan, node, step)
+        # what a communication reset has to replay includes the writes after NMT start
+        self.setups = [replace(s, comm_writes=tuple(self.nodes[s.node_id].comm_writes))
+                       for s in self.setups]
         report.bus["sync_counter_overflow"] = self.sync_counter
 
     def plan(self, report: StartupReport | None = None) -> list[NodePlan]:
@@ -371,7 +376,7 @@ class DriveMaster:
 
     def _configure(self, plan: NodePlan, node: _Node) -> NodeSetup:
         nid = node.id
-        self._done: list[Step] = []
+        self._done = []
         for step in plan.steps:
             self._run_step(plan, node, step)
         guarded = any(s.index == 0x100C and s.action == "write" for s in self._done)

@@ -88,6 +88,7 @@ def run_profile(name: str, tmp_path: Path):
         _wait(system, lambda io: io.cycle >= c0 + MOVING_CYCLES or io.state != State.MOVING)
         sync_errors = [(d.node_id, d.sync_rejected, EMCY_SYNC_LENGTH in d._errors) for d in emu.drives]
         report = system.startup_report
+        report.comm_writes = [s.comm_writes for s in system.master.setups]
     finally:
         problems = system.shutdown()
     assert not problems, problems
@@ -119,3 +120,9 @@ def test_profile_starts_up_and_runs_the_paper_trajectory(name, tmp_path):
     assert track.max() < 2e-3
     assert np.ptp(moving["x_true"][:, 0]) > 1e-3 or np.ptp(moving["x_true"][:, 1]) > 1e-3
     assert set(report.supervision) == {1, 2, 3, 4}
+    # a communication reset replays the set-up, including the producer switched off for guarding
+    for writes in report.comm_writes:
+        keys = [(i, s) for i, s, _ in writes]
+        assert (0x1016, 1) in keys or (0x100C, 0) in keys
+        if (0x100C, 0) in want:
+            assert writes[-1] == (0x1017, 0, b"\x00\x00")
