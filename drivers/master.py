@@ -256,8 +256,12 @@ class DriveMaster:
             self.setups.append(self._configure(plan, self.nodes[plan.node]))
         for nid in cfg.node_ids:
             self._nmt(c.NMT_START, nid)
-        for nid in cfg.node_ids:
-            self._wait_nmt_state(nid, c.HB_OPERATIONAL, "NMT start")
+        for plan in self.plans:
+            if any(s.action == "wait_preop" for s in plan.steps):
+                self._wait_nmt_state(plan.node, c.HB_OPERATIONAL, "NMT start")
+            else:
+                report.warnings.append(f"node {plan.node}: NMT start not confirmed (no heartbeat "
+                                       "producer 0x1017); its first TPDOs confirm it")
         for plan in self.plans:
             node = self.nodes[plan.node]
             self._done = []
