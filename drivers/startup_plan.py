@@ -300,6 +300,14 @@ def guard_time_ms(profile: DriveProfile, cfg: BusConfig) -> int:
     return max(profile.supervision.guard_time_ms, math.ceil(cfg.period_us / 1000))
 
 
+def life_time_factor(profile: DriveProfile, cfg: BusConfig) -> int:
+    """The profile's factor, raised so the life time is at least bus.toml's
+    controller_heartbeat_timeout_ms (how long the drives may wait for the controller)."""
+    guard = guard_time_ms(profile, cfg)
+    return min(255, max(profile.supervision.life_time_factor,
+                        math.ceil(cfg.controller_heartbeat_timeout_ms / guard)))
+
+
 def _supervision_steps(method: str, od: ObjectDictionary, profile: DriveProfile, cfg: BusConfig,
                        fallback: tuple[Step, ...]) -> list[Step]:
     g = "supervision"
@@ -309,13 +317,13 @@ def _supervision_steps(method: str, od: ObjectDictionary, profile: DriveProfile,
                    why=f"consume the controller's heartbeat (node {cfg.controller_id}, "
                        f"{cfg.controller_heartbeat_timeout_ms} ms)")]
     if method == "guarding":
-        sup = profile.supervision
         guard = guard_time_ms(profile, cfg)
+        factor = life_time_factor(profile, cfg)
         return [_w(0x100C, 0, "u16", guard, od, g, optional=False,
                    why="guard time, ms (node guarding by the controller)"),
-                _w(0x100D, 0, "u8", sup.life_time_factor, od, g, optional=False, fallback=fallback,
+                _w(0x100D, 0, "u8", factor, od, g, optional=False, fallback=fallback,
                    why=f"life time factor: the drive stops after "
-                       f"{guard * sup.life_time_factor} ms without a guard request")]
+                       f"{guard * factor} ms without a guard request")]
     if method == "rpdo_timer":
         return [_w(0x1400, 5, "u16", cfg.rpdo_timeout_ms, od, g, optional=True,
                    why="RPDO event timer, ms (RPDO timeout -> EMCY 0x8250)")]

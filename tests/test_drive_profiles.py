@@ -62,8 +62,11 @@ def expected_supervision(name: str) -> dict[tuple[int, int], int]:
                 out[(0x1016, 1)] = hb_value
                 break
         if m == "guarding" and _eds_entry(od, 0x100C) is not None:
-            out[(0x100C, 0)] = prof.supervision.guard_time_ms
-            out[(0x100D, 0)] = prof.supervision.life_time_factor
+            # never shorter than a cycle; the life time at least the controller heartbeat timeout
+            guard = max(prof.supervision.guard_time_ms, math.ceil(bus.period_us / 1000))
+            out[(0x100C, 0)] = guard
+            out[(0x100D, 0)] = max(prof.supervision.life_time_factor,
+                                   math.ceil(bus.controller_heartbeat_timeout_ms / guard))
             out[(0x1017, 0)] = 0            # heartbeat producer off: the drive answers guarding
             break
     if "rpdo_timer" in prof.supervision.methods and _eds_entry(od, 0x1400, 5) is not None:
