@@ -29,6 +29,7 @@ from rtcontrol.drivers.startup_plan import (
     DEVICE_PROFILE_402,
     NodePlan,
     PlanError,
+    StartupError,
     Step,
     build_plan,
     check_eds,
@@ -45,7 +46,6 @@ ABORT_NOT_IN_OD = 0x06020000
 ABORT_NO_SUBINDEX = 0x06090011
 
 
-StartupError = PlanError     # a start-up step failed: which node, which object, what happened
 ABORT_READ_ONLY = 0x06010002
 ABORTS_ABSENT = (ABORT_NOT_IN_OD, ABORT_NO_SUBINDEX)
 ABORTS_RANGE = (0x06090030, 0x06090031, 0x06090032, 0x06090036)

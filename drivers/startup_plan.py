@@ -54,8 +54,8 @@ MANDATORY: tuple[tuple[int, int, str, str], ...] = (
 )
 
 
-class PlanError(RuntimeError):
-    """The drive cannot be started as configured: which node, which object, why (one line)."""
+class StartupError(RuntimeError):
+    """A start-up step failed: which node, which object, what happened (one line)."""
 
     def __init__(self, node: int, index: int, subindex: int, text: str) -> None:
         self.node = node
@@ -64,6 +64,10 @@ class PlanError(RuntimeError):
         self.text = text
         where = f"node {node}" + (f", object 0x{index:04X}:{subindex:02X}" if index else "")
         super().__init__(f"{where}: {text}")
+
+
+class PlanError(StartupError):
+    """The drive cannot be started as configured, found before the first write."""
 
 
 @dataclass(frozen=True)
