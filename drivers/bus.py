@@ -2,11 +2,14 @@
 
 SO_RCVBUF is silently capped by net.core.rmem_max, so SO_RCVBUFFORCE (CAP_NET_ADMIN) is tried
 first and the value the kernel granted is read back; txqueuelen of a real interface is read and
-reported (ENOBUFS on a short queue is counted by the transport).
+reported (ENOBUFS on a short queue is counted by the transport). A SocketCAN interface is looked
+up over netlink before it is opened: a missing or down link, bus-off, or a bitrate other than
+bus.toml's is refused with a BusError naming the interface.
 """
 
 from __future__ import annotations
 
+import errno
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +18,7 @@ import can
 
 from rtcontrol.drivers.cia402 import COB_EMCY, COB_HEARTBEAT, COB_SDO_TX, COB_TPDO1, COB_TPDO2
 from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.netlink import LinkError, LinkInfo, query_link
 
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
@@ -32,10 +36,19 @@ class BusInfo:
     receive_buffer_forced: bool = False  # SO_RCVBUFFORCE accepted (CAP_NET_ADMIN)
     txqueuelen: int | None = None
     warnings: tuple[str, ...] = ()
+    link: LinkInfo | None = None        # SocketCAN only: the kernel's view of the interface
+
+    @property
+    def link_text(self) -> str:
+        """One line for STATUS and the log: e.g. 'can0 up, can 1000 kbit/s, error-active'."""
+        if self.link is not None:
+            return self.link.describe()
+        return f"{self.interface} {self.channel}"
 
     def as_dict(self) -> dict[str, object]:
         return {
-            "interface": self.interface, "channel": self.channel,
+            "interface": self.interface, "channel": self.channel, "link": self.link_text,
+            "bitrate": self.link.bitrate if self.link is not None else None,
             "receive_buffer_requested": self.receive_buffer_requested,
             "receive_buffer_granted": self.receive_buffer_granted,
             "receive_buffer_forced": self.receive_buffer_forced,
@@ -50,13 +63,22 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
     if cfg.interface not in ("virtual", "socketcan"):
         kwargs["bitrate"] = cfg.bitrate
     kwargs.update(extra)
+    warnings: list[str] = []
+    link = None
+    if cfg.interface == "socketcan":
+        try:
+            link = check_link(cfg)
+        except LinkError as exc:
+            if exc.errno in (errno.ENODEV, errno.EINVAL):
+                raise BusError(f"{exc.strerror or exc}") from None
+            # netlink itself unavailable (a sandbox): the bus opens unchecked, with a warning
+            warnings.append(f"{cfg.channel}: link state not checked ({exc.strerror or exc})")
     try:
         bus = can.Bus(**kwargs)  # type: ignore[arg-type]
     except (can.CanError, OSError, ValueError) as exc:
         raise BusError(f"cannot open CAN bus interface={cfg.interface!r} "
                        f"channel={cfg.channel!r}: {exc}") from None
-    info = BusInfo(cfg.interface, cfg.channel)
-    warnings: list[str] = []
+    info = BusInfo(cfg.interface, cfg.channel, link=link)
     sock = getattr(bus, "socket", None)
     if isinstance(sock, socket.socket) and cfg.receive_buffer_bytes:
         info.receive_buffer_requested = cfg.receive_buffer_bytes
@@ -76,6 +98,25 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
                 f"(ip link set {cfg.channel} txqueuelen {cfg.min_txqueuelen}) or expect ENOBUFS")
     info.warnings = tuple(warnings)
     return bus, info
+
+
+def check_link(cfg: BusConfig) -> LinkInfo:
+    """The interface's state from the kernel; BusError when it cannot carry the bus."""
+    link = query_link(cfg.channel)
+    if not link.up:
+        why = "bus-off" if link.can_state == "bus-off" else "down"
+        hint = (f"ip link set {cfg.channel} up type can bitrate {cfg.bitrate}" if not link.virtual
+                else f"ip link set {cfg.channel} up")
+        raise BusError(f"CAN interface {cfg.channel} is {why} (state {link.can_state or link.operstate}): "
+                       f"bring it up first, e.g. {hint}")
+    if link.can_state == "bus-off":
+        raise BusError(f"CAN interface {cfg.channel} is bus-off: check wiring and termination, then "
+                       f"ip link set {cfg.channel} type can restart")
+    if link.bitrate is not None and link.bitrate != cfg.bitrate:
+        raise BusError(f"CAN interface {cfg.channel} runs at {link.bitrate} bit/s, bus.toml says "
+                       f"bitrate = {cfg.bitrate}: ip link set {cfg.channel} down; ip link set "
+                       f"{cfg.channel} up type can bitrate {cfg.bitrate}")
+    return link
 
 
 def set_receive_buffer(sock: socket.socket, size: int) -> tuple[bool, int]:

@@ -34,29 +34,22 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from rtcontrol.exitcodes import SHORT, ExitCode
 from rtcontrol.runtime.control_socket import ControlServer, ControlSocketError
 from rtcontrol.runtime.notify import Notifier
 
 log = logging.getLogger("rtcontrol.daemon")
 
-# Exit codes (docs/daemon.md). 2 is argparse's usage error.
-EXIT_OK = 0           # stopped on request (SIGTERM / SIGINT), drives disabled, log closed
-EXIT_INTERNAL = 1     # unexpected error (a bug): see the journal for the traceback
-EXIT_USAGE = 2        # bad command line
-EXIT_CONFIG = 3       # configuration invalid or unreadable, --emulator on a real bus, socket path unusable
-EXIT_BUS = 4          # CAN interface cannot be opened or fails during start-up
-EXIT_DRIVE = 5        # a drive is missing, wrong, in fault or rejects its start-up configuration
-EXIT_WATCHDOG = 6     # the control loop stalled (or died) and no systemd watchdog took over
+# Exit codes: the table every command shares (rtcontrol/exitcodes.py, docs/cli.md).
+EXIT_OK = ExitCode.OK                # stopped on request (SIGTERM / SIGINT), drives disabled, log closed
+EXIT_INTERNAL = ExitCode.INTERNAL    # unexpected error (a bug): see the journal for the traceback
+EXIT_USAGE = ExitCode.USAGE          # bad command line
+EXIT_CONFIG = ExitCode.CONFIG        # configuration invalid or unreadable, --emulator on a real bus, socket
+EXIT_BUS = ExitCode.BUS              # CAN interface missing, down, or failing during start-up
+EXIT_DRIVE = ExitCode.DRIVE          # a drive is missing, wrong, in fault or rejects its start-up set-up
+EXIT_WATCHDOG = ExitCode.STALLED     # the control loop stalled (or died) and no systemd watchdog took over
 
-EXIT_TEXT = {
-    EXIT_OK: "stopped",
-    EXIT_INTERNAL: "internal error",
-    EXIT_USAGE: "usage error",
-    EXIT_CONFIG: "configuration error",
-    EXIT_BUS: "bus error",
-    EXIT_DRIVE: "drive error",
-    EXIT_WATCHDOG: "control loop stalled",
-}
+EXIT_TEXT = SHORT
 
 OPERATOR_COMMANDS = ("enable", "start", "pause", "resume", "stop", "reset", "disable")
 MAX_DEBUG_STALL_S = 60.0
@@ -232,6 +225,9 @@ class Daemon:
         if overruns:
             parts.append(f"overruns {overruns}")
         parts.append("rt: " + rt_summary(self.loop.rt_report))
+        bus_info = getattr(self.system, "bus_info", None)
+        if bus_info is not None:
+            parts.append("bus: " + bus_info.link_text)
         if self.opt.emulator:
             parts.append("EMULATOR")
         return "; ".join(parts)

@@ -17,6 +17,7 @@ the monotonic clock by a fake one, so runs do not depend on the machine's timing
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -59,7 +60,12 @@ class System:
                  wrap_transport: Callable[[Any], Any] | None = None,
                  emulator_config: dict[str, Any] | None = None,
                  realtime: RealtimeSettings | None = None,
-                 controller: str | None = None) -> None:
+                 controller: str | None = None, channel: str | None = None) -> None:
+        if channel is not None and channel != app.bus.channel:
+            # one unit instance per CAN interface (rtcontrol@can0): the instance names the channel
+            from dataclasses import replace  # noqa: PLC0415
+
+            app = replace(app, bus=replace(app.bus, channel=channel))
         self.app = app
         self.emulator_in_process = emulator
         if emulator and app.bus.interface != "virtual":
@@ -121,7 +127,9 @@ class System:
         if self.bus_info is not None:
             meta["bus"] = {k: str(v) for k, v in self.bus_info.as_dict().items()}
         if self.startup_report is not None:
-            meta["drives"] = {k: str(v) for k, v in self.startup_report.as_dict().items()}
+            # JSON, so any reader parses it without Python's repr rules
+            meta["drives"] = {k: json.dumps(v, default=str)
+                              for k, v in self.startup_report.as_dict().items()}
         return meta
 
     # -- lifecycle ----------------------------------------------------------------------------

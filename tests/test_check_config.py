@@ -17,6 +17,7 @@ from rtcontrol.cli import main
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 EXIT_CONFIG = 3
+EXIT_REFUSED = 7
 
 
 @pytest.fixture
@@ -98,7 +99,7 @@ def test_infeasible_trajectory_is_reported(capsys, cfgdir):
         'name = "too far"\nstart = [0.0, 0.0, 0.0]\n\n'
         '[[segments]]\ntype = "line"\nto = [0.5, 0.0]\nduration = 2.0\n')
     code, out, err = check(capsys, cfgdir)
-    assert code == EXIT_CONFIG
+    assert code == EXIT_REFUSED
     assert "too_far.toml: REFUSED" in out
     assert "too_far" in err or "too far" in err
 

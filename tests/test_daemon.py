@@ -301,7 +301,7 @@ def test_ctl_client_against_the_daemon(daemon):
     assert out.returncode == 0, out.stderr
     assert "state: HOLDING" in out.stdout
     out = subprocess.run(base + ["resume"], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 1 and "resume needs PAUSED" in out.stderr
+    assert out.returncode == 7 and "resume needs PAUSED" in out.stderr
 
 
 def test_watchdog_pings_while_holding(daemon):
@@ -515,7 +515,7 @@ def test_check_latency_runs_the_loop_and_gives_a_verdict(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "rtcontrol", "check-latency", "--config", str(cfg),
                            "--duration", "1", "--period-us", "10000", "--priority", "0"],
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode in (0, 1), proc.stderr  # 1 = FAIL verdict on an overloaded machine
+    assert proc.returncode in (0, 8), proc.stderr  # 8 = FAIL verdict on an overloaded machine
     out = proc.stdout
     assert re.search(r"verdict: (PASS|MARGINAL|FAIL)", out)
     assert "SCHED_FIFO: not requested" in out

@@ -131,16 +131,16 @@ def test_command_line(tmp_path, capsys):
                           for enc in ("exact+noise0.5", "counts+noise0.5"))
 
 
-@pytest.mark.parametrize("argv,match", [
-    (["--gain", "150", "--Ts", "0.02"], "k Ts = 3"),
-    (["--Ts", "-1"], "--Ts must be positive"),
-    (["--noise", "-1"], "--noise must be >= 0"),
-    (["--trajectory", "/nonexistent.toml"], "cannot read"),
+@pytest.mark.parametrize("argv,match,code", [
+    (["--gain", "150", "--Ts", "0.02"], "k Ts = 3", 2),
+    (["--Ts", "-1"], "--Ts must be positive", 2),
+    (["--noise", "-1"], "--noise must be >= 0", 2),
+    (["--trajectory", "/nonexistent.toml"], "cannot read", 3),
 ])
-def test_command_line_errors(capsys, argv, match):
+def test_command_line_errors(capsys, argv, match, code):
     rc = main(["dk-sim", "--robot", ROBOT, *argv])
     _, err = capsys.readouterr()
-    assert rc == 2 and match in err
+    assert rc == code and match in err and err.startswith("rtcontrol dk-sim: ")
 
 
 def test_infeasible_trajectory_refused(tmp_path, capsys):
@@ -148,4 +148,4 @@ def test_infeasible_trajectory_refused(tmp_path, capsys):
     traj.write_text('start = [0.0, 0.0, 0.0]\n[[segments]]\ntype = "line"\nto = [0.2, 0.0]\nduration = 1\n')
     rc = main(["dk-sim", "--trajectory", str(traj), "--robot", ROBOT, "--Ts", "0.02"])
     _, err = capsys.readouterr()
-    assert rc == 1 and "outside the workspace" in err and "segment 1" in err
+    assert rc == 7 and "outside the workspace" in err and "segment 1" in err

@@ -53,11 +53,11 @@ def test_Ts_option(capsys):
     assert "Ts 0.02 s" in out
 
 
-def test_refused_trajectory_exit_1(tmp_path, capsys):
+def test_refused_trajectory_exit_7(tmp_path, capsys):
     f = tmp_path / "out.toml"
     f.write_text('start = [0.0, 0.0, 0.0]\n[[segments]]\ntype = "line"\nto = [0.15, 0.0]\nduration = 1.0\n')
     rc, out, err = run(capsys, str(f))
-    assert rc == 1
+    assert rc == 7
     assert "verdict: REFUSED" in out
     assert "refused" in err and "segment 1" in err and "t = 0." in err and "outside the workspace" in err
 
@@ -67,17 +67,17 @@ def test_refused_trajectory_exit_1(tmp_path, capsys):
     ('start = [0, 0, 0]\n[[segments]]\ntype = "line"\nto = [0.05, 0.0]\n[[segments]]\ntype = "line"\n'
      'to = [0.05, 0.0]\n', "segment 1 (line) starting at t = 0.000 s starts and ends at rest"),
 ])
-def test_config_errors_exit_2(tmp_path, capsys, text, match):
+def test_config_errors_exit_3(tmp_path, capsys, text, match):
     f = tmp_path / "bad.toml"
     f.write_text(text)
     rc, out, err = run(capsys, str(f))
-    assert rc == 2
+    assert rc == 3
     assert match in err and "bad.toml" in err
     assert "Traceback" not in err
 
 
-def test_missing_files_exit_2(tmp_path, capsys):
+def test_missing_files_exit_3(tmp_path, capsys):
     rc, _, err = run(capsys, str(tmp_path / "nope.toml"))
-    assert rc == 2 and "cannot read" in err
+    assert rc == 3 and "cannot read" in err
     rc = main(["plan", LINE_ARC, "--robot", str(tmp_path / "robot.toml")])
-    assert rc == 2
+    assert rc == 3

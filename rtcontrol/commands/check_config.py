@@ -3,25 +3,31 @@
 Goes through the daemon's own loader (`rtcontrol.config.load_config_dir`), so a directory that
 passes here passes at start-up. Trajectory files in DIR/trajectories are planned and checked
 against the robot too (the daemon loads them only on `ctl load`, but a bad one is better found
-now). Exit 0 when everything is valid, 3 (the daemon's configuration-error code) otherwise, with a
-one-line reason on stderr.
+now). Exit 0 when everything is valid, 3 (configuration error) when a file is missing or invalid,
+7 (refused) when every file is valid but a trajectory fails its checks; one line per problem on
+stderr.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
+from rtcontrol.exitcodes import ExitCode, report
+
 HELP = "validate a configuration directory (robot, controller, bus, service, trajectories) and print it"
 
-EXIT_OK = 0
-EXIT_CONFIG = 3
+EXIT_OK = ExitCode.OK
+EXIT_CONFIG = ExitCode.CONFIG
+EXIT_REFUSED = ExitCode.REFUSED
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("directory", type=Path, metavar="DIR", help="configuration directory")
+    parser.add_argument("directory", type=Path, metavar="DIR", nargs="?",
+                        help="configuration directory (default: --config, $RTCONTROL_CONFIG, "
+                             "/etc/rtcontrol, the packaged defaults: what `rtcontrol run` would use)")
+    parser.add_argument("--config", type=Path, metavar="DIR", help="the same as DIR")
     parser.add_argument("--emulator", action="store_true",
                         help="also check that `run --emulator` would be allowed (virtual bus only)")
     parser.add_argument("--no-trajectories", action="store_true",
@@ -91,8 +97,8 @@ def describe_emulator(cfg: Any) -> str:
             f"{len(emu.faults)} fault(s) scripted, {deviation}, noise {emu.noise_counts:g} counts")
 
 
-def check_trajectories(cfg: Any, directory: Path) -> tuple[list[str], list[str]]:
-    """(lines to print, errors) for every DIR/trajectories/*.toml."""
+def check_trajectories(cfg: Any, directory: Path) -> tuple[list[str], list[str], list[str]]:
+    """(lines to print, invalid files, refused trajectories) for every DIR/trajectories/*.toml."""
     from rtcontrol.core.dynamics import Dynamics
     from rtcontrol.core.kinematics import Kinematics
     from rtcontrol.core.trajectory_check import check_trajectory, format_violations
@@ -101,10 +107,10 @@ def check_trajectories(cfg: Any, directory: Path) -> tuple[list[str], list[str]]
 
     files = sorted((directory / "trajectories").glob("*.toml"))
     if not files:
-        return ["trajectories: none in trajectories/"], []
+        return ["trajectories: none in trajectories/"], [], []
     kin = Kinematics(cfg.robot)
     dyn = Dynamics(cfg.robot, kin)
-    lines, errors = ["trajectories:"], []
+    lines, errors, refused = ["trajectories:"], [], []
     for path in files:
         try:
             traj = load_trajectory(path, cfg.controller.period_s)
@@ -115,41 +121,41 @@ def check_trajectories(cfg: Any, directory: Path) -> tuple[list[str], list[str]]
         violations = check_trajectory(traj, kin, dyn, cfg.robot)
         if violations:
             text = format_violations(violations, traj.name or path.name, limit=3)
-            errors.append(f"{path}: {text.splitlines()[0]}")
+            refused.append(f"{path}: {text.splitlines()[0]}")
             lines.append(f"  {path.name}: REFUSED")
             lines.extend("    " + t for t in text.splitlines()[1:])
         else:
             lines.append(f"  {path.name}: ok, {traj.name!r}, {traj.duration:.2f} s, "
                          f"{len(traj.segments)} segment(s), start {_fmt(list(traj.start))}")
-    return lines, errors
+    return lines, errors, refused
 
 
 def run(args: argparse.Namespace) -> int:
     from rtcontrol.config import load_config_dir
-    from rtcontrol.core.validate import ConfigError
+    from rtcontrol.configdir import resolve
 
-    try:
-        cfg = load_config_dir(args.directory)
-    except ConfigError as exc:
-        print(f"check-config: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    try:
-        lines = describe(cfg)
-    except ConfigError as exc:
-        print(f"check-config: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+    if args.directory is not None and args.config is not None and args.directory != args.config:
+        report("check-config", "give the directory either as DIR or as --config, not both")
+        return ExitCode.USAGE
+    where = resolve(args.directory if args.directory is not None else args.config, service=True)
+    cfg = load_config_dir(where.path)
+    lines = describe(cfg)
+    lines[0] += f" [{where.source}]"
     print("\n".join(lines))
     errors: list[str] = []
+    refused: list[str] = []
     if args.emulator and cfg.bus.interface != "virtual":
         errors.append(f"--emulator would be refused: bus.toml names interface '{cfg.bus.interface}' "
                       "(the in-process emulator runs only on the 'virtual' bus)")
     if not args.no_trajectories:
-        lines, traj_errors = check_trajectories(cfg, args.directory)
+        lines, traj_errors, refused = check_trajectories(cfg, where.path)
         print("\n".join(lines))
         errors += traj_errors
+    for e in errors + refused:
+        report("check-config", " ".join(e.split()))
     if errors:
-        for e in errors:
-            print(f"check-config: {' '.join(e.split())}", file=sys.stderr)
         return EXIT_CONFIG
+    if refused:
+        return EXIT_REFUSED
     print("configuration valid")
     return EXIT_OK

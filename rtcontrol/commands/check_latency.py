@@ -12,19 +12,20 @@ import argparse
 import math
 import sys
 import threading
-from pathlib import Path
 from typing import Any
+
+from rtcontrol.commands.common import add_config_argument, config_dir
+from rtcontrol.exitcodes import CommandError, ExitCode, report
 
 HELP = "run the real control loop with a null transport and print a latency histogram and verdict"
 
-EXIT_OK = 0
-EXIT_FAIL = 1
-EXIT_CONFIG = 3
+EXIT_OK = ExitCode.OK
+EXIT_FAIL = ExitCode.CHECK_FAILED
+EXIT_CONFIG = ExitCode.CONFIG
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", type=Path, default=Path("configs"), metavar="DIR",
-                        help="configuration directory (robot and controller model; default ./configs)")
+    add_config_argument(parser)
     parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds to run (10)")
     parser.add_argument("--period-us", type=int, default=2000, metavar="US", help="loop period (2000)")
     parser.add_argument("--priority", type=int, default=None, metavar="N",
@@ -132,19 +133,13 @@ def run(args: argparse.Namespace) -> int:
 
     from rtcontrol.config import load_config_dir
     from rtcontrol.core.kinematics import Kinematics, Unreachable
-    from rtcontrol.core.validate import ConfigError
     from rtcontrol.runtime.loop import Loop, MonotonicClock
     from rtcontrol.runtime.null_transport import NullTransport
     from rtcontrol.runtime.tick import Command, Tick
 
-    if args.duration <= 0 or args.period_us < 100:
-        print("check-latency: --duration must be > 0 and --period-us >= 100", file=sys.stderr)
-        return 2
-    try:
-        cfg = load_config_dir(args.config)
-    except ConfigError as exc:
-        print(f"check-latency: configuration error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+    if not args.duration > 0 or args.period_us < 100:
+        raise CommandError(ExitCode.USAGE, "--duration must be > 0 and --period-us >= 100")
+    cfg = load_config_dir(config_dir(args, service=True).path)
     period_ns = args.period_us * 1000
     controller = replace(cfg.controller, period_s=period_ns / 1e9)
     rt = cfg.service.realtime
@@ -156,8 +151,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         q_home = Kinematics(params).ik(*params.home)
     except Unreachable as exc:
-        print(f"check-latency: the home pose is not reachable: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+        raise CommandError(ExitCode.CONFIG, f"the home pose is not reachable: {exc}") from None
     tick = Tick(params, controller)
     rated_joint = params.drive.rated_torque_motor * params.drive.gear_ratio
     transport = NullTransport(q_home, rated_torque_joint=rated_joint)
@@ -173,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.idle:
             ok, msg = loop.submit(Command.ENABLE, timeout=5.0)
             if not ok:
-                print(f"check-latency: enable refused: {msg} (measuring idle)", file=sys.stderr)
+                report("check-latency", f"enable refused: {msg} (measuring idle)")
         done = threading.Event()
         while thread.is_alive() and sink.n < n_cycles:
             done.wait(0.2)

@@ -7,14 +7,16 @@ import json
 import os
 import sys
 
+from rtcontrol.exitcodes import ExitCode, report
+
 HELP = "send a command to the running daemon (status, load FILE, enable, start, pause, resume, stop, ...)"
 
 COMMANDS = ("status", "load", "enable", "start", "pause", "resume", "stop", "reset", "disable", "help")
 
-EXIT_OK = 0
-EXIT_REFUSED = 1      # the daemon answered "error ..."
-EXIT_USAGE = 2
-EXIT_UNREACHABLE = 3  # no daemon on the socket, or no answer in time
+EXIT_OK = ExitCode.OK
+EXIT_REFUSED = ExitCode.REFUSED          # the daemon answered "error ..."
+EXIT_USAGE = ExitCode.USAGE
+EXIT_UNREACHABLE = ExitCode.UNREACHABLE  # no daemon on the socket, or no answer in time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,12 +51,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.command == "load":
         if not args.file:
-            print("rtcontrol ctl: 'load' needs a trajectory FILE", file=sys.stderr)
+            report("ctl", "'load' needs a trajectory FILE")
             return EXIT_USAGE
         # The daemon has its own working directory: send an absolute path.
         line = f"load {os.path.abspath(args.file)}"
     elif args.file:
-        print(f"rtcontrol ctl: '{args.command}' takes no argument", file=sys.stderr)
+        report("ctl", f"'{args.command}' takes no argument")
         return EXIT_USAGE
     else:
         line = args.command
@@ -62,10 +64,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         reply = request(path, line, timeout=args.timeout)
     except TimeoutError:
-        print(f"rtcontrol ctl: no reply from {path} within {args.timeout:g} s", file=sys.stderr)
+        report("ctl", f"no reply from {path} within {args.timeout:g} s")
         return EXIT_UNREACHABLE
     except OSError as exc:
-        print(f"rtcontrol ctl: cannot reach the daemon at {path}: {exc.strerror or exc}", file=sys.stderr)
+        report("ctl", f"cannot reach the daemon at {path}: {exc.strerror or exc}")
         return EXIT_UNREACHABLE
     word, _, text = reply.partition(" ")
     if word == "ok":
@@ -78,5 +80,5 @@ def run(args: argparse.Namespace) -> int:
         except BrokenPipeError:  # `rtcontrol ctl status | head`
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
-    print(f"rtcontrol ctl: {args.command}: {text or reply}", file=sys.stderr)
+    report("ctl", f"{args.command}: {text or reply}")
     return EXIT_REFUSED

@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from rtcontrol.commands.common import add_config_argument, config_dir, output_dir, require_plotting
+from rtcontrol.configdir import DEFAULT_TRAJECTORY, default_file
+from rtcontrol.exitcodes import CommandError, ExitCode, report
+
 HELP = "run the demo: drive emulator + controller on the virtual bus, paper trajectory, MCAP log, summary"
-DEFAULT_TRAJECTORY = "configs/trajectories/paper_spiral_arc.toml"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="configs", help="configuration directory (default: configs)")
-    p.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, help="trajectory file (TOML)")
+    add_config_argument(p)
+    p.add_argument("--trajectory", type=Path, metavar="FILE",
+                   help=f"trajectory file (TOML; default: {DEFAULT_TRAJECTORY} of the configuration)")
     p.add_argument("--controller", choices=("p", "pd_ff", "predictive"),
                    help="override controller.toml's controller type")
     p.add_argument("--log-dir", default="logs/demo", help="where the MCAP log goes (default: logs/demo)")
@@ -31,9 +36,10 @@ def _wait(system: Any, pred: Any, timeout: float, what: str) -> None:
     loop = system.loop
     while not pred(loop.io):
         if loop.io.state == State.SAFE_STOPPED or not system.thread.is_alive():
-            raise RuntimeError(f"{what}: the controller stopped ({_reason(loop.io.reason)})")
+            raise CommandError(ExitCode.REFUSED,
+                               f"{what}: the controller stopped ({_reason(loop.io.reason)})")
         if time.monotonic() > end:
-            raise RuntimeError(f"{what}: timed out after {timeout:g} s")
+            raise CommandError(ExitCode.INTERNAL, f"{what}: timed out after {timeout:g} s")
         time.sleep(0.01)
 
 
@@ -47,31 +53,43 @@ def _submit(system: Any, command: Any, arg: Any = None) -> None:
     ok, msg = system.loop.submit(command, arg, timeout=10.0)
     print(f"  {command.name.lower():<8} {'ok' if ok else 'REFUSED'}: {msg}", flush=True)
     if not ok:
-        raise RuntimeError(f"{command.name.lower()} refused: {msg}")
+        raise CommandError(ExitCode.REFUSED, f"{command.name.lower()} refused: {msg}")
 
 
 def run(args: argparse.Namespace) -> int:
-    import math  # noqa: PLC0415
-
+    from rtcontrol.checker import check  # noqa: PLC0415
+    from rtcontrol.config import load_config_dir  # noqa: PLC0415
+    from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
     from rtcontrol.core.validate import ConfigError  # noqa: PLC0415
     from rtcontrol.runtime.events import State  # noqa: PLC0415
     from rtcontrol.runtime.replay import format_summary, read_log, summarize  # noqa: PLC0415
     from rtcontrol.runtime.tick import Command  # noqa: PLC0415
     from rtcontrol.system import System  # noqa: PLC0415
+    from rtcontrol.trajectory_file import load_trajectory  # noqa: PLC0415
 
-    try:
-        system = System.from_config_dir(args.config, emulator=True, log_dir=args.log_dir,
-                                        lockstep=args.lockstep, controller=args.controller)
-    except ConfigError as exc:
-        print(f"rtcontrol demo: configuration error: {exc}", file=sys.stderr)
-        return 2
+    # Everything the run needs is checked before the system starts: nothing is written on bad input.
+    if args.timeout <= 0 or not math.isfinite(args.timeout):
+        raise CommandError(ExitCode.USAGE, f"--timeout must be positive seconds, got {args.timeout}")
+    if args.plot:
+        require_plotting()
+    cfg_dir = config_dir(args)
+    app = load_config_dir(cfg_dir.path)
+    trajectory = default_file(args.trajectory, DEFAULT_TRAJECTORY, cfg_dir)
+    planned = load_trajectory(trajectory, app.controller.period_s)   # readable, plannable
+    violations = check(app.robot, planned)
+    if violations:
+        raise CommandError(ExitCode.REFUSED, format_violations(violations, planned.name or trajectory.name))
+    if args.plot:
+        output_dir(args.plot, "--plot")
+    log_dir = output_dir(args.log_dir, "--log-dir")
+    system = System(app, emulator=True, log_dir=log_dir, lockstep=args.lockstep,
+                    controller=args.controller)
     print(f"rtcontrol demo: emulator + controller on the virtual bus "
           f"({'lockstep' if args.lockstep else 'real time'}, controller "
           f"{system.controller_config.controller}, estimator {system.controller_config.estimator})",
           flush=True)
     rc = 0
     t0 = time.monotonic()
-    log_dir = Path(args.log_dir)
     before = set(log_dir.glob("*.mcap"))
     try:
         system.start()
@@ -79,8 +97,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  real time: {system.loop.rt_report.summary() if system.loop.rt_report else ''}")
         _wait(system, lambda io: all(math.isfinite(v) for v in io.x_est) and io.cycle > 5, 20.0,
               "start-up pose")
-        traj = system.load_trajectory(args.trajectory)
-        print(f"  trajectory {args.trajectory}: {traj[0].duration:.3f} s")
+        traj = system.load_trajectory(trajectory)
+        print(f"  trajectory {trajectory}: {traj[0].duration:.3f} s")
         _submit(system, Command.ENABLE)
         _wait(system, lambda io: io.state == State.HOLDING, 20.0, "enable")
         _submit(system, Command.LOAD, traj)
@@ -90,9 +108,12 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(0.2)  # a moment of holding at the end, in the log
         _submit(system, Command.DISABLE)
         _wait(system, lambda io: io.state == State.IDLE, 10.0, "disable")
-    except (RuntimeError, ConfigError) as exc:
-        print(f"rtcontrol demo: {exc}", file=sys.stderr)
-        rc = 1
+    except ConfigError as exc:   # the trajectory or the move to its start refused by the checks
+        report("demo", exc)
+        rc = ExitCode.REFUSED
+    except CommandError as exc:  # the controller stopped, a command was refused, a step timed out
+        report("demo", exc)
+        rc = exc.code
     finally:
         problems = system.shutdown()
         for p in problems:
@@ -100,8 +121,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  run took {time.monotonic() - t0:.1f} s")
     log_files = sorted(set(log_dir.glob("*.mcap")) - before)
     if not log_files:
-        print("rtcontrol demo: no log was written", file=sys.stderr)
-        return rc or 1
+        report("demo", "no log was written")
+        return rc or ExitCode.INTERNAL
     for f in log_files:
         log = read_log(f)
         print(f"\nlog: {f}")

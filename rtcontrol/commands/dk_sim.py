@@ -15,21 +15,28 @@ from __future__ import annotations
 import argparse
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
+
+from rtcontrol.commands.common import add_config_argument, config_dir, output_dir, require_plotting
+from rtcontrol.configdir import DEFAULT_TRAJECTORY, default_file
+from rtcontrol.exitcodes import CommandError, ExitCode, report
 
 HELP = "run the paper's direct-kinematics experiment (Newton, eqs. 26, 27, 35) on a planned trajectory"
 
-DEFAULT_TRAJECTORY = "configs/trajectories/paper_spiral_arc.toml"
 PAPER_METHODS = ("newton", "eq26", "eq27", "feedback_literal", "feedback_consistent", "feedback_gn")
 
-EXIT_OK = 0
-EXIT_REFUSED = 1
-EXIT_CONFIG = 2
+EXIT_OK = ExitCode.OK
+EXIT_REFUSED = ExitCode.REFUSED
+EXIT_CONFIG = ExitCode.CONFIG
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, help="trajectory TOML (default: %(default)s)")
-    p.add_argument("--robot", default="configs/robot.toml", help="robot model (default: %(default)s)")
+    add_config_argument(p)
+    p.add_argument("--trajectory", type=Path, metavar="FILE",
+                   help=f"trajectory TOML (default: {DEFAULT_TRAJECTORY} of the configuration)")
+    p.add_argument("--robot", type=Path, metavar="FILE",
+                   help="robot model (default: robot.toml of the configuration)")
     p.add_argument("--Ts", type=float, nargs="+", default=[0.02, 0.002],
                    help="sampling periods in s (default: 0.02 0.002, the paper's simulation and real time)")
     p.add_argument("--gain", type=float, default=10.0,
@@ -188,37 +195,31 @@ def format_table(cases: list[Case]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
     from rtcontrol.core.trajectory_check import check_trajectory, format_violations
-    from rtcontrol.core.validate import ConfigError
+    from rtcontrol.robot import Robot
+    from rtcontrol.trajectory_file import load_trajectory
 
     for Ts in args.Ts:
         if not (math.isfinite(Ts) and Ts > 0.0):
-            print(f"error: --Ts must be positive, got {Ts}", file=sys.stderr)
-            return EXIT_CONFIG
+            raise CommandError(ExitCode.USAGE, f"--Ts must be positive, got {Ts}")
     for Ts in args.Ts:
         if not 0.0 < args.gain * Ts < 2.0:
-            print(f"error: gain {args.gain} 1/s at Ts = {Ts} s gives k Ts = {args.gain * Ts:g}; the feedback "
-                  "estimators need 0 < k Ts < 2", file=sys.stderr)
-            return EXIT_CONFIG
+            raise CommandError(ExitCode.USAGE, f"gain {args.gain} 1/s at Ts = {Ts} s gives k Ts = "
+                               f"{args.gain * Ts:g}; the feedback estimators need 0 < k Ts < 2")
     if args.noise < 0.0 or not math.isfinite(args.noise):
-        print(f"error: --noise must be >= 0 counts, got {args.noise}", file=sys.stderr)
-        return EXIT_CONFIG
-    try:
-        from rtcontrol.robot import Robot
-        from rtcontrol.trajectory_file import load_trajectory
-
-        robot = Robot.from_toml(args.robot)
-        trajs = {Ts: load_trajectory(args.trajectory, Ts) for Ts in args.Ts}
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+        raise CommandError(ExitCode.USAGE, f"--noise must be >= 0 counts, got {args.noise}")
+    if args.plot:
+        require_plotting()
+        output_dir(args.plot, "--plot")
+    cfg = config_dir(args)
+    robot = Robot.from_toml(default_file(args.robot, "robot.toml", cfg))
+    trajectory = default_file(args.trajectory, DEFAULT_TRAJECTORY, cfg)
+    trajs = {Ts: load_trajectory(trajectory, Ts) for Ts in args.Ts}
     kin = robot.kinematics
     for Ts, traj in trajs.items():
         violations = check_trajectory(traj, kin)
         if violations:
-            print(format_violations(violations, f"{args.trajectory} at Ts = {Ts}"), file=sys.stderr)
+            report("dk-sim", format_violations(violations, f"{trajectory} at Ts = {Ts}"))
             return EXIT_REFUSED
     quant = {"both": [False, True], "on": [True], "off": [False]}[args.quantisation]
     cases = simulate(trajs.__getitem__, kin, list(args.Ts), list(args.methods), args.gain, quant,
@@ -226,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
     drive = robot.params.drive
     any_traj = next(iter(trajs.values()))
     durations = ", ".join(f"{t.duration:.3f} s at Ts = {Ts:g}" for Ts, t in trajs.items())
-    print(f"dk-sim: trajectory {any_traj.name or args.trajectory!r}, duration {durations}"
+    print(f"dk-sim: trajectory {any_traj.name or str(trajectory)!r}, duration {durations}"
           + (f", then {args.hold:g} s at rest" if args.hold else ""))
     print(f"  K = diag({args.gain:g}) 1/s; q1M_dot = "
           + ("differenced angles" if args.velocity == "diff" else "exact J1 xd")
@@ -235,8 +236,6 @@ def run(args: argparse.Namespace) -> int:
     print("  errors x_d - x: position |(e_x, e_y)|, angle |e_psi|; 'exact' = unquantised angles\n")
     print(format_table(cases))
     if args.plot:
-        from pathlib import Path
-
         from rtcontrol import plotting
 
         out = Path(args.plot)

@@ -5,18 +5,29 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from rtcontrol.commands.common import (
+    add_config_argument,
+    config_dir,
+    output_dir,
+    output_file,
+    require_plotting,
+)
+from rtcontrol.configdir import default_file
+from rtcontrol.exitcodes import ExitCode, report
+
 HELP = "plan a trajectory file, check it against the robot model and print a summary"
 
-EXIT_OK = 0
-EXIT_REFUSED = 1
-EXIT_CONFIG = 2
+EXIT_OK = ExitCode.OK
+EXIT_REFUSED = ExitCode.REFUSED
+EXIT_CONFIG = ExitCode.CONFIG
 
 CSV_HEADER = "t,x,y,psi,xd,yd,psid,xdd,ydd,psidd,segment"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="trajectory TOML (format: docs/trajectory.md)")
-    p.add_argument("--robot", default="configs/robot.toml", help="robot model (default: %(default)s)")
+    add_config_argument(p)
+    p.add_argument("--robot", metavar="FILE", help="robot model (default: robot.toml of the configuration)")
     p.add_argument("--Ts", type=float, default=0.002, help="sampling period in s (default: %(default)s)")
     p.add_argument("--plot", metavar="DIR", help="write PNG plots (path with the robot, time series, speed)")
     p.add_argument("--csv", metavar="FILE", help="write the samples [t, X, Xd, Xdd, segment] as CSV")
@@ -25,31 +36,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
     import time
 
-    from rtcontrol.core.validate import ConfigError
+    from rtcontrol.robot import Robot
+    from rtcontrol.trajectory_file import load_trajectory
 
-    try:
-        from rtcontrol.robot import Robot
-        from rtcontrol.trajectory_file import load_trajectory
-
-        robot = Robot.from_toml(args.robot)
-        t0 = time.perf_counter()
-        traj = load_trajectory(args.file, args.Ts)
-        t_plan = time.perf_counter() - t0
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+    if args.plot:
+        require_plotting()
+        output_dir(args.plot, "--plot")
+    if args.csv:
+        output_file(args.csv, "--csv")
+    robot_file = default_file(args.robot, "robot.toml", config_dir(args))
+    robot = Robot.from_toml(robot_file)
+    t0 = time.perf_counter()
+    traj = load_trajectory(args.file, args.Ts)
+    t_plan = time.perf_counter() - t0
 
     from rtcontrol.core.trajectory_check import analyze_trajectory, format_violations
 
     kin = robot.kinematics
     dyn = None if args.no_dynamics else _dynamics(robot.params, kin)
     t0 = time.perf_counter()
-    report = analyze_trajectory(traj, kin, dyn)
+    verdict = analyze_trajectory(traj, kin, dyn)
     t_check = time.perf_counter() - t0
-    print(summary(traj, report, t_plan, t_check, args.file, args.robot))
+    print(summary(traj, verdict, t_plan, t_check, args.file, str(robot_file)))
     if args.csv:
         write_csv(traj, args.csv)
         print(f"\nsamples written to {args.csv}")
@@ -68,8 +78,8 @@ def run(args: argparse.Namespace) -> int:
             plotting.plot_speed(traj, out / f"{stem}_speed.png", title=f"{name}: speed"),
         ]
         print("\nplots: " + ", ".join(str(f) for f in files))
-    if not report.ok:
-        print("\n" + format_violations(report.violations, traj.name or args.file), file=sys.stderr)
+    if not verdict.ok:
+        report("plan", format_violations(verdict.violations, traj.name or args.file))
         return EXIT_REFUSED
     return EXIT_OK
 

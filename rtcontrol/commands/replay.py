@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from rtcontrol.commands.common import require_plotting
+from rtcontrol.exitcodes import CommandError, ExitCode, report
+
 HELP = "summarise a control log (MCAP); --plot, --csv, --rerun through the tick"
 
-EXIT_DIFFERENT = 1
-EXIT_UNREADABLE = 3
+EXIT_DIFFERENT = ExitCode.CHECK_FAILED
+EXIT_UNREADABLE = ExitCode.CONFIG
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,20 +29,22 @@ def _tick_factory():  # type: ignore[no-untyped-def]
     try:
         from rtcontrol.runtime.tick import Tick
     except ImportError as exc:
-        raise SystemExit(f"replay --rerun: the tick is not available ({exc})") from exc
+        raise CommandError(ExitCode.INTERNAL, f"--rerun: the tick is not available ({exc})") from exc
     return Tick.from_metadata
 
 
 def run(args: argparse.Namespace) -> int:
     from rtcontrol.runtime import replay as rp
 
+    if args.plot:
+        require_plotting()
     show = sys.stderr.isatty() if args.progress is None else bool(args.progress)
     bar = rp.Progress("reading", show)
     try:
         log = rp.read_log(args.log, progress=bar)
     except (rp.LogError, OSError) as exc:
         bar.close()
-        print(f"replay: {exc}", file=sys.stderr)
+        report("replay", exc)
         return EXIT_UNREADABLE
     bar.close()
     print(rp.format_summary(rp.summarize(log)))
@@ -48,19 +53,19 @@ def run(args: argparse.Namespace) -> int:
         try:
             files = rp.plot(log, args.plot)
         except (rp.LogError, OSError) as exc:
-            print(f"replay --plot: {exc}", file=sys.stderr)
+            report("replay", f"--plot: {exc}")
             return EXIT_UNREADABLE
         print("figures: " + ", ".join(str(f) for f in files))
     if args.csv:
         try:
             files = rp.export_csv(log, args.csv)
         except OSError as exc:
-            print(f"replay --csv: {exc}", file=sys.stderr)
+            report("replay", f"--csv: {exc}")
             return EXIT_UNREADABLE
         print(f"csv: {len(files)} files in {args.csv}")
     if args.rerun:
         if len(log.records) == 0:
-            print("replay --rerun: no complete cycles in the log", file=sys.stderr)
+            report("replay", "--rerun: no complete cycles in the log")
             return EXIT_UNREADABLE
         factory = _tick_factory()
         bar = rp.Progress("re-running", show)
@@ -68,8 +73,7 @@ def run(args: argparse.Namespace) -> int:
             rep = rp.rerun(log, factory, progress=bar)
         except (KeyError, ValueError) as exc:
             bar.close()
-            print(f"replay --rerun: cannot rebuild the tick from the log's metadata: {exc}",
-                  file=sys.stderr)
+            report("replay", f"--rerun: cannot rebuild the tick from the log's metadata: {exc}")
             return EXIT_UNREADABLE
         bar.close()
         print(rp.format_rerun(rep))

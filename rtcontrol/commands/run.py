@@ -8,12 +8,18 @@ import os
 import sys
 from pathlib import Path
 
+from rtcontrol.commands.common import add_config_argument, config_dir
+from rtcontrol.exitcodes import SHORT, ExitCode
+
 HELP = "run the controller as a service (sd_notify, watchdog, control socket, MCAP log)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, metavar="DIR", type=Path,
-                        help="configuration directory (robot.toml, controller.toml, bus.toml)")
+    add_config_argument(parser, help="configuration directory (robot.toml, controller.toml, bus.toml; "
+                        "default: $RTCONTROL_CONFIG, else /etc/rtcontrol, else the packaged defaults)")
+    parser.add_argument("--channel", metavar="IFACE",
+                        help="CAN channel instead of bus.toml's [bus] channel (the unit template "
+                             "rtcontrol@IFACE.service passes its instance name)")
     parser.add_argument("--emulator", action="store_true",
                         help="run the drive emulator inside the daemon on the virtual bus (tests and "
                              "demos; refused when bus.toml names a real interface)")
@@ -59,21 +65,27 @@ def setup_logging(level: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rtcontrol.config import load_config_dir
     from rtcontrol.daemon import EXIT_CONFIG, EXIT_INTERNAL, EXIT_WATCHDOG, Daemon, DaemonOptions
     from rtcontrol.runtime.notify import Notifier, NotifyError
 
+    # The configuration is validated before the daemon starts (ConfigError: exit 3, one line).
+    where = config_dir(args, service=True)
+    load_config_dir(where.path)
     setup_logging(args.log_level)
+    logging.getLogger("rtcontrol.daemon").info("configuration %s", where.describe())
     # Precedence: the flag, then the directories systemd made for the unit, then service.toml.
     logs_env = os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
     runtime_env = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
     log_dir = args.log_dir or (Path(logs_env) if logs_env else None)
     socket_path = args.socket or (os.path.join(runtime_env, "control.sock") if runtime_env else None)
     options = DaemonOptions(
-        config_dir=args.config,
+        config_dir=where.path,
         log_dir=log_dir,
         socket_path=socket_path,
         emulator=args.emulator,
         stall_timeout_s=args.stall_timeout,
+        system_kwargs={"channel": args.channel} if args.channel else {},
     )
     try:
         notifier = Notifier.from_environ()
@@ -81,6 +93,11 @@ def run(args: argparse.Namespace) -> int:
         logging.getLogger("rtcontrol.daemon").error("systemd notification: %s", exc)
         return EXIT_CONFIG
     code = Daemon(options, notifier).run()
+    if code != ExitCode.OK:
+        # the reason is in the daemon's messages above; this line carries the common prefix
+        prio = "<3>" if os.environ.get("JOURNAL_STREAM") else ""
+        name = SHORT[ExitCode(code)] if code in set(ExitCode) else "error"
+        print(f"{prio}rtcontrol run: {name} (exit {code})", file=sys.stderr, flush=True)
     if code in (EXIT_WATCHDOG, EXIT_INTERNAL):
         # A stuck loop thread would keep the interpreter from exiting normally.
         logging.shutdown()

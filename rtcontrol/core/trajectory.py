@@ -759,8 +759,8 @@ def _plan(specs: list[_SegmentSpec], start: FloatArray, Ts: float, v_max: float 
     v_prev, w_prev = 0.0, 0.0
     k0 = 0
     for spec in specs:
-        name = f"segment {spec.index + 1} ({spec.kind})"
-        label = f"{name} starting at t = {k0 * Ts:.3f} s"
+        seg_name = f"segment {spec.index + 1} ({spec.kind})"
+        label = f"{seg_name} starting at t = {k0 * Ts:.3f} s"
         key = spec.table.path
         S = spec.path.length
         dpsi = spec.psi1 - spec.psi0
@@ -811,7 +811,7 @@ def _plan(specs: list[_SegmentSpec], start: FloatArray, Ts: float, v_max: float 
                 tb = spec.path.tangent_at(0.0)
                 kink = abs(math.atan2(ta[0] * tb[1] - ta[1] * tb[0], float(np.dot(ta, tb))))
                 if v_i != 0.0 and kink > _TANGENT_TOL:
-                    raise ConfigError(key, f"{name} starts with a corner of {math.degrees(kink):.3f} deg "
+                    raise ConfigError(key, f"{seg_name} starts with a corner of {math.degrees(kink):.3f} deg "
                                       f"against segment {prev.index + 1} at t = {k0 * Ts:.4f} s while the "
                                       f"path speed there is {v_i} m/s (the velocity would jump): make the "
                                       "segments tangent or set v_end = 0 at the join", source)

@@ -384,7 +384,17 @@ def request(path: str | os.PathLike[str], line: str, timeout: float = 10.0) -> s
 DEFAULT_SOCKET = "/run/rtcontrol/control.sock"
 
 
-def client_socket_path(env: dict[str, str] | os._Environ[str] | None = None) -> str:
-    """Where `rtcontrol ctl` connects without --socket: $RTCONTROL_SOCKET, else DEFAULT_SOCKET."""
+def client_socket_path(env: dict[str, str] | os._Environ[str] | None = None,
+                       run_dir: str = "/run/rtcontrol") -> str:
+    """Where `rtcontrol ctl` connects without --socket: $RTCONTROL_SOCKET, else DEFAULT_SOCKET,
+    else the socket of the one running unit instance (rtcontrol@IFACE: RUN_DIR/IFACE/control.sock)."""
     env = os.environ if env is None else env
-    return env.get("RTCONTROL_SOCKET") or DEFAULT_SOCKET
+    if env.get("RTCONTROL_SOCKET"):
+        return env["RTCONTROL_SOCKET"]
+    if not os.path.exists(DEFAULT_SOCKET):
+        import glob  # noqa: PLC0415
+
+        instances = glob.glob(os.path.join(glob.escape(run_dir), "*", "control.sock"))
+        if len(instances) == 1:
+            return instances[0]
+    return DEFAULT_SOCKET
