@@ -129,7 +129,7 @@ def parse_reply(data: bytes, name: str = "") -> LinkInfo:
         raise LinkError(errno.EIO, f"{name}: unexpected netlink reply (type {kind})")
     _, _, index, flags, _ = IFINFOMSG.unpack_from(msg)
     attrs = _attrs(msg[IFINFOMSG.size:])
-    oper = attrs.get(IFLA_OPERSTATE, b"\0")[0]
+    oper = (attrs.get(IFLA_OPERSTATE) or b"\0")[0]
     linkinfo = _attrs(attrs.get(IFLA_LINKINFO, b""))
     kind_name = _string(linkinfo.get(IFLA_INFO_KIND))
     can = _attrs(linkinfo.get(IFLA_INFO_DATA, b"")) if kind_name == "can" else {}

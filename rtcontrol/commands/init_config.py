@@ -63,8 +63,9 @@ def unit_text(exec_path: str) -> str:
 
 def system_bus_toml(text: str) -> str:
     """The packaged bus.toml names the in-process virtual bus; the service runs on SocketCAN
-    (the channel comes from the unit's instance name)."""
-    return re.sub(r'(?m)^interface = "virtual"( *)', r'interface = "socketcan"\1', text, count=1)
+    (under the unit template the channel comes from the instance name, rtcontrol@can0)."""
+    text = re.sub(r'(?m)^interface = "virtual"( *)', r'interface = "socketcan"\1', text, count=1)
+    return re.sub(r'(?m)^channel = "rtcontrol"( *)', r'channel = "can0"   \1', text, count=1)
 
 
 def plan_files(args: argparse.Namespace) -> dict[Path, str | Path]:

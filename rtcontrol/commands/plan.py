@@ -12,7 +12,7 @@ from rtcontrol.commands.common import (
     output_file,
     require_plotting,
 )
-from rtcontrol.configdir import default_file
+from rtcontrol.configdir import DEFAULT_TRAJECTORY, default_file
 from rtcontrol.exitcodes import ExitCode, report
 
 HELP = "plan a trajectory file, check it against the robot model and print a summary"
@@ -25,7 +25,8 @@ CSV_HEADER = "t,x,y,psi,xd,yd,psid,xdd,ydd,psidd,segment"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", help="trajectory TOML (format: docs/trajectory.md)")
+    p.add_argument("file", nargs="?", help="trajectory TOML (format: docs/trajectory.md; default: "
+                   f"{DEFAULT_TRAJECTORY} of the configuration)")
     add_config_argument(p)
     p.add_argument("--robot", metavar="FILE", help="robot model (default: robot.toml of the configuration)")
     p.add_argument("--Ts", type=float, default=0.002, help="sampling period in s (default: %(default)s)")
@@ -46,8 +47,10 @@ def run(args: argparse.Namespace) -> int:
         output_dir(args.plot, "--plot")
     if args.csv:
         output_file(args.csv, "--csv")
-    robot_file = default_file(args.robot, "robot.toml", config_dir(args))
+    cfg = config_dir(args)
+    robot_file = default_file(args.robot, "robot.toml", cfg)
     robot = Robot.from_toml(robot_file)
+    args.file = str(default_file(args.file, DEFAULT_TRAJECTORY, cfg))
     t0 = time.perf_counter()
     traj = load_trajectory(args.file, args.Ts)
     t_plan = time.perf_counter() - t0
