@@ -195,3 +195,18 @@ def test_trajectory_name_survives_planning(capsys: pytest.CaptureFixture[str], t
                                        "--Ts", "0.02", "--methods", "newton"])
     assert code == 0, err
     assert out.startswith("dk-sim: trajectory 'two legs',")
+
+
+def test_ctl_finds_the_socket_of_the_one_unit_instance(tmp_path: Path) -> None:
+    from rtcontrol.runtime.control_socket import DEFAULT_SOCKET, client_socket_path
+
+    if Path(DEFAULT_SOCKET).exists():
+        pytest.skip(f"a daemon runs on this machine ({DEFAULT_SOCKET})")
+    assert client_socket_path({}, run_dir=str(tmp_path)) == DEFAULT_SOCKET
+    (tmp_path / "can0").mkdir()
+    (tmp_path / "can0" / "control.sock").write_text("")
+    assert client_socket_path({}, run_dir=str(tmp_path)) == str(tmp_path / "can0" / "control.sock")
+    (tmp_path / "can1").mkdir()
+    (tmp_path / "can1" / "control.sock").write_text("")
+    assert client_socket_path({}, run_dir=str(tmp_path)) == DEFAULT_SOCKET   # two: ask, do not guess
+    assert client_socket_path({"RTCONTROL_SOCKET": "/x.sock"}, run_dir=str(tmp_path)) == "/x.sock"
