@@ -11,6 +11,7 @@ packaged set; paths given on the command line are used as given.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -47,23 +48,30 @@ class ConfigDir:
 
 
 def resolve(flag: str | os.PathLike[str] | None, *, service: bool = False,
-            environ: dict[str, str] | None = None, system_dir: Path = SYSTEM_DIR) -> ConfigDir:
+            environ: Mapping[str, str] | None = None, system_dir: Path = SYSTEM_DIR,
+            flag_name: str = "--config") -> ConfigDir:
     """The configuration directory by the precedence above; ConfigError when a named one is missing."""
+    found = candidate(flag, service=service, environ=environ, system_dir=system_dir, flag_name=flag_name)
+    if not found.path.is_dir():
+        what = "not a directory" if found.path.exists() else "not found"
+        raise ConfigError("<directory>", f"configuration directory {what} (from {found.source})",
+                          str(found.path))
+    return found
+
+
+def candidate(flag: str | os.PathLike[str] | None, *, service: bool = False,
+              environ: Mapping[str, str] | None = None, system_dir: Path = SYSTEM_DIR,
+              flag_name: str = "--config") -> ConfigDir:
+    """The directory the precedence picks, not yet checked (the service checks it itself, so that
+    systemd's STATUS= carries the reason)."""
     env = os.environ if environ is None else environ
     if flag is not None and str(flag) != "":
-        return _existing(Path(flag), "--config")
+        return ConfigDir(Path(flag), flag_name)
     if env.get(ENV):
-        return _existing(Path(env[ENV]), f"${ENV}")
+        return ConfigDir(Path(env[ENV]), f"${ENV}")
     if service and system_dir.is_dir():
         return ConfigDir(system_dir, str(system_dir))
     return ConfigDir(packaged_dir(), "packaged defaults")
-
-
-def _existing(path: Path, source: str) -> ConfigDir:
-    if not path.is_dir():
-        what = "not a directory" if path.exists() else "not found"
-        raise ConfigError("<directory>", f"configuration directory {what} (from {source})", str(path))
-    return ConfigDir(path, source)
 
 
 def default_file(given: str | os.PathLike[str] | None, name: str, config: ConfigDir) -> Path:

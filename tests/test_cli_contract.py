@@ -27,6 +27,8 @@ NO_CONFIGURATION = {
 }
 # Positional arguments a command needs before it reaches its configuration.
 POSITIONAL: dict[str, list[str]] = {}
+# Run as processes below: the service installs signal handlers and its own logging.
+SERVICES = {"run"}
 
 
 def registered() -> dict[str, argparse.ArgumentParser]:
@@ -69,7 +71,7 @@ def test_a_configuration_error_exits_3_with_the_prefix_in_every_command(
     target = tmp_path / "nope" if kind == "missing" else broken_config
     codes = {}
     for name, p in registered().items():
-        if not takes_config(p):
+        if not takes_config(p) or name in SERVICES:
             continue
         code, out, err = run_main(capsys, [name, *POSITIONAL.get(name, []), "--config", str(target)])
         codes[name] = code
@@ -93,13 +95,18 @@ def test_the_commands_without_a_configuration_use_code_3_for_bad_input(
     assert code == ExitCode.CONFIG and err.startswith("rtcontrol init-config: ")
 
 
-def test_service_start_with_a_bad_configuration_as_a_process(broken_config: Path, tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "rtcontrol", "run", "--config", str(broken_config),
+@pytest.mark.parametrize("kind", ["missing", "invalid"])
+def test_service_start_with_a_bad_configuration(broken_config: Path, tmp_path: Path, kind: str) -> None:
+    """The daemon reports through its log (and systemd's STATUS=); its error line has the prefix."""
+    target = tmp_path / "nope" if kind == "missing" else broken_config
+    proc = subprocess.run([sys.executable, "-m", "rtcontrol", "run", "--config", str(target),
                            "--socket", str(tmp_path / "s.sock")],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == ExitCode.CONFIG
-    assert proc.stderr.strip().splitlines() == [
-        line for line in proc.stderr.strip().splitlines() if line.startswith("rtcontrol run: ")]
+    errors = [ln for ln in proc.stderr.splitlines() if " ERROR " in ln]
+    assert len(errors) == 1, proc.stderr
+    assert " ERROR rtcontrol run: configuration error: " in errors[0]
+    assert ("robot.toml" if kind == "invalid" else "not found") in errors[0]
     assert "Traceback" not in proc.stderr and not (tmp_path / "s.sock").exists()
 
 

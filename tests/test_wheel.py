@@ -114,6 +114,21 @@ def test_demo_runs_from_an_empty_directory(installed: Installed) -> None:
     assert len(logs) == 1 and f"log: {logs[0].relative_to(installed.work)}" in proc.stdout
 
 
+def test_demo_with_an_absolute_config_takes_its_trajectory_from_there(installed: Installed) -> None:
+    """`demo --config ABS`: the default trajectory is ABS/trajectories/paper_spiral_arc.toml (here a
+    short line, so the run is short), not a path relative to the working directory."""
+    cfg = installed.root / "demo-config"
+    assert installed.run("init-config", str(cfg)).returncode == 0
+    (cfg / "trajectories" / "paper_spiral_arc.toml").write_text(
+        'name = "short line"\nstart = [0.0, 0.0, 0.0]\n[[segments]]\ntype = "line"\n'
+        'to = [0.01, 0.0]\nduration = 0.5\n')
+    work = installed.root / "elsewhere"
+    work.mkdir()
+    proc = installed.run("demo", "--lockstep", "--config", str(cfg), cwd=work)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert f"trajectory {cfg / 'trajectories' / 'paper_spiral_arc.toml'}: 0.500 s" in proc.stdout
+
+
 def test_plan_dk_sim_and_check_config_from_an_empty_directory(installed: Installed) -> None:
     proc = installed.run("plan")
     assert proc.returncode == 0, proc.stderr

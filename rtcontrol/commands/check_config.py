@@ -137,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
     if args.directory is not None and args.config is not None and args.directory != args.config:
         report("check-config", "give the directory either as DIR or as --config, not both")
         return ExitCode.USAGE
-    where = resolve(args.directory if args.directory is not None else args.config, service=True)
+    where = resolve(args.directory if args.directory is not None else args.config, service=True,
+                    flag_name="DIR" if args.directory is not None else "--config")
     cfg = load_config_dir(where.path)
     lines = describe(cfg)
     lines[0] += f" [{where.source}]"

@@ -8,8 +8,11 @@ import os
 import sys
 from pathlib import Path
 
-from rtcontrol.commands.common import add_config_argument, config_dir
-from rtcontrol.exitcodes import SHORT, ExitCode
+from rtcontrol.commands.common import add_config_argument
+from rtcontrol.configdir import candidate
+
+# The daemon's own messages carry the prefix every command's errors have (docs/cli.md).
+PREFIX = {"rtcontrol.daemon": "rtcontrol run"}
 
 HELP = "run the controller as a service (sd_notify, watchdog, control socket, MCAP log)"
 
@@ -48,12 +51,21 @@ class JournalFormatter(logging.Formatter):
         return f"<{prio}>" + super().format(record).replace("\n", f"\n<{prio}>")
 
 
+class PrefixFilter(logging.Filter):
+    """Shows the daemon's logger as `rtcontrol run`, the prefix of every command's errors."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.source = PREFIX.get(record.name, record.name)
+        return True
+
+
 def setup_logging(level: str) -> None:
     handler = logging.StreamHandler(sys.stderr)
     if os.environ.get("JOURNAL_STREAM"):
-        handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
+        handler.setFormatter(JournalFormatter("%(source)s: %(message)s"))
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(source)s: %(message)s"))
+    handler.addFilter(PrefixFilter())
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper()))
@@ -65,15 +77,12 @@ def setup_logging(level: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.config import load_config_dir
     from rtcontrol.daemon import EXIT_CONFIG, EXIT_INTERNAL, EXIT_WATCHDOG, Daemon, DaemonOptions
     from rtcontrol.runtime.notify import Notifier, NotifyError
 
-    # The configuration is validated before the daemon starts (ConfigError: exit 3, one line).
-    where = config_dir(args, service=True)
-    load_config_dir(where.path)
+    # The daemon validates the directory as its first step (exit 3, one line, STATUS=failed: ...).
+    where = candidate(args.config, service=True)
     setup_logging(args.log_level)
-    logging.getLogger("rtcontrol.daemon").info("configuration %s", where.describe())
     # Precedence: the flag, then the directories systemd made for the unit, then service.toml.
     logs_env = os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
     runtime_env = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
@@ -93,11 +102,6 @@ def run(args: argparse.Namespace) -> int:
         logging.getLogger("rtcontrol.daemon").error("systemd notification: %s", exc)
         return EXIT_CONFIG
     code = Daemon(options, notifier).run()
-    if code != ExitCode.OK:
-        # the reason is in the daemon's messages above; this line carries the common prefix
-        prio = "<3>" if os.environ.get("JOURNAL_STREAM") else ""
-        name = SHORT[ExitCode(code)] if code in set(ExitCode) else "error"
-        print(f"{prio}rtcontrol run: {name} (exit {code})", file=sys.stderr, flush=True)
     if code in (EXIT_WATCHDOG, EXIT_INTERNAL):
         # A stuck loop thread would keep the interpreter from exiting normally.
         logging.shutdown()
