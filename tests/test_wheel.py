@@ -6,6 +6,7 @@ normal configuration the first time; later runs install from it with --no-index,
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -112,6 +113,15 @@ def test_demo_runs_from_an_empty_directory(installed: Installed) -> None:
     assert "x_ref - x_true RMS" in proc.stdout
     logs = list((installed.work / "logs" / "demo").glob("*.mcap"))
     assert len(logs) == 1 and f"log: {logs[0].relative_to(installed.work)}" in proc.stdout
+    # the drives' start-up report is JSON in the log's metadata (not Python repr)
+    from mcap.reader import make_reader
+
+    with logs[0].open("rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    drives = {k: json.loads(v) for k, v in meta["drives"].items()}
+    assert {"identity", "sdo_readback", "scaling", "warnings"} <= set(drives)
+    assert isinstance(drives["sdo_readback"], dict) and drives["sdo_readback"]
+    assert meta["rtcontrol"]["config_dir"].endswith("rtcontrol/configs")
 
 
 def test_demo_with_an_absolute_config_takes_its_trajectory_from_there(installed: Installed) -> None:

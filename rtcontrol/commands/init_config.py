@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite files that exist")
     parser.add_argument("--system", action="store_true",
                         help=f"install for the service: the configuration in {SYSTEM_DIR} (bus.toml set "
-                             f"to socketcan), etc/systemd/system/{UNIT}, sysusers.d and tmpfiles.d "
+                             f"to socketcan), /etc/systemd/system/{UNIT}, sysusers.d and tmpfiles.d "
                              "entries, ExecStart= pointing at this installation")
     parser.add_argument("--root", type=Path, default=Path("/"), metavar="DIR",
                         help="with --system: install below DIR instead of / (packaging, tests)")
