@@ -232,9 +232,10 @@ class DriveScaling:
         return permille * self.nm_per_permille
 
     def torque_to_permille(self, tau: float) -> int:
-        """Rounded to the nearest per mille and clamped to +-max_permille (0x6072); NaN -> 0."""
+        """Rounded to the nearest per mille and clamped to +-max_permille (0x6072). NaN and +-inf
+        -> 0: a non-finite torque is a fault upstream (the tick quick-stops), never full torque."""
         p = tau / self.nm_per_permille
-        if not p == p:
+        if p - p != 0.0:
             return 0
         lim = self.max_permille
         if p >= lim:

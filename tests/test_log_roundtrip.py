@@ -105,7 +105,7 @@ CHANNEL_FIELDS = {
     "/cycle": ("cycle", "t_ns", "wall_ns", "lateness_ns", "phase_ns", "overruns", "skipped",
                "compute_ns", "command", "fault_flags", "state", "reason", "request", "missed",
                "missed_on_time", "state_cycles", "sat_cycles", "initialised", "resetting",
-               "startup_retry", "quick", "shutdown"),
+               "startup_retry", "quick", "shutdown", "miss_window", "verdict"),
     "/drives": ("cycle", "t_ns", "counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                 "statusword", "controlword", "fresh", "drive_state"),
     "/estimate": ("cycle", "t_ns", "x_est", "xd_est", "residual", "residual_n", "dk_iterations",

@@ -20,6 +20,7 @@ FOLLOWING_ERROR = 13
 VELOCITY_LIMIT = 14
 TORQUE_RATE = 15
 SATURATION = 16
+NON_FINITE = 20
 
 
 @dataclass(frozen=True, slots=True)

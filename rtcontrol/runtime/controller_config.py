@@ -29,6 +29,8 @@ class SafetyConfig:
     workspace_margin: float
     start_tolerance: float
     start_tolerance_psi: float
+    miss_window_cycles: int = 64        # intermittent loss: the last M cycles per drive ...
+    max_misses_in_window: int = 8       # ... may hold at most N on-time misses
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,10 @@ class ControllerConfig:
         dist = root.table("distribution")
         s = root.table("safety")
         move = root.table("move_to_start", {})
+        max_missed = s.integer("max_missed_feedback", 2, min=0, max=100)
+        window = s.integer("miss_window_cycles", 64, min=1, max=64)
+        # a tolerated run of consecutive misses is also tolerated within the window
+        window_misses = s.integer("max_misses_in_window", max(8, max_missed), min=0, max=1000)
         return ControllerConfig(
             period_s=period,
             estimator=method,
@@ -84,7 +90,7 @@ class ControllerConfig:
             predictive=predictive,
             preload=dist.number("preload", 0.0),
             safety=SafetyConfig(
-                max_missed_feedback=s.integer("max_missed_feedback", 2, min=0, max=100),
+                max_missed_feedback=max_missed,
                 max_stall_s=s.number("max_stall_s", 0.05, positive=True),
                 late_wake_s=s.number("late_wake_s", 0.0005, positive=True),
                 max_residual_counts=s.number("max_residual_counts", 3.0, positive=True),
@@ -98,6 +104,8 @@ class ControllerConfig:
                 workspace_margin=s.number("workspace_margin", 0.005, nonnegative=True),
                 start_tolerance=s.number("start_tolerance", 0.001, positive=True),
                 start_tolerance_psi=s.number("start_tolerance_psi", 0.01, positive=True),
+                miss_window_cycles=window,
+                max_misses_in_window=window_misses,
             ),
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),

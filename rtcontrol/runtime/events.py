@@ -55,6 +55,8 @@ class Reason(IntEnum):
     STALL = 17               # the loop itself stalled beyond max_stall_s
     ENABLE_TIMEOUT = 18      # a CiA 402 enable step was not confirmed in time
     DRIVE_DISABLED = 19      # a drive left OPERATION_ENABLED on its own (e.g. STO, quick stop)
+    NON_FINITE = 20          # a computed torque was NaN or infinite (never sent)
+    STAGE_ERROR = 21         # a stage of the control cycle raised an exception
 
 
 REASON_TEXT = {
@@ -78,6 +80,8 @@ REASON_TEXT = {
     Reason.STALL: "control loop stalled",
     Reason.ENABLE_TIMEOUT: "drive enable step timed out",
     Reason.DRIVE_DISABLED: "a drive left operation enabled",
+    Reason.NON_FINITE: "torque command not finite (NaN or infinite), not sent",
+    Reason.STAGE_ERROR: "internal error in a stage of the control cycle",
 }
 
 
@@ -94,6 +98,8 @@ class EventCode(IntEnum):
     TRAJECTORY_DONE = 10
     ENABLED = 11
     DISABLED = 12
+    VERDICT = 13             # value = Reason: a check failed while a stop was already under way
+    STAGE_ERROR = 14         # value = stage of the cycle that raised (runtime.tick.Stage)
 
 
 EVENT_TEXT = {
@@ -109,4 +115,6 @@ EVENT_TEXT = {
     EventCode.TRAJECTORY_DONE: "trajectory done, holding",
     EventCode.ENABLED: "drives enabled",
     EventCode.DISABLED: "drives disabled",
+    EventCode.VERDICT: "during the stop: {reason}",
+    EventCode.STAGE_ERROR: "control cycle stage {value} raised an error: quick stop",
 }

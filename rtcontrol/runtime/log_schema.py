@@ -47,7 +47,7 @@ _CHANNEL_FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "/cycle": ("Cycle", ("wall_ns", "lateness_ns", "phase_ns", "overruns", "skipped", "compute_ns",
                          "command", "fault_flags", "state", "reason", "request", "missed",
                          "missed_on_time", "state_cycles", "sat_cycles", "initialised", "resetting",
-                         "startup_retry", "quick", "shutdown")),
+                         "startup_retry", "quick", "shutdown", "miss_window", "verdict")),
     "/drives": ("Drives", ("counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                            "statusword", "controlword", "fresh", "drive_state")),
     "/estimate": ("Estimate", ("x_est", "xd_est", "residual", "residual_n", "dk_iterations",
@@ -112,6 +112,8 @@ _FIELD_DOC = {
     "startup_retry": "cycles until the next start-up pose attempt",
     "quick": "1 when the stop in progress is a quick stop",
     "shutdown": "1 once a shutdown was requested",
+    "miss_window": "per drive, bit j set: an on-time TPDO1 miss j cycles ago (intermittent loss window)",
+    "verdict": "safety check failing this cycle (reason code, 0 = none), also during a stop",
 }
 
 

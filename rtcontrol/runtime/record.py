@@ -78,6 +78,8 @@ RECORD_DTYPE = np.dtype([
     ("startup_retry", "<i2"),     # cycles until the next start-up pose attempt
     ("quick", "u1"),              # the stop in progress is a quick stop (feedback not trusted)
     ("shutdown", "u1"),           # a shutdown was requested
+    ("miss_window", "<u8", (4,)), # per drive: bit j set = on-time miss j cycles ago (intermittent loss)
+    ("verdict", "<u2"),           # the check failing this cycle (Reason), 0 = none; also during a stop
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -97,7 +99,8 @@ OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "
                  "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
                  "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time", "q_used",
-                 "initialised", "resetting", "startup_retry", "quick", "shutdown")
+                 "initialised", "resetting", "startup_retry", "quick", "shutdown", "miss_window",
+                 "verdict")
 
 
 def _build_io_class() -> tuple[Any, struct.Struct, Any, Any]:

@@ -30,7 +30,7 @@ from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
 from rtcontrol.runtime.controller_config import ControllerConfig
-from rtcontrol.runtime.events import EventCode, Level, Reason, State
+from rtcontrol.runtime.events import REASON_TEXT, EventCode, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 
 
@@ -45,6 +45,20 @@ class Command(IntEnum):
     DISABLE = 7
     LOAD = 8
     SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
+
+
+class Stage(IntEnum):
+    """Stages of one cycle (the value of a STAGE_ERROR event)."""
+
+    FEEDBACK = 1
+    ESTIMATE = 2
+    SUPERVISION = 3
+    COMMAND = 4
+    VERDICTS = 5
+    REFERENCE = 6
+    CONTROL = 7
+    LIMITS = 8
+    OUTPUT = 9
 
 
 class Flag(IntFlag):
@@ -63,8 +77,11 @@ class Flag(IntFlag):
 QUICK_STOP_REASONS = frozenset(int(r) for r in (
     Reason.FEEDBACK_LOST, Reason.EMCY_FAULT, Reason.DRIVE_FAULT, Reason.HEARTBEAT_LOST,
     Reason.BUS_OFF, Reason.TX_ERRORS, Reason.DK_RESIDUAL, Reason.DK_FAILURE, Reason.STALL,
-    Reason.ENABLE_TIMEOUT, Reason.DRIVE_DISABLED))
+    Reason.ENABLE_TIMEOUT, Reason.DRIVE_DISABLED, Reason.NON_FINITE, Reason.STAGE_ERROR))
 _ENABLED_STATES = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED, State.STOPPING))
+# drives enabled or on their way: a failed check stops them (also during a staged stop)
+_POWERED = frozenset(int(s) for s in (State.ENABLING, State.HOLDING, State.MOVING, State.PAUSED,
+                                      State.STOPPING, State.DISABLING))
 _HOLD_MOVE_PAUSE = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED))
 _FAULT = int(DriveState.FAULT)
 _FAULT_REACTION = int(DriveState.FAULT_REACTION_ACTIVE)
@@ -209,6 +226,8 @@ class Tick:
             self.predictive = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
         self.late_wake_ns = round(s.late_wake_s * 1e9)
         self.max_stall_cycles = max(self.safety.max_missed_feedback, round(s.max_stall_s / self.Ts))
+        self.window_mask = (1 << s.miss_window_cycles) - 1
+        self.max_window_misses = s.max_misses_in_window
         fc = cfg.velocity_filter_hz
         self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
         self.loaded: Any = None          # Trajectory waiting for START
@@ -233,6 +252,9 @@ class Tick:
         self.reason = Reason.NONE
         self.missed = 0
         self.missed_on_time = 0
+        self.miss_window = [0, 0, 0, 0]
+        self.verdict = 0
+        self.last_error = ""
         self.traj_t = 0.0
         self.traj_rate = 0.0
         self.traj_phase = 0
@@ -265,6 +287,8 @@ class Tick:
         self.reason = Reason(int(io.reason))
         self.missed = int(io.missed)
         self.missed_on_time = int(io.missed_on_time)
+        self.miss_window = [int(v) & self.window_mask for v in io.miss_window]
+        self.verdict = int(io.verdict)
         self.traj_t = float(io.traj_t)
         self.traj_rate = float(io.traj_rate)
         self.traj_phase = int(io.traj_phase)
@@ -300,7 +324,7 @@ class Tick:
         quick = int(reason) in QUICK_STOP_REASONS
         st = self.state
         if self.reason != Reason.NONE:
-            if quick and not self.quick and st in (State.STOPPING, State.DISABLING):
+            if quick and not self.quick and st in (State.STOPPING, State.DISABLING, State.ENABLING):
                 self.quick = True
                 self._event(Level.ERROR, EventCode.SAFE_STOP, 0, int(reason))
                 self._enter(State.DISABLING)
@@ -386,6 +410,8 @@ class Tick:
                                f"{self.safety.max_residual_counts}: encoder fault or wrong calibration")
             if safety.check_pose(self.safety, self.x):
                 return False, "estimated pose outside the workspace"
+            if self.verdict:
+                return False, f"a safety check fails: {REASON_TEXT[Reason(self.verdict)]}"
             self._enter(State.ENABLING)
             return True, "enabling"
         if cmd == Command.START:
@@ -461,7 +487,16 @@ class Tick:
 
     # -- the cycle ----------------------------------------------------------------------------
     def step(self, io: Any) -> None:
+        """One cycle. Whatever a stage raises ends in an orderly quick stop (zero torque, reason
+        STAGE_ERROR, logged), never in an exception out of the loop."""
         self.events.clear()
+        self._stage = Stage.FEEDBACK
+        try:
+            self._step(io)
+        except Exception as exc:  # noqa: BLE001 - any failure of a stage is a safe stop
+            self._stage_failed(io, exc)
+
+    def _step(self, io: Any) -> None:
         Ts = self.Ts
         dt = (io.t_ns - self.t_prev_ns) * 1e-9 if self.t_prev_ns is not None else Ts
         if dt <= 0.0:
@@ -473,22 +508,39 @@ class Tick:
         # feedback: measured where fresh, predicted from the last velocity where missing. A miss in
         # a cycle the loop woke late may be the process's own stall (design.md 4): it is bridged
         # like any miss but counts towards the stall limit, not the lost-frame limit.
+        # Per drive, the on-time misses of the last miss_window_cycles are bits of an integer: an
+        # intermittent loss (fresh one cycle in three) trips although no run of misses is long.
         q = io.q1M
+        mw = self.miss_window
+        window_over = False
         if all_fresh:
             self.missed = 0
             self.missed_on_time = 0
             q_used = q
+            if mw[0] or mw[1] or mw[2] or mw[3]:
+                m = self.window_mask
+                mw[0], mw[1], mw[2], mw[3] = (mw[0] << 1) & m, (mw[1] << 1) & m, (mw[2] << 1) & m, \
+                    (mw[3] << 1) & m
         else:
             # (u16 in the record: saturate, a drive can stay silent for hours in SAFE_STOPPED)
             self.missed = min(self.missed + 1, 65535)
-            if io.lateness_ns <= self.late_wake_ns:
+            on_time = io.lateness_ns <= self.late_wake_ns
+            if on_time:
                 self.missed_on_time = min(self.missed_on_time + 1, 65535)
+            m = self.window_mask
+            n_max = self.max_window_misses
+            for i in range(4):
+                w = ((mw[i] << 1) | (1 if on_time and not fresh[i] else 0)) & m
+                mw[i] = w
+                if w.bit_count() > n_max:
+                    window_over = True
             q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
             if self.missed == 1 or self.missed % 100 == 0:
                 node = next(i for i in range(4) if not fresh[i]) + 1
                 self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, self.missed)
 
         # estimate
+        self._stage = Stage.ESTIMATE
         dk_ok = True
         if not self.initialised:
             if all_fresh and self.startup_retry <= 0:
@@ -541,6 +593,7 @@ class Tick:
         self._residual_n = residual_n
 
         # supervision inputs -> faults (checked before commands so a fault wins)
+        self._stage = Stage.SUPERVISION
         flags = int(io.fault_flags)
         ds = io.drive_state
         reason = Reason.NONE
@@ -561,7 +614,7 @@ class Tick:
             if _FAULT in ds or _FAULT_REACTION in ds:
                 reason = Reason.DRIVE_FAULT
             elif (self.missed_on_time > self.safety.max_missed_feedback
-                  or self.missed > self.max_stall_cycles):
+                  or self.missed > self.max_stall_cycles or window_over):
                 reason = Reason.FEEDBACK_LOST
             elif self.initialised and not dk_ok:
                 reason = Reason.DK_FAILURE
@@ -570,13 +623,15 @@ class Tick:
             if not (reason == Reason.DRIVE_FAULT and self._resetting) and self.state != State.SAFE_STOPPED:
                 self._safe_stop(reason)
 
+        self._stage = Stage.COMMAND
         if io.command:
             self._command(io.command, io)
 
-        enabled = self.state in _ENABLED_STATES or (
-            self.state == State.DISABLING and not self.quick and self.state_cycles < self._hold_cycles())
-        if enabled and self.initialised and dk_ok and J1 is not None and all_fresh:
-            # checks that need a valid estimate, while the drives carry the platform
+        # Checks of the estimate run in every state; they act wherever the drives may be powered,
+        # also during a staged stop (a quick-stop reason then escalates it: _verdict).
+        self._stage = Stage.VERDICTS
+        verdict = 0
+        if self.initialised and dk_ok and J1 is not None and all_fresh:
             r = safety.check_residual(self.safety, residual_n)
             if not r:
                 r = safety.check_pose(self.safety, self.x)
@@ -585,16 +640,22 @@ class Tick:
                                               sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, qdot, self.xd)
-            if r and self.reason == Reason.NONE:
-                self._safe_stop(Reason(r))
-            elif (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
-                  or ds[3] != _OP_ENABLED):
+            if r:
+                verdict = r
+                if self.state in _POWERED:
+                    self._verdict(r)
+            enabled = self.state in _ENABLED_STATES or (
+                self.state == State.DISABLING and not self.quick and self.state_cycles < self._hold_cycles())
+            if enabled and (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
+                            or ds[3] != _OP_ENABLED):
                 self._safe_stop(Reason.DRIVE_DISABLED)
 
         # reference and state progression
+        self._stage = Stage.REFERENCE
         ref_x, ref_xd, ref_xdd = self._reference(io)
 
         # control
+        self._stage = Stage.CONTROL
         tau = [0.0, 0.0, 0.0, 0.0]
         wrench = [0.0, 0.0, 0.0]
         preload = 0.0
@@ -626,6 +687,14 @@ class Tick:
                     tau, preload, scale, saturated = d.tau, d.preload, d.scale, d.saturated
                     if scale != 1.0:
                         wrench = [w * scale for w in wrench]
+                t_sum = tau[0] + tau[1] + tau[2] + tau[3]
+                if t_sum - t_sum != 0.0:   # NaN or +-inf somewhere: never sent, never kept
+                    tau = [0.0, 0.0, 0.0, 0.0]
+                    wrench = [0.0, 0.0, 0.0]
+                    verdict = verdict or int(Reason.NON_FINITE)
+                    self._verdict(int(Reason.NON_FINITE))
+                    request = DriveRequest.QUICK_STOP
+                    control_on = False
             else:
                 request = DriveRequest.QUICK_STOP
         elif st == State.DISABLING:
@@ -639,6 +708,7 @@ class Tick:
             request = DriveRequest.DISABLE
 
         # limits on the output
+        self._stage = Stage.LIMITS
         if control_on and J1 is not None:
             self.sat_cycles = self.sat_cycles + 1 if saturated else 0
             r = 0
@@ -654,15 +724,24 @@ class Tick:
             elif st in (State.MOVING, State.HOLDING, State.PAUSED):
                 err = [ref_x[j] - self.x[j] for j in range(3)]
                 r = safety.check_following(self.safety, err)
-            if r and self.reason == Reason.NONE:
-                self._safe_stop(Reason(r))
+            if r:
+                verdict = verdict or r
+                self._verdict(r)
         else:
             self.sat_cycles = 0
 
         # drives confirmed off -> final state
         self._progress_disable(io)
 
-        # outputs
+        self._stage = Stage.OUTPUT
+        self.verdict = verdict
+        self._write(io, request, tau, q_used, qdot, residual, residual_n, ref_x, ref_xd, ref_xdd,
+                    wrench, preload, saturated, scale)
+
+    def _write(self, io: Any, request: int, tau: list[float], q_used: Any, qdot: list[float],
+               residual: list[float], residual_n: float, ref_x: list[float], ref_xd: list[float],
+               ref_xdd: list[float], wrench: list[float], preload: float, saturated: bool,
+               scale: float) -> None:
         io.state = int(self.state)
         io.reason = int(self.reason)
         io.request = int(request)
@@ -698,7 +777,43 @@ class Tick:
             self.state_cycles += 1
         io.state_cycles = self.state_cycles
         io.sat_cycles = self.sat_cycles
+        io.miss_window[:] = self.miss_window
+        io.verdict = self.verdict
         self.tau_prev = tau
+
+    def _verdict(self, r: int) -> None:
+        """A failed check: the safe stop for it, or, with a stop already under way, its escalation
+        to a quick stop (feedback no longer trusted) or at least an event when it first fails."""
+        if self.reason == Reason.NONE or (r in QUICK_STOP_REASONS and not self.quick):
+            self._safe_stop(Reason(r))
+        elif r != self.verdict:
+            self._event(Level.WARNING, EventCode.VERDICT, 0, r)
+
+    def _stage_failed(self, io: Any, exc: Exception) -> None:
+        """A stage raised: zero torque, quick stop with reason STAGE_ERROR (logged once per run of
+        failing cycles), outputs written from the state as it is."""
+        stage = int(self._stage)
+        self.last_error = f"{Stage(stage).name.lower()}: {type(exc).__name__}: {exc}"
+        if self.verdict != Reason.STAGE_ERROR:
+            self._event(Level.ERROR, EventCode.STAGE_ERROR, 0, stage)
+        self.verdict = int(Reason.STAGE_ERROR)
+        st = self.state
+        if st != State.SAFE_STOPPED and (st != State.IDLE or self.reason == Reason.NONE):
+            if self.reason == Reason.NONE or not self.quick:
+                self._safe_stop(Reason.STAGE_ERROR)
+        request = DriveRequest.DISABLE
+        if self.state == State.DISABLING:
+            request = DriveRequest.QUICK_STOP
+            self.quick = True
+        try:
+            self._progress_disable(io)
+        except Exception:  # noqa: BLE001 - the drive states are unusable: the timeout ends the stop
+            pass
+        self.sat_cycles = 0
+        hold = list(self.x_hold) if self._hold_valid() else list(_NAN3)
+        zero3 = [0.0, 0.0, 0.0]
+        self._write(io, request, [0.0] * 4, list(self.q_prev), list(self.qd_prev), [0.0] * 4, 0.0,
+                    hold, zero3, list(zero3), list(zero3), 0.0, False, 1.0)
 
     def _hold_cycles(self) -> int:
         return round(self.cfg.safety.hold_before_disable_s / self.Ts)
