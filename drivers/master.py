@@ -402,7 +402,7 @@ class DriveMaster:
 
     # --- the loop's side ------------------------------------------------------------------------
     def transport(self, barrier: Callable[[int], None] | None = None,
-                  bus: can.BusABC | None = None) -> CanTransport:
+                  bus: can.BusABC | None = None, **options: Any) -> CanTransport:
         """The loop's DriveTransport. canopen's Notifier is stopped first: from here on only the loop
         thread reads the bus. `bus` gives the loop its own bus object instead; the master's bus is
         then read by nobody (a python-can virtual bus queues every frame for it without bound, so
@@ -411,7 +411,7 @@ class DriveMaster:
             raise RuntimeError("transport() before a successful startup()")
         self._stop_notifier()
         self._transport = CanTransport(bus if bus is not None else self.bus, self.cfg, self.setups,
-                                       barrier=barrier)
+                                       barrier=barrier, **options)
         return self._transport
 
     def _stop_notifier(self) -> None:

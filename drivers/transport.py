@@ -5,13 +5,21 @@ Message objects for SYNC, heartbeat and RPDO1 (python-can copies or packs them o
 precomputed structs, frames dispatched by one dict lookup. Time is the loop's clock (`t_ns` of
 `start_cycle`), so supervision is deterministic under a fake clock in lockstep tests.
 
-Frames: a TPDO1 counts as fresh only if it arrives after this cycle's SYNC (frames still queued
-from before are drained before the SYNC is sent and counted as late). Anything that is not one of
-the configured nodes' EMCY / TPDO1 / TPDO2 / heartbeat / SDO response (other IDs, extended IDs,
-remote frames, wrong lengths) is ignored and counted in `foreign_frames`. With the CAN filters
-installed (bus.toml hardware_filters), SocketCAN drops other IDs in the kernel and still delivers
-error frames; python-can's software filtering (virtual bus) would drop error frames too, which
-only matters for tests that inject them.
+Frames: a TPDO1 counts as fresh only if it answers this cycle's SYNC. Frames still queued from
+before are drained before the SYNC is sent and counted as late. A frame read after the SYNC may
+still be older (a late answer to the previous SYNC, served by the bus after this one), so where the
+interface stamps frames in the host's clock (SocketCAN: the kernel's receive time; the virtual
+bus: the sender's) the stamp decides: a TPDO1 stamped before this SYNC was sent is late, one
+stamped a second or more after it (another time base, a clock step) cannot be attributed; neither
+is fresh (`late_frames`, `unattributed_frames`). Frames that arrive after the feedback deadline
+are drained before the next SYNC and are late by order. Interfaces with stamps in another time
+base (hardware clocks) fall back to the order of reception (`frame_clock=None`).
+
+Anything that is not one of the configured nodes' EMCY / TPDO1 / TPDO2 / heartbeat / SDO
+response (other IDs, extended IDs, remote frames, wrong lengths) is ignored and counted in
+`foreign_frames`. With the CAN filters installed (bus.toml hardware_filters), SocketCAN drops other
+IDs in the kernel and still delivers error frames; python-can's software filtering (virtual bus)
+would drop error frames too, which only matters for tests that inject them.
 
 Time bases: drive heartbeat timeout, controller heartbeat production and enable-step timeouts use
 the loop clock `t_ns`; a frame counts at the cycle in which it is read. The recovery after a
@@ -54,6 +62,11 @@ _ENABLE = int(DriveRequest.ENABLE)
 _FAULT_RESET = int(DriveRequest.FAULT_RESET)
 
 EMCY_HISTORY = 64
+# Interfaces whose frame timestamps are host wall-clock seconds (time.time): SocketCAN's kernel
+# receive stamps, the virtual bus's send stamps.
+HOST_STAMPED_INTERFACES = frozenset({"socketcan", "virtual"})
+STAMP_TOLERANCE_S = 1e-6
+UNATTRIBUTED_AFTER_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -81,7 +94,8 @@ class CanTransport:
     """
 
     def __init__(self, bus: can.BusABC, cfg: BusConfig, setups: Sequence[NodeSetup],
-                 barrier: Callable[[int], None] | None = None) -> None:
+                 barrier: Callable[[int], None] | None = None,
+                 frame_clock: Callable[[], float] | None | str = "auto") -> None:
         if len(setups) != 4:
             raise ValueError(f"expected four drives, got {len(setups)}")
         self.bus = bus
@@ -95,6 +109,13 @@ class CanTransport:
         self._recv = bus.recv
         self._send = bus.send
         self._monotonic_ns = time.monotonic_ns
+        # "now" in the time base of the frames' timestamps (s), None = attribute by order only
+        if frame_clock == "auto":
+            frame_clock = time.time if cfg.interface in HOST_STAMPED_INTERFACES else None
+        self._frame_clock: Callable[[], float] | None = frame_clock  # type: ignore[assignment]
+        self._sync_stamp = 0.0
+        # a stamp this far after its SYNC is another time base (or a clock step), not an answer
+        self._stamp_span = UNATTRIBUTED_AFTER_S
 
         self._sync_msg = _msg(c.COB_SYNC, 1)
         self._hb_msg = _msg(c.COB_HEARTBEAT + cfg.controller_id, 1)
@@ -167,6 +188,7 @@ class CanTransport:
         self.error_classes = [0] * 10     # per CAN_ERR_* bit 0..9
         self.foreign_frames = 0
         self.late_frames = 0              # TPDO1 of an earlier SYNC
+        self.unattributed_frames = 0      # TPDO1 stamped too far after this SYNC (clock base, jump)
         self.tx_errors = 0
         self.last_tx_error = ""
         # controlword sequencing
@@ -203,6 +225,9 @@ class CanTransport:
         counter = c.next_sync_counter(self.sync_counter, self.cfg.sync_counter_overflow)
         self.sync_counter = counter
         self._sync_msg.data[0] = counter
+        if self._frame_clock is not None:
+            # before the send: an answer is stamped after it (vcan: in the send itself)
+            self._sync_stamp = self._frame_clock() - STAMP_TOLERANCE_S
         self._tx(self._sync_msg)
         self.syncs_sent += 1
         if t_ns - self._last_hb_sent >= self._hb_period_ns:
@@ -347,6 +372,14 @@ class CanTransport:
             if not self._in_cycle:
                 self.late_frames += 1
                 return
+            if self._frame_clock is not None:
+                age = msg.timestamp - self._sync_stamp
+                if age < 0.0:
+                    self.late_frames += 1
+                    return
+                if age >= self._stamp_span:
+                    self.unattributed_frames += 1
+                    return
             sw, pos, tq = self._tpdo1_unpack(data)
             self.statusword[i] = sw
             self.state[i] = self._drive_state(sw)

@@ -150,7 +150,12 @@ class System:
 
                 def barrier(k: int) -> None:
                     emu.pump(k, 0.05)
-            transport = self.master.transport(barrier=barrier)
+            options: dict[str, Any] = {}
+            if self.lockstep:
+                # the emulator stamps its frames on the fake clock: attribute them on it too
+                clock = self.clock
+                options["frame_clock"] = lambda: clock.now_ns() * 1e-9
+            transport = self.master.transport(barrier=barrier, **options)
             self.transport = self.wrap_transport(transport) if self.wrap_transport else transport
             self.tick = Tick(app.robot, self.controller_config)
             if self.record:
@@ -186,7 +191,8 @@ class System:
         cfg = EmulatorConfig.from_dict(self.emulator_config, str(self.app.directory / "emulator.toml"))
         self.emulator = Emulator.from_config(
             self.app.robot, cfg, lambda: can.Bus(interface="virtual", channel=channel),
-            clock=self.clock.now_ns if self.lockstep else None)
+            clock=self.clock.now_ns if self.lockstep else None,
+            tx_stamps="clock" if self.lockstep else None)
         self.emulator.start()
 
     def _start_recorder(self) -> None:

@@ -30,6 +30,15 @@ window, the event timer and the heartbeats. How a received frame is stamped (`rx
   in lockstep.
 An injected clock that is real time (e.g. the controller's monotonic clock object) is declared with
 `realtime=True`: the thread then sleeps exactly until the next timer and stamps frames with "clock".
+
+How a sent frame is stamped (`tx_stamps`): every frame carries the time the drive sends it, also a
+delayed TPDO served later (by the thread's timer or a `pump`), so a receiver can attribute it to
+its SYNC the way it would with SocketCAN's kernel timestamps:
+- "wall" (the default in real time): wall-clock seconds, python-can's time base (virtual buses
+  get `preserve_timestamps`; over SocketCAN the kernel stamps the frame when it really leaves).
+- "clock": the injected clock's own base (ns / 1e9), for lockstep with a fake clock; the
+  controller's transport must then read the same clock (`CanTransport(frame_clock=...)`).
+- "bus" (the default with an injected clock): whatever the bus stamps at send.
 """
 
 from __future__ import annotations
@@ -110,7 +119,7 @@ class Emulator:
                  faults: Iterable[FaultSpec] | None = None, truth: str | Path | None = None,
                  mechanism_factory: Callable[..., Any] | None = None,
                  rx_time: str | None = None, poll_s: float | None = None, realtime: bool | None = None,
-                 history: int = 20000, bus_cfg: Any = None) -> None:
+                 history: int = 20000, bus_cfg: Any = None, tx_stamps: str | None = None) -> None:
         if cfg is None:
             cfg = EmulatorConfig()
         elif isinstance(cfg, Mapping):
@@ -128,6 +137,11 @@ class Emulator:
         if rx_time not in ("clock", "timestamp", "lockstep"):
             raise ValueError(f"rx_time must be clock, timestamp or lockstep, got {rx_time!r}")
         self.rx_time = rx_time
+        tx_stamps = tx_stamps or ("wall" if self._realtime else "bus")
+        if tx_stamps not in ("wall", "clock", "bus"):
+            raise ValueError(f"tx_stamps must be wall, clock or bus, got {tx_stamps!r}")
+        self.tx_stamps = tx_stamps
+        self._stamp_t = 0              # emulator clock (ns) at which the frame being sent leaves
         specs = list(cfg.faults) + list(faults or ())
         self.faults = FaultScript(specs, cfg.node_ids)
         self._truth_path = truth
@@ -204,6 +218,9 @@ class Emulator:
         if self._truth_path is not None:
             self._truth = TruthWriter(self._truth_path)
         self._bus = self._bus_factory()
+        if self.tx_stamps != "bus" and hasattr(self._bus, "preserve_timestamps"):
+            self._bus.preserve_timestamps = True   # python-can virtual bus: keep the drive's stamp
+        self._wall_to_clock = self._now() - time.time_ns()
         self._set_pose(0)
         self._thread = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
         self._thread.start()
@@ -323,6 +340,7 @@ class Emulator:
             self.frames_rx += 1
             if self.rx_time == "timestamp":
                 t = int(round(msg.timestamp * 1e9))
+            self._stamp_t = t
             k = self._sync_rx
             self._dispatch(msg, t)
             self._notify_rx()
@@ -395,6 +413,7 @@ class Emulator:
         to it first, as a drive on the bus would have seen them."""
         t = int(msg.timestamp * 1e9) + self._wall_to_clock
         self._poll(t)
+        self._stamp_t = t
         self.frames_rx += 1
         self._dispatch(msg, t)
         self._notify_rx()
@@ -413,8 +432,10 @@ class Emulator:
             ready = [p for p in self._pending if p[0] <= t]
             if ready:
                 self._pending = [p for p in self._pending if p[0] > t]
-                for _, cob, data in sorted(ready, key=lambda p: p[0]):
+                for due, cob, data in sorted(ready, key=lambda p: p[0]):
+                    self._stamp_t = due    # sent when the drive sends it, not when served
                     self._send(cob, data)
+        self._stamp_t = t
         for d in self.drives:
             d.poll(t)
 
@@ -425,8 +446,14 @@ class Emulator:
         bus = self._bus
         if bus is None:
             return
+        msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False)
+        mode = self.tx_stamps
+        if mode == "wall":
+            msg.timestamp = (self._stamp_t - self._wall_to_clock) * 1e-9
+        elif mode == "clock":
+            msg.timestamp = self._stamp_t * 1e-9
         try:
-            bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+            bus.send(msg)
             self.frames_tx += 1
         except can.CanError:
             self.tx_errors += 1
@@ -510,6 +537,7 @@ class Emulator:
             if accepted[i]:
                 for due, out_cob, payload in d.sync_transmit(k, t):
                     if due <= t:
+                        self._stamp_t = t
                         send(out_cob, payload)
                     else:
                         self._pending.append((due, out_cob, payload))
