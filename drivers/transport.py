@@ -261,7 +261,8 @@ class CanTransport:
                 if msg is None:
                     break
                 handle(msg)
-        self._drain(64)
+        # everything queued, also a backlog from start-up (frames of this SYNC may sit behind it)
+        self._drain(1024)
         self._supervise()
         self._fill(fb)
 
