@@ -259,6 +259,11 @@ class Emulator:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def add_faults(self, specs: Iterable[FaultSpec]) -> None:
+        """Schedule more faults while running (cycles are SYNCs since start, as in the script):
+        tests place a fault relative to a moment they reach, e.g. from the loop's own thread."""
+        self.faults.extend(specs, self.cfg.node_ids)
+
     # -- barrier and ground truth ------------------------------------------------------------------
     @property
     def sync_count(self) -> int:

@@ -167,6 +167,12 @@ class FaultScript:
                                   f"{list(node_ids)}", "faults")
         self.silent = False
 
+    def extend(self, specs: Iterable[FaultSpec], node_ids: Sequence[int]) -> None:
+        """Schedule more faults (checked like the initial ones); one rebinding, so the emulator
+        thread sees the old list or the new one, never a half-built one."""
+        more = FaultScript(specs, node_ids).specs
+        self.specs = self.specs + more
+
     def finished(self, k: int) -> bool:
         """True when no fault acts at SYNC k or later."""
         return all(s.end is not None and s.end <= k for s in self.specs)

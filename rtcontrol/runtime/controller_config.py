@@ -47,6 +47,7 @@ class ControllerConfig:
     safety: SafetyConfig
     move_speed: float = 0.05          # m/s for the planned move-to-start
     move_rate: float = 0.2            # rad/s
+    velocity_observer_hz: float = 0.0  # 0 = velocity from differenced counts (or the low-pass)
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @staticmethod
@@ -63,6 +64,12 @@ class ControllerConfig:
         vf = est.number("velocity_filter_hz", 0.0, nonnegative=True)
         if vf > 0.0 and vf >= 0.5 / period:
             raise est.error("velocity_filter_hz", f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        vo = est.number("velocity_observer_hz", 0.0, nonnegative=True)
+        if vo > 0.0 and vo >= 0.5 / period:
+            raise est.error("velocity_observer_hz",
+                            f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        if vo > 0.0 and vf > 0.0:
+            raise est.error("velocity_observer_hz", "use either the observer or velocity_filter_hz, not both")
         ctl = root.table("controller")
         kind = ctl.string("type", "p", choices=CONTROLLERS)
         p = ctl.table("p")
@@ -109,5 +116,6 @@ class ControllerConfig:
             ),
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),
+            velocity_observer_hz=vo,
             raw=dict(data),
         )

@@ -51,10 +51,10 @@ _CHANNEL_FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "/drives": ("Drives", ("counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                            "statusword", "controlword", "fresh", "drive_state")),
     "/estimate": ("Estimate", ("x_est", "xd_est", "residual", "residual_n", "dk_iterations",
-                               "dk_error", "q_used")),
+                               "dk_error", "q_used", "x_obs")),
     "/reference": ("Reference", ("traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
                                  "x_hold")),
-    "/control": ("Control", ("err", "wrench", "preload", "saturated", "scale")),
+    "/control": ("Control", ("err", "wrench", "preload", "saturated", "scale", "wrench_prev")),
     "/truth": ("Truth", ("x_true",)),
 }
 
@@ -114,6 +114,8 @@ _FIELD_DOC = {
     "shutdown": "1 once a shutdown was requested",
     "miss_window": "per drive, bit j set: an on-time TPDO1 miss j cycles ago (intermittent loss window)",
     "verdict": "safety check failing this cycle (reason code, 0 = none), also during a stop",
+    "x_obs": "velocity observer's pose state (m, m, rad); the estimate itself when none runs",
+    "wrench_prev": "wrench commanded the cycle before this one (N, N, N m)",
 }
 
 

@@ -80,6 +80,8 @@ RECORD_DTYPE = np.dtype([
     ("shutdown", "u1"),           # a shutdown was requested
     ("miss_window", "<u8", (4,)), # per drive: bit j set = on-time miss j cycles ago (intermittent loss)
     ("verdict", "<u2"),           # the check failing this cycle (Reason), 0 = none; also during a stop
+    ("x_obs", "<f8", (3,)),       # velocity observer: its pose state (m, m, rad)
+    ("wrench_prev", "<f8", (3,)), # the wrench commanded the cycle before (acts until the next SYNC)
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -100,7 +102,7 @@ OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
                  "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time", "q_used",
                  "initialised", "resetting", "startup_retry", "quick", "shutdown", "miss_window",
-                 "verdict")
+                 "verdict", "x_obs", "wrench_prev")
 
 
 def _build_io_class() -> tuple[Any, struct.Struct, Any, Any]:

@@ -29,6 +29,7 @@ from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
+from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, EventCode, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
@@ -230,6 +231,12 @@ class Tick:
         self.max_window_misses = s.max_misses_in_window
         fc = cfg.velocity_filter_hz
         self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
+        self.observer: VelocityObserver | None = None
+        if cfg.velocity_observer_hz > 0.0:
+            import numpy as np  # noqa: PLC0415
+
+            minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
+            self.observer = VelocityObserver(self.Ts, cfg.velocity_observer_hz, minv)
         self.loaded: Any = None          # Trajectory waiting for START
         self.active: Any = None          # trajectory being followed (phase 2)
         self.move: Any = None            # planned move-to-start (phase 1)
@@ -248,6 +255,9 @@ class Tick:
         self.x = list(_NAN3)
         self.xd = [0.0, 0.0, 0.0]
         self.tau_prev = [0.0] * 4
+        self.x_obs = list(_NAN3)
+        self.wrench_last = [0.0, 0.0, 0.0]
+        self.wrench_prev = [0.0, 0.0, 0.0]
         self.state = State.IDLE
         self.reason = Reason.NONE
         self.missed = 0
@@ -283,6 +293,9 @@ class Tick:
         if self.initialised:
             _restore_estimator(self.estimator, self.x, self.q_prev)
         self.tau_prev = list(io.tau_cmd)
+        self.x_obs = list(io.x_obs)
+        self.wrench_last = list(io.wrench)
+        self.wrench_prev = list(io.wrench_prev)
         self.state = State(int(io.state))
         self.reason = Reason(int(io.reason))
         self.missed = int(io.missed)
@@ -561,7 +574,11 @@ class Tick:
                 if dt != Ts:
                     xd_raw = [v * (Ts / dt) for v in xd_raw]
                 a = self.vel_alpha
-                if a == 1.0:
+                obs = self.observer
+                if obs is not None:
+                    # the wrench commanded two cycles ago acted from the last SYNC to this one
+                    self.x_obs, self.xd = obs.step(self.x_obs, self.xd, self.x, self.wrench_prev, dt)
+                elif a == 1.0:
                     self.xd = list(xd_raw)
                 else:
                     self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
@@ -779,6 +796,12 @@ class Tick:
         io.sat_cycles = self.sat_cycles
         io.miss_window[:] = self.miss_window
         io.verdict = self.verdict
+        self.wrench_prev = self.wrench_last
+        self.wrench_last = wrench
+        if self.observer is None:
+            self.x_obs = self.x
+        io.x_obs[:] = self.x_obs
+        io.wrench_prev[:] = self.wrench_prev
         self.tau_prev = tau
 
     def _verdict(self, r: int) -> None:
@@ -825,6 +848,7 @@ class Tick:
         if res.ok and res.x is not None:
             self.x = [float(v) for v in res.x]
             self.xd = [0.0, 0.0, 0.0]
+            self.x_obs = list(self.x)
             _restore_estimator(self.estimator, self.x, list(q))
             self.initialised = True
             self.x_hold = list(self.x)
