@@ -139,9 +139,14 @@ class System:
             barrier = None
             emu = self.emulator
             if self.lockstep:
+                deadline = app.bus.feedback_deadline_ns
+                lock_clock = self.clock
+
                 def barrier(k: int) -> None:
                     if not emu.wait_answered(k, 10.0):
                         raise RuntimeError(f"emulator did not answer SYNC {k} within 10 s")
+                    # answers the drives send before the feedback deadline arrive in this cycle
+                    emu.serve_due(lock_clock.now_ns() + deadline)
             elif emu is not None:
                 # Real time with the emulator in this process: it answers each SYNC inside the
                 # loop thread (its thread would trade the interpreter lock with the loop on every

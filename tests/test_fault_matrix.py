@@ -59,7 +59,7 @@ sweep_deg = 180.0
 psi = 0.0
 v_end = 0.0
 """
-MOVING_AT = 400      # cycles after START: on the line at full speed (0.15 m/s)
+MOVING_AT = 260      # cycles after START: on the line, above 0.1 m/s
 HOLDING_AT = 60      # cycles after HOLDING was reached
 HORIZON = 120        # cycles observed after the fault's first cycle
 
@@ -78,9 +78,9 @@ CASES = {
     "heartbeat_stop": ([("heartbeat_stop", 1, 0, {})], Reason.HEARTBEAT_LOST, Reason.HEARTBEAT_LOST, HB),
     "bus_silence": ([("bus_silence", 0, 0, {"cycles": 10})],
                     Reason.FEEDBACK_LOST, Reason.FEEDBACK_LOST, MISS),
-    # derating to 0.5 N m: holding needs far less; the fast move needs more, the platform lags
-    # and the following error stops it
-    "torque_limit": ([("torque_limit", 2, 0, {"cycles": 80, "permille": 100})], None, "any", HORIZON),
+    # derating to 0.5 N m: holding needs far less; moving, the others carry the rest of the
+    # wrench and the following error stays inside its limit (nothing to stop for)
+    "torque_limit": ([("torque_limit", 2, 0, {"cycles": 80, "permille": 100})], None, None, 0),
     # pairs on different drives
     "drop_during_late": ([("tpdo_drop", 1, 0, {"cycles": 2}), ("late_response", 3, 1, {"cycles": 2,
                                                                                        "delay_us": 1500})],
@@ -168,7 +168,7 @@ def test_fault_in_state(tmp_path, case, moving):
     state_before = recs["state"][i0 - 1]
     assert state_before == (State.MOVING if moving else State.HOLDING)
     if moving:   # at speed when the fault comes
-        assert np.hypot(*recs["xd_ref"][i0][:2]) > 0.1
+        assert np.hypot(*recs["xd_ref"][i0 - 1][:2]) > 0.1
 
     stopped = np.flatnonzero((recs["reason"] != 0) & (recs["reason"] != Reason.SIGNAL))
     if expected is None:

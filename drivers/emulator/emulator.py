@@ -172,6 +172,7 @@ class Emulator:
         self._dead = False
         self.error: BaseException | None = None
         self._pending: list[tuple[int, int, bytes]] = []
+        self._pending_lock = threading.Lock()   # serve_due runs in the caller's thread
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
         self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
@@ -434,15 +435,26 @@ class Emulator:
 
     def _poll(self, t: int) -> None:
         if self._pending:
+            self._send_due(t)
+        self._stamp_t = t
+        for d in self.drives:
+            d.poll(t)
+
+    def _send_due(self, t: int) -> None:
+        with self._pending_lock:
             ready = [p for p in self._pending if p[0] <= t]
             if ready:
                 self._pending = [p for p in self._pending if p[0] > t]
                 for due, cob, data in sorted(ready, key=lambda p: p[0]):
                     self._stamp_t = due    # sent when the drive sends it, not when served
                     self._send(cob, data)
-        self._stamp_t = t
-        for d in self.drives:
-            d.poll(t)
+
+    def serve_due(self, t_ns: int) -> None:
+        """Lockstep: send the delayed frames due by t_ns (emulator clock) now, stamped with their
+        own time. With a fake clock frozen at the SYNC, an answer the drive sends before the
+        controller's feedback deadline would otherwise only leave after the next SYNC."""
+        if self._pending:
+            self._send_due(t_ns)
 
     def _send(self, cob: int, data: bytes) -> None:
         if self.faults.silent:
@@ -545,7 +557,8 @@ class Emulator:
                         self._stamp_t = t
                         send(out_cob, payload)
                     else:
-                        self._pending.append((due, out_cob, payload))
+                        with self._pending_lock:
+                            self._pending.append((due, out_cob, payload))
         for i, d in enumerate(drives):
             if accepted[i]:
                 d.sync_latch()

@@ -48,6 +48,12 @@ class ControllerConfig:
     move_speed: float = 0.05          # m/s for the planned move-to-start
     move_rate: float = 0.2            # rad/s
     velocity_observer_hz: float = 0.0  # 0 = velocity from differenced counts (or the low-pass)
+    controller_observer_hz: dict[str, float] = field(default_factory=dict)  # per controller type
+
+    @property
+    def observer_hz(self) -> float:
+        """Bandwidth of the velocity observer for the controller in use (0 = none)."""
+        return self.velocity_observer_hz or self.controller_observer_hz.get(self.controller, 0.0)
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @staticmethod
@@ -75,6 +81,13 @@ class ControllerConfig:
         p = ctl.table("p")
         pd = ctl.table("pd_ff")
         predictive = dict(ctl.raw("predictive", {}))
+        # the observer per controller ([controller.p] / [controller.pd_ff]) unless [estimator] sets it
+        p_obs = p.number("velocity_observer_hz", 0.0, nonnegative=True)
+        pd_obs = pd.number("velocity_observer_hz", 0.0, nonnegative=True)
+        for table, value in ((p, p_obs), (pd, pd_obs)):
+            if value >= 0.5 / period:
+                raise table.error("velocity_observer_hz",
+                                  f"must be below the Nyquist frequency {0.5 / period:g} Hz")
         dist = root.table("distribution")
         s = root.table("safety")
         move = root.table("move_to_start", {})
@@ -117,5 +130,6 @@ class ControllerConfig:
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),
             velocity_observer_hz=vo,
+            controller_observer_hz={"p": p_obs, "pd_ff": pd_obs},
             raw=dict(data),
         )

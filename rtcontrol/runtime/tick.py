@@ -232,11 +232,11 @@ class Tick:
         fc = cfg.velocity_filter_hz
         self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
         self.observer: VelocityObserver | None = None
-        if cfg.velocity_observer_hz > 0.0:
+        if cfg.observer_hz > 0.0 and cfg.velocity_filter_hz == 0.0:
             import numpy as np  # noqa: PLC0415
 
             minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
-            self.observer = VelocityObserver(self.Ts, cfg.velocity_observer_hz, minv)
+            self.observer = VelocityObserver(self.Ts, cfg.observer_hz, minv)
         self.loaded: Any = None          # Trajectory waiting for START
         self.active: Any = None          # trajectory being followed (phase 2)
         self.move: Any = None            # planned move-to-start (phase 1)
@@ -574,10 +574,8 @@ class Tick:
                 if dt != Ts:
                     xd_raw = [v * (Ts / dt) for v in xd_raw]
                 a = self.vel_alpha
-                obs = self.observer
-                if obs is not None:
-                    # the wrench commanded two cycles ago acted from the last SYNC to this one
-                    self.x_obs, self.xd = obs.step(self.x_obs, self.xd, self.x, self.wrench_prev, dt)
+                if self.observer is not None:
+                    pass   # updated below, once J1 at the estimate is known
                 elif a == 1.0:
                     self.xd = list(xd_raw)
                 else:
@@ -601,6 +599,8 @@ class Tick:
                 n = n_null = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
+                if self.observer is not None:
+                    self._observe(J1, dt)
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
                 J1 = None
@@ -837,6 +837,18 @@ class Tick:
         zero3 = [0.0, 0.0, 0.0]
         self._write(io, request, [0.0] * 4, list(self.q_prev), list(self.qd_prev), [0.0] * 4, 0.0,
                     hold, zero3, list(zero3), list(zero3), 0.0, False, 1.0)
+
+    def _observe(self, J1: list[list[float]], dt: float) -> None:
+        """Velocity observer step: the wrench commanded two cycles ago acted from the last SYNC to
+        this one, less the model's joint friction at the observed velocity."""
+        v = self.xd
+        qd = [J1[i][0] * v[0] + J1[i][1] * v[1] + J1[i][2] * v[2] for i in range(4)]
+        tf = self.dyn.friction_scalar(qd)
+        w = self.wrench_prev
+        f = [w[j] - (J1[0][j] * tf[0] + J1[1][j] * tf[1] + J1[2][j] * tf[2] + J1[3][j] * tf[3])
+             for j in range(3)]
+        x_obs = self.x_obs if self.x_obs[0] == self.x_obs[0] else self.x
+        self.x_obs, self.xd = self.observer.step(x_obs, v, self.x, f, dt)  # type: ignore[union-attr]
 
     def _hold_cycles(self) -> int:
         return round(self.cfg.safety.hold_before_disable_s / self.Ts)
