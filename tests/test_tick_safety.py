@@ -307,3 +307,69 @@ def test_exception_in_any_stage_is_an_orderly_quick_stop(where):
     assert recs["state"][-1] == State.SAFE_STOPPED
     assert recs["reason"][j] == Reason["STAGE_ERROR"]
     assert np.isfinite(recs["tau_cmd"]).all()
+
+
+# -- rest chatter of the PD + feedforward controller with its velocity observer ----------------------
+
+def _pd_ff_cfg():
+    from dataclasses import replace
+    return replace(APP.controller, controller="pd_ff")
+
+
+def test_pd_ff_rest_torque_chatter_stays_below_a_one_count_dither():
+    """After a move, holding still: the torque's standard deviation per drive stays below the
+    torque a one-count dither of every encoder (worst sign pattern) produces through the
+    controller: stiffness on the pose step, damping on the observer's velocity step (at most
+    beta / Ts times the pose step), the delay compensation on that velocity."""
+    from rtcontrol.core.dynamics import Dynamics
+    from rtcontrol.core.kinematics import Kinematics
+    from rtcontrol.core.trajectory import plan_point_to_point
+
+    cfg = _pd_ff_cfg()
+    assert cfg.observer_hz > 0.0
+    home = list(APP.robot.home)
+    goal = [home[0] + 0.02, home[1] + 0.01, home[2] + 0.02]
+    traj = plan_point_to_point(home, goal, TS, 0.1, 0.5)
+    n_move = round(traj.duration / TS)
+    hold = 1200
+    tick, recs, _, _ = simulate(20 + n_move + hold, {3: Command.ENABLE, 10: Command.LOAD, 12: Command.START},
+                                traj=traj, cfg=cfg)
+    rest = recs[-(hold - 200):]
+    assert np.all(rest["state"] == State.HOLDING) and np.all(rest["reason"] == 0)
+    std = rest["tau_cmd"].std(axis=0)
+
+    kin = Kinematics(APP.robot)
+    x = rest["x_est"][-1]
+    J = np.array(kin.jacobian(*x))
+    P = np.linalg.pinv(J)                       # pose step of a joint step
+    Mx = Dynamics(APP.robot, kin).mass_matrix(list(x))
+    lam = math.exp(-2 * math.pi * cfg.observer_hz * TS)
+    beta = (1 - lam) ** 2
+    kp, kd = cfg.pd_ff.kp, cfg.pd_ff.kd
+    worst = np.zeros(4)
+    for signs in np.array(np.meshgrid(*[[-1, 1]] * 4)).T.reshape(-1, 4):
+        dx = P @ (signs * RAD_PER_COUNT)
+        dv = beta / TS * dx
+        F = Mx @ (kp * (dx + dv * TS) + kd * dv)
+        tau = J @ np.linalg.solve(J.T @ J, F)   # minimum-norm distribution
+        worst = np.maximum(worst, np.abs(tau))
+    assert np.all(std <= worst), (std, worst)
+
+
+def test_observer_state_survives_a_restore():
+    from rtcontrol.core.trajectory import plan_point_to_point
+
+    cfg = _pd_ff_cfg()
+    home = list(APP.robot.home)
+    traj = plan_point_to_point(home, [home[0] + 0.02, home[1], home[2]], TS, 0.1, 0.5)
+    script = {3: Command.ENABLE, 10: Command.LOAD, 12: Command.START}
+    _, recs, _, _ = simulate(300, script, traj=traj, cfg=cfg)
+    start = 100
+    tick = Tick(APP.robot, cfg)
+    tick.rerun_trajectory = traj
+    tick.loaded = traj
+    tick.restore(recs[start - 1])
+    for rec in recs[start:]:
+        out = io_to_record(tick.rerun_step(rec))
+        for f in OUTPUT_FIELDS:
+            assert np.array_equal(np.asarray(out[f]), np.asarray(rec[f]), equal_nan=True), (f, rec["cycle"])
