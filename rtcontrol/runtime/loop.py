@@ -231,7 +231,8 @@ class Loop:
             "loaded": self.tick.loaded is not None, "rt": self.rt_report.summary(),
             "frames": {"foreign_frames": self.fb.foreign_frames, "error_frames": self.fb.error_frames,
                        "emcy_count": self.fb.emcy_count, "tx_errors": self.fb.tx_errors,
-                       "late_frames": getattr(self.transport, "late_frames", None)},
+                       "late_frames": getattr(self.transport, "late_frames", None),
+                       "unattributed_frames": getattr(self.transport, "unattributed_frames", None)},
         }
 
     # -- the loop thread ----------------------------------------------------------------------
