@@ -147,9 +147,14 @@ class System:
             barrier = None
             emu = self.emulator
             if self.lockstep:
+                deadline = app.bus.feedback_deadline_ns
+                lock_clock = self.clock
+
                 def barrier(k: int) -> None:
                     if not emu.wait_answered(k, 10.0):
                         raise RuntimeError(f"emulator did not answer SYNC {k} within 10 s")
+                    # answers the drives send before the feedback deadline arrive in this cycle
+                    emu.serve_due(lock_clock.now_ns() + deadline)
             elif emu is not None:
                 # Real time with the emulator in this process: it answers each SYNC inside the
                 # loop thread (its thread would trade the interpreter lock with the loop on every
@@ -158,7 +163,12 @@ class System:
 
                 def barrier(k: int) -> None:
                     emu.pump(k, 0.05)
-            transport = self.master.transport(barrier=barrier)
+            options: dict[str, Any] = {}
+            if self.lockstep:
+                # the emulator stamps its frames on the fake clock: attribute them on it too
+                clock = self.clock
+                options["frame_clock"] = lambda: clock.now_ns() * 1e-9
+            transport = self.master.transport(barrier=barrier, **options)
             self.transport = self.wrap_transport(transport) if self.wrap_transport else transport
             self.tick = Tick(app.robot, self.controller_config)
             if self.record:
@@ -194,7 +204,8 @@ class System:
         cfg = EmulatorConfig.from_dict(self.emulator_config, str(self.app.directory / "emulator.toml"))
         self.emulator = Emulator.from_config(
             self.app.robot, cfg, lambda: can.Bus(interface="virtual", channel=channel),
-            clock=self.clock.now_ns if self.lockstep else None)
+            clock=self.clock.now_ns if self.lockstep else None,
+            tx_stamps="clock" if self.lockstep else None)
         self.emulator.start()
 
     def _start_recorder(self) -> None:
