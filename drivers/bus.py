@@ -7,6 +7,7 @@ reported (ENOBUFS on a short queue is counted by the transport).
 
 from __future__ import annotations
 
+import logging
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,11 +51,61 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
     if cfg.interface not in ("virtual", "socketcan"):
         kwargs["bitrate"] = cfg.bitrate
     kwargs.update(extra)
+    where = f"interface={cfg.interface!r} channel={cfg.channel!r}"
+    notes = _CanLogNotes()
     try:
-        bus = can.Bus(**kwargs)  # type: ignore[arg-type]
-    except (can.CanError, OSError, ValueError) as exc:
-        raise BusError(f"cannot open CAN bus interface={cfg.interface!r} "
-                       f"channel={cfg.channel!r}: {exc}") from None
+        with notes:
+            bus = can.Bus(**kwargs)  # type: ignore[arg-type]
+    except Exception as exc:  # noqa: BLE001 - a missing vendor library fails in any way (NameError)
+        raise BusError(f"cannot open CAN bus {where}: {_why(exc)}{notes.text()}") from None
+    try:
+        info = _configure(bus, cfg)
+    except Exception as exc:  # noqa: BLE001
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001, S110 - the open failed already; that is the message
+            pass
+        raise BusError(f"cannot set up CAN bus {where}: {_why(exc)}") from None
+    return bus, info
+
+
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    if isinstance(exc, (NameError, AttributeError, ImportError, TypeError)):
+        # python-can's interface module broke on a missing vendor library or a bad argument
+        return f"{type(exc).__name__}: {text} (is the interface's vendor library installed?)"
+    return text or type(exc).__name__
+
+
+class _CanLogNotes(logging.Handler):
+    """Collects what python-can logs while an interface loads (e.g. "Kvaser canlib is
+    unavailable."), so it becomes part of the one error line instead of lines of its own."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.messages: list[str] = []
+        self._logger = logging.getLogger("can")
+        self._propagate = True
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.levelno >= logging.WARNING:
+            self.messages.append(" ".join(record.getMessage().split()))
+
+    def __enter__(self) -> _CanLogNotes:
+        self._propagate = self._logger.propagate
+        self._logger.addHandler(self)
+        self._logger.propagate = False
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._logger.removeHandler(self)
+        self._logger.propagate = self._propagate
+
+    def text(self) -> str:
+        return f" (python-can: {'; '.join(self.messages)})" if self.messages else ""
+
+
+def _configure(bus: can.BusABC, cfg: BusConfig) -> BusInfo:
     info = BusInfo(cfg.interface, cfg.channel)
     warnings: list[str] = []
     sock = getattr(bus, "socket", None)
@@ -75,7 +126,7 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
                 f"{cfg.channel}: txqueuelen {info.txqueuelen} < {cfg.min_txqueuelen}; raise it "
                 f"(ip link set {cfg.channel} txqueuelen {cfg.min_txqueuelen}) or expect ENOBUFS")
     info.warnings = tuple(warnings)
-    return bus, info
+    return info
 
 
 def set_receive_buffer(sock: socket.socket, size: int) -> tuple[bool, int]:

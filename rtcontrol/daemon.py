@@ -59,6 +59,7 @@ EXIT_TEXT = {
 }
 
 OPERATOR_COMMANDS = ("enable", "start", "pause", "resume", "stop", "reset", "disable")
+STATUS_MAX_AGE_S = 0.05
 MAX_DEBUG_STALL_S = 60.0
 
 
@@ -121,6 +122,7 @@ class Daemon:
         self.watchdog_pings = 0
         self.started_monotonic = time.monotonic()
         self._last_status = ""
+        self._status_cache: tuple[float, str] | None = None
 
     # -- signals -----------------------------------------------------------------------------------
 
@@ -160,7 +162,8 @@ class Daemon:
         self.socket_mode = service.socket_mode
 
     def _bind_socket(self) -> None:
-        self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode)
+        self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode,
+                                    payload_handler=self.handle_payload)
         try:
             self.server.bind()
         except ControlSocketError as exc:
@@ -219,6 +222,17 @@ class Daemon:
             out["log_file"] = recorder.current_file()
         return out
 
+    def _status_reply(self) -> str:
+        """The status reply, rebuilt at most every STATUS_MAX_AGE_S: a flood of requests costs
+        the socket thread a copy, not a walk over the loop's state each."""
+        now = time.monotonic()
+        cached = self._status_cache
+        if cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
+            return cached[1]
+        text = "ok " + json.dumps(self.status(), separators=(",", ":"))
+        self._status_cache = (now, text)
+        return text
+
     def status_line(self) -> str:
         """The STATUS= text for systemd: short, one line."""
         if self.loop is None:
@@ -241,11 +255,12 @@ class Daemon:
     def handle_command(self, command: str, argument: str) -> str:
         if command == "help":
             extra = " debug-stall SECONDS" if self.opt.emulator else ""
-            return "ok status load FILE " + " ".join(OPERATOR_COMMANDS) + " help" + extra
+            return ("ok status load-text LENGTH [NAME] (+ the text; 'rtcontrol ctl load FILE' sends it) "
+                    + " ".join(OPERATOR_COMMANDS) + " help" + extra)
         if command == "status":
             if argument:
                 return "error 'status' takes no argument"
-            return "ok " + json.dumps(self.status(), separators=(",", ":"))
+            return self._status_reply()
         if self.loop is None:
             return "error not started yet"
         if self._stopping:
@@ -263,7 +278,9 @@ class Daemon:
                     return f"error {_one_line(exc)}"
             return self._submit(command.upper(), None)
         if command == "load":
-            return self._load(argument)
+            # The daemon never opens an operator's path (its permissions are not the operator's).
+            return ("error 'load PATH' is not accepted: the client sends the file's text "
+                    "(use 'rtcontrol ctl load FILE' of this version)")
         if command == "debug-stall":
             return self._debug_stall(argument)
         return f"error unknown command '{command}' (try 'help')"
@@ -278,19 +295,25 @@ class Daemon:
             return f"ok {message}".rstrip()
         return f"error {message or 'refused'}"
 
-    def _load(self, argument: str) -> str:
+    def handle_payload(self, command: str, name: str, text: str) -> str:
+        """`load-text LENGTH NAME` + the file's text, as `rtcontrol ctl load FILE` sends it."""
+        if command != "load-text":
+            return f"error unknown command '{command}' (try 'help')"
+        if self.loop is None:
+            return "error not started yet"
+        if self._stopping:
+            return "error shutting down"
         from rtcontrol.core.validate import ConfigError
 
-        if not argument:
-            return "error 'load' needs a trajectory file path"
-        if not os.path.isabs(argument):
-            return "error 'load' needs an absolute path (the daemon's working directory is not yours)"
+        if not text.strip():
+            return f"error {name or 'trajectory'}: empty text"
         try:
-            trajectory = self.system.load_trajectory(argument)
+            trajectory = self.system.load_trajectory_text(text, name)
         except ConfigError as exc:
             return f"error {_one_line(exc)}"
-        except OSError as exc:
-            return f"error cannot read {argument}: {exc.strerror or exc}"
+        except Exception as exc:  # hostile or odd input must give a line, not a traceback
+            log.debug("load-text %s", name, exc_info=True)
+            return f"error {name or 'trajectory'}: cannot plan it: {type(exc).__name__}: {_one_line(exc)}"
         return self._submit("LOAD", trajectory)
 
     def _debug_stall(self, argument: str) -> str:

@@ -205,16 +205,32 @@ class System:
         """Read, plan and check a trajectory file (off the loop thread, the check in the worker
         process of `checker`); the result is what `loop.submit(Command.LOAD, ...)` takes.
         Raises ConfigError naming the problem."""
-        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
         from rtcontrol.trajectory_file import read_trajectory_toml  # noqa: PLC0415
 
         data, text = read_trajectory_toml(path)
-        traj = trajectory_from_dict(data, str(path), self.controller_config.period_s)
+        return self._plan_checked(data, text, str(path))
+
+    def load_trajectory_text(self, text: str, name: str = "") -> tuple[Any, int]:
+        """As `load_trajectory`, from the text of a file a client read (the daemon never opens an
+        operator's path); `name` only labels messages."""
+        import tomllib  # noqa: PLC0415
+
+        label = name or "<trajectory text>"
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<syntax>", f"invalid TOML: {exc}", label) from None
+        return self._plan_checked(data, text, label)
+
+    def _plan_checked(self, data: dict[str, Any], text: str, label: str) -> tuple[Any, int]:
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+
+        traj = trajectory_from_dict(data, label, self.controller_config.period_s)
         violations = self.checker.check(traj)
         if violations:
-            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(path).name),
-                              str(path))
+            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(label).name),
+                              label)
         ref_table(traj)
         text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
         return traj, text_id

@@ -15,6 +15,7 @@ EXIT_OK = 0
 EXIT_REFUSED = 1      # the daemon answered "error ..."
 EXIT_USAGE = 2
 EXIT_UNREACHABLE = 3  # no daemon on the socket, or no answer in time
+EXIT_BAD_FILE = EXIT_USAGE   # `load FILE`: unreadable, not a regular file, too big, not UTF-8 text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,22 +46,29 @@ def _format_status(payload: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.runtime.control_socket import client_socket_path, request
+    from rtcontrol.runtime.control_socket import (
+        TextFileError,
+        client_socket_path,
+        load_request,
+        request,
+    )
 
-    if args.command == "load":
-        if not args.file:
-            print("rtcontrol ctl: 'load' needs a trajectory FILE", file=sys.stderr)
-            return EXIT_USAGE
-        # The daemon has its own working directory: send an absolute path.
-        line = f"load {os.path.abspath(args.file)}"
-    elif args.file:
+    if args.command == "load" and not args.file:
+        print("rtcontrol ctl: 'load' needs a trajectory FILE", file=sys.stderr)
+        return EXIT_USAGE
+    if args.command != "load" and args.file:
         print(f"rtcontrol ctl: '{args.command}' takes no argument", file=sys.stderr)
         return EXIT_USAGE
-    else:
-        line = args.command
     path = args.socket or client_socket_path()
     try:
-        reply = request(path, line, timeout=args.timeout)
+        if args.command == "load":
+            # read here, with the operator's permissions; the daemon gets the text, never the path
+            reply = load_request(path, args.file, timeout=args.timeout)
+        else:
+            reply = request(path, args.command, timeout=args.timeout)
+    except TextFileError as exc:
+        print(f"rtcontrol ctl: load: {exc}", file=sys.stderr)
+        return EXIT_BAD_FILE
     except TimeoutError:
         print(f"rtcontrol ctl: no reply from {path} within {args.timeout:g} s", file=sys.stderr)
         return EXIT_UNREACHABLE

@@ -205,9 +205,23 @@ class Loop:
         p = _Pending(Command(command), arg)
         with self._lock:
             self._pending.append(p)
-        if not p.done.wait(timeout):
-            return False, "timeout: the control loop did not answer"
-        return p.reply
+        if p.done.wait(timeout):
+            return p.reply
+        with self._lock:
+            try:
+                self._pending.remove(p)   # not taken yet: it must never run later
+            except ValueError:
+                taken = True
+            else:
+                taken = False
+        if not taken:
+            return False, (f"timeout: the control loop did not answer within {timeout:g} s; "
+                           "the command was cancelled and will not run")
+        # The loop took it in the cycle running now: its verdict comes with that cycle's end.
+        if p.done.wait(timeout):
+            return p.reply
+        return False, ("timeout: the control loop took the command but its cycle did not end; "
+                       "check 'status' for its outcome")
 
     def post(self, command: Command, arg: Any = None) -> None:
         """Like submit, without waiting (signal handlers)."""
@@ -311,8 +325,9 @@ class Loop:
             pending = None
             io.command = 0
             if self._pending:
-                with self._lock:
-                    pending = self._pending.popleft()
+                with self._lock:   # a timed-out submit may have withdrawn it meanwhile
+                    pending = self._pending.popleft() if self._pending else None
+            if pending is not None:
                 io.command = int(pending.command)
                 if pending.command == Command.LOAD:
                     # arg = (trajectory, id of its text in the log or 0)
