@@ -186,6 +186,16 @@ class Daemon:
             kind = "bus error" if code == EXIT_BUS else "drive error"
             raise StartupFailed(code, f"{kind}: {_one_line(exc)}") from exc
         self.loop = self.system.loop
+        if self.system.recorder is not None:
+            self.system.recorder.on_problem = self._log_problem
+
+    def _log_problem(self, message: str) -> None:
+        """The recorder's watcher found its writer dead or hung (it logs the error itself)."""
+        self._status_cache = None
+        try:
+            self.notifier.status(f"{self.status_line()}; log writer: {message}")
+        except Exception:  # noqa: BLE001 - STATUS is best effort
+            log.exception("STATUS update failed")
 
     def _wait_first_cycles(self) -> None:
         deadline = time.monotonic() + self.opt.ready_timeout_s
@@ -219,7 +229,13 @@ class Daemon:
             out["bus"] = _jsonable(bus_info.as_dict())
         recorder = self.system.recorder if self.system is not None else None
         if recorder is not None:
-            out["log_file"] = recorder.current_file()
+            st = recorder.stats()
+            out["log_file"] = st.current_file
+            out["log_writer"] = {"state": st.writer_state if recorder.healthy else "down",
+                                 "pid": recorder.writer_pid, "restarts": st.restarts,
+                                 "lost_records": st.lost, "dropped_records": st.dropped,
+                                 "problem": st.problem,
+                                 "heartbeat_age_s": _round(recorder.heartbeat_age_s(), 3)}
         return out
 
     def _status_reply(self) -> str:
@@ -246,6 +262,11 @@ class Daemon:
         if overruns:
             parts.append(f"overruns {overruns}")
         parts.append("rt: " + rt_summary(self.loop.rt_report))
+        recorder = self.system.recorder if self.system is not None else None
+        if recorder is not None and not recorder.healthy:
+            parts.append("LOG WRITER DOWN")
+        elif recorder is not None and recorder.stats().restarts:
+            parts.append(f"log writer replaced {recorder.stats().restarts}x")
         if self.opt.emulator:
             parts.append("EMULATOR")
         return "; ".join(parts)
@@ -268,6 +289,9 @@ class Daemon:
         if command in OPERATOR_COMMANDS:
             if argument:
                 return f"error '{command}' takes no argument"
+            recorder = self.system.recorder
+            if command in ("enable", "start") and recorder is not None and not recorder.healthy:
+                return f"error {command} refused: no log writer runs ({recorder.stats().problem or 'down'})"
             if command == "start":
                 # the move to the trajectory's start is planned and checked here, not in the loop
                 from rtcontrol.core.validate import ConfigError
@@ -512,6 +536,10 @@ def _quiet(fn: Callable[[], Any]) -> Callable[[], None]:
         for problem in problems or ():
             log.warning("shutdown: %s", problem)
     return run
+
+
+def _round(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(value, digits)
 
 
 def _name(value: Any) -> str:

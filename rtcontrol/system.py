@@ -296,6 +296,9 @@ class System:
         if self.recorder is not None:
             try:
                 self.recorder.stop()
+                losses = self.recorder.losses()
+                if losses:
+                    problems.append(f"log: {losses}")
             except Exception as exc:
                 problems.append(f"log writer: {exc}")
             self.recorder = None

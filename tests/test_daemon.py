@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from rtcontrol.runtime.control_socket import request
+from rtcontrol.runtime.control_socket import load_request, request
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -274,7 +274,7 @@ def test_out_of_state_commands_are_refused_with_a_reason(daemon):
     assert daemon.ctl("stop").startswith("error stop needs MOVING")
     assert daemon.ctl("reset").startswith("error reset needs SAFE_STOPPED")
     assert daemon.ctl("disable").startswith("error disable needs HOLDING")
-    assert daemon.ctl("load relative/path.toml").startswith("error")
+    assert daemon.ctl("load relative/path.toml").startswith("error 'load PATH' is not accepted")
     assert daemon.ctl(f"load {daemon.cfg}/no-such-file.toml").startswith("error")
     assert daemon.ctl("debug-stall soon").startswith("error")
     assert daemon.ctl("enable twice").startswith("error")
@@ -283,7 +283,7 @@ def test_out_of_state_commands_are_refused_with_a_reason(daemon):
 
 
 def test_load_then_enable_by_command(daemon):
-    reply = daemon.ctl(f"load {TRAJECTORIES / 'line_arc.toml'}")
+    reply = load_request(daemon.socket_path, TRAJECTORIES / "line_arc.toml", timeout=WAIT)
     assert reply.startswith("ok trajectory loaded"), reply
     assert daemon.status()["loaded"] is True
     start = len(daemon.notify.messages)

@@ -56,6 +56,7 @@ PayloadHandler = Callable[[str, str, str], str]
 MAX_LINE = 4096
 MAX_PAYLOAD = 1 << 20          # a trajectory text; a real one is a few kB
 MAX_CLIENTS = 8
+BACKLOG = 32                   # connections waiting to be taken (or refused)
 IDLE_TIMEOUT_S = 300.0
 REQUEST_TIMEOUT_S = 10.0
 EVICT_AFTER_S = 2.0
@@ -202,7 +203,7 @@ class ControlServer:
             os.chmod(self.path, self.mode)
             st = os.stat(self.path)
             self._inode = (st.st_dev, st.st_ino)
-            sock.listen(self.max_clients)
+            sock.listen(BACKLOG)
             sock.setblocking(False)
         except OSError as exc:
             sock.close()
@@ -664,13 +665,30 @@ def request(path: str | os.PathLike[str], line: str, timeout: float = 10.0,
 
     Raises OSError when the daemon cannot be reached and TimeoutError when it does not answer.
     """
+    deadline = time.monotonic() + timeout
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC) as sock:
         sock.settimeout(timeout)
-        sock.connect(os.fspath(path))
-        sock.sendall(line.encode("utf-8") + b"\n" + (payload or b""))
+        while True:
+            try:
+                sock.connect(os.fspath(path))
+                break
+            except BlockingIOError:
+                # the daemon's backlog is full for the moment (it takes connections at a bounded
+                # rate): try again until the timeout
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{os.fspath(path)}: the daemon takes no connection") from None
+                time.sleep(0.02)
+        sock.settimeout(max(0.001, deadline - time.monotonic()))
+        try:
+            sock.sendall(line.encode("utf-8") + b"\n" + (payload or b""))
+        except (BrokenPipeError, ConnectionResetError):
+            pass   # refused at once (e.g. "error too many clients"): its reason may be readable
         reply = bytearray()
         while b"\n" not in reply:
-            chunk = sock.recv(4096)
+            try:
+                chunk = sock.recv(4096)
+            except ConnectionResetError:
+                break
             if not chunk:
                 break
             reply += chunk

@@ -136,6 +136,32 @@ class LogWriter:
         self.stopping = False
         self.pending_marks: list[tuple[int, int, int, int]] = []
         self.poll_control: Callable[[], None] | None = None
+        if init.get("resume"):
+            self.resume(init["resume"])
+
+    def resume(self, r: dict[str, Any]) -> None:
+        """Take over from a writer that died: its counters, texts and the last state it read
+        (the first record of the new file is a snapshot of it)."""
+        self.session = str(r["session"])
+        read = int(r.get("read", 0))
+        self.written = self.flushed = read
+        self.bytes_done = int(r.get("bytes_done", 0))
+        self.disk_dropped = int(r.get("disk_dropped", 0))
+        self.write_errors = int(r.get("write_errors", 0))
+        if read > 0:
+            # the slot the dead writer read last; overwritten only if the ring filled meanwhile,
+            # and then with a newer record
+            rec = self.slots[(read - 1) % self.cap].copy()
+            self.last_rec = rec
+            self.last_t_ns = int(rec["t_ns"])
+            self.last_wall_ns = int(rec["wall_ns"])
+        for t in r.get("texts", []):
+            self.texts[int(t["id"])] = {"name": t["name"], "text": t["text"]}
+        marked = self.texts.get(int(r.get("marked", 0)))
+        if marked is not None:
+            self.effective[marked["name"]] = {
+                "text": marked["text"], "sha256": hashlib.sha256(marked["text"].encode()).hexdigest(),
+                "cycle": "before this file", "id": str(r.get("marked"))}
 
     # --- files ----------------------------------------------------------------------------
     def _new_path(self) -> Path:

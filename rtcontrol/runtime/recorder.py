@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import mmap
 import os
 import select
+import signal
 import struct
 import subprocess
 import sys
@@ -38,6 +40,8 @@ from typing import Any
 import numpy as np
 
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, pack_io
+
+log = logging.getLogger("rtcontrol.recorder")
 
 # --- shared-memory layout (both processes import these) ---------------------------------------
 HEADER_WORDS = 32
@@ -117,6 +121,8 @@ class RecorderConfig:
     writer_cpus: tuple[int, ...] | None = None
     fsync_on_close: bool = True
     start_timeout_s: float = 60.0
+    watch_s: float = 0.5             # the writer's liveness is checked this often (0 = never)
+    hung_s: float = 10.0             # a writer whose heartbeat is this old is killed and replaced
 
     def validate(self) -> None:
         def positive(name: str, value: float | None, optional: bool = False) -> None:
@@ -174,6 +180,9 @@ class RecorderStats:
     writer_state: str
     writer_alive: bool
     current_file: str = ""
+    restarts: int = 0            # writer processes replaced after they died or hung
+    lost: int = 0                # records a dead writer had taken but maybe not written
+    problem: str = ""            # the last supervision problem, "" when none
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -233,6 +242,18 @@ class Recorder:
         self._text_ids = 0
         self._closed = False
         self._pipe_error = ""
+        # supervision (a thread of its own: never the loop thread)
+        self._texts: dict[int, tuple[str, str]] = {}   # recent attached texts, re-sent on restart
+        self._marked = 0                                # last text id marked effective (loop thread)
+        self._restarts = 0
+        self._lost = 0
+        self._problem = ""
+        self._stopping = False
+        self._watch_quit = threading.Event()
+        self._watcher: threading.Thread | None = None
+        self._session = ""
+        self._spawned_ns = 0
+        self.on_problem: Any = None     # callable(message) for the daemon (journal, STATUS)
 
     # --- loop thread ----------------------------------------------------------------------
     def push(self, rec: np.ndarray | np.void) -> bool:
@@ -303,6 +324,7 @@ class Recorder:
     def mark_text(self, text_id: int, cycle: int, t_ns: int) -> bool:
         """Tell the log that the text `attach_text` returned `text_id` for (e.g. a trajectory)
         takes effect in `cycle`. Loop thread only; never blocks."""
+        self._marked = text_id
         return self.push_event(cycle, t_ns, 1, EV_TEXT_EFFECTIVE, 0, text_id)
 
     def rotate(self) -> None:
@@ -326,8 +348,17 @@ class Recorder:
         with self._pipe_lock:
             self._text_ids += 1
             text_id = self._text_ids
-        self._send({"op": "text", "id": text_id, "name": name, "text": text,
-                    "wall_ns": time.time_ns()})
+            self._texts[text_id] = (name, text)
+            keep = set(sorted(self._texts)[-4:]) | {self._marked}
+            for old_id in [i for i in self._texts if i not in keep]:
+                del self._texts[old_id]
+        try:
+            self._send({"op": "text", "id": text_id, "name": name, "text": text,
+                        "wall_ns": time.time_ns()})
+        except RecorderError:
+            if self._watcher is None:
+                raise
+            # supervised: the replacement writer gets the text with its start-up message
         return text_id
 
     def log_message(self, level: int, message: str, name: str = "rtcontrol") -> None:
@@ -349,31 +380,143 @@ class Recorder:
 
     # --- life cycle -----------------------------------------------------------------------
     def start(self) -> None:
-        """Start the writer process and wait until it has opened its first file."""
+        """Start the writer process, wait until it has opened its first file, and watch it."""
         if self._proc is not None:
             raise RecorderError("recorder: already started")
         self.config.directory.mkdir(parents=True, exist_ok=True)
+        self._proc = self._spawn({})
+        if self.config.watch_s > 0:
+            self._watcher = threading.Thread(target=self._watch, name="log-writer-watch", daemon=True)
+            self._watcher.start()
+
+    def _spawn(self, resume: dict[str, Any]) -> subprocess.Popen[bytes]:
         init = {"config": json.loads(self.config.to_json()), "metadata": self._metadata,
                 "emulator_in_process": self._emulator}
+        if resume:
+            init["resume"] = resume
         pkg_root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ)
         env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         cmd = [sys.executable, "-m", "rtcontrol.runtime.mcap_writer", "--fd", str(self._fd)]
         try:
-            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                          pass_fds=(self._fd,), env=env)
+            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    pass_fds=(self._fd,), env=env)
         except OSError as exc:
             raise RecorderError(f"recorder: cannot start the writer process: {exc}") from exc
-        assert self._proc.stdin is not None and self._proc.stdout is not None
+        assert proc.stdin is not None and proc.stdout is not None
         data = json.dumps(init).encode()
-        self._proc.stdin.write(_LEN.pack(len(data)) + data)
-        self._proc.stdin.flush()
-        line = self._read_line(self._proc.stdout.fileno(), self.config.start_timeout_s)
+        try:
+            proc.stdin.write(_LEN.pack(len(data)) + data)
+            proc.stdin.flush()
+        except OSError:
+            pass   # it died at once: its answer (none) says so below
+        line = self._read_line(proc.stdout.fileno(), self.config.start_timeout_s)
         if not line.startswith("ready"):
-            self._proc.kill()
-            self._proc.wait()
-            self._proc = None
+            proc.kill()
+            proc.wait()
             raise RecorderError("recorder: the writer did not start: " + (line or "no answer"))
+        self._spawned_ns = time.monotonic_ns()
+        return proc
+
+    # --- supervision (the watcher thread) -------------------------------------------------
+    @property
+    def healthy(self) -> bool:
+        """The writer runs and answers (its heartbeat is recent)."""
+        proc = self._proc
+        return proc is not None and proc.poll() is None and not self._problem_now()
+
+    def _problem_now(self) -> str:
+        proc = self._proc
+        if proc is None:
+            return "the log writer is not running"
+        code = proc.poll()
+        if code is not None:
+            how = f"killed by {_signal_name(-code)}" if code < 0 else f"exit code {code}"
+            return f"the log writer process {proc.pid} died ({how})"
+        # a writer that has not made its first pass yet is judged from its start
+        beat = max(int(self._hdr[H_HEARTBEAT]), self._spawned_ns)
+        if time.monotonic_ns() - beat > self.config.hung_s * 1e9:
+            return (f"the log writer process {proc.pid} hangs (no heartbeat for "
+                    f"{(time.monotonic_ns() - beat) / 1e9:.1f} s)")
+        return ""
+
+    def heartbeat_age_s(self) -> float | None:
+        """Seconds since the writer's last pass, None before its first."""
+        beat = int(self._hdr[H_HEARTBEAT])
+        return (time.monotonic_ns() - beat) / 1e9 if beat else None
+
+    def _watch(self) -> None:
+        while not self._watch_quit.wait(self.config.watch_s):
+            if self._stopping:
+                return
+            problem = self._problem_now()
+            if problem:
+                self._replace(problem)
+
+    def _replace(self, problem: str) -> None:
+        """Kill what is left of the writer, count what it may have lost, start a new one on a new
+        file (it starts with a state snapshot), and say so in the journal and in that file."""
+        with self._pipe_lock:
+            if self._stopping:
+                return
+            old = self._proc
+            if old is not None:
+                if old.poll() is None:
+                    old.kill()
+                old.wait()
+                for f in (old.stdin, old.stdout):
+                    try:
+                        if f is not None:
+                            f.close()
+                    except OSError:
+                        pass
+            h = self._hdr
+            # taken from the ring but not known to be in a chunk on disk
+            lost = max(0, int(h[H_READ]) - int(h[H_FLUSHED]))
+            self._lost += lost
+            self._restarts += 1
+            dead_file = self.current_file()
+            self._problem = f"{problem}; up to {lost} records of {Path(dead_file).name or 'its file'} lost"
+            log.error("%s; starting a new writer", self._problem)
+            self._notify(self._problem)
+            resume = {"session": self._next_session(dead_file), "read": int(h[H_READ]),
+                      "bytes_done": int(h[H_BYTES]), "disk_dropped": int(h[H_DISK_DROPPED]),
+                      "write_errors": int(h[H_WRITE_ERRORS]), "texts": self._resend_texts(),
+                      "marked": self._marked}
+            try:
+                self._proc = self._spawn(resume)
+            except RecorderError as exc:
+                self._proc = None
+                self._problem = f"{self._problem}; the new writer did not start: {exc}"
+                log.error("%s", self._problem)
+                self._notify(self._problem)
+                return
+        note = (f"log writer restarted: {self._problem}; this file starts with a state snapshot")
+        try:
+            self.log_message(4, note, "rtcontrol.recorder")
+        except RecorderError:
+            pass
+        log.warning("log writer restarted, now writing %s", self.current_file())
+
+    def _notify(self, message: str) -> None:
+        if self.on_problem is not None:
+            try:
+                self.on_problem(message)
+            except Exception:  # noqa: BLE001 - reporting must not stop the supervision
+                log.exception("log writer problem report failed")
+
+    def _resend_texts(self) -> list[dict[str, Any]]:
+        return [{"id": i, "name": name, "text": text} for i, (name, text) in sorted(self._texts.items())]
+
+    def _next_session(self, dead_file: str) -> str:
+        """The new writer's file names sort after the dead one's and never reuse them."""
+        if not self._session:
+            stem = Path(dead_file).stem            # PREFIX-SESSION-SEQ
+            prefix = self.config.prefix + "-"
+            middle = stem[len(prefix):] if stem.startswith(prefix) else stem
+            self._session = middle.rsplit("-", 1)[0] if "-" in middle else time.strftime(
+                "%Y%m%dT%H%M%S", time.gmtime())
+        return f"{self._session}r{self._restarts:02d}"
 
     @staticmethod
     def _read_line(fd: int, timeout_s: float) -> str:
@@ -394,6 +537,15 @@ class Recorder:
 
     def stop(self, timeout_s: float = 30.0) -> RecorderStats:
         """Let the writer drain the ring, finish the file (summary, index) and exit."""
+        with self._pipe_lock:
+            self._stopping = True
+        self._watch_quit.set()
+        if self._watcher is not None and self._watcher is not threading.current_thread():
+            self._watcher.join(self.config.start_timeout_s + 5)
+        if self._proc is not None and self._proc.poll() is not None and not self._problem:
+            # died after the last check: count it the same way
+            self._problem = self._problem_now()
+            self._lost += max(0, int(self._hdr[H_READ]) - int(self._hdr[H_FLUSHED]))
         stats = self.stats()
         proc = self._proc
         if proc is not None:
@@ -471,7 +623,31 @@ class Recorder:
             disk_dropped=int(h[H_DISK_DROPPED]), lag=lag, lag_s=lag * self.config.period_s,
             bytes_written=int(h[H_BYTES]), files=int(h[H_FILES]), write_errors=int(h[H_WRITE_ERRORS]),
             last_errno=int(h[H_ERRNO]), writer_state=state, writer_alive=alive,
-            current_file=self.current_file(), extra=extra)
+            current_file=self.current_file(), restarts=self._restarts, lost=self._lost,
+            problem=self._problem, extra=extra)
+
+    def losses(self) -> str:
+        """One line on what the log lost this session, "" when nothing (for the shutdown report)."""
+        st = self.stats()
+        parts = []
+        if st.restarts:
+            parts.append(f"the log writer was replaced {st.restarts} time(s) ({st.problem})")
+        if st.lost:
+            parts.append(f"up to {st.lost} records lost with dead writers")
+        if st.dropped:
+            parts.append(f"{st.dropped} records dropped (ring full)")
+        if st.events_dropped:
+            parts.append(f"{st.events_dropped} events dropped (ring full)")
+        if st.disk_dropped:
+            parts.append(f"{st.disk_dropped} records not written (write failures)")
+        return "; ".join(parts)
+
+
+def _signal_name(num: int) -> str:
+    try:
+        return signal.Signals(num).name
+    except ValueError:
+        return f"signal {num}"
 
 
 def record_dtype_json() -> str:
