@@ -162,8 +162,12 @@ class Daemon:
         self.socket_mode = service.socket_mode
 
     def _bind_socket(self) -> None:
+        from rtcontrol.runtime import control_socket
+
+        # the rate is looked up here, not bound at import: tools/benchmarks/bench_isolation.py
+        # measures the daemon without it
         self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode,
-                                    payload_handler=self.handle_payload)
+                                    payload_handler=self.handle_payload, rate=control_socket.RATE)
         try:
             self.server.bind()
         except ControlSocketError as exc:

@@ -177,3 +177,142 @@ def test_stale_socket_is_replaced_and_live_one_refused(tmp_path):
         ControlServer(path, Recorder()).bind()
     with pytest.raises(ControlSocketError, match="longer than"):
         ControlServer(tmp_path / ("x" * 120), Recorder()).bind()
+
+
+# -- texts, a worker for slow commands, deadlines, slots, rate -------------------------------------
+
+class Texts:
+    def __init__(self):
+        self.calls: list[tuple[str, str, str]] = []
+
+    def __call__(self, command: str, name: str, text: str) -> str:
+        self.calls.append((command, name, text))
+        return f"ok {name} {len(text.encode())}"
+
+
+def text_server(tmp_path, handler=None, **kw):
+    texts = Texts()
+    srv = ControlServer(tmp_path / "t.sock", handler or Recorder(), payload_handler=texts, **kw)
+    srv.start()
+    return srv, texts
+
+
+def test_a_text_travels_whole_and_requests_after_it_stay_in_order(tmp_path):
+    srv, texts = text_server(tmp_path, max_payload=100_000)
+    try:
+        text = "name = 'caf\u00e9'\n" + "# pad\n" * 5000       # many recv()s, a multi-byte char
+        data = text.encode()
+        with connect(srv.path) as sock:
+            sock.sendall(f"load-text {len(data)} my file.toml\n".encode() + data + b"echo after\n")
+            assert read_lines(sock, 2) == [f"ok my file.toml {len(data)}", "ok after"]
+        assert texts.calls == [("load-text", "my file.toml", text)]
+    finally:
+        srv.close()
+
+
+@pytest.mark.parametrize("body, words", [(b"a = 1\n\x00", "binary"), (b"a = '\xe9'\n", "not UTF-8")])
+def test_binary_or_non_utf8_text_is_refused_and_the_connection_stays_usable(tmp_path, body, words):
+    srv, texts = text_server(tmp_path)
+    try:
+        with connect(srv.path) as sock:
+            sock.sendall(f"load-text {len(body)} x.toml\n".encode() + body + b"echo still here\n")
+            first, second = read_lines(sock, 2)
+        assert first.startswith("error x.toml: ") and words in first
+        assert second == "ok still here"
+        assert texts.calls == []
+    finally:
+        srv.close()
+
+
+def test_a_text_longer_than_the_limit_is_refused_before_it_is_read(tmp_path):
+    srv, texts = text_server(tmp_path, max_payload=1000)
+    try:
+        with connect(srv.path) as sock:
+            sock.sendall(b"load-text 1001 big.toml\n")
+            assert read_lines(sock, 1) == ["error text longer than 1000 bytes (1001)"]
+            assert sock.recv(100) == b""            # and the connection is closed
+        assert texts.calls == []
+    finally:
+        srv.close()
+
+
+def test_a_slow_command_holds_up_only_its_own_client(tmp_path):
+    release = threading.Event()
+    inner = Recorder()
+
+    def handler(command, argument):
+        if command == "wait":
+            release.wait(30)
+            return "ok waited"
+        return inner(command, argument)
+
+    srv = ControlServer(tmp_path / "s.sock", handler, inline=frozenset({"echo"}))
+    srv.start()
+    try:
+        with connect(srv.path) as slow:
+            slow.sendall(b"wait\necho queued behind it\n")
+            # another client is answered while the first one's command is still running
+            assert request(srv.path, "echo other") == "ok other"
+            assert not release.is_set()
+            release.set()
+            assert read_lines(slow, 2) == ["ok waited", "ok queued behind it"]
+    finally:
+        release.set()
+        srv.close()
+
+
+def test_an_unfinished_request_gets_its_deadline(tmp_path):
+    srv = ControlServer(tmp_path / "d.sock", Recorder(), request_timeout_s=0.5)
+    srv.start()
+    try:
+        with connect(srv.path) as sock:
+            sock.sendall(b"echo never fini")
+            assert read_lines(sock, 1) == ["error request not complete within 0.5 s"]
+        assert request(srv.path, "echo next") == "ok next"
+    finally:
+        srv.close()
+
+
+def test_silent_connections_make_room_for_a_newcomer(tmp_path):
+    srv = ControlServer(tmp_path / "e.sock", Recorder(), max_clients=2, evict_after_s=0.2)
+    srv.start()
+    silent = [connect(srv.path), connect(srv.path)]
+    try:
+        for sock in silent:        # both registered (each answered once), then silent
+            sock.sendall(b"echo hi\n")
+            assert read_lines(sock, 1) == ["ok hi"]
+        reply = "error too many clients"
+        for _ in range(100):        # until the silent ones are older than evict_after_s
+            reply = request(srv.path, "echo newcomer")
+            if reply.startswith("ok"):
+                break
+            threading.Event().wait(0.1)
+        assert reply == "ok newcomer"
+        assert srv.evicted >= 1
+        lines = []
+        for sock in silent:     # the evicted one has its line; the other one still waits
+            sock.settimeout(1.0)
+            try:
+                lines.append(read_lines(sock, 1))
+            except TimeoutError:
+                lines.append([])
+        assert ["error connection closed: all slots taken and this one was idle"] in lines
+    finally:
+        for sock in silent:
+            sock.close()
+        srv.close()
+
+
+def test_a_flooding_client_cannot_starve_another_and_gets_no_unbounded_buffer(tmp_path):
+    srv = ControlServer(tmp_path / "f.sock", Recorder(), rate=20.0, burst=1)
+    srv.start()
+    try:
+        with connect(srv.path) as flood:
+            flood.sendall(b"echo f\n" * 2000)       # pipelined, never read in this test
+            # round-robin under the rate limit: the other client's one request comes next
+            assert request(srv.path, "echo other", timeout=30) == "ok other"
+            assert srv.requests < 2000
+            assert all(len(c.outbuf) < 4096 and len(c.inbuf) <= 65536 + 4096
+                       for c in list(srv._clients.values()))
+    finally:
+        srv.close()
