@@ -271,6 +271,14 @@ class RigRun:
         assert reply.startswith("ok"), f"'{line}' refused: {reply}\n" + self.describe()
         return reply
 
+    def load_ok(self, file: Path) -> str:
+        """`ctl load FILE`: the client reads the file and sends its text (load-text)."""
+        from rtcontrol.runtime.control_socket import load_request
+
+        reply = load_request(self.control, file, timeout=COMMAND_TIMEOUT_S)
+        assert reply.startswith("ok"), f"load {file} refused: {reply}\n" + self.describe()
+        return reply
+
     def enable(self, attempts: int = 30) -> str:
         """`enable`, asked again on the next cycle while the loop refuses it for want of fresh
         feedback from all four drives (an answer that came after the deadline in that cycle)."""

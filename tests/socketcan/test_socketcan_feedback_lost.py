@@ -49,7 +49,7 @@ def killed(rig_factory) -> KillRun:
     rig.start_candump()
     rig.start_emulator()
     rig.start_daemon()
-    rig.ctl_ok(f"load {rig.config / 'trajectories' / 'out_and_back.toml'}")
+    rig.load_ok(rig.config / 'trajectories' / 'out_and_back.toml')
     rig.enable()
     rig.wait_state("HOLDING")
     rig.ctl_ok("start")

@@ -85,7 +85,7 @@ def run(rig_factory) -> NormalRun:
     rig.start_emulator()
     rig.start_daemon()
     trajectory = rig.config / "trajectories" / "out_and_back.toml"
-    out.replies["load"] = rig.ctl_ok(f"load {trajectory}")
+    out.replies["load"] = rig.load_ok(trajectory)
     out.replies["enable"] = rig.enable()
     out.status_holding = rig.wait_state("HOLDING")
     # Accepted by the loop at a cycle boundary: the reply comes once the state is MOVING.
