@@ -73,13 +73,14 @@ def test_commands_that_timed_out_while_the_loop_was_held_never_run(tmp_path):
         # IDLE: `enable` and `load` would both be accepted
         gate.open.clear()
         assert gate.held.wait(60)
-        for command, arg in ((Command.ENABLE, None), (Command.LOAD, traj)):
-            ok, message = loop.submit(command, arg, timeout=0.2)
-            assert not ok and "cancelled" in message, message
+        replies = [loop.submit(command, arg, timeout=0.2)
+                   for command, arg in ((Command.ENABLE, None), (Command.LOAD, traj))]
         gate.open.set()
         _cycles(system, 200)                    # ENABLING would have taken far fewer cycles
         assert loop.io.state == State.IDLE
         assert system.tick.loaded is None
+        for ok, message in replies:             # and the caller was told so
+            assert not ok and "cancelled" in message, message
 
         # MOVING: `stop` and `pause` would both be accepted
         assert loop.submit(Command.ENABLE, timeout=30)[0]
@@ -90,12 +91,12 @@ def test_commands_that_timed_out_while_the_loop_was_held_never_run(tmp_path):
         _cycles(system, 20)
         gate.open.clear()
         assert gate.held.wait(60)
-        for command in (Command.STOP, Command.PAUSE):
-            ok, message = loop.submit(command, timeout=0.2)
-            assert not ok and "cancelled" in message, message
+        replies = [loop.submit(command, timeout=0.2) for command in (Command.STOP, Command.PAUSE)]
         gate.open.set()
         _cycles(system, 100)
         assert loop.io.state == State.MOVING    # neither the stop nor the pause ran
+        for ok, message in replies:
+            assert not ok and "cancelled" in message, message
         # the loop still takes commands: the same `stop`, not timed out, is accepted and acts
         assert loop.submit(Command.STOP, timeout=30)[0]
         _wait(system, lambda io: io.state != State.MOVING)

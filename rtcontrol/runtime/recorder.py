@@ -122,7 +122,8 @@ class RecorderConfig:
     fsync_on_close: bool = True
     start_timeout_s: float = 60.0
     watch_s: float = 0.5             # the writer's liveness is checked this often (0 = never)
-    hung_s: float = 10.0             # a writer whose heartbeat is this old is killed and replaced
+    hung_s: float = 30.0             # a writer whose heartbeat is this old is killed and replaced
+                                     # (well beyond ring_s: a slow writer is not killed, a stuck one is)
 
     def validate(self) -> None:
         def positive(name: str, value: float | None, optional: bool = False) -> None:
