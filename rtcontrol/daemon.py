@@ -293,7 +293,7 @@ class Daemon:
         if command in OPERATOR_COMMANDS:
             if argument:
                 return f"error '{command}' takes no argument"
-            recorder = self.system.recorder
+            recorder = self.system.recorder if self.system is not None else None
             if command in ("enable", "start") and recorder is not None and not recorder.healthy:
                 return f"error {command} refused: no log writer runs ({recorder.stats().problem or 'down'})"
             if command == "start":

@@ -39,12 +39,18 @@ GENEROUS_S = 30.0     # "refused within 1 s" on an idle machine; a blocked read 
 
 
 def wait_up(d: DaemonProcess) -> dict:
+    """The daemon answers `status` in IDLE (the socket exists before it is served)."""
     deadline = time.monotonic() + START_TIMEOUT
-    while not d.socket_path.exists():
+    while True:
         assert d.proc.poll() is None, d.stderr()
-        assert time.monotonic() < deadline, "daemon did not come up"
-        time.sleep(0.1)   # polling the file system
-    return d.wait_status(lambda st: st["state"] == "IDLE" and st["cycle"] > 5, START_TIMEOUT)
+        assert time.monotonic() < deadline, "daemon did not come up:\n" + d.stderr()
+        try:
+            st = d.status()
+            if st["state"] == "IDLE" and st["cycle"] > 5:
+                return st
+        except OSError:
+            pass
+        time.sleep(0.1)   # polling until it serves
 
 
 @pytest.fixture(scope="module")
