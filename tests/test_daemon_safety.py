@@ -190,7 +190,7 @@ def test_hostile_files_are_refused_by_the_client_quickly_with_one_line(daemon, t
             t0 = time.monotonic()
             out = ctl(daemon, "load", str(path))
             took = time.monotonic() - t0
-            assert out.returncode == 2, (name, out)
+            assert out.returncode == 3, (name, out)     # ExitCode.CONFIG: input unusable
             lines = out.stderr.strip().splitlines()
             assert len(lines) == 1 and "Traceback" not in out.stderr, (name, out.stderr)
             assert words in lines[0] and str(path) in lines[0], (name, lines[0])
