@@ -282,6 +282,12 @@ def test_hostile_clients_do_not_starve_the_others(daemon):
                 break
             assert time.monotonic() < deadline, reply
             time.sleep(0.5)
+        # the other operator keeps being served while the slots are held (eviction makes room)
+        seen = len(probe.replies)
+        deadline = time.monotonic() + GENEROUS_S
+        while len(probe.replies) < seen + 2:
+            assert time.monotonic() < deadline, probe.errors[-3:]
+            time.sleep(0.2)
         # the unfinished text ends with an error line (its deadline, or it made room), not a hang
         assert _line(held[0]).startswith("error ")
     finally:
