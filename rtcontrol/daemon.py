@@ -52,6 +52,7 @@ EXIT_WATCHDOG = ExitCode.STALLED     # the control loop stalled (or died) and no
 EXIT_TEXT = SHORT
 
 OPERATOR_COMMANDS = ("enable", "start", "pause", "resume", "stop", "reset", "disable")
+STATUS_MAX_AGE_S = 0.05
 MAX_DEBUG_STALL_S = 60.0
 
 
@@ -114,6 +115,7 @@ class Daemon:
         self.watchdog_pings = 0
         self.started_monotonic = time.monotonic()
         self._last_status = ""
+        self._status_cache: tuple[float, str] | None = None
 
     # -- signals -----------------------------------------------------------------------------------
 
@@ -153,7 +155,12 @@ class Daemon:
         self.socket_mode = service.socket_mode
 
     def _bind_socket(self) -> None:
-        self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode)
+        from rtcontrol.runtime import control_socket
+
+        # the rate is looked up here, not bound at import: tools/benchmarks/bench_isolation.py
+        # measures the daemon without it
+        self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode,
+                                    payload_handler=self.handle_payload, rate=control_socket.RATE)
         try:
             self.server.bind()
         except ControlSocketError as exc:
@@ -176,6 +183,16 @@ class Daemon:
             kind = "bus error" if code == EXIT_BUS else "drive error"
             raise StartupFailed(code, f"{kind}: {_one_line(exc)}") from exc
         self.loop = self.system.loop
+        if self.system.recorder is not None:
+            self.system.recorder.on_problem = self._log_problem
+
+    def _log_problem(self, message: str) -> None:
+        """The recorder's watcher found its writer dead or hung (it logs the error itself)."""
+        self._status_cache = None
+        try:
+            self.notifier.status(f"{self.status_line()}; log writer: {message}")
+        except Exception:  # noqa: BLE001 - STATUS is best effort
+            log.exception("STATUS update failed")
 
     def _wait_first_cycles(self) -> None:
         deadline = time.monotonic() + self.opt.ready_timeout_s
@@ -209,8 +226,25 @@ class Daemon:
             out["bus"] = _jsonable(bus_info.as_dict())
         recorder = self.system.recorder if self.system is not None else None
         if recorder is not None:
-            out["log_file"] = recorder.current_file()
+            st = recorder.stats()
+            out["log_file"] = st.current_file
+            out["log_writer"] = {"state": st.writer_state if recorder.healthy else "down",
+                                 "pid": recorder.writer_pid, "restarts": st.restarts,
+                                 "lost_records": st.lost, "dropped_records": st.dropped,
+                                 "problem": st.problem,
+                                 "heartbeat_age_s": _round(recorder.heartbeat_age_s(), 3)}
         return out
+
+    def _status_reply(self) -> str:
+        """The status reply, rebuilt at most every STATUS_MAX_AGE_S: a flood of requests costs
+        the socket thread a copy, not a walk over the loop's state each."""
+        now = time.monotonic()
+        cached = self._status_cache
+        if cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
+            return cached[1]
+        text = "ok " + json.dumps(self.status(), separators=(",", ":"))
+        self._status_cache = (now, text)
+        return text
 
     def status_line(self) -> str:
         """The STATUS= text for systemd: short, one line."""
@@ -228,6 +262,11 @@ class Daemon:
         bus_info = getattr(self.system, "bus_info", None)
         if bus_info is not None:
             parts.append("bus: " + bus_info.link_text)
+        recorder = self.system.recorder if self.system is not None else None
+        if recorder is not None and not recorder.healthy:
+            parts.append("LOG WRITER DOWN")
+        elif recorder is not None and recorder.stats().restarts:
+            parts.append(f"log writer replaced {recorder.stats().restarts}x")
         if self.opt.emulator:
             parts.append("EMULATOR")
         return "; ".join(parts)
@@ -237,11 +276,12 @@ class Daemon:
     def handle_command(self, command: str, argument: str) -> str:
         if command == "help":
             extra = " debug-stall SECONDS" if self.opt.emulator else ""
-            return "ok status load FILE " + " ".join(OPERATOR_COMMANDS) + " help" + extra
+            return ("ok status load-text LENGTH [NAME] (+ the text; 'rtcontrol ctl load FILE' sends it) "
+                    + " ".join(OPERATOR_COMMANDS) + " help" + extra)
         if command == "status":
             if argument:
                 return "error 'status' takes no argument"
-            return "ok " + json.dumps(self.status(), separators=(",", ":"))
+            return self._status_reply()
         if self.loop is None:
             return "error not started yet"
         if self._stopping:
@@ -249,6 +289,9 @@ class Daemon:
         if command in OPERATOR_COMMANDS:
             if argument:
                 return f"error '{command}' takes no argument"
+            recorder = self.system.recorder if self.system is not None else None
+            if command in ("enable", "start") and recorder is not None and not recorder.healthy:
+                return f"error {command} refused: no log writer runs ({recorder.stats().problem or 'down'})"
             if command == "start":
                 # the move to the trajectory's start is planned and checked here, not in the loop
                 from rtcontrol.core.validate import ConfigError
@@ -259,7 +302,9 @@ class Daemon:
                     return f"error {_one_line(exc)}"
             return self._submit(command.upper(), None)
         if command == "load":
-            return self._load(argument)
+            # The daemon never opens an operator's path (its permissions are not the operator's).
+            return ("error 'load PATH' is not accepted: the client sends the file's text "
+                    "(use 'rtcontrol ctl load FILE' of this version)")
         if command == "debug-stall":
             return self._debug_stall(argument)
         return f"error unknown command '{command}' (try 'help')"
@@ -274,19 +319,25 @@ class Daemon:
             return f"ok {message}".rstrip()
         return f"error {message or 'refused'}"
 
-    def _load(self, argument: str) -> str:
+    def handle_payload(self, command: str, name: str, text: str) -> str:
+        """`load-text LENGTH NAME` + the file's text, as `rtcontrol ctl load FILE` sends it."""
+        if command != "load-text":
+            return f"error unknown command '{command}' (try 'help')"
+        if self.loop is None:
+            return "error not started yet"
+        if self._stopping:
+            return "error shutting down"
         from rtcontrol.core.validate import ConfigError
 
-        if not argument:
-            return "error 'load' needs a trajectory file path"
-        if not os.path.isabs(argument):
-            return "error 'load' needs an absolute path (the daemon's working directory is not yours)"
+        if not text.strip():
+            return f"error {name or 'trajectory'}: empty text"
         try:
-            trajectory = self.system.load_trajectory(argument)
+            trajectory = self.system.load_trajectory_text(text, name)
         except ConfigError as exc:
             return f"error {_one_line(exc)}"
-        except OSError as exc:
-            return f"error cannot read {argument}: {exc.strerror or exc}"
+        except Exception as exc:  # hostile or odd input must give a line, not a traceback
+            log.debug("load-text %s", name, exc_info=True)
+            return f"error {name or 'trajectory'}: cannot plan it: {type(exc).__name__}: {_one_line(exc)}"
         return self._submit("LOAD", trajectory)
 
     def _debug_stall(self, argument: str) -> str:
@@ -485,6 +536,10 @@ def _quiet(fn: Callable[[], Any]) -> Callable[[], None]:
         for problem in problems or ():
             log.warning("shutdown: %s", problem)
     return run
+
+
+def _round(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(value, digits)
 
 
 def _name(value: Any) -> str:

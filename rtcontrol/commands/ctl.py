@@ -17,6 +17,7 @@ EXIT_OK = ExitCode.OK
 EXIT_REFUSED = ExitCode.REFUSED          # the daemon answered "error ..."
 EXIT_USAGE = ExitCode.USAGE
 EXIT_UNREACHABLE = ExitCode.UNREACHABLE  # no daemon on the socket, or no answer in time
+EXIT_BAD_FILE = ExitCode.CONFIG          # `load FILE`: unreadable, not a regular file, too big, not text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,22 +48,29 @@ def _format_status(payload: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.runtime.control_socket import client_socket_path, request
+    from rtcontrol.runtime.control_socket import (
+        TextFileError,
+        client_socket_path,
+        load_request,
+        request,
+    )
 
-    if args.command == "load":
-        if not args.file:
-            report("ctl", "'load' needs a trajectory FILE")
-            return EXIT_USAGE
-        # The daemon has its own working directory: send an absolute path.
-        line = f"load {os.path.abspath(args.file)}"
-    elif args.file:
+    if args.command == "load" and not args.file:
+        report("ctl", "'load' needs a trajectory FILE")
+        return EXIT_USAGE
+    if args.command != "load" and args.file:
         report("ctl", f"'{args.command}' takes no argument")
         return EXIT_USAGE
-    else:
-        line = args.command
     path = args.socket or client_socket_path()
     try:
-        reply = request(path, line, timeout=args.timeout)
+        if args.command == "load":
+            # read here, with the operator's permissions; the daemon gets the text, never the path
+            reply = load_request(path, args.file, timeout=args.timeout)
+        else:
+            reply = request(path, args.command, timeout=args.timeout)
+    except TextFileError as exc:
+        report("ctl", f"load: {exc}")
+        return EXIT_BAD_FILE
     except TimeoutError:
         report("ctl", f"no reply from {path} within {args.timeout:g} s")
         return EXIT_UNREACHABLE
