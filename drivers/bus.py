@@ -2,11 +2,15 @@
 
 SO_RCVBUF is silently capped by net.core.rmem_max, so SO_RCVBUFFORCE (CAP_NET_ADMIN) is tried
 first and the value the kernel granted is read back; txqueuelen of a real interface is read and
-reported (ENOBUFS on a short queue is counted by the transport).
+reported (ENOBUFS on a short queue is counted by the transport). A SocketCAN interface is looked
+up over netlink before it is opened: a missing or down link, bus-off, or a bitrate other than
+bus.toml's is refused with a BusError naming the interface.
 """
 
 from __future__ import annotations
 
+import errno
+import logging
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +19,7 @@ import can
 
 from rtcontrol.drivers.cia402 import COB_EMCY, COB_HEARTBEAT, COB_SDO_TX, COB_TPDO1, COB_TPDO2
 from rtcontrol.drivers.config import BusConfig
+from rtcontrol.drivers.netlink import LinkError, LinkInfo, query_link
 
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
@@ -32,10 +37,19 @@ class BusInfo:
     receive_buffer_forced: bool = False  # SO_RCVBUFFORCE accepted (CAP_NET_ADMIN)
     txqueuelen: int | None = None
     warnings: tuple[str, ...] = ()
+    link: LinkInfo | None = None        # SocketCAN only: the kernel's view of the interface
+
+    @property
+    def link_text(self) -> str:
+        """One line for STATUS and the log: e.g. 'can0 up, can 1000 kbit/s, error-active'."""
+        if self.link is not None:
+            return self.link.describe()
+        return f"{self.interface} {self.channel}"
 
     def as_dict(self) -> dict[str, object]:
         return {
-            "interface": self.interface, "channel": self.channel,
+            "interface": self.interface, "channel": self.channel, "link": self.link_text,
+            "bitrate": self.link.bitrate if self.link is not None else None,
             "receive_buffer_requested": self.receive_buffer_requested,
             "receive_buffer_granted": self.receive_buffer_granted,
             "receive_buffer_forced": self.receive_buffer_forced,
@@ -50,13 +64,72 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
     if cfg.interface not in ("virtual", "socketcan"):
         kwargs["bitrate"] = cfg.bitrate
     kwargs.update(extra)
-    try:
-        bus = can.Bus(**kwargs)  # type: ignore[arg-type]
-    except (can.CanError, OSError, ValueError) as exc:
-        raise BusError(f"cannot open CAN bus interface={cfg.interface!r} "
-                       f"channel={cfg.channel!r}: {exc}") from None
-    info = BusInfo(cfg.interface, cfg.channel)
     warnings: list[str] = []
+    link = None
+    if cfg.interface == "socketcan":
+        try:
+            link = check_link(cfg)
+        except LinkError as exc:
+            if exc.errno in (errno.ENODEV, errno.EINVAL):
+                raise BusError(f"{exc.strerror or exc}") from None
+            # netlink itself unavailable (a sandbox): the bus opens unchecked, with a warning
+            warnings.append(f"{cfg.channel}: link state not checked ({exc.strerror or exc})")
+    where = f"interface={cfg.interface!r} channel={cfg.channel!r}"
+    notes = _CanLogNotes()
+    try:
+        with notes:
+            bus = can.Bus(**kwargs)  # type: ignore[arg-type]
+    except Exception as exc:  # noqa: BLE001 - a missing vendor library fails in any way (NameError)
+        raise BusError(f"cannot open CAN bus {where}: {_why(exc)}{notes.text()}") from None
+    try:
+        info = _configure(bus, cfg, link, warnings)
+    except Exception as exc:  # noqa: BLE001
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001, S110 - the open failed already; that is the message
+            pass
+        raise BusError(f"cannot set up CAN bus {where}: {_why(exc)}") from None
+    return bus, info
+
+
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    if isinstance(exc, (NameError, AttributeError, ImportError, TypeError)):
+        # python-can's interface module broke on a missing vendor library or a bad argument
+        return f"{type(exc).__name__}: {text} (is the interface's vendor library installed?)"
+    return text or type(exc).__name__
+
+
+class _CanLogNotes(logging.Handler):
+    """Collects what python-can logs while an interface loads (e.g. "Kvaser canlib is
+    unavailable."), so it becomes part of the one error line instead of lines of its own."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.messages: list[str] = []
+        self._logger = logging.getLogger("can")
+        self._propagate = True
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.levelno >= logging.WARNING:
+            self.messages.append(" ".join(record.getMessage().split()))
+
+    def __enter__(self) -> _CanLogNotes:
+        self._propagate = self._logger.propagate
+        self._logger.addHandler(self)
+        self._logger.propagate = False
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._logger.removeHandler(self)
+        self._logger.propagate = self._propagate
+
+    def text(self) -> str:
+        return f" (python-can: {'; '.join(self.messages)})" if self.messages else ""
+
+
+def _configure(bus: can.BusABC, cfg: BusConfig, link: LinkInfo | None, warnings: list[str]) -> BusInfo:
+    info = BusInfo(cfg.interface, cfg.channel, link=link)
     sock = getattr(bus, "socket", None)
     if isinstance(sock, socket.socket) and cfg.receive_buffer_bytes:
         info.receive_buffer_requested = cfg.receive_buffer_bytes
@@ -75,7 +148,26 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
                 f"{cfg.channel}: txqueuelen {info.txqueuelen} < {cfg.min_txqueuelen}; raise it "
                 f"(ip link set {cfg.channel} txqueuelen {cfg.min_txqueuelen}) or expect ENOBUFS")
     info.warnings = tuple(warnings)
-    return bus, info
+    return info
+
+
+def check_link(cfg: BusConfig) -> LinkInfo:
+    """The interface's state from the kernel; BusError when it cannot carry the bus."""
+    link = query_link(cfg.channel)
+    if not link.up:
+        why = "bus-off" if link.can_state == "bus-off" else "down"
+        hint = (f"ip link set {cfg.channel} up type can bitrate {cfg.bitrate}" if not link.virtual
+                else f"ip link set {cfg.channel} up")
+        raise BusError(f"CAN interface {cfg.channel} is {why} (state {link.can_state or link.operstate}): "
+                       f"bring it up first, e.g. {hint}")
+    if link.can_state == "bus-off":
+        raise BusError(f"CAN interface {cfg.channel} is bus-off: check wiring and termination, then "
+                       f"ip link set {cfg.channel} type can restart")
+    if link.bitrate is not None and link.bitrate != cfg.bitrate:
+        raise BusError(f"CAN interface {cfg.channel} runs at {link.bitrate} bit/s, bus.toml says "
+                       f"bitrate = {cfg.bitrate}: ip link set {cfg.channel} down; ip link set "
+                       f"{cfg.channel} up type can bitrate {cfg.bitrate}")
+    return link
 
 
 def set_receive_buffer(sock: socket.socket, size: int) -> tuple[bool, int]:

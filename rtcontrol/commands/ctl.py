@@ -7,14 +7,17 @@ import json
 import os
 import sys
 
+from rtcontrol.exitcodes import ExitCode, report
+
 HELP = "send a command to the running daemon (status, load FILE, enable, start, pause, resume, stop, ...)"
 
 COMMANDS = ("status", "load", "enable", "start", "pause", "resume", "stop", "reset", "disable", "help")
 
-EXIT_OK = 0
-EXIT_REFUSED = 1      # the daemon answered "error ..."
-EXIT_USAGE = 2
-EXIT_UNREACHABLE = 3  # no daemon on the socket, or no answer in time
+EXIT_OK = ExitCode.OK
+EXIT_REFUSED = ExitCode.REFUSED          # the daemon answered "error ..."
+EXIT_USAGE = ExitCode.USAGE
+EXIT_UNREACHABLE = ExitCode.UNREACHABLE  # no daemon on the socket, or no answer in time
+EXIT_BAD_FILE = ExitCode.CONFIG          # `load FILE`: unreadable, not a regular file, too big, not text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,27 +48,34 @@ def _format_status(payload: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.runtime.control_socket import client_socket_path, request
+    from rtcontrol.runtime.control_socket import (
+        TextFileError,
+        client_socket_path,
+        load_request,
+        request,
+    )
 
-    if args.command == "load":
-        if not args.file:
-            print("rtcontrol ctl: 'load' needs a trajectory FILE", file=sys.stderr)
-            return EXIT_USAGE
-        # The daemon has its own working directory: send an absolute path.
-        line = f"load {os.path.abspath(args.file)}"
-    elif args.file:
-        print(f"rtcontrol ctl: '{args.command}' takes no argument", file=sys.stderr)
+    if args.command == "load" and not args.file:
+        report("ctl", "'load' needs a trajectory FILE")
         return EXIT_USAGE
-    else:
-        line = args.command
+    if args.command != "load" and args.file:
+        report("ctl", f"'{args.command}' takes no argument")
+        return EXIT_USAGE
     path = args.socket or client_socket_path()
     try:
-        reply = request(path, line, timeout=args.timeout)
+        if args.command == "load":
+            # read here, with the operator's permissions; the daemon gets the text, never the path
+            reply = load_request(path, args.file, timeout=args.timeout)
+        else:
+            reply = request(path, args.command, timeout=args.timeout)
+    except TextFileError as exc:
+        report("ctl", f"load: {exc}")
+        return EXIT_BAD_FILE
     except TimeoutError:
-        print(f"rtcontrol ctl: no reply from {path} within {args.timeout:g} s", file=sys.stderr)
+        report("ctl", f"no reply from {path} within {args.timeout:g} s")
         return EXIT_UNREACHABLE
     except OSError as exc:
-        print(f"rtcontrol ctl: cannot reach the daemon at {path}: {exc.strerror or exc}", file=sys.stderr)
+        report("ctl", f"cannot reach the daemon at {path}: {exc.strerror or exc}")
         return EXIT_UNREACHABLE
     word, _, text = reply.partition(" ")
     if word == "ok":
@@ -78,5 +88,5 @@ def run(args: argparse.Namespace) -> int:
         except BrokenPipeError:  # `rtcontrol ctl status | head`
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
-    print(f"rtcontrol ctl: {args.command}: {text or reply}", file=sys.stderr)
+    report("ctl", f"{args.command}: {text or reply}")
     return EXIT_REFUSED

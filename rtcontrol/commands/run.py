@@ -8,12 +8,21 @@ import os
 import sys
 from pathlib import Path
 
+from rtcontrol.commands.common import add_config_argument
+from rtcontrol.configdir import candidate
+
+# The daemon's own messages carry the prefix every command's errors have (docs/cli.md).
+PREFIX = {"rtcontrol.daemon": "rtcontrol run"}
+
 HELP = "run the controller as a service (sd_notify, watchdog, control socket, MCAP log)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, metavar="DIR", type=Path,
-                        help="configuration directory (robot.toml, controller.toml, bus.toml)")
+    add_config_argument(parser, help="configuration directory (robot.toml, controller.toml, bus.toml; "
+                        "default: $RTCONTROL_CONFIG, else /etc/rtcontrol, else the packaged defaults)")
+    parser.add_argument("--channel", metavar="IFACE",
+                        help="CAN channel instead of bus.toml's [bus] channel (the unit template "
+                             "rtcontrol@IFACE.service passes its instance name)")
     parser.add_argument("--emulator", action="store_true",
                         help="run the drive emulator inside the daemon on the virtual bus (tests and "
                              "demos; refused when bus.toml names a real interface)")
@@ -42,12 +51,21 @@ class JournalFormatter(logging.Formatter):
         return f"<{prio}>" + super().format(record).replace("\n", f"\n<{prio}>")
 
 
+class PrefixFilter(logging.Filter):
+    """Shows the daemon's logger as `rtcontrol run`, the prefix of every command's errors."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.source = PREFIX.get(record.name, record.name)
+        return True
+
+
 def setup_logging(level: str) -> None:
     handler = logging.StreamHandler(sys.stderr)
     if os.environ.get("JOURNAL_STREAM"):
-        handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
+        handler.setFormatter(JournalFormatter("%(source)s: %(message)s"))
     else:
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(source)s: %(message)s"))
+    handler.addFilter(PrefixFilter())
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(getattr(logging, level.upper()))
@@ -62,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.daemon import EXIT_CONFIG, EXIT_INTERNAL, EXIT_WATCHDOG, Daemon, DaemonOptions
     from rtcontrol.runtime.notify import Notifier, NotifyError
 
+    # The daemon validates the directory as its first step (exit 3, one line, STATUS=failed: ...).
+    where = candidate(args.config, service=True)
     setup_logging(args.log_level)
     # Precedence: the flag, then the directories systemd made for the unit, then service.toml.
     logs_env = os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
@@ -69,11 +89,12 @@ def run(args: argparse.Namespace) -> int:
     log_dir = args.log_dir or (Path(logs_env) if logs_env else None)
     socket_path = args.socket or (os.path.join(runtime_env, "control.sock") if runtime_env else None)
     options = DaemonOptions(
-        config_dir=args.config,
+        config_dir=where.path,
         log_dir=log_dir,
         socket_path=socket_path,
         emulator=args.emulator,
         stall_timeout_s=args.stall_timeout,
+        system_kwargs={"channel": args.channel} if args.channel else {},
     )
     try:
         notifier = Notifier.from_environ()

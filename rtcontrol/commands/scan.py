@@ -18,9 +18,9 @@ from typing import Any
 
 HELP = "discover the drives on a CAN bus and show each one's start-up plan (writes nothing)"
 
-EXIT_CONFIG = 3
-EXIT_BUS = 4
-EXIT_REFUSED = 1
+EXIT_CONFIG = 3      # rtcontrol.exitcodes.ExitCode.CONFIG
+EXIT_BUS = 4         # ExitCode.BUS
+EXIT_DRIVE = 5       # ExitCode.DRIVE: no drive found, or one would not start
 
 
 def _node_range(text: str) -> list[int]:
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         print("\n".join(format_scan(result)))
-    return 0 if result["nodes"] and all(n["verdict"] == "ok" for n in result["nodes"]) else EXIT_REFUSED
+    return 0 if result["nodes"] and all(n["verdict"] == "ok" for n in result["nodes"]) else EXIT_DRIVE
 
 
 def scan(bus: Any, app: Any, node_ids: list[int], *, listen_s: float = 0.5,
