@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from rtcontrol.commands.common import add_config_argument, config_dir
 
 HELP = "discover the drives on a CAN bus and show each one's start-up plan (writes nothing)"
 
@@ -39,13 +40,12 @@ def _node_range(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--interface", required=True, help="python-can interface, e.g. socketcan, pcan")
-    parser.add_argument("--channel", required=True, help="bus channel, e.g. can0")
+    parser.add_argument("--interface", help="python-can interface, e.g. socketcan (default: bus.toml's)")
+    parser.add_argument("--channel", help="bus channel, e.g. can0 (default: bus.toml's)")
     parser.add_argument("--bitrate", type=int, help="bit/s, for interfaces that set it (not socketcan)")
     parser.add_argument("--nodes", type=_node_range, default=list(range(1, 128)),
                         help="node ids to probe, e.g. 1-127 or 1,2,5-8 (default: 1-127)")
-    parser.add_argument("--config", default="configs",
-                        help="configuration directory: robot.toml, bus.toml (default: %(default)s)")
+    add_config_argument(parser)
     parser.add_argument("--listen", type=float, default=0.5,
                         help="seconds to listen for boot-up/heartbeat before probing (default: %(default)s)")
     parser.add_argument("--sdo-timeout", type=float, default=0.1,
@@ -57,19 +57,16 @@ def run(args: argparse.Namespace) -> int:
     import can
 
     from rtcontrol.config import load_config_dir
-    from rtcontrol.core.validate import ConfigError
+    from rtcontrol.exitcodes import CommandError, ExitCode
 
-    try:
-        app = load_config_dir(args.config)
-    except (ConfigError, OSError) as exc:
-        print(f"scan: configuration error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+    app = load_config_dir(config_dir(args).path)     # a ConfigError is reported by the dispatcher
+    interface = args.interface or app.bus.interface
+    channel = args.channel or app.bus.channel
     kwargs = {"bitrate": args.bitrate} if args.bitrate else {}
     try:
-        bus = can.Bus(interface=args.interface, channel=args.channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
-        print(f"scan: cannot open {args.interface} {args.channel}: {exc}", file=sys.stderr)
-        return EXIT_BUS
+        raise CommandError(ExitCode.BUS, f"cannot open {interface} {channel}: {exc}") from None
     try:
         result = scan(bus, app, args.nodes, listen_s=args.listen, sdo_timeout_s=args.sdo_timeout)
     finally:
