@@ -15,7 +15,7 @@ from rtcontrol import __version__
 
 COMMANDS = (
     "demo", "run", "emulate", "ctl", "plan", "dk-sim", "replay",
-    "check-config", "check-latency",
+    "check-config", "check-latency", "calibrate",
 )
 
 EXIT_USAGE = 2

@@ -362,8 +362,9 @@ def startup_pose(kin: Kinematics, q1M: Sequence[float],
         elif other:
             reason = "no solution in the configured working mode (a leg is on the other elbow side)"
         elif inconsistent:
-            reason = (f"no pose reproduces the encoders within {max_residual_counts:g} counts "
-                      "(encoder or calibration fault?)")
+            reason = (f"no pose reproduces the encoders within {max_residual_counts:g} counts: the "
+                      "geometry or the encoder zeros in robot.toml do not fit the mechanism (calibrate: "
+                      "`rtcontrol calibrate`, docs/calibration.md), or an encoder is faulty")
         else:
             reason = "Newton converged from no seed"
         return StartupResult(False, None, None, found, other, inconsistent, reason=reason, n_inside=n_inside)

@@ -111,14 +111,11 @@ class RobotParams:
             axes.append(sub.vector(f"drive_axes[{i}]", 2))
         l1 = g.vector("proximal_length", 4, broadcast=True, positive=True)
         l2 = g.vector("distal_length", 4, broadcast=True, positive=True)
-        r = g.number("platform_radius", positive=True)
-        angles = g.vector("attachment_angles_deg", 4)
+        attachments = _attachments(g)
         sigma_raw = g.raw("working_mode")
         if (not isinstance(sigma_raw, list) or len(sigma_raw) != 4
                 or any(s not in (1, -1) or isinstance(s, bool) for s in sigma_raw)):
             raise g.error("working_mode", f"expected four values of +1 or -1, got {sigma_raw!r}")
-        attachments = tuple((r * math.cos(math.radians(a)), r * math.sin(math.radians(a)))
-                            for a in angles)
 
         w = root.table("workspace")
         bx = _interval(w, "x")
@@ -191,6 +188,32 @@ class RobotParams:
                     raise ValueError(f"{name}: expected {size} values, got {len(value)}")
                 changes[name] = tuple(value)
         return replace(self, **changes)
+
+
+def _attachments(g: Table) -> tuple[Vec2, ...]:
+    """b_i from `attachment_points` (four [x, y] in the platform frame, as a calibration writes
+    them) or from `platform_radius` and `attachment_angles_deg` (a drawing's circle); not both."""
+    if g.has("attachment_points"):
+        for other in ("platform_radius", "attachment_angles_deg"):
+            if g.has(other):
+                raise g.error(other, "give either attachment_points or platform_radius with "
+                                     "attachment_angles_deg, not both")
+        raw = g.raw("attachment_points")
+        if not isinstance(raw, list) or len(raw) != 4:
+            raise g.error("attachment_points", "expected a list of four [x, y] points")
+        pts = []
+        for i, p in enumerate(raw):
+            if not isinstance(p, list) or len(p) != 2:
+                raise g.error(f"attachment_points[{i}]", "expected [x, y]")
+            sub = Table({f"attachment_points[{i}]": p}, g.path, g.source)
+            pts.append(sub.vector(f"attachment_points[{i}]", 2))
+        if any(math.hypot(x, y) <= 0.0 for x, y in pts):
+            raise g.error("attachment_points", "an attachment point at the platform's reference point "
+                                               "leaves psi uncontrollable")
+        return tuple(pts)  # type: ignore[arg-type]
+    r = g.number("platform_radius", positive=True)
+    angles = g.vector("attachment_angles_deg", 4)
+    return tuple((r * math.cos(math.radians(a)), r * math.sin(math.radians(a))) for a in angles)
 
 
 def _interval(t: Table, name: str) -> Vec2:

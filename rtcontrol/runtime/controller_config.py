@@ -29,6 +29,7 @@ class SafetyConfig:
     workspace_margin: float
     start_tolerance: float
     start_tolerance_psi: float
+    startup_residual_counts: float = 5.0   # start-up pose must reproduce every encoder this well
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,7 @@ class ControllerConfig:
                 workspace_margin=s.number("workspace_margin", 0.005, nonnegative=True),
                 start_tolerance=s.number("start_tolerance", 0.001, positive=True),
                 start_tolerance_psi=s.number("start_tolerance_psi", 0.01, positive=True),
+                startup_residual_counts=s.number("startup_residual_counts", 5.0, positive=True),
             ),
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),

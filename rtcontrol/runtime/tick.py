@@ -79,6 +79,7 @@ DISABLE_TIMEOUT_S = 1.0
 RESET_MIN_CYCLES = 5          # fault reset (bit 7) is held at least this long ...
 RESET_MAX_S = 1.0             # ... and at most this long, or until no drive is in FAULT
 STARTUP_RETRY_CYCLES = 250
+CALIBRATE_HINT = "see `rtcontrol calibrate`, docs/calibration.md"
 
 
 class RefTable:
@@ -241,6 +242,7 @@ class Tick:
         self.sat_cycles = 0
         self.shutdown = False
         self.startup_retry = 0
+        self.startup_reason = ""
         self.quick = False
         self._resetting = 0
 
@@ -374,7 +376,8 @@ class Tick:
             if self._resetting:
                 return False, "fault reset in progress"
             if not self.initialised or not self._dk_ok_now:
-                return False, "no valid start-up pose from the encoders"
+                why = self.startup_reason if not self.initialised else ""
+                return False, "no valid start-up pose from the encoders" + (f": {why}" if why else "")
             if not all(io.fresh):
                 return False, "feedback from all four drives is required"
             if io.fault_flags:
@@ -383,7 +386,8 @@ class Tick:
                 return False, "a drive is in FAULT: reset first"
             if abs(self._residual_n) > self.safety.max_residual_counts:
                 return False, (f"fourth-encoder residual {self._residual_n:.2f} counts exceeds "
-                               f"{self.safety.max_residual_counts}: encoder fault or wrong calibration")
+                               f"{self.safety.max_residual_counts}: encoder fault, or the geometry in "
+                               f"robot.toml does not fit the mechanism ({CALIBRATE_HINT})")
             if safety.check_pose(self.safety, self.x):
                 return False, "estimated pose outside the workspace"
             self._enter(State.ENABLING)
@@ -706,7 +710,8 @@ class Tick:
     def _startup_pose(self, q: list[float]) -> None:
         from rtcontrol.core.direct_kinematics import startup_pose  # noqa: PLC0415
 
-        res = startup_pose(self.kin, q)
+        res = startup_pose(self.kin, q, max_residual_counts=self.cfg.safety.startup_residual_counts)
+        self.startup_reason = res.reason
         if res.ok and res.x is not None:
             self.x = [float(v) for v in res.x]
             self.xd = [0.0, 0.0, 0.0]
