@@ -214,14 +214,16 @@ def calibrated_robot_toml(text: str, params: RobotParams, zero_counts: Sequence[
     """robot.toml `text` with the geometry of `params` and the encoder zeros written in; the
     comments and every other value stay as they were. The result is parsed back and checked."""
     tag = f"calibrated: {note}"
-    out = _set_key(text, "geometry", "drive_axes", "[" + ", ".join(_pair(a) for a in params.drive_axes) + "]", tag)
+    axes = "[" + ", ".join(_pair(a) for a in params.drive_axes) + "]"
+    out = _set_key(text, "geometry", "drive_axes", axes, tag)
     out = _set_key(out, "geometry", "proximal_length", "[" + ", ".join(_num(v) for v in params.l1) + "]", tag)
     out = _set_key(out, "geometry", "distal_length", "[" + ", ".join(_num(v) for v in params.l2) + "]", tag)
     out = _drop_key(out, "geometry", "platform_radius", "replaced by attachment_points")
     out = _drop_key(out, "geometry", "attachment_angles_deg", "replaced by attachment_points")
     out = _set_key(out, "geometry", "attachment_points",
                    "[" + ", ".join(_pair(b) for b in params.attachments) + "]", tag)
-    out = _set_key(out, "encoder", "zero_counts", "[" + ", ".join(str(int(z)) for z in zero_counts) + "]", tag)
+    zeros = "[" + ", ".join(str(int(z)) for z in zero_counts) + "]"
+    out = _set_key(out, "encoder", "zero_counts", zeros, tag)
     check = RobotParams.from_dict(tomllib.loads(out), "calibrated robot.toml")
     for a, b in ((check.drive_axes, params.drive_axes), (check.attachments, params.attachments)):
         if not np.allclose(np.array(a), np.array(b), atol=1e-9, rtol=0.0):

@@ -11,7 +11,6 @@ mathematics and the procedure.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 import tomllib
@@ -106,20 +105,23 @@ def _write(args: argparse.Namespace, text: str) -> None:
 def _zeros(args: argparse.Namespace) -> int:
     import numpy as np  # noqa: PLC0415
 
-    from rtcontrol.calibration_io import calibrated_robot_toml, read_log_samples  # noqa: PLC0415
+    from rtcontrol.calibration_io import calibrated_robot_toml, robot_text_of  # noqa: PLC0415
     from rtcontrol.core.calibration import CalibrationError, zeros_from_pose  # noqa: PLC0415
+    from rtcontrol.runtime.replay import LogError, read_log  # noqa: PLC0415
 
-    ls = read_log_samples(args.log, step=math.inf, step_psi=math.inf)
-    text, params = _base(args, ls.robot_text)
+    try:
+        log = read_log(args.log)
+    except LogError as exc:
+        raise CalibrationError(str(exc)) from None
+    text, params = _base(args, robot_text_of(log))
     pose = args.pose
     if pose is None:
         ref = tomllib.loads(text).get("calibration", {}).get("reference_pose")
         if not (isinstance(ref, list) and len(ref) == 3):
-            raise CalibrationError("give --pose X Y PSI or robot.toml [calibration] reference_pose = [x, y, psi]")
+            raise CalibrationError("give --pose X Y PSI or robot.toml [calibration] "
+                                   "reference_pose = [x, y, psi]")
         pose = [float(v) for v in ref]
-    from rtcontrol.runtime.replay import read_log  # noqa: PLC0415
-
-    recs = read_log(args.log).records
+    recs = log.records
     ok = np.all(recs["fresh"] != 0, axis=1) & np.all(np.isfinite(recs["q1M"]), axis=1)
     q = recs["q1M"][ok]
     if len(q) == 0:
@@ -127,7 +129,8 @@ def _zeros(args: argparse.Namespace) -> int:
     rpc = params.drive.rad_per_count
     spread = (q.max(axis=0) - q.min(axis=0)) / rpc
     if np.any(spread > 2.0):
-        raise CalibrationError(f"{args.log}: the drives moved while pinned (spread {np.round(spread, 1).tolist()} "
+        raise CalibrationError(f"{args.log}: the drives moved while pinned (spread "
+                               f"{np.round(spread, 1).tolist()} "
                                "counts); log the platform at rest")
     res = zeros_from_pose(params, q.mean(axis=0), pose, rpc)
     zero = [params.drive.zero_counts[i] + res.offsets[i] for i in range(4)]
@@ -192,7 +195,7 @@ def report(params: Any, data: Any, noise: Any, first: Any, final: Any, counts: l
 
     from rtcontrol.core import calibration as cal  # noqa: PLC0415
 
-    lines = []
+    lines: list[str] = []
     add = lines.append
     add(f"samples: {len(data)} from {len(sources)} log(s) ("
         + ", ".join(f"{s.path.name}: {len(s.cycles)} of {s.available} cycles" for s in sources)
@@ -215,9 +218,11 @@ def report(params: Any, data: Any, noise: Any, first: Any, final: Any, counts: l
             add(f"    - {c}")
     b = _sample_residuals(first.p0, params, data, noise)
     a = _sample_residuals(final.p, params, data, noise)
-    add(f"encoder misfit per sample (fourth-encoder residual), counts: before RMS {np.sqrt(np.mean(b ** 2)):.3f} "
+    add("encoder misfit per sample (fourth-encoder residual), counts: "
+        f"before RMS {np.sqrt(np.mean(b ** 2)):.3f} "
         f"max {b.max():.3f}; after RMS {np.sqrt(np.mean(a ** 2)):.3f} max {a.max():.3f}")
-    add(f"residual variance factor {final.sigma2:.3f} (1 = quantisation only), {final.dof} degrees of freedom; "
+    add(f"residual variance factor {final.sigma2:.3f} (1 = quantisation only), "
+        f"{final.dof} degrees of freedom; "
         f"identification {elapsed:.2f} s")
     add("parameter      configured      identified    change [um]   std [um]")
     for j, name in enumerate(cal.NAMES):
@@ -231,5 +236,6 @@ def report(params: Any, data: Any, noise: Any, first: Any, final: Any, counts: l
             f"{1e6 * final.std[j]:>10.2f}{held}")
     add("zero_counts change: " + ", ".join(f"{c:+d}" for c in counts)
         + " (offsets with a std above a quarter count are left as configured)")
-    add("standard deviations hold given the held combinations; those combinations keep their configured values")
+    add("standard deviations hold given the held combinations; "
+        "those combinations keep their configured values")
     return "\n".join(lines)

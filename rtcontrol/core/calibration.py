@@ -465,7 +465,8 @@ def identify(nominal: RobotParams, data: Samples, noise: Noise, *, fixed: Sequen
     obs = analyse(J, p, free, math.sqrt(sigma2), max_std)
     return Identification(p0=p0, p=p, std=np.sqrt(np.clip(np.diag(cov), 0.0, None)), cov=cov,
                           observability=obs, fixed=[NAMES[j] for j in fixed_idx], constraints=constraints,
-                          rms_before=float(np.sqrt(np.mean(r0 ** 2))), rms_after=float(np.sqrt(np.mean(r ** 2))),
+                          rms_before=float(np.sqrt(np.mean(r0 ** 2))),
+                          rms_after=float(np.sqrt(np.mean(r ** 2))),
                           sigma2=sigma2, dof=dof, poses=X, nfev=int(sol.nfev), basis=B)
 
 
