@@ -50,8 +50,8 @@ def _deviation(a: float) -> np.ndarray:
 
 def _emulator_for(model: RobotParams, p_true: np.ndarray) -> dict:
     D = (p_true - cal.vector_from_params(model)).reshape(4, 7)
-    return {"deviation": {"drive_axes": D[:, [cal.AX, cal.AY]].tolist(), "proximal_length": D[:, cal.L1].tolist(),
-                          "distal_length": D[:, cal.L2].tolist(),
+    return {"deviation": {"drive_axes": D[:, [cal.AX, cal.AY]].tolist(),
+                          "proximal_length": D[:, cal.L1].tolist(), "distal_length": D[:, cal.L2].tolist(),
                           "attachments": D[:, [cal.BX, cal.BY]].tolist()},
             "encoder": {"power_on_offset": list(NOMINAL.drive.zero_counts)}}
 
