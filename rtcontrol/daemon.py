@@ -241,7 +241,7 @@ class Daemon:
     def handle_command(self, command: str, argument: str) -> str:
         if command == "help":
             extra = " debug-stall SECONDS" if self.opt.emulator else ""
-            return "ok status load FILE " + " ".join(OPERATOR_COMMANDS) + " help" + extra
+            return "ok status load FILE move X Y PSI " + " ".join(OPERATOR_COMMANDS) + " help" + extra
         if command == "status":
             if argument:
                 return "error 'status' takes no argument"
@@ -264,6 +264,8 @@ class Daemon:
             return self._submit(command.upper(), None)
         if command == "load":
             return self._load(argument)
+        if command == "move":
+            return self._move(argument)
         if command == "debug-stall":
             return self._debug_stall(argument)
         return f"error unknown command '{command}' (try 'help')"
@@ -292,6 +294,29 @@ class Daemon:
         except OSError as exc:
             return f"error cannot read {argument}: {exc.strerror or exc}"
         return self._submit("LOAD", trajectory)
+
+    def _move(self, argument: str) -> str:
+        """`move X Y PSI`: a checked straight move from the held pose (it becomes the loaded
+        trajectory); refused outside HOLDING."""
+        from rtcontrol.core.validate import ConfigError
+        from rtcontrol.runtime.events import State
+        from rtcontrol.runtime.manual import parse_target
+
+        try:
+            target = parse_target(argument)
+        except ValueError as exc:
+            return f"error {exc}"
+        state = State(int(self.loop.io.state))
+        if state != State.HOLDING:
+            return f"error move needs HOLDING, state is {state.name}"
+        try:
+            trajectory = self.system.move_to(target)
+        except ConfigError as exc:
+            return f"error {_one_line(exc)}"
+        loaded = self._submit("LOAD", trajectory)
+        if loaded.startswith("error"):
+            return loaded
+        return self._submit("START", None)
 
     def _debug_stall(self, argument: str) -> str:
         if not self.opt.emulator:

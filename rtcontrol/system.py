@@ -219,6 +219,35 @@ class System:
         text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
         return traj, text_id
 
+    def move_to(self, target: Any) -> tuple[Any, int]:
+        """`ctl move`: the straight move from the held pose to `target` (x, y, psi) at the
+        configured move speeds, as a trajectory: planned and checked like a loaded one (workspace,
+        reach, singularities, torques, collisions), its text logged. What `loop.submit(Command.LOAD,
+        ...)` takes. Raises ConfigError with the reason."""
+        import tomllib  # noqa: PLC0415
+
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+        from rtcontrol.runtime.manual import move_toml  # noqa: PLC0415
+
+        if self.loop is None:
+            raise ConfigError("move", "the control loop is not running")
+        hold = [float(v) for v in self.loop.io.x_hold]
+        goal = [float(v) for v in target]
+        if not all(math.isfinite(v) for v in hold):
+            raise ConfigError("move", "no pose is held (enable first)")
+        if math.hypot(goal[0] - hold[0], goal[1] - hold[1]) < 1e-9 and abs(goal[2] - hold[2]) < 1e-9:
+            raise ConfigError("move", "the robot already holds that pose")
+        ctl = self.controller_config
+        text = move_toml(hold, goal, ctl.move_speed, ctl.move_rate)
+        traj = trajectory_from_dict(tomllib.loads(text), "move", ctl.period_s)
+        violations = self.checker.check(traj)
+        if violations:
+            raise ConfigError("move", format_violations(violations, traj.name or "move"))
+        ref_table(traj)
+        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
+        return traj, text_id
+
     def start_arg(self) -> Any:
         """What `loop.submit(Command.START, ...)` takes: the move from the held pose to the loaded
         trajectory's start, planned and checked here (off the loop thread), or None when the

@@ -7,9 +7,11 @@ import json
 import os
 import sys
 
-HELP = "send a command to the running daemon (status, load FILE, enable, start, pause, resume, stop, ...)"
+HELP = ("send a command to the running daemon (status, load FILE, move X Y PSI, enable, start, pause, "
+        "resume, stop, ...)")
 
-COMMANDS = ("status", "load", "enable", "start", "pause", "resume", "stop", "reset", "disable", "help")
+COMMANDS = ("status", "load", "move", "enable", "start", "pause", "resume", "stop", "reset", "disable",
+            "help")
 
 EXIT_OK = 0
 EXIT_REFUSED = 1      # the daemon answered "error ..."
@@ -24,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds to wait for the reply (default 10)")
     parser.add_argument("--json", action="store_true", help="print the status reply as JSON")
     parser.add_argument("command", choices=COMMANDS, help="what to ask the daemon")
-    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'")
+    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'; X for 'move'")
+    parser.add_argument("more", nargs="*", metavar="Y PSI",
+                        help="the rest of the target of 'move' (m, m, rad)")
 
 
 def _format_status(payload: str) -> str:
@@ -48,12 +52,18 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.runtime.control_socket import client_socket_path, request
 
     if args.command == "load":
-        if not args.file:
+        if not args.file or args.more:
             print("rtcontrol ctl: 'load' needs a trajectory FILE", file=sys.stderr)
             return EXIT_USAGE
         # The daemon has its own working directory: send an absolute path.
         line = f"load {os.path.abspath(args.file)}"
-    elif args.file:
+    elif args.command == "move":
+        values = ([args.file] if args.file else []) + list(args.more)
+        if len(values) != 3:
+            print("rtcontrol ctl: 'move' needs a target X Y PSI (m, m, rad)", file=sys.stderr)
+            return EXIT_USAGE
+        line = "move " + " ".join(values)
+    elif args.file or args.more:
         print(f"rtcontrol ctl: '{args.command}' takes no argument", file=sys.stderr)
         return EXIT_USAGE
     else:
