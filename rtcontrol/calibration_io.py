@@ -146,7 +146,11 @@ def assemble(logs: Sequence[str | Path],
         sources.append(ls)
     if not parts:
         raise CalibrationError("no logs given")
-    return Samples.concat(parts), sources
+    data = Samples.concat(parts)
+    if len(data) < 50:
+        raise CalibrationError(f"the logs hold only {len(data)} distinct poses (one per {step * 1e3:g} mm of "
+                               "motion): log a run of configs/trajectories/calibration_excitation.toml")
+    return data, sources
 
 
 # -------------------------------------------------------------------------------------------

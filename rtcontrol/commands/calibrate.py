@@ -153,15 +153,19 @@ def _geometry(args: argparse.Namespace) -> int:
     from rtcontrol.calibration_io import assemble, calibrated_robot_toml, read_pose_csv  # noqa: PLC0415
     from rtcontrol.core import calibration as cal  # noqa: PLC0415
 
-    poses = read_pose_csv(args.poses) if args.poses else []
+    for name in args.fix:
+        cal.index(name)
     if not args.step > 0.0:
         raise cal.CalibrationError(f"--step must be positive, got {args.step}")
+    if not args.max_std > 0.0:
+        raise cal.CalibrationError(f"--max-std must be positive, got {args.max_std}")
+    if not (args.pose_noise[0] > 0.0 and args.pose_noise[1] > 0.0):
+        raise cal.CalibrationError(f"--pose-noise must be positive, got {args.pose_noise}")
+    poses = read_pose_csv(args.poses) if args.poses else []
     data, sources = assemble(args.logs, poses, step=args.step * 1e-3)
     text, params = _base(args, sources[0].robot_text)
     rpc = params.drive.rad_per_count
     noise = cal.Noise.quantisation(rpc, (args.pose_noise[0], args.pose_noise[0], args.pose_noise[1]))
-    for name in args.fix:
-        cal.index(name)
     t0 = time.perf_counter()
     first, final, counts = cal.identify_with_whole_zeros(params, data, noise, rpc, fixed=args.fix,
                                                          max_std=args.max_std * 1e-6)

@@ -64,7 +64,7 @@ def index(name: str) -> int:
     try:
         return NAMES.index(name)
     except ValueError:
-        raise KeyError(f"unknown parameter {name!r}; known: {', '.join(NAMES)}") from None
+        raise CalibrationError(f"unknown parameter {name!r}; known: {', '.join(NAMES)}") from None
 
 
 def vector_from_params(params: RobotParams, zero_offsets: Sequence[float] = (0.0,) * 4) -> np.ndarray:
@@ -173,8 +173,11 @@ class Samples:
         if not (np.all(np.isfinite(self.qm)) and np.all(np.isfinite(self.X0))):
             raise CalibrationError("encoder samples and start poses must be finite")
         assert self.measured is not None
+        if len(self.measured) != n or len(self.Xm) != n:
+            raise CalibrationError(f"{n} encoder samples but {len(self.Xm)} external pose rows")
         if not np.all(np.isfinite(self.Xm[self.measured])):
             raise CalibrationError("external poses must be finite")
+        self.Xm = np.where(self.measured[:, None], self.Xm, 0.0)   # unmeasured rows carry no weight
 
     def __len__(self) -> int:
         return len(self.qm)
@@ -217,7 +220,10 @@ def solve_poses(p: np.ndarray, sigma: Sequence[int], data: Samples, noise: Noise
         H = np.einsum("nia,nib->nab", J1, J1) * inv_sq2
         H[:, [0, 1, 2], [0, 1, 2]] += w2
         g = np.einsum("nia,ni->na", J1, r) * inv_sq2 + w2 * (data.Xm - X)
-        dX = np.linalg.solve(H, g[..., None])[..., 0]
+        try:
+            dX = np.linalg.solve(H, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            raise CalibrationError("pose fit singular (a sample at a singular pose?)") from None
         X += dX
         if not np.all(np.isfinite(X)):
             raise CalibrationError("pose fit diverged (parameters far from the mechanism?)")
@@ -437,6 +443,9 @@ def identify(nominal: RobotParams, data: Samples, noise: Noise, *, fixed: Sequen
     assert J0 is not None
     obs0 = analyse(J0, p0, free, 1.0, max_std)
     B, constraints = _basis(p0, free, obs0)
+    if B.shape[1] == 0:
+        raise CalibrationError("no parameter combination is observed well enough by these data "
+                               "(run the excitation trajectory, or add external poses)")
     poses = [X]
 
     def fun(d: np.ndarray) -> np.ndarray:
@@ -460,7 +469,10 @@ def identify(nominal: RobotParams, data: Samples, noise: Noise, *, fixed: Sequen
                                f"{B.shape[1]} parameter combinations")
     sigma2 = float(r @ r / dof)
     JB = J @ B
-    cov_d = sigma2 * np.linalg.inv(JB.T @ JB)
+    try:
+        cov_d = sigma2 * np.linalg.inv(JB.T @ JB)
+    except np.linalg.LinAlgError:
+        raise CalibrationError("the fitted combinations became unobservable at the solution") from None
     cov = B @ cov_d @ B.T
     obs = analyse(J, p, free, math.sqrt(sigma2), max_std)
     return Identification(p0=p0, p=p, std=np.sqrt(np.clip(np.diag(cov), 0.0, None)), cov=cov,
