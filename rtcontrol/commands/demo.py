@@ -33,7 +33,8 @@ def _wait(system: Any, pred: Any, timeout: float, what: str) -> None:
         if loop.io.state == State.SAFE_STOPPED or not system.thread.is_alive():
             raise RuntimeError(f"{what}: the controller stopped ({_reason(loop.io.reason)})")
         if time.monotonic() > end:
-            raise RuntimeError(f"{what}: timed out after {timeout:g} s")
+            why = getattr(system.tick, "startup_reason", "") if what == "start-up pose" else ""
+            raise RuntimeError(f"{what}: timed out after {timeout:g} s" + (f": {why}" if why else ""))
         time.sleep(0.01)
 
 
