@@ -211,9 +211,10 @@ class Daemon:
             "pings": self.watchdog_pings,
         }
         out["stopping"] = self._stopping
-        tick = getattr(self.system, "tick", None) if self.system is not None else None
-        if tick is not None and not tick.initialised and getattr(tick, "startup_reason", ""):
-            out["startup"] = tick.startup_reason   # why no start-up pose (e.g. geometry off: calibrate)
+        tick: Any = getattr(self.system, "tick", None) if self.system is not None else None
+        why = str(getattr(tick, "startup_reason", "") or "") if tick is not None else ""
+        if why and not tick.initialised:
+            out["startup"] = why   # why no start-up pose (e.g. the geometry is off: calibrate)
         bus_info = getattr(self.system, "bus_info", None) if self.system is not None else None
         if bus_info is not None:
             out["bus"] = _jsonable(bus_info.as_dict())
