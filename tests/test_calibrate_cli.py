@@ -37,25 +37,25 @@ def _err(capsys) -> str:
 
 def test_bad_input_is_refused_with_one_line(static_log, tmp_path, capsys):
     out = tmp_path / "robot.toml"
-    assert main(["calibrate", "geometry", str(static_log), "--out", str(out)]) == 1
+    assert main(["calibrate", "geometry", str(static_log), "--out", str(out)]) == 3
     assert "distinct poses" in _err(capsys)
-    assert main(["calibrate", "geometry", str(tmp_path / "none.mcap"), "--out", str(out)]) == 1
+    assert main(["calibrate", "geometry", str(tmp_path / "none.mcap"), "--out", str(out)]) == 3
     assert "no such file" in _err(capsys)
     bad = tmp_path / "bad.csv"
     bad.write_text("t,x,y\n1,2,3\n")
-    assert main(["calibrate", "geometry", str(static_log), "--poses", str(bad), "--out", str(out)]) == 1
+    assert main(["calibrate", "geometry", str(static_log), "--poses", str(bad), "--out", str(out)]) == 3
     assert "cycle, x, y, psi" in _err(capsys)
     bad.write_text("cycle,x,y,psi\n10,0.01,abc,0\n")
-    assert main(["calibrate", "geometry", str(static_log), "--poses", str(bad), "--out", str(out)]) == 1
+    assert main(["calibrate", "geometry", str(static_log), "--poses", str(bad), "--out", str(out)]) == 3
     assert "line 2" in _err(capsys)
     bad.write_text("cycle,x,y,psi\n999999,0.01,0.0,0\n")
-    assert main(["calibrate", "geometry", str(static_log), "--poses", str(bad), "--out", str(out)]) == 1
+    assert main(["calibrate", "geometry", str(static_log), "--poses", str(bad), "--out", str(out)]) == 3
     assert "999999" in _err(capsys)
-    assert main(["calibrate", "geometry", str(static_log), "--fix", "l7[9]", "--out", str(out)]) == 1
+    assert main(["calibrate", "geometry", str(static_log), "--fix", "l7[9]", "--out", str(out)]) == 3
     assert "unknown parameter" in _err(capsys)
-    assert main(["calibrate", "zeros", str(static_log), "--out", str(out)]) == 1
+    assert main(["calibrate", "zeros", str(static_log), "--out", str(out)]) == 3
     assert "--pose" in _err(capsys)
-    assert main(["calibrate", "zeros", str(static_log), "--pose", "0.5", "0", "0", "--out", str(out)]) == 1
+    assert main(["calibrate", "zeros", str(static_log), "--pose", "0.5", "0", "0", "--out", str(out)]) == 3
     assert "reach" in _err(capsys)
     assert main(["calibrate"]) == 2
     assert not out.exists()

@@ -184,4 +184,4 @@ def test_zeros_from_a_pinned_pose_on_the_emulator(tmp_path):
     assert main(["calibrate", "zeros", str(log), "--pose", *map(str, pose), "--out", str(out)]) == 0
     assert list(RobotParams.from_dict(tomllib.loads(out.read_text())).drive.zero_counts) == true
     # an existing output is never overwritten silently
-    assert main(["calibrate", "zeros", str(log), "--pose", *map(str, pose), "--out", str(out)]) == 1
+    assert main(["calibrate", "zeros", str(log), "--pose", *map(str, pose), "--out", str(out)]) == 3

@@ -11,16 +11,14 @@ mathematics and the procedure.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
-HELP = "commissioning: encoder zeros from a pinned pose, geometry from the logs of an excitation run"
+from rtcontrol.exitcodes import CommandError, ExitCode
 
-EXIT_FAILED = 1
-EXIT_USAGE = 2
+HELP = "commissioning: encoder zeros from a pinned pose, geometry from the logs of an excitation run"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,15 +57,16 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.core.validate import ConfigError  # noqa: PLC0415
 
     if getattr(args, "what", None) is None:
-        print("calibrate: say what: zeros or geometry (rtcontrol calibrate --help)", file=sys.stderr)
-        return EXIT_USAGE
+        raise CommandError(ExitCode.USAGE, "say what: zeros or geometry (rtcontrol calibrate --help)")
     try:
         if args.what == "zeros":
             return _zeros(args)
         return _geometry(args)
-    except (CalibrationError, ConfigError, OSError) as exc:
-        print(f"calibrate {args.what}: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+    except (CalibrationError, ConfigError) as exc:   # bad input: logs, CSV, robot.toml, options
+        raise CommandError(ExitCode.CONFIG, f"{args.what}: {exc}") from None
+    except OSError as exc:
+        raise CommandError(ExitCode.CONFIG, f"{args.what}: {getattr(exc, 'filename', '') or ''} "
+                           f"{exc.strerror or exc}".replace("  ", " ")) from None
 
 
 def _base(args: argparse.Namespace, log_text: str) -> tuple[str, Any]:
