@@ -29,6 +29,8 @@ class SafetyConfig:
     workspace_margin: float
     start_tolerance: float
     start_tolerance_psi: float
+    miss_window_cycles: int = 64        # intermittent loss: the last M cycles per drive ...
+    max_misses_in_window: int = 8       # ... may hold at most N on-time misses
     startup_residual_counts: float = 5.0   # start-up pose must reproduce every encoder this well
 
 
@@ -46,6 +48,13 @@ class ControllerConfig:
     safety: SafetyConfig
     move_speed: float = 0.05          # m/s for the planned move-to-start
     move_rate: float = 0.2            # rad/s
+    velocity_observer_hz: float = 0.0  # 0 = velocity from differenced counts (or the low-pass)
+    controller_observer_hz: dict[str, float] = field(default_factory=dict)  # per controller type
+
+    @property
+    def observer_hz(self) -> float:
+        """Bandwidth of the velocity observer for the controller in use (0 = none)."""
+        return self.velocity_observer_hz or self.controller_observer_hz.get(self.controller, 0.0)
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @staticmethod
@@ -62,14 +71,31 @@ class ControllerConfig:
         vf = est.number("velocity_filter_hz", 0.0, nonnegative=True)
         if vf > 0.0 and vf >= 0.5 / period:
             raise est.error("velocity_filter_hz", f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        vo = est.number("velocity_observer_hz", 0.0, nonnegative=True)
+        if vo > 0.0 and vo >= 0.5 / period:
+            raise est.error("velocity_observer_hz",
+                            f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        if vo > 0.0 and vf > 0.0:
+            raise est.error("velocity_observer_hz", "use either the observer or velocity_filter_hz, not both")
         ctl = root.table("controller")
         kind = ctl.string("type", "p", choices=CONTROLLERS)
         p = ctl.table("p")
         pd = ctl.table("pd_ff")
         predictive = dict(ctl.raw("predictive", {}))
+        # the observer per controller ([controller.p] / [controller.pd_ff]) unless [estimator] sets it
+        p_obs = p.number("velocity_observer_hz", 0.0, nonnegative=True)
+        pd_obs = pd.number("velocity_observer_hz", 0.0, nonnegative=True)
+        for table, value in ((p, p_obs), (pd, pd_obs)):
+            if value >= 0.5 / period:
+                raise table.error("velocity_observer_hz",
+                                  f"must be below the Nyquist frequency {0.5 / period:g} Hz")
         dist = root.table("distribution")
         s = root.table("safety")
         move = root.table("move_to_start", {})
+        max_missed = s.integer("max_missed_feedback", 2, min=0, max=100)
+        window = s.integer("miss_window_cycles", 64, min=1, max=64)
+        # a tolerated run of consecutive misses is also tolerated within the window
+        window_misses = s.integer("max_misses_in_window", max(8, max_missed), min=0, max=1000)
         return ControllerConfig(
             period_s=period,
             estimator=method,
@@ -85,7 +111,7 @@ class ControllerConfig:
             predictive=predictive,
             preload=dist.number("preload", 0.0),
             safety=SafetyConfig(
-                max_missed_feedback=s.integer("max_missed_feedback", 2, min=0, max=100),
+                max_missed_feedback=max_missed,
                 max_stall_s=s.number("max_stall_s", 0.05, positive=True),
                 late_wake_s=s.number("late_wake_s", 0.0005, positive=True),
                 max_residual_counts=s.number("max_residual_counts", 3.0, positive=True),
@@ -99,9 +125,13 @@ class ControllerConfig:
                 workspace_margin=s.number("workspace_margin", 0.005, nonnegative=True),
                 start_tolerance=s.number("start_tolerance", 0.001, positive=True),
                 start_tolerance_psi=s.number("start_tolerance_psi", 0.01, positive=True),
+                miss_window_cycles=window,
+                max_misses_in_window=window_misses,
                 startup_residual_counts=s.number("startup_residual_counts", 5.0, positive=True),
             ),
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),
+            velocity_observer_hz=vo,
+            controller_observer_hz={"p": p_obs, "pd_ff": pd_obs},
             raw=dict(data),
         )
