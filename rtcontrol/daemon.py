@@ -221,6 +221,10 @@ class Daemon:
             "pings": self.watchdog_pings,
         }
         out["stopping"] = self._stopping
+        tick: Any = getattr(self.system, "tick", None) if self.system is not None else None
+        why = str(getattr(tick, "startup_reason", "") or "") if tick is not None else ""
+        if why and not tick.initialised:
+            out["startup"] = why   # why no start-up pose (e.g. the geometry is off: calibrate)
         bus_info = getattr(self.system, "bus_info", None) if self.system is not None else None
         if bus_info is not None:
             out["bus"] = _jsonable(bus_info.as_dict())
@@ -277,7 +281,7 @@ class Daemon:
         if command == "help":
             extra = " debug-stall SECONDS" if self.opt.emulator else ""
             return ("ok status load-text LENGTH [NAME] (+ the text; 'rtcontrol ctl load FILE' sends it) "
-                    + " ".join(OPERATOR_COMMANDS) + " help" + extra)
+                    "move X Y PSI " + " ".join(OPERATOR_COMMANDS) + " help" + extra)
         if command == "status":
             if argument:
                 return "error 'status' takes no argument"
@@ -305,6 +309,8 @@ class Daemon:
             # The daemon never opens an operator's path (its permissions are not the operator's).
             return ("error 'load PATH' is not accepted: the client sends the file's text "
                     "(use 'rtcontrol ctl load FILE' of this version)")
+        if command == "move":
+            return self._move(argument)
         if command == "debug-stall":
             return self._debug_stall(argument)
         return f"error unknown command '{command}' (try 'help')"
@@ -339,6 +345,29 @@ class Daemon:
             log.debug("load-text %s", name, exc_info=True)
             return f"error {name or 'trajectory'}: cannot plan it: {type(exc).__name__}: {_one_line(exc)}"
         return self._submit("LOAD", trajectory)
+
+    def _move(self, argument: str) -> str:
+        """`move X Y PSI`: a checked straight move from the held pose (it becomes the loaded
+        trajectory); refused outside HOLDING."""
+        from rtcontrol.core.validate import ConfigError
+        from rtcontrol.runtime.events import State
+        from rtcontrol.runtime.manual import parse_target
+
+        try:
+            target = parse_target(argument)
+        except ValueError as exc:
+            return f"error {exc}"
+        state = State(int(self.loop.io.state))
+        if state != State.HOLDING:
+            return f"error move needs HOLDING, state is {state.name}"
+        try:
+            trajectory = self.system.move_to(target)
+        except ConfigError as exc:
+            return f"error {_one_line(exc)}"
+        loaded = self._submit("LOAD", trajectory)
+        if loaded.startswith("error"):
+            return loaded
+        return self._submit("START", None)
 
     def _debug_stall(self, argument: str) -> str:
         if not self.opt.emulator:
