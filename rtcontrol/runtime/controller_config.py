@@ -31,6 +31,7 @@ class SafetyConfig:
     start_tolerance_psi: float
     miss_window_cycles: int = 64        # intermittent loss: the last M cycles per drive ...
     max_misses_in_window: int = 8       # ... may hold at most N on-time misses
+    startup_residual_counts: float = 5.0   # start-up pose must reproduce every encoder this well
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,7 @@ class ControllerConfig:
                 start_tolerance_psi=s.number("start_tolerance_psi", 0.01, positive=True),
                 miss_window_cycles=window,
                 max_misses_in_window=window_misses,
+                startup_residual_counts=s.number("startup_residual_counts", 5.0, positive=True),
             ),
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),
