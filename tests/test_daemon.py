@@ -238,7 +238,12 @@ def test_watchdog_pings_while_idle_and_never_enables_by_itself(daemon):
     notify = daemon.notify
     start = len(notify.messages)
     notify.wait_pings(5, start)
+    # `status` answers from a snapshot at most STATUS_MAX_AGE_S old: the fifth ping may not be in it yet
+    deadline = time.monotonic() + WAIT
     st = daemon.status()
+    while st["watchdog"]["pings"] < 5 and time.monotonic() < deadline:
+        time.sleep(0.05)
+        st = daemon.status()
     assert st["state"] == "IDLE"
     assert "OPERATION_ENABLED" not in st["drive_state"]
     assert st["watchdog"]["systemd"] is True and st["watchdog"]["pings"] >= 5
