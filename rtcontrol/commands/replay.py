@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from typing import Any
 
 HELP = "summarise a control log (MCAP); --plot, --csv, --rerun through the tick"
 
@@ -30,36 +32,84 @@ def _tick_factory():  # type: ignore[no-untyped-def]
     return Tick.from_metadata
 
 
+class _Output:
+    """One output of the single pass over the log: a consumer of its batches, or the error that
+    stopped it (reported after the summary, as each output is)."""
+
+    def __init__(self, label: str, make: Callable[[], Any]) -> None:
+        self.label = label
+        self.error: Exception | None = None
+        self.consumer: Any = None
+        try:
+            self.consumer = make()
+        except OSError as exc:
+            self.error = exc
+
+    def add(self, batch: Any, snapshot: Any) -> None:
+        if self.consumer is None:
+            return
+        try:
+            self.consumer.add(batch, snapshot)
+        except OSError as exc:
+            self.error = exc
+            self.consumer = None
+
+
 def run(args: argparse.Namespace) -> int:
     from rtcontrol.runtime import replay as rp
 
     show = sys.stderr.isatty() if args.progress is None else bool(args.progress)
+    try:
+        log = rp.open_log(args.log)
+    except (rp.LogError, OSError) as exc:
+        print(f"replay: {exc}", file=sys.stderr)
+        return EXIT_UNREADABLE
+    # one pass feeds the summary and every file output; the re-run is a second pass
+    summary = rp.Summary()
+    outputs: dict[str, _Output] = {}
+    if args.plot:
+        outputs["plot"] = _Output("--plot", rp.Decimated)
+    if args.csv:
+        outputs["csv"] = _Output("--csv", lambda: rp.CsvExport(args.csv))
+    # further outputs of the same pass (e.g. a scene file) are added to `outputs` here
     bar = rp.Progress("reading", show)
     try:
-        log = rp.read_log(args.log, progress=bar)
+        for batch in log.batches(progress=bar):
+            summary.add(batch, log.snapshot)
+            for out in outputs.values():
+                out.add(batch, log.snapshot)
     except (rp.LogError, OSError) as exc:
         bar.close()
         print(f"replay: {exc}", file=sys.stderr)
         return EXIT_UNREADABLE
+    finally:
+        if "csv" in outputs and outputs["csv"].consumer is not None:
+            outputs["csv"].consumer.close()
     bar.close()
-    print(rp.format_summary(rp.summarize(log)))
+    print(rp.format_summary(summary.result(log)))
     rc = 0
-    if args.plot:
+    if "plot" in outputs:
+        out = outputs["plot"]
         try:
-            files = rp.plot(log, args.plot)
+            if out.error is not None:
+                raise out.error
+            files = rp.draw(out.consumer, args.plot)
         except (rp.LogError, OSError) as exc:
             print(f"replay --plot: {exc}", file=sys.stderr)
             return EXIT_UNREADABLE
         print("figures: " + ", ".join(str(f) for f in files))
-    if args.csv:
+    if "csv" in outputs:
+        out = outputs["csv"]
         try:
-            files = rp.export_csv(log, args.csv)
+            if out.error is not None:
+                raise out.error
+            files = out.consumer.finish(log)
         except OSError as exc:
             print(f"replay --csv: {exc}", file=sys.stderr)
             return EXIT_UNREADABLE
         print(f"csv: {len(files)} files in {args.csv}")
     if args.rerun:
-        if len(log.records) == 0:
+        if summary.n == 0:
             print("replay --rerun: no complete cycles in the log", file=sys.stderr)
             return EXIT_UNREADABLE
         factory = _tick_factory()
@@ -70,6 +120,10 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
             print(f"replay --rerun: cannot rebuild the tick from the log's metadata: {exc}",
                   file=sys.stderr)
+            return EXIT_UNREADABLE
+        except (rp.LogError, OSError) as exc:
+            bar.close()
+            print(f"replay --rerun: {exc}", file=sys.stderr)
             return EXIT_UNREADABLE
         bar.close()
         print(rp.format_rerun(rep))

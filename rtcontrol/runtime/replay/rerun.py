@@ -1,0 +1,217 @@
+"""Re-run: every logged cycle's inputs through a tick rebuilt from the log's metadata, the outputs
+it computes compared with the logged ones bit for bit (NaN equals NaN), batch by batch.
+
+Texts (a trajectory loaded mid-run) take effect at their cycle, so they must be known before the
+records reach it; a stream not yet read through is read once for them first (cheap next to the
+tick). Memory holds one batch of records and the per-field tallies.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from rtcontrol.runtime.record import OUTPUT_FIELDS, RECORD_DTYPE, RECORD_SIZE, pack_io
+from rtcontrol.runtime.replay.reader import LogSource, LogStream, Progress
+from rtcontrol.runtime.replay.summary import PeriodEstimate
+
+TICK_INPUTS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive_state", "fault_flags")
+
+
+class RerunTick(Protocol):
+    def restore(self, prev_rec: Any) -> None: ...
+    def rerun_step(self, rec_in: Any, rec_out: Any) -> Any: ...
+
+
+TickFactory = Callable[[Mapping[str, Mapping[str, str]]], RerunTick]
+
+
+@dataclass
+class FieldDiff:
+    field: str
+    cycles_different: int
+    first_cycle: int | None
+    max_abs: float
+
+
+@dataclass
+class RerunReport:
+    cycles: int
+    identical: bool
+    fields: list[FieldDiff]
+    first_cycle: int | None          # first cycle with any difference
+    seconds: float                   # wall time of the re-run (the tick steps)
+    log_seconds: float               # duration of the log
+    rebuilds: list[int]              # cycles at which the tick was rebuilt for a new text
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def speed(self) -> float:
+        return self.log_seconds / self.seconds if self.seconds > 0 else float("inf")
+
+
+def _equal_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per record: all elements bit-identical, NaN counting as equal to NaN."""
+    if a.dtype.kind == "f":
+        ia = a.view(np.uint64 if a.dtype.itemsize == 8 else np.uint32)
+        ib = b.view(ia.dtype)
+        eq = (ia == ib) | (np.isnan(a) & np.isnan(b))
+    else:
+        eq = a == b
+    return eq.reshape(len(a), -1).all(axis=1)
+
+
+class _Tally:
+    """Differences of one output field, over the batches so far."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.count = 0
+        self.first: int | None = None
+        self.finite_max: float | None = None     # largest finite |diff| among differing cycles
+
+    def add(self, logged: np.ndarray, rerun: np.ndarray, cycles: np.ndarray) -> None:
+        eq = _equal_rows(logged[self.name], rerun[self.name])
+        bad = np.nonzero(~eq)[0]
+        if not len(bad):
+            return
+        self.count += len(bad)
+        fc = int(cycles[bad[0]])
+        self.first = fc if self.first is None else min(self.first, fc)
+        a = logged[self.name][bad].astype(np.float64)
+        b = rerun[self.name][bad].astype(np.float64)
+        d = np.abs(a - b)
+        d = d[np.isfinite(d)]
+        if d.size:
+            m = float(d.max())
+            self.finite_max = m if self.finite_max is None else max(self.finite_max, m)
+
+    def result(self) -> FieldDiff:
+        if self.count == 0:
+            return FieldDiff(self.name, 0, None, 0.0)
+        mx = self.finite_max if self.finite_max is not None else float("nan")
+        return FieldDiff(self.name, self.count, self.first, mx)
+
+
+class Comparison:
+    """Logged against re-run outputs, fed batch by batch."""
+
+    def __init__(self) -> None:
+        self.tallies = [_Tally(f) for f in OUTPUT_FIELDS if f in (RECORD_DTYPE.names or ())]
+
+    def add(self, logged: np.ndarray, rerun: np.ndarray) -> None:
+        cycles = logged["cycle"]
+        for t in self.tallies:
+            t.add(logged, rerun, cycles)
+
+    def result(self) -> tuple[list[FieldDiff], int | None]:
+        diffs = [t.result() for t in self.tallies]
+        firsts = [d.first_cycle for d in diffs if d.first_cycle is not None]
+        return diffs, (min(firsts) if firsts else None)
+
+
+def compare_outputs(logged: np.ndarray, rerun: np.ndarray) -> tuple[list[FieldDiff], int | None]:
+    c = Comparison()
+    c.add(logged, rerun)
+    return c.result()
+
+
+def _store(res: Any, out: np.ndarray, dest: memoryview, off: int) -> None:
+    """Put the tick's result for one cycle at byte `off` of `dest`: a record it filled in place
+    (`out`, or one it returned) or a TickIO it returned (packed straight into place)."""
+    if res is None or res is out:
+        dest[off:off + RECORD_SIZE] = out.tobytes()
+    elif isinstance(res, (np.ndarray, np.void)):
+        dest[off:off + RECORD_SIZE] = np.asarray(res, dtype=RECORD_DTYPE).tobytes()
+    else:
+        pack_io(dest, off, res)
+
+
+def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None) -> RerunReport:
+    """Feed the logged inputs through a tick rebuilt from the log; compare every output field."""
+    if isinstance(log, LogStream) and not log.read_through:
+        log.read_all()                      # the texts, before the cycles they apply at
+    changes: dict[int, list[dict[str, Any]]] = {}
+    for t in log.texts:
+        changes.setdefault(int(t["cycle"]), []).append(t)
+    cmp = Comparison()
+    period = PeriodEstimate()
+    rebuilds: list[int] = []
+    gaps = 0
+    n = 0
+    first_t: int | None = None
+    last_t = 0
+    seconds = 0.0
+    out = np.zeros((), RECORD_DTYPE)
+    tick: RerunTick | None = None
+    metadata: dict[str, dict[str, str]] = {}
+    prev: np.ndarray | None = None
+    last_cycle: int | None = None
+    for b in log.batches(progress):
+        if tick is None:                   # the metadata is complete once the first chunk is in
+            metadata = {k: dict(v) for k, v in log.metadata.items()}
+            tick = factory(metadata)
+            prev = log.snapshot
+            if prev is not None:
+                tick.restore(prev)
+        r = b.records
+        m = len(r)
+        if m == 0:
+            continue
+        out_all = r.copy()
+        dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
+        cycles = r["cycle"].tolist()
+        t0 = time.perf_counter()
+        for i in range(m):
+            c = cycles[i]
+            if last_cycle is not None and c != last_cycle + 1:
+                gaps += 1
+            last_cycle = c
+            for t in changes.get(c, ()):
+                metadata[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
+                                            "cycle": str(c), "id": str(t.get("id", ""))}
+                tick = factory(metadata)
+                before = r[i - 1] if i else prev
+                if before is not None:
+                    tick.restore(before)
+                rebuilds.append(c)
+            out[()] = r[i]
+            _store(tick.rerun_step(r[i], out), out, dest, i * RECORD_SIZE)
+        seconds += time.perf_counter() - t0
+        prev = r[m - 1].copy()
+        cmp.add(r, out_all)
+        period.add(r["t_ns"])
+        if first_t is None:
+            first_t = int(r["t_ns"][0])
+        last_t = int(r["t_ns"][-1])
+        n += m
+    notes: list[str] = []
+    needed = [f for f in log.fields_missing if f in TICK_INPUTS]
+    if needed:
+        notes.append(f"log lacks tick inputs {needed}; differences are expected")
+    if gaps:
+        notes.append(f"{gaps} gap(s) in the cycle sequence; the tick ran on without the missing cycles")
+    diffs, first = cmp.result()
+    log_s = ((last_t - first_t) / 1e9 + period.period(log.metadata)) if n and first_t is not None else 0.0
+    return RerunReport(cycles=n, identical=first is None, fields=diffs, first_cycle=first,
+                       seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes)
+
+
+def format_rerun(rep: RerunReport) -> str:
+    lines = [f"re-run of {rep.cycles} cycles: " + ("bit-identical" if rep.identical else
+             f"DIFFERENT from cycle {rep.first_cycle}") +
+             f"  ({rep.seconds:.2f} s, {rep.speed:.0f}x real time)"]
+    width = max((len(d.field) for d in rep.fields), default=5)
+    lines.append(f"{'field':<{width}}  {'cycles differing':>16}  {'first cycle':>12}  {'max |diff|':>12}")
+    for d in rep.fields:
+        fc = "-" if d.first_cycle is None else str(d.first_cycle)
+        mx = "-" if d.cycles_different == 0 else f"{d.max_abs:.3e}"
+        lines.append(f"{d.field:<{width}}  {d.cycles_different:>16}  {fc:>12}  {mx:>12}")
+    if rep.rebuilds:
+        lines.append("tick rebuilt for new texts at cycles " + ", ".join(map(str, rep.rebuilds)))
+    lines.extend("note: " + n for n in rep.notes)
+    return "\n".join(lines)
