@@ -144,9 +144,11 @@ Index = list[tuple[int, np.ndarray]]
 class ChunkReader:
     """One pass over a file. After each yield of `chunks()`, `take()` hands over what was decoded."""
 
-    def __init__(self, path: Path, progress: Callable[[int, int], None] | None = None) -> None:
+    def __init__(self, path: Path, progress: Callable[[int, int], None] | None = None,
+                 json_only: bool = False) -> None:
         self.path = path
         self.progress = progress
+        self.json_only = json_only          # skip the fixed-size channels (a pass for the texts)
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, tuple[str, str, str]] = {}
         self.parts: dict[str, list[np.ndarray]] = {}
@@ -209,6 +211,8 @@ class ChunkReader:
                 self.problems.append(f"message on unknown channel {cid}")
                 continue
             if ch.dtype is not None:
+                if self.json_only:
+                    continue
                 lens = _gather(arr, chunk, offs + 1, 8).view("<u8").ravel()
                 bad = lens != ch.dtype.itemsize + _MSG_HEAD - 9
                 if bad.any():

@@ -220,6 +220,7 @@ class LogStream:
         self.problems: list[str] = []
         self.fields_missing: list[str] = []
         self.read_through = False             # a pass reached the end: the above are final
+        self.texts_known = False              # `texts` is complete
 
     def batches(self, progress: Progress | None = None) -> Iterator[Batch]:
         rd = ChunkReader(self.path, progress)
@@ -251,12 +252,16 @@ class LogStream:
         self.fields_missing = [n for n in RECORD_DTYPE.names or () if n not in join.present]
         self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
         self.complete, self.chunks, self.bytes_read = rd.complete, rd.chunks_read, rd.bytes_read
-        self.read_through = True
+        self.read_through = self.texts_known = True
 
-    def read_all(self, progress: Progress | None = None) -> None:
-        """One pass for the side information only (texts, problems, ...)."""
-        for _ in self.batches(progress):
-            pass
+    def scan_texts(self, progress: Progress | None = None) -> None:
+        """A quick pass for the texts alone (the records are not decoded)."""
+        rd = ChunkReader(self.path, progress, json_only=True)
+        texts: list[dict[str, Any]] = []
+        for _ in rd.chunks():
+            texts.extend(rd.take()[1].get(ls.TEXT_TOPIC, []))
+        self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
+        self.texts_known = True
 
 
 def open_log(path: str | Path) -> LogStream:

@@ -133,8 +133,8 @@ def _store(res: Any, out: np.ndarray, dest: memoryview, off: int) -> None:
 
 def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None) -> RerunReport:
     """Feed the logged inputs through a tick rebuilt from the log; compare every output field."""
-    if isinstance(log, LogStream) and not log.read_through:
-        log.read_all()                      # the texts, before the cycles they apply at
+    if isinstance(log, LogStream) and not log.texts_known:
+        log.scan_texts()                    # the texts, before the cycles they apply at
     changes: dict[int, list[dict[str, Any]]] = {}
     for t in log.texts:
         changes.setdefault(int(t["cycle"]), []).append(t)

@@ -1,12 +1,13 @@
-"""Percentiles of integer samples (ns) in bounded memory: exact up to 2^20, 17 significant bits above.
+"""Percentiles of integer samples (ns) in bounded memory, exact as long as the tail is short.
 
 Counts live in a histogram with one bin per integer below 2^20 (1.05 ms when the samples are
-nanoseconds: lateness and compute times normally fall there) and, above, 2^16 bins per power of
-two, each allocated when first hit. A bin above 2^20 stands for its midpoint, so a percentile
-there is within a relative 2^-17 (7.6e-6) of the exact one; below, it equals numpy's
-`percentile` (linear method) bit for bit. Memory: 8 MB for the exact range at most, 0.5 MB
-per power of two in use above it, whatever the number of samples. Negative samples get a
-mirrored histogram of their own.
+nanoseconds: lateness and compute times normally fall there). Samples above are kept as they are
+while there are at most `TAIL_CAP` of them (the tail of a timing distribution); past that they
+move to 2^16 bins per power of two, each allocated when first hit, a bin standing for its
+midpoint. So a percentile equals numpy's `percentile` (linear method) bit for bit unless more
+than TAIL_CAP samples exceed 2^20, and is then within a relative 2^-17 (7.6e-6) of it where it
+falls above 2^20. Memory: at most 8 MB for the exact range, 8 MB for the tail, 0.5 MB per power
+of two in use above, whatever the number of samples. Negative samples get a mirrored histogram.
 """
 
 from __future__ import annotations
@@ -17,13 +18,17 @@ EXACT_BITS = 20
 SUB_BITS = 16
 EXACT = 1 << EXACT_BITS
 SUB = 1 << SUB_BITS
+TAIL_CAP = 1 << 20
 
 
 class _Half:
     """Counts of non-negative integers."""
 
-    def __init__(self) -> None:
+    def __init__(self, tail_cap: int = TAIL_CAP) -> None:
         self.exact = np.zeros(0, np.int64)
+        self.tail: list[np.ndarray] | None = []        # samples >= 2^20 as they are, while few
+        self.tail_n = 0
+        self.tail_cap = tail_cap
         self.levels: dict[int, np.ndarray] = {}      # bit length -> counts of its 2^16 bins
 
     def add(self, v: np.ndarray) -> None:
@@ -34,7 +39,17 @@ class _Half:
             if len(c) > len(self.exact):
                 self.exact = np.concatenate([self.exact, np.zeros(len(c) - len(self.exact), np.int64)])
             self.exact[:len(c)] += c
-        big = v[~small].astype(np.uint64)
+        big = v[~small]
+        if len(big) and self.tail is not None:
+            self.tail.append(big.copy())
+            self.tail_n += len(big)
+            if self.tail_n <= self.tail_cap:
+                return
+            big = np.concatenate(self.tail)
+            self.tail = None
+        self._bin(big.astype(np.uint64))
+
+    def _bin(self, big: np.ndarray) -> None:
         if len(big):
             # bit length from the float exponent, corrected where rounding went up a power of two
             _, e = np.frexp(big.astype(np.float64))
@@ -54,6 +69,10 @@ class _Half:
         """(values, counts) in ascending order, non-empty bins only."""
         vals = [np.flatnonzero(self.exact).astype(np.float64)]
         cnts = [self.exact[self.exact > 0]]
+        if self.tail:
+            tv, tc = np.unique(np.concatenate(self.tail), return_counts=True)
+            vals.append(tv.astype(np.float64))
+            cnts.append(tc.astype(np.int64))
         for b in sorted(self.levels):
             lev = self.levels[b]
             nz = np.flatnonzero(lev)
@@ -67,9 +86,9 @@ class _Half:
 class QuantileSketch:
     """Streaming count, min, max and percentiles of int64 samples."""
 
-    def __init__(self) -> None:
-        self.pos = _Half()
-        self.neg = _Half()
+    def __init__(self, tail_cap: int = TAIL_CAP) -> None:
+        self.pos = _Half(tail_cap)
+        self.neg = _Half(tail_cap)
         self.n = 0
         self.min: int | None = None
         self.max: int | None = None
@@ -90,7 +109,7 @@ class QuantileSketch:
         self.pos.add(v)
 
     def bins(self) -> tuple[np.ndarray, np.ndarray]:
-        """(values, counts) of every non-empty bin, ascending (bins above 2^20 at their midpoint)."""
+        """(values, counts) of every non-empty bin, ascending (binned tail at the bins' midpoints)."""
         nv, nc = self.neg.bins()
         pv, pc = self.pos.bins()
         return np.concatenate([-nv[::-1], pv]), np.concatenate([nc[::-1], pc])

@@ -1,0 +1,129 @@
+"""Replay benchmark: peak resident memory and speed of the summary, the CSV export and the re-run
+on a long log, each in a fresh process (so its peak RSS is its own).
+
+    tools/bench replay                          # a 10 min synthetic log (300 000 cycles)
+    tools/bench replay --minutes=60             # a 1 h one (~0.9 GB on disk)
+    tools/bench replay --log=logs/x.mcap        # a real log; the re-run then uses the real tick
+    tools/bench replay --log=x.mcap --tick=null # a log without tick metadata
+
+The synthetic log is written through the real recorder (records shaped like a run, see
+bench_log.synthetic); its re-run uses a tick that computes nothing, so the figure is the re-run's
+own overhead. Speed is log duration / wall time of the whole command step (reading included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+_JOB = r"""
+import sys, time, tempfile
+from rtcontrol.runtime import replay as rp
+job, path, tick = sys.argv[1], sys.argv[2], sys.argv[3]
+
+class NullTick:
+    @classmethod
+    def from_metadata(cls, md):
+        return cls()
+    def restore(self, prev):
+        pass
+    def rerun_step(self, rin, rout):
+        return None
+
+t0 = time.perf_counter()
+log = rp.open_log(path)
+if job == "summary":
+    s = rp.summarize(log)
+    rp.format_summary(s)
+    cycles, dur = s["cycles"], s.get("duration_s", 0.0)
+elif job == "csv":
+    with tempfile.TemporaryDirectory() as d:
+        s = rp.Summary()
+        exp = rp.CsvExport(d)
+        for b in log.batches():
+            s.add(b, log.snapshot)
+            exp.add(b)
+        exp.finish(log)
+        r = s.result(log)
+        cycles, dur = r["cycles"], r.get("duration_s", 0.0)
+else:
+    if tick == "real":
+        from rtcontrol.runtime.tick import Tick
+        factory = Tick.from_metadata
+    else:
+        factory = NullTick.from_metadata
+    rep = rp.rerun(log, factory)
+    cycles, dur = rep.cycles, rep.log_seconds
+    if not rep.identical:
+        print("DIFFERENT", rep.first_cycle, file=sys.stderr)
+print(cycles, dur, time.perf_counter() - t0)
+"""
+
+
+def _bench_log_module():
+    spec = importlib.util.spec_from_file_location("bench_log", HERE / "bench_log.py")
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run_job(job: str, path: Path, tick: str) -> tuple[int, float, float, float]:
+    """(cycles, log seconds, wall seconds, peak RSS in MB) of one job in a child process."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(r)
+        os.dup2(w, 1)
+        os.execv(sys.executable, [sys.executable, "-c", _JOB, job, str(path), tick])
+    os.close(w)
+    with os.fdopen(r) as f:
+        out = f.read()
+    _, status, usage = os.wait4(pid, 0)
+    if status != 0 or not out.strip():
+        raise SystemExit(f"bench replay: the {job} job failed (status {status})")
+    cycles, dur, wall = out.split()
+    return int(cycles), float(dur), float(wall), usage.ru_maxrss / 1024.0
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="bench replay")
+    p.add_argument("--minutes", type=float, default=10.0, help="length of the synthetic log")
+    p.add_argument("--log", help="a real log instead (re-run with the real tick)")
+    p.add_argument("--tick", choices=("real", "null"), default=None,
+                   help="tick of the re-run (default: real for --log, null for the synthetic log)")
+    p.add_argument("--jobs", default="summary,csv,rerun", help="comma-separated: summary,csv,rerun")
+    args = p.parse_args(argv)
+    jobs = [j for j in args.jobs.split(",") if j]
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.log:
+            path, tick = Path(args.log), args.tick or "real"
+        else:
+            t0 = time.perf_counter()
+            path = _bench_log_module().long_log(Path(tmp), args.minutes * 60.0)
+            print(f"synthetic log written in {time.perf_counter() - t0:.0f} s", flush=True)
+            tick = args.tick or "null"
+        size = path.stat().st_size
+        rows = []
+        for job in jobs:
+            cycles, dur, wall, rss = run_job(job, path, tick)
+            label = {"csv": "summary + csv", "rerun": f"rerun ({tick} tick)"}.get(job, job)
+            rows.append((label, cycles, size / 1e6, rss, wall, dur / wall if wall > 0 else float("inf")))
+    print(f"{'job':<18} {'cycles':>9} {'file MB':>8} {'peak RSS MB':>12} {'wall s':>8} {'x real time':>12}")
+    for label, cycles, mb, rss, wall, speed in rows:
+        print(f"{label:<18} {cycles:>9} {mb:>8.1f} {rss:>12.0f} {wall:>8.1f} {speed:>12.1f}")
+    print(f"(this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB peak, "
+          "the log's writer included)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
