@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.robot_config import parse_robot
 from rtcontrol.core.validate import ConfigError, Table
 from rtcontrol.drivers.config import BusConfig
 from rtcontrol.runtime.controller_config import ControllerConfig
@@ -102,7 +103,7 @@ def load_config_dir(directory: str | Path) -> AppConfig:
         if name in OPTIONAL and not p.exists():
             continue
         data[name], texts[name] = read_toml(p)
-    robot = RobotParams.from_dict(data["robot.toml"], str(d / "robot.toml"))
+    robot = parse_robot(data["robot.toml"], str(d / "robot.toml"))
     controller = ControllerConfig.from_dict(data["controller.toml"], str(d / "controller.toml"))
     bus = BusConfig.from_dict(data["bus.toml"], str(d / "bus.toml"))
     service = ServiceConfig.from_dict(data.get("service.toml", {}), str(d / "service.toml"))

@@ -269,7 +269,7 @@ class Daemon:
         return f"error unknown command '{command}' (try 'help')"
 
     def _submit(self, name: str, arg: Any) -> str:
-        from rtcontrol.runtime.tick import Command
+        from rtcontrol.runtime.events import Command
 
         ok, message = self.loop.submit(Command[name], arg, timeout=self.opt.command_timeout_s)
         log.info("command %s: %s%s", name.lower(), "accepted" if ok else "refused",

@@ -28,6 +28,7 @@ import numpy as np
 from rtcontrol.core import direct_kinematics as dk
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, LegSolution, Unreachable
+from rtcontrol.core.robot_config import parse_robot
 from rtcontrol.core.smallmath import null_jt
 from rtcontrol.core.validate import ConfigError
 
@@ -97,7 +98,7 @@ class Robot:
     def from_dict(cls, data: Mapping[str, Any], source: str = "robot.toml") -> Robot:
         """Build from an already parsed TOML document (same checks as from_toml)."""
         try:
-            params = RobotParams.from_dict(data, source)
+            params = parse_robot(data, source)
         except ConfigError:
             raise
         except (ArithmeticError, ValueError) as exc:

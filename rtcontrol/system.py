@@ -30,9 +30,9 @@ from rtcontrol.config import AppConfig, load_config_dir
 from rtcontrol.core.validate import ConfigError
 from rtcontrol.drivers.bus import open_bus
 from rtcontrol.drivers.master import DriveMaster
-from rtcontrol.runtime.events import Reason
+from rtcontrol.runtime.events import Command, Reason
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
-from rtcontrol.runtime.tick import Command, Tick, ref_table
+from rtcontrol.runtime.tick import Tick, ref_table
 
 
 class LockstepClock(FakeClock):

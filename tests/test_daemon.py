@@ -497,8 +497,8 @@ class _LoopDouble:
 
 def test_debug_commands_need_the_emulator(tmp_path):
     from rtcontrol.daemon import Daemon, DaemonOptions
+    from rtcontrol.runtime.events import Command
     from rtcontrol.runtime.notify import Notifier
-    from rtcontrol.runtime.tick import Command
 
     d = Daemon(DaemonOptions(config_dir=tmp_path, emulator=False), notifier=Notifier(None))
     assert d.handle_command("enable", "") == "error not started yet"

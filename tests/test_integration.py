@@ -18,10 +18,9 @@ import pytest
 from rtcontrol.config import load_config_dir
 from rtcontrol.core.kinematics import Kinematics
 from rtcontrol.drivers.master import StartupError
-from rtcontrol.runtime.events import Reason, State
+from rtcontrol.runtime.events import Command, Reason, State
 from rtcontrol.runtime.io import DriveState
 from rtcontrol.runtime.replay import read_log
-from rtcontrol.runtime.tick import Command
 from rtcontrol.system import System
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -229,13 +229,13 @@ def _peak(fn) -> int:  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="module")
 def short_and_long(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    n = 8_000
-    a = write(tmp_path_factory.mktemp("short"), records(n, seed=1))
-    b = write(tmp_path_factory.mktemp("long"), records(4 * n, seed=1))
+    n = 1_500
+    a = write(tmp_path_factory.mktemp("short"), records(n, seed=1), chunk_bytes=50_000)
+    b = write(tmp_path_factory.mktemp("long"), records(4 * n, seed=1), chunk_bytes=50_000)
     return a, b
 
 
-GROWTH_LIMIT = 3 << 20      # bytes; holding the extra 24 000 records alone would take 14 MB
+GROWTH_LIMIT = 1 << 20      # bytes; holding the extra 4 500 records alone would take 2.7 MB
 
 
 @pytest.mark.parametrize("job", ["summary", "csv", "rerun"])

@@ -13,10 +13,10 @@ import pytest
 
 from rtcontrol.config import load_config_dir
 from rtcontrol.drivers.emulator.mechanism import Mechanism
-from rtcontrol.runtime.events import Reason, State
+from rtcontrol.runtime.events import Command, Flag, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.record import OUTPUT_FIELDS, TickIO, io_to_record
-from rtcontrol.runtime.tick import Command, Flag, Tick
+from rtcontrol.runtime.tick import Tick
 from rtcontrol.trajectory_file import load_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -133,9 +133,10 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.config import load_config_dir
     from rtcontrol.core.kinematics import Kinematics, Unreachable
     from rtcontrol.core.validate import ConfigError
+    from rtcontrol.runtime.events import Command
     from rtcontrol.runtime.loop import Loop, MonotonicClock
     from rtcontrol.runtime.null_transport import NullTransport
-    from rtcontrol.runtime.tick import Command, Tick
+    from rtcontrol.runtime.tick import Tick
 
     if args.duration <= 0 or args.period_us < 100:
         print("check-latency: --duration must be > 0 and --period-us >= 100", file=sys.stderr)

@@ -54,9 +54,8 @@ def run(args: argparse.Namespace) -> int:
     import math  # noqa: PLC0415
 
     from rtcontrol.core.validate import ConfigError  # noqa: PLC0415
-    from rtcontrol.runtime.events import State  # noqa: PLC0415
+    from rtcontrol.runtime.events import Command, State  # noqa: PLC0415
     from rtcontrol.runtime.replay import format_summary, read_log, summarize  # noqa: PLC0415
-    from rtcontrol.runtime.tick import Command  # noqa: PLC0415
     from rtcontrol.system import System  # noqa: PLC0415
 
     try:

@@ -98,6 +98,9 @@ class RobotParams:
 
     @staticmethod
     def from_dict(data: Mapping[str, Any], source: str = "robot.toml") -> RobotParams:
+        """The parameters, every field checked; that the home pose is reachable and clear of the
+        leg singularities needs the kinematics: `rtcontrol.core.robot_config.parse_robot`
+        checks both (the way configuration files are loaded)."""
         root = Table(data, "", source)
         g = root.table("geometry")
         axes_raw = g.raw("drive_axes")
@@ -176,7 +179,10 @@ class RobotParams:
             home=home,  # type: ignore[arg-type]
             inertia=inertia, drive=drive, friction=friction, limits=limits,
         )
-        _check_home(params, source)
+        x, y, psi = params.home
+        if not params.limits.in_workspace(x, y, psi):
+            raise ConfigError("workspace.home", f"home pose {params.home} lies outside the workspace box",
+                              source)
         return params
 
     def with_deviation(self, *, drive_axes: tuple[Vec2, ...] | None = None,
@@ -198,21 +204,3 @@ def _interval(t: Table, name: str) -> Vec2:
     if not lo < hi:
         raise t.error(name, f"expected [low, high] with low < high, got [{lo}, {hi}]")
     return (lo, hi)
-
-
-def _check_home(p: RobotParams, source: str) -> None:
-    from rtcontrol.core.kinematics import Kinematics, Unreachable  # local: kinematics imports us
-
-    x, y, psi = p.home
-    if not p.limits.in_workspace(x, y, psi):
-        raise ConfigError("workspace.home", f"home pose {p.home} lies outside the workspace box", source)
-    try:
-        sol = Kinematics(p).solve(x, y, psi)
-    except Unreachable as exc:
-        raise ConfigError("workspace.home", f"home pose is unreachable: {exc}", source) from None
-    except ZeroDivisionError:
-        raise ConfigError("workspace.home", "home pose is exactly at a leg singularity", source) from None
-    if sol.min_abs_sin < p.limits.min_leg_singularity:
-        raise ConfigError("workspace.home",
-                          f"home pose is too close to a leg singularity (min |sin(beta-q)| = "
-                          f"{sol.min_abs_sin:.3f} < {p.limits.min_leg_singularity})", source)

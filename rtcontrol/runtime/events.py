@@ -6,7 +6,7 @@ them into `foxglove.Log` messages with the text below.
 
 from __future__ import annotations
 
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 
 
 class Level(IntEnum):
@@ -30,6 +30,32 @@ class State(IntEnum):
     STOPPING = 5      # staged safe stop: braking in operational space
     DISABLING = 6     # holding at rest before disable / quick stop in progress
     SAFE_STOPPED = 7  # drives disabled after a fault or stop; needs reset
+
+
+class Command(IntEnum):
+    """Operator commands to the tick (record field `command`, 0 = none)."""
+
+    NONE = 0
+    ENABLE = 1
+    START = 2
+    PAUSE = 3
+    RESUME = 4
+    STOP = 5
+    RESET = 6
+    DISABLE = 7
+    LOAD = 8
+    SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
+
+
+class Flag(IntFlag):
+    """Supervision inputs of the tick (record field `fault_flags`)."""
+
+    EMCY = 1
+    HEARTBEAT = 2
+    BUS_OFF = 4
+    TX_ERRORS = 8
+    ENABLE_FAILED = 16
+    STALL = 32
 
 
 class Reason(IntEnum):

@@ -22,10 +22,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rtcontrol.runtime.events import EventCode, Level, Reason, State
+from rtcontrol.runtime.events import Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState, DriveTransport, Feedback
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
-from rtcontrol.runtime.tick import Command, Flag, Tick
+from rtcontrol.runtime.tick import Tick
 
 NS = 1_000_000_000
 _I32 = 2**31 - 1

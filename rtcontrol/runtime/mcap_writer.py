@@ -47,7 +47,7 @@ _MSG_OVERHEAD = 31      # opcode + length + channel + sequence + log_time + publ
 
 
 def _event_text(code: int, node: int, value: int) -> str:
-    from rtcontrol.runtime.events import EVENT_TEXT, REASON_TEXT, EventCode, Reason, State
+    from rtcontrol.runtime.events import EVENT_TEXT, REASON_TEXT, Command, EventCode, Reason, State
 
     try:
         ec = EventCode(code)
@@ -64,10 +64,8 @@ def _event_text(code: int, node: int, value: int) -> str:
         reason = str(value)
     command: str = str(value)
     try:
-        from rtcontrol.runtime.tick import Command  # type: ignore[attr-defined]
-
         command = Command(value).name
-    except Exception:  # noqa: BLE001 - the tick module is optional for the writer
+    except ValueError:
         pass
     try:
         return template.format(state=state, reason=reason, command=command, node=node, value=value)

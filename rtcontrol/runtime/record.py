@@ -26,20 +26,20 @@ RECORD_DTYPE = np.dtype([
     ("overruns", "<u4"),          # cumulative cycles whose work ran past the next deadline
     ("skipped", "<u4"),           # cumulative periods skipped after overruns
     # inputs of the tick (enough to replay it)
-    ("command", "u1"),            # operator command applied this cycle (runtime.tick.Command), 0 = none
+    ("command", "u1"),            # operator command applied this cycle (runtime.events.Command), 0 = none
     ("q1M", "<f8", (4,)),         # measured drive angles, rad
     ("tau_actual", "<f8", (4,)),  # N m, joint side
     ("fresh", "u1", (4,)),        # TPDO1 of this SYNC received
     ("drive_state", "u1", (4,)),  # runtime.io.DriveState
-    ("fault_flags", "<u2"),       # bitmask of supervision inputs (runtime.tick.Flag)
+    ("fault_flags", "<u2"),       # bitmask of supervision inputs (runtime.events.Flag)
     # /drives: raw drive words (log only)
     ("counts", "<i4", (4,)),
     ("statusword", "<u2", (4,)),
     ("controlword", "<u2", (4,)),
     ("tau_raw", "<i2", (4,)),
     # outputs and internals of the tick
-    ("state", "u1"),              # runtime.tick.State
-    ("reason", "<u2"),            # safe-stop reason (runtime.tick.Reason), 0 = none
+    ("state", "u1"),              # runtime.events.State
+    ("reason", "<u2"),            # safe-stop reason (runtime.events.Reason), 0 = none
     ("request", "u1"),            # runtime.io.DriveRequest sent
     ("missed", "<u2"),            # consecutive cycles with missing feedback
     ("q1M_dot", "<f8", (4,)),     # rad/s used by the estimator

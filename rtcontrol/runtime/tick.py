@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from enum import IntEnum, IntFlag
 from typing import Any
 
 from rtcontrol.core import safety
@@ -30,33 +29,8 @@ from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
 from rtcontrol.runtime.controller_config import ControllerConfig
-from rtcontrol.runtime.events import EventCode, Level, Reason, State
+from rtcontrol.runtime.events import Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
-
-
-class Command(IntEnum):
-    NONE = 0
-    ENABLE = 1
-    START = 2
-    PAUSE = 3
-    RESUME = 4
-    STOP = 5
-    RESET = 6
-    DISABLE = 7
-    LOAD = 8
-    SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
-
-
-class Flag(IntFlag):
-    """Supervision inputs of the tick (record field `fault_flags`)."""
-
-    EMCY = 1
-    HEARTBEAT = 2
-    BUS_OFF = 4
-    TX_ERRORS = 8
-    ENABLE_FAILED = 16
-    STALL = 32
-
 
 # Reasons after which the feedback cannot be trusted: quick stop instead of braking.
 # (plain ints: IntEnum hashes in Python, far too slow for a per-cycle set lookup)

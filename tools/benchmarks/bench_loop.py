@@ -43,8 +43,8 @@ def _pct(a: np.ndarray) -> str:
 def lockstep_run(controller: str, trajectory: Path = PAPER, deviation: dict | None = None,
                  noise: float = 0.0, max_residual_counts: float | None = None) -> np.ndarray:
     """One lockstep run over the virtual bus with the emulator; the records of its MCAP log."""
+    from rtcontrol.runtime.events import Command
     from rtcontrol.runtime.replay import read_log
-    from rtcontrol.runtime.tick import Command
     from rtcontrol.system import System
 
     app = load_config_dir(CONFIGS)
