@@ -281,3 +281,27 @@ def test_rerun_of_a_log_written_before_the_split_is_bit_identical() -> None:
     rep = replay.rerun(log, Tick.from_metadata)
     assert rep.identical, replay.format_rerun(rep)
     assert rep.cycles == 1026 and rep.rebuilds == [163]
+
+
+# --- damaged files --------------------------------------------------------------------------
+FIXTURE_BYTES = (ROOT / "tests/data/rerun_fixture_short_line.mcap").read_bytes()
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(flips=st.lists(st.tuples(st.integers(8, len(FIXTURE_BYTES) - 1), st.integers(0, 255)),
+                      min_size=1, max_size=20),
+       cut=st.one_of(st.none(), st.integers(8, len(FIXTURE_BYTES))))
+def test_damaged_file_is_summarised_or_refused_in_one_line(tmp_path: Path, flips: list[tuple[int, int]],
+                                                           cut: int | None) -> None:
+    b = bytearray(FIXTURE_BYTES)
+    for i, v in flips:
+        b[i] = v
+    p = tmp_path / "damaged.mcap"
+    p.write_bytes(bytes(b[:cut]))
+    try:
+        s = replay.summarize(replay.open_log(p))
+    except replay.LogError as exc:
+        assert "\n" not in str(exc)
+        return
+    text = replay.format_summary(s)
+    assert s["cycles"] <= 1026 and "file" in text

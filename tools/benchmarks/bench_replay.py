@@ -5,10 +5,12 @@ on a long log, each in a fresh process (so its peak RSS is its own).
     tools/bench replay --minutes=60             # a 1 h one (~0.9 GB on disk)
     tools/bench replay --log=logs/x.mcap        # a real log; the re-run then uses the real tick
     tools/bench replay --log=x.mcap --tick=null # a log without tick metadata
+    tools/bench replay --lockstep=2             # a 2 min lockstep emulator run, re-run with the tick
 
 The synthetic log is written through the real recorder (records shaped like a run, see
-bench_log.synthetic); its re-run uses a tick that computes nothing, so the figure is the re-run's
-own overhead. Speed is log duration / wall time of the whole command step (reading included).
+bench_log.synthetic, 30 000 at a time); its re-run uses a tick that computes nothing, so the
+figure is the re-run's own overhead. Speed is log duration / wall time of the whole job
+(reading included).
 """
 
 from __future__ import annotations
@@ -76,6 +78,73 @@ def _bench_log_module():
     return mod
 
 
+def synthetic_log(directory: Path, minutes: float) -> Path:
+    """`minutes` of synthetic records through the real recorder, a minute at a time (the ring
+    drained in between), so writing a long log needs no more memory than a short one."""
+    from rtcontrol.runtime.recorder import Recorder, RecorderConfig
+
+    bl = _bench_log_module()
+    n = int(minutes * 60.0 * 1e9 / bl.PERIOD_NS)
+    piece = 30_000
+    with Recorder(RecorderConfig(directory=directory, prefix="long", ring_s=2.0 * piece * bl.PERIOD_NS / 1e9,
+                                 rotate_bytes=None, rotate_s=None)) as rec:
+        for k, lo in enumerate(range(0, n, piece)):
+            recs = bl.synthetic(min(piece, n - lo), seed=k)
+            recs["cycle"] += lo
+            recs["t_ns"] += lo * bl.PERIOD_NS
+            recs["wall_ns"] += lo * bl.PERIOD_NS
+            recs["traj_t"] += lo * bl.PERIOD_NS / 1e9
+            while rec.stats().lag > piece // 2:
+                time.sleep(0.01)
+            for i in range(len(recs)):
+                rec.push(recs[i:i + 1].reshape(()))
+            del recs
+        while rec.stats().lag:
+            time.sleep(0.01)
+        assert rec.stats().dropped == 0, "the ring overflowed"
+    (f,) = sorted(directory.glob("long-*.mcap"))
+    return f
+
+
+def lockstep_log(directory: Path, minutes: float) -> Path:
+    """A daemon-like run in lockstep with the in-process emulator: enable, then the paper
+    trajectory over and over until `minutes` of loop time are logged, then disable."""
+    from rtcontrol.config import load_config_dir
+    from rtcontrol.runtime.events import Command, State
+    from rtcontrol.system import System
+
+    configs = HERE.parents[1] / "configs"
+    app = load_config_dir(configs)
+    cycles = int(minutes * 60.0 / app.controller.period_s)
+    system = System(app, emulator=True, lockstep=True, log_dir=directory)
+    system.start()
+
+    def wait(pred, timeout: float = 600.0) -> None:  # type: ignore[no-untyped-def]
+        end = time.monotonic() + timeout
+        while not pred(system.loop.io):
+            if not system.thread.is_alive() or time.monotonic() > end:
+                raise SystemExit("bench replay: the lockstep run did not proceed")
+            time.sleep(0.01)
+
+    try:
+        wait(lambda io: io.cycle > 3)
+        traj = system.load_trajectory(configs / "trajectories/paper_spiral_arc.toml")
+        system.loop.submit(Command.ENABLE, timeout=30)
+        wait(lambda io: io.state == State.HOLDING)
+        system.loop.submit(Command.LOAD, traj, timeout=30)
+        while system.loop.io.cycle < cycles:
+            system.loop.submit(Command.START, system.start_arg(), timeout=30)
+            wait(lambda io: io.state == State.MOVING)
+            wait(lambda io: io.state != State.MOVING)
+            if system.loop.io.state != State.HOLDING:
+                break
+        system.loop.submit(Command.DISABLE, timeout=30)
+        wait(lambda io: io.state == State.IDLE)
+    finally:
+        system.shutdown()
+    return max(directory.glob("*.mcap"), key=lambda f: f.stat().st_size)
+
+
 def run_job(job: str, path: Path, tick: str) -> tuple[int, float, float, float]:
     """(cycles, log seconds, wall seconds, peak RSS in MB) of one job in a child process."""
     r, w = os.pipe()
@@ -98,6 +167,8 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="bench replay")
     p.add_argument("--minutes", type=float, default=10.0, help="length of the synthetic log")
     p.add_argument("--log", help="a real log instead (re-run with the real tick)")
+    p.add_argument("--lockstep", type=float, metavar="MIN",
+                   help="write a lockstep emulator run of MIN minutes and use it (real tick)")
     p.add_argument("--tick", choices=("real", "null"), default=None,
                    help="tick of the re-run (default: real for --log, null for the synthetic log)")
     p.add_argument("--jobs", default="summary,csv,rerun", help="comma-separated: summary,csv,rerun")
@@ -106,9 +177,13 @@ def main(argv: list[str]) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         if args.log:
             path, tick = Path(args.log), args.tick or "real"
+        elif args.lockstep:
+            t0 = time.perf_counter()
+            path, tick = lockstep_log(Path(tmp), args.lockstep), args.tick or "real"
+            print(f"lockstep log written in {time.perf_counter() - t0:.0f} s", flush=True)
         else:
             t0 = time.perf_counter()
-            path = _bench_log_module().long_log(Path(tmp), args.minutes * 60.0)
+            path = synthetic_log(Path(tmp), args.minutes)
             print(f"synthetic log written in {time.perf_counter() - t0:.0f} s", flush=True)
             tick = args.tick or "null"
         size = path.stat().st_size

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+from mcap.exceptions import McapError
 
 from rtcontrol.runtime import log_schema as ls
 
@@ -109,7 +110,10 @@ def _inflate(body: memoryview | bytes) -> bytes | str:
     if comp == "zstd":
         import zstandard
 
-        chunk = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+        try:
+            chunk = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+        except zstandard.ZstdError as exc:
+            return f"undecodable zstd data ({exc})"
     elif comp == "":
         chunk = bytes(data)
     elif comp == "lz4":
@@ -117,7 +121,10 @@ def _inflate(body: memoryview | bytes) -> bytes | str:
             import lz4.frame  # type: ignore[import-not-found]
         except ImportError:
             return "the log uses lz4 chunks; install the lz4 package"
-        chunk = lz4.frame.decompress(bytes(data))
+        try:
+            chunk = lz4.frame.decompress(bytes(data))
+        except RuntimeError as exc:
+            return f"undecodable lz4 data ({exc})"
     else:
         return f"unknown chunk compression {comp!r}"
     if len(chunk) != usize or (crc and zlib.crc32(chunk) != crc):
@@ -309,8 +316,8 @@ class ChunkReader:
                 fut, i, c = inflight.popleft()
                 self._chunk(fut.result(), i, c)
                 yield
-        except (struct.error, ValueError) as exc:
-            self.problems.append(f"stopped reading at a damaged record: {exc}")
+        except (struct.error, ValueError, McapError) as exc:
+            self.problems.append(f"stopped reading at a damaged record: {exc or type(exc).__name__}")
         finally:
             for fut, _, _ in inflight:
                 fut.cancel()
