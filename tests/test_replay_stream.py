@@ -267,7 +267,7 @@ def test_cli_output_goes_where_it_did(short_and_long: tuple[Path, Path], tmp_pat
     blocker.write_text("")
     rc = cli_main(["replay", str(short), "--csv", str(blocker / "csv"), "--no-progress"])
     out = capsys.readouterr()
-    assert rc == 3 and "cycles" in out.out and out.err.startswith("replay --csv:")
+    assert rc == 3 and "cycles" in out.out and out.err.startswith("rtcontrol replay: --csv:")
     assert cli_main(["replay", str(short), "--csv", str(tmp_path / "csv"), "--no-progress"]) == 0
     assert "csv: 7 files" in capsys.readouterr().out     # 6 channels (truth included), events
 

@@ -7,10 +7,13 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from rtcontrol.commands.common import require_plotting
+from rtcontrol.exitcodes import CommandError, ExitCode, report
+
 HELP = "summarise a control log (MCAP); --plot, --csv, --rerun through the tick"
 
-EXIT_DIFFERENT = 1
-EXIT_UNREADABLE = 3
+EXIT_DIFFERENT = ExitCode.CHECK_FAILED
+EXIT_UNREADABLE = ExitCode.CONFIG
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +31,7 @@ def _tick_factory():  # type: ignore[no-untyped-def]
     try:
         from rtcontrol.runtime.tick import Tick
     except ImportError as exc:
-        raise SystemExit(f"replay --rerun: the tick is not available ({exc})") from exc
+        raise CommandError(ExitCode.INTERNAL, f"--rerun: the tick is not available ({exc})") from exc
     return Tick.from_metadata
 
 
@@ -58,11 +61,13 @@ class _Output:
 def run(args: argparse.Namespace) -> int:
     from rtcontrol.runtime import replay as rp
 
+    if args.plot:
+        require_plotting()
     show = sys.stderr.isatty() if args.progress is None else bool(args.progress)
     try:
         log = rp.open_log(args.log)
     except (rp.LogError, OSError) as exc:
-        print(f"replay: {exc}", file=sys.stderr)
+        report("replay", exc)
         return EXIT_UNREADABLE
     # one pass feeds the summary and every file output; the re-run is a second pass
     summary = rp.Summary()
@@ -80,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
                 out.add(batch, log.snapshot)
     except (rp.LogError, OSError) as exc:
         bar.close()
-        print(f"replay: {exc}", file=sys.stderr)
+        report("replay", exc)
         return EXIT_UNREADABLE
     finally:
         if "csv" in outputs and outputs["csv"].consumer is not None:
@@ -95,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
                 raise out.error
             files = rp.draw(out.consumer, args.plot)
         except (rp.LogError, OSError) as exc:
-            print(f"replay --plot: {exc}", file=sys.stderr)
+            report("replay", f"--plot: {exc}")
             return EXIT_UNREADABLE
         print("figures: " + ", ".join(str(f) for f in files))
     if "csv" in outputs:
@@ -105,12 +110,12 @@ def run(args: argparse.Namespace) -> int:
                 raise out.error
             files = out.consumer.finish(log)
         except OSError as exc:
-            print(f"replay --csv: {exc}", file=sys.stderr)
+            report("replay", f"--csv: {exc}")
             return EXIT_UNREADABLE
         print(f"csv: {len(files)} files in {args.csv}")
     if args.rerun:
         if summary.n == 0:
-            print("replay --rerun: no complete cycles in the log", file=sys.stderr)
+            report("replay", "--rerun: no complete cycles in the log")
             return EXIT_UNREADABLE
         factory = _tick_factory()
         bar = rp.Progress("re-running", show)
@@ -118,12 +123,11 @@ def run(args: argparse.Namespace) -> int:
             rep = rp.rerun(log, factory, progress=bar)
         except (KeyError, ValueError) as exc:
             bar.close()
-            print(f"replay --rerun: cannot rebuild the tick from the log's metadata: {exc}",
-                  file=sys.stderr)
+            report("replay", f"--rerun: cannot rebuild the tick from the log's metadata: {exc}")
             return EXIT_UNREADABLE
         except (rp.LogError, OSError) as exc:
             bar.close()
-            print(f"replay --rerun: {exc}", file=sys.stderr)
+            report("replay", f"--rerun: {exc}")
             return EXIT_UNREADABLE
         bar.close()
         print(rp.format_rerun(rep))
