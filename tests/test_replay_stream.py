@@ -281,6 +281,10 @@ def test_rerun_of_a_log_written_before_the_split_is_bit_identical() -> None:
     rep = replay.rerun(log, Tick.from_metadata)
     assert rep.identical, replay.format_rerun(rep)
     assert rep.cycles == 1026 and rep.rebuilds == [163]
+    compared = {d.field for d in rep.fields}
+    assert {"state", "tau_cmd", "x_est", "x_ref", "wrench", "q_used"} <= compared
+    # outputs the record gained after the fixture was written are listed, not compared
+    assert not (compared & set(log.fields_missing))
 
 
 # --- damaged files --------------------------------------------------------------------------

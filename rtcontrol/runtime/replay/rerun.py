@@ -108,8 +108,8 @@ class Comparison:
         for t in self.tallies:
             t.add(logged, rerun, cycles)
 
-    def result(self) -> tuple[list[FieldDiff], int | None]:
-        diffs = [t.result() for t in self.tallies]
+    def result(self, skip: tuple[str, ...] | list[str] = ()) -> tuple[list[FieldDiff], int | None]:
+        diffs = [t.result() for t in self.tallies if t.name not in skip]
         firsts = [d.first_cycle for d in diffs if d.first_cycle is not None]
         return diffs, (min(firsts) if firsts else None)
 
@@ -195,7 +195,11 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
         notes.append(f"log lacks tick inputs {needed}; differences are expected")
     if gaps:
         notes.append(f"{gaps} gap(s) in the cycle sequence; the tick ran on without the missing cycles")
-    diffs, first = cmp.result()
+    # outputs added to the record after the log was written: nothing logged to compare with
+    unlogged = [f for f in log.fields_missing if f in OUTPUT_FIELDS]
+    if unlogged:
+        notes.append(f"log lacks outputs {unlogged} (an older log version); not compared")
+    diffs, first = cmp.result(skip=unlogged)
     log_s = ((last_t - first_t) / 1e9 + period.period(log.metadata)) if n and first_t is not None else 0.0
     return RerunReport(cycles=n, identical=first is None, fields=diffs, first_cycle=first,
                        seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes)
