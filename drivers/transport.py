@@ -30,6 +30,7 @@ writes after NMT reset-communication (canopen's client blocks and needs the Noti
 
 from __future__ import annotations
 
+import struct
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ _ENABLE = int(DriveRequest.ENABLE)
 _FAULT_RESET = int(DriveRequest.FAULT_RESET)
 
 EMCY_HISTORY = 64
+_TPDO2_SHORT = struct.Struct("<ib")   # 0x606C velocity actual, 0x6061 mode display
 # Interfaces whose frame timestamps are host wall-clock seconds (time.time): SocketCAN's kernel
 # receive stamps, the virtual bus's send stamps.
 HOST_STAMPED_INTERFACES = frozenset({"socketcan", "virtual"})
@@ -78,6 +80,8 @@ class NodeSetup:
     rpdo_timer: bool = False
     # Communication-area writes of start-up, in order: replayed after NMT reset-communication.
     comm_writes: tuple[tuple[int, int, bytes], ...] = ()
+    guard_time_ms: int = 0          # node guarding: a remote frame to 0x700 + id this often
+    tpdo2_error_code: bool = True   # False: TPDO2 is 0x606C + 0x6061 (0x603F not mappable)
 
 
 def _msg(cob: int, size: int) -> can.Message:
@@ -117,7 +121,15 @@ class CanTransport:
         # a stamp this far after its SYNC is another time base (or a clock step), not an answer
         self._stamp_span = UNATTRIBUTED_AFTER_S
 
-        self._sync_msg = _msg(c.COB_SYNC, 1)
+        # CiA 301: a SYNC carries a counter byte only when 0x1019 > 0 on the drives
+        self._sync_msg = _msg(c.COB_SYNC, 1 if cfg.sync_counter_overflow else 0)
+        self._zero_units = [s.scaling.zero_units for s in setups]
+        self._tpdo2_short = [not s.tpdo2_error_code for s in setups]
+        guarded = [s for s in setups if s.guard_time_ms]
+        self._guard_msgs = [can.Message(arbitration_id=c.COB_HEARTBEAT + s.node_id, is_remote_frame=True,
+                                        is_extended_id=False, dlc=1) for s in guarded]
+        self._guard_period_ns = min((s.guard_time_ms for s in guarded), default=0) * 1_000_000
+        self._last_guard = 0
         self._hb_msg = _msg(c.COB_HEARTBEAT + cfg.controller_id, 1)
         self._hb_msg.data[0] = c.HB_OPERATIONAL
         self._rpdo_msgs = [_msg(c.COB_RPDO1 + n, 4) for n in self.node_ids]
@@ -214,6 +226,7 @@ class CanTransport:
             self._started = True
             self._last_hb = [t_ns] * 4    # drive heartbeat supervision starts with the loop
             self._last_hb_sent = t_ns - self._hb_period_ns
+            self._last_guard = t_ns - self._guard_period_ns
         self._t_ns = t_ns
         # Whatever is queued now was sent before this SYNC: supervision data, or late TPDOs.
         self._in_cycle = False
@@ -222,9 +235,10 @@ class CanTransport:
         fresh[0] = fresh[1] = fresh[2] = fresh[3] = False
         self._n_fresh = 0
         self._in_cycle = True
-        counter = c.next_sync_counter(self.sync_counter, self.cfg.sync_counter_overflow)
-        self.sync_counter = counter
-        self._sync_msg.data[0] = counter
+        if self.cfg.sync_counter_overflow:
+            counter = c.next_sync_counter(self.sync_counter, self.cfg.sync_counter_overflow)
+            self.sync_counter = counter
+            self._sync_msg.data[0] = counter
         if self._frame_clock is not None:
             # before the send: an answer is stamped after it (vcan: in the send itself)
             self._sync_stamp = self._frame_clock() - STAMP_TOLERANCE_S
@@ -233,6 +247,10 @@ class CanTransport:
         if t_ns - self._last_hb_sent >= self._hb_period_ns:
             self._last_hb_sent = t_ns
             self._tx(self._hb_msg)
+        if self._guard_msgs and t_ns - self._last_guard >= self._guard_period_ns:
+            self._last_guard = t_ns
+            for m in self._guard_msgs:
+                self._tx(m)
 
     def collect(self, deadline_ns: int, fb: Feedback) -> None:
         if self._closed:
@@ -436,10 +454,17 @@ class CanTransport:
                 self.emcy_warnings += 1
                 self.emcy_warning[i] = code
         elif kind == _KIND_TPDO2:
-            if msg.dlc < 7:
+            if self._tpdo2_short[i]:
+                if msg.dlc < 5:
+                    self.foreign_frames += 1
+                    return
+                vel, mode = _TPDO2_SHORT.unpack_from(data)
+                err = 0
+            elif msg.dlc < 7:
                 self.foreign_frames += 1
                 return
-            vel, err, mode = self._tpdo2_unpack(data)
+            else:
+                vel, err, mode = self._tpdo2_unpack(data)
             self.velocity[i] = vel * self._rad_per_unit[i]
             self.error_code[i] = err
             self.mode_display[i] = mode
@@ -479,7 +504,7 @@ class CanTransport:
             fb.fresh[i] = self.fresh[i]
             if self.fresh[i]:
                 fb.counts[i] = self.raw_position[i]
-                fb.q[i] = self.position_units[i] * rpu[i]
+                fb.q[i] = (self.position_units[i] + self._zero_units[i]) * rpu[i]
                 fb.tau_actual[i] = self.torque_permille[i] * npp[i]
                 fb.statusword[i] = self.statusword[i]
                 fb.state[i] = self.state[i]

@@ -60,12 +60,21 @@ class System:
                  wrap_transport: Callable[[Any], Any] | None = None,
                  emulator_config: dict[str, Any] | None = None,
                  realtime: RealtimeSettings | None = None,
-                 controller: str | None = None, channel: str | None = None) -> None:
+                 controller: str | None = None, channel: str | None = None,
+                 drive_profile: str | None = None) -> None:
         if channel is not None and channel != app.bus.channel:
             # one unit instance per CAN interface (rtcontrol@can0): the instance names the channel
             from dataclasses import replace  # noqa: PLC0415
 
             app = replace(app, bus=replace(app.bus, channel=channel))
+        if drive_profile is not None:
+            # every node described by this drive profile (and the emulator impersonating it)
+            from dataclasses import replace as _replace  # noqa: PLC0415
+
+            app = _replace(app, bus=app.bus.with_profile(drive_profile))
+            emu_cfg = dict(emulator_config if emulator_config is not None else (app.emulator or {}))
+            emu_cfg["drive"] = {**emu_cfg.get("drive", {}), "profile": drive_profile}
+            emulator_config = emu_cfg
         self.app = app
         self.emulator_in_process = emulator
         if emulator and app.bus.interface != "virtual":
@@ -250,6 +259,35 @@ class System:
         if violations:
             raise ConfigError("trajectory", format_violations(violations, traj.name or Path(label).name),
                               label)
+        ref_table(traj)
+        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
+        return traj, text_id
+
+    def move_to(self, target: Any) -> tuple[Any, int]:
+        """`ctl move`: the straight move from the held pose to `target` (x, y, psi) at the
+        configured move speeds, as a trajectory: planned and checked like a loaded one (workspace,
+        reach, singularities, torques, collisions), its text logged. What `loop.submit(Command.LOAD,
+        ...)` takes. Raises ConfigError with the reason."""
+        import tomllib  # noqa: PLC0415
+
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+        from rtcontrol.runtime.manual import move_toml  # noqa: PLC0415
+
+        if self.loop is None:
+            raise ConfigError("move", "the control loop is not running")
+        hold = [float(v) for v in self.loop.io.x_hold]
+        goal = [float(v) for v in target]
+        if not all(math.isfinite(v) for v in hold):
+            raise ConfigError("move", "no pose is held (enable first)")
+        if math.hypot(goal[0] - hold[0], goal[1] - hold[1]) < 1e-9 and abs(goal[2] - hold[2]) < 1e-9:
+            raise ConfigError("move", "the robot already holds that pose")
+        ctl = self.controller_config
+        text = move_toml(hold, goal, ctl.move_speed, ctl.move_rate)
+        traj = trajectory_from_dict(tomllib.loads(text), "move", ctl.period_s)
+        violations = self.checker.check(traj)
+        if violations:
+            raise ConfigError("move", format_violations(violations, traj.name or "move"))
         ref_table(traj)
         text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
         return traj, text_id

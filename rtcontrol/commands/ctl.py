@@ -9,9 +9,11 @@ import sys
 
 from rtcontrol.exitcodes import ExitCode, report
 
-HELP = "send a command to the running daemon (status, load FILE, enable, start, pause, resume, stop, ...)"
+HELP = ("send a command to the running daemon (status, load FILE, move X Y PSI, enable, start, pause, "
+        "resume, stop, ...)")
 
-COMMANDS = ("status", "load", "enable", "start", "pause", "resume", "stop", "reset", "disable", "help")
+COMMANDS = ("status", "load", "move", "enable", "start", "pause", "resume", "stop", "reset", "disable",
+            "help")
 
 EXIT_OK = ExitCode.OK
 EXIT_REFUSED = ExitCode.REFUSED          # the daemon answered "error ..."
@@ -27,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds to wait for the reply (default 10)")
     parser.add_argument("--json", action="store_true", help="print the status reply as JSON")
     parser.add_argument("command", choices=COMMANDS, help="what to ask the daemon")
-    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'")
+    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'; X for 'move'")
+    parser.add_argument("more", nargs="*", metavar="Y PSI",
+                        help="the rest of the target of 'move' (m, m, rad)")
 
 
 def _format_status(payload: str) -> str:
@@ -55,10 +59,18 @@ def run(args: argparse.Namespace) -> int:
         request,
     )
 
-    if args.command == "load" and not args.file:
-        report("ctl", "'load' needs a trajectory FILE")
-        return EXIT_USAGE
-    if args.command != "load" and args.file:
+    line = args.command
+    if args.command == "load":
+        if not args.file or args.more:
+            report("ctl", "'load' needs a trajectory FILE")
+            return EXIT_USAGE
+    elif args.command == "move":
+        values = ([args.file] if args.file else []) + list(args.more)
+        if len(values) != 3:
+            report("ctl", "'move' needs a target X Y PSI (m, m, rad)")
+            return EXIT_USAGE
+        line = "move " + " ".join(values)
+    elif args.file or args.more:
         report("ctl", f"'{args.command}' takes no argument")
         return EXIT_USAGE
     path = args.socket or client_socket_path()
@@ -67,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
             # read here, with the operator's permissions; the daemon gets the text, never the path
             reply = load_request(path, args.file, timeout=args.timeout)
         else:
-            reply = request(path, args.command, timeout=args.timeout)
+            reply = request(path, line, timeout=args.timeout)
     except TextFileError as exc:
         report("ctl", f"load: {exc}")
         return EXIT_BAD_FILE

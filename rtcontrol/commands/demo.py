@@ -25,6 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-dir", default="logs/demo", help="where the MCAP log goes (default: logs/demo)")
     p.add_argument("--lockstep", action="store_true",
                    help="fake clock in lockstep with the emulator instead of real time")
+    p.add_argument("--drive-profile", metavar="NAME",
+                   help="drives of this profile (configs/drives/NAME.toml): the emulator impersonates "
+                   "it and the controller starts it up as such")
     p.add_argument("--plot", metavar="DIR", help="also write the replay plots to DIR")
     p.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds")
 
@@ -39,7 +42,9 @@ def _wait(system: Any, pred: Any, timeout: float, what: str) -> None:
             raise CommandError(ExitCode.REFUSED,
                                f"{what}: the controller stopped ({_reason(loop.io.reason)})")
         if time.monotonic() > end:
-            raise CommandError(ExitCode.INTERNAL, f"{what}: timed out after {timeout:g} s")
+            why = getattr(system.tick, "startup_reason", "") if what == "start-up pose" else ""
+            raise CommandError(ExitCode.INTERNAL,
+                               f"{what}: timed out after {timeout:g} s" + (f": {why}" if why else ""))
         time.sleep(0.01)
 
 
@@ -82,10 +87,11 @@ def run(args: argparse.Namespace) -> int:
         output_dir(args.plot, "--plot")
     log_dir = output_dir(args.log_dir, "--log-dir")
     system = System(app, emulator=True, log_dir=log_dir, lockstep=args.lockstep,
-                    controller=args.controller)
+                    controller=args.controller, drive_profile=args.drive_profile)
     print(f"rtcontrol demo: emulator + controller on the virtual bus "
           f"({'lockstep' if args.lockstep else 'real time'}, controller "
-          f"{system.controller_config.controller}, estimator {system.controller_config.estimator})",
+          f"{system.controller_config.controller}, estimator {system.controller_config.estimator}"
+          + (f", drives {args.drive_profile}" if args.drive_profile else "") + ")",
           flush=True)
     rc = 0
     t0 = time.monotonic()
