@@ -31,10 +31,7 @@ from rtcontrol.cli import main as cli  # noqa: E402
 from rtcontrol.config import load_config_dir  # noqa: E402
 from rtcontrol.core import calibration as cal  # noqa: E402
 from rtcontrol.core.geometry import RobotParams  # noqa: E402
-from rtcontrol.runtime.events import (
-    Command,  # noqa: E402
-    State,  # noqa: E402
-)
+from rtcontrol.runtime.events import Command, State  # noqa: E402
 from rtcontrol.runtime.replay import read_log  # noqa: E402
 from rtcontrol.system import System  # noqa: E402
 
