@@ -16,6 +16,7 @@ import numpy as np
 
 from rtcontrol.core.calibration import AX, AY, BX, BY, L1, L2, CalibrationError, Samples
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.robot_config import parse_robot
 
 
 @dataclass
@@ -228,7 +229,7 @@ def calibrated_robot_toml(text: str, params: RobotParams, zero_counts: Sequence[
                    "[" + ", ".join(_pair(b) for b in params.attachments) + "]", tag)
     zeros = "[" + ", ".join(str(int(z)) for z in zero_counts) + "]"
     out = _set_key(out, "encoder", "zero_counts", zeros, tag)
-    check = RobotParams.from_dict(tomllib.loads(out), "calibrated robot.toml")
+    check = parse_robot(tomllib.loads(out), "calibrated robot.toml")
     for a, b in ((check.drive_axes, params.drive_axes), (check.attachments, params.attachments)):
         if not np.allclose(np.array(a), np.array(b), atol=1e-9, rtol=0.0):
             raise CalibrationError("calibrated robot.toml does not read back as written")

@@ -27,10 +27,10 @@ from rtcontrol.config import load_config_dir
 from rtcontrol.core.kinematics import Kinematics
 from rtcontrol.core.smallmath import null_jt
 from rtcontrol.drivers.emulator import FaultSpec
-from rtcontrol.runtime.events import REASON_TEXT, Reason, State
+from rtcontrol.runtime.events import REASON_TEXT, Command, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.replay import read_log
-from rtcontrol.runtime.tick import QUICK_STOP_REASONS, Command
+from rtcontrol.runtime.tick import QUICK_STOP_REASONS
 from rtcontrol.system import System
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,8 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from rtcontrol.config import load_config_dir
-from rtcontrol.runtime.events import State
-from rtcontrol.runtime.tick import Command
+from rtcontrol.runtime.events import Command, State
 from rtcontrol.system import System
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,10 +20,10 @@ from rtcontrol.core.geometry import RobotParams
 from rtcontrol.drivers import cia402 as c
 from rtcontrol.drivers.emulator.mechanism import Mechanism
 from rtcontrol.runtime.controller_config import ControllerConfig
-from rtcontrol.runtime.events import EventCode, Reason, State
+from rtcontrol.runtime.events import Command, EventCode, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.record import OUTPUT_FIELDS, TickIO, io_to_record
-from rtcontrol.runtime.tick import Command, Tick
+from rtcontrol.runtime.tick import Tick
 
 ROOT = Path(__file__).resolve().parents[1]
 APP = load_config_dir(ROOT / "configs")

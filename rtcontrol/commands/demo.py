@@ -66,9 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.config import load_config_dir  # noqa: PLC0415
     from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
     from rtcontrol.core.validate import ConfigError  # noqa: PLC0415
-    from rtcontrol.runtime.events import State  # noqa: PLC0415
+    from rtcontrol.runtime.events import Command, State  # noqa: PLC0415
     from rtcontrol.runtime.replay import format_summary, read_log, summarize  # noqa: PLC0415
-    from rtcontrol.runtime.tick import Command  # noqa: PLC0415
     from rtcontrol.system import System  # noqa: PLC0415
     from rtcontrol.trajectory_file import load_trajectory  # noqa: PLC0415
 
