@@ -31,6 +31,7 @@ from rtcontrol.core.validate import ConfigError
 from rtcontrol.drivers.bus import open_bus
 from rtcontrol.drivers.master import DriveMaster
 from rtcontrol.runtime.events import Reason
+from rtcontrol.runtime.log_schema import jsonable
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
 from rtcontrol.runtime.tick import Command, Tick, ref_table
 
@@ -59,7 +60,7 @@ class System:
                  wrap_transport: Callable[[Any], Any] | None = None,
                  emulator_config: dict[str, Any] | None = None,
                  realtime: RealtimeSettings | None = None,
-                 controller: str | None = None) -> None:
+                 controller: str | None = None, live: str | None = None) -> None:
         self.app = app
         self.emulator_in_process = emulator
         if emulator and app.bus.interface != "virtual":
@@ -68,6 +69,7 @@ class System:
         if lockstep and not emulator:
             raise ValueError("lockstep needs the in-process emulator")
         self.lockstep = lockstep
+        self.live = live            # "[HOST:]PORT": the log writer serves the channels live
         self.log_dir = Path(log_dir) if log_dir is not None else app.service.log.directory
         self.record = record
         self.wrap_transport = wrap_transport
@@ -119,9 +121,9 @@ class System:
             meta["config"]["controller.toml"] = _override_controller(app.texts["controller.toml"],
                                                                      self.controller_config.controller)
         if self.bus_info is not None:
-            meta["bus"] = {k: str(v) for k, v in self.bus_info.as_dict().items()}
+            meta["bus"] = jsonable(self.bus_info.as_dict())      # the log stores every value as JSON
         if self.startup_report is not None:
-            meta["drives"] = {k: str(v) for k, v in self.startup_report.as_dict().items()}
+            meta["drives"] = jsonable(self.startup_report.as_dict())
         return meta
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -197,7 +199,8 @@ class System:
         cfg = RecorderConfig(directory=self.log_dir, prefix=lg.prefix,
                              period_s=self.controller_config.period_s, ring_s=lg.ring_s,
                              chunk_s=lg.chunk_s, rotate_s=lg.rotate_s, rotate_bytes=lg.rotate_bytes,
-                             max_total_bytes=lg.max_total_bytes)
+                             max_total_bytes=lg.max_total_bytes, scene_hz=lg.scene_hz,
+                             live=self.live, live_hz=lg.live_hz)
         self.recorder = Recorder(cfg, self.metadata, emulator_in_process=self.emulator_in_process)
         self.recorder.start()
 

@@ -22,6 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="fake clock in lockstep with the emulator instead of real time")
     p.add_argument("--plot", metavar="DIR", help="also write the replay plots to DIR")
     p.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds")
+    p.add_argument("--live", metavar="[HOST:]PORT",
+                   help="serve the channels live over the Foxglove WebSocket protocol (HOST defaults "
+                        "to 127.0.0.1); open ws://HOST:PORT in Foxglove")
 
 
 def _wait(system: Any, pred: Any, timeout: float, what: str) -> None:
@@ -59,11 +62,19 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.runtime.tick import Command  # noqa: PLC0415
     from rtcontrol.system import System  # noqa: PLC0415
 
+    from rtcontrol.runtime.live import LiveError, parse_address  # noqa: PLC0415
+
     try:
+        if args.live:
+            parse_address(args.live)
         system = System.from_config_dir(args.config, emulator=True, log_dir=args.log_dir,
-                                        lockstep=args.lockstep, controller=args.controller)
+                                        lockstep=args.lockstep, controller=args.controller,
+                                        live=args.live)
     except ConfigError as exc:
         print(f"rtcontrol demo: configuration error: {exc}", file=sys.stderr)
+        return 2
+    except LiveError as exc:
+        print(f"rtcontrol demo: {exc}", file=sys.stderr)
         return 2
     print(f"rtcontrol demo: emulator + controller on the virtual bus "
           f"({'lockstep' if args.lockstep else 'real time'}, controller "
@@ -77,6 +88,9 @@ def run(args: argparse.Namespace) -> int:
         system.start()
         assert system.loop is not None
         print(f"  real time: {system.loop.rt_report.summary() if system.loop.rt_report else ''}")
+        if system.recorder is not None and system.recorder.live_address:
+            print(f"  live: ws://{system.recorder.live_address} (Foxglove: open connection, "
+                  "Foxglove WebSocket)", flush=True)
         _wait(system, lambda io: all(math.isfinite(v) for v in io.x_est) and io.cycle > 5, 20.0,
               "start-up pose")
         traj = system.load_trajectory(args.trajectory)

@@ -18,6 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--csv", metavar="DIR", help="export every channel, the events and the texts to DIR")
     parser.add_argument("--rerun", action="store_true",
                         help="feed the logged inputs through the tick and report any output that differs")
+    parser.add_argument("--scene", metavar="OUT.mcap",
+                        help="write a copy of the log with the Foxglove scene channels added (for older logs)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                         help="progress bar on stderr (default: when stderr is a terminal)")
 
@@ -58,6 +60,15 @@ def run(args: argparse.Namespace) -> int:
             print(f"replay --csv: {exc}", file=sys.stderr)
             return EXIT_UNREADABLE
         print(f"csv: {len(files)} files in {args.csv}")
+    if args.scene:
+        from rtcontrol.runtime.scene_replay import SceneError, add_scene
+
+        try:
+            rep_scene = add_scene(args.log, args.scene)
+        except (SceneError, OSError) as exc:
+            print(f"replay --scene: {exc}", file=sys.stderr)
+            return EXIT_UNREADABLE
+        print(f"scene: {rep_scene.out} ({rep_scene.copied} messages copied, {rep_scene.scene} scene messages added)")
     if args.rerun:
         if len(log.records) == 0:
             print("replay --rerun: no complete cycles in the log", file=sys.stderr)

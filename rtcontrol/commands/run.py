@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stall-timeout", type=float, default=10.0, metavar="S",
                         help="exit (code 6) when the loop makes no cycle for S seconds; 0 = leave it "
                              "to systemd's watchdog (default 10)")
+    parser.add_argument("--live", metavar="[HOST:]PORT",
+                        help="serve the log's channels live over the Foxglove WebSocket protocol "
+                             "(HOST defaults to 127.0.0.1; see docs/foxglove.md)")
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
                         help="daemon messages on stderr / the journal (default info)")
 
@@ -74,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         socket_path=socket_path,
         emulator=args.emulator,
         stall_timeout_s=args.stall_timeout,
+        system_kwargs={"live": args.live} if args.live else {},
     )
     try:
         notifier = Notifier.from_environ()

@@ -19,12 +19,24 @@ encoder.
 from __future__ import annotations
 
 import json
+import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
 
 import numpy as np
 
+from rtcontrol.runtime.events import Reason, State
+from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.record import RECORD_DTYPE
+
+# Version of the log as a whole (channels, schemas, metadata encoding, time base), apart from the
+# record layout (record.RECORD_VERSION). 2: enum constants in the schemas, /status, the scene
+# channels, every metadata value JSON, /snapshot only when written, lockstep log_time on the loop
+# clock. Files without the key are version 1.
+LOG_VERSION = 2
 
 PACKAGE = "rtcontrol_msgs"
 CDR_LE_HEADER = b"\x00\x01\x00\x00"   # encapsulation: plain CDR, little-endian, no options
@@ -68,40 +80,40 @@ _FIELD_DOC = {
     "overruns": "cumulative cycles whose work ran past the next deadline",
     "skipped": "cumulative periods skipped after overruns",
     "compute_ns": "tick compute time, ns",
-    "command": "operator command applied this cycle (0 = none)",
-    "fault_flags": "bitmask of supervision inputs",
-    "state": "controller state (rtcontrol State)",
-    "reason": "safe-stop reason (0 = none)",
-    "request": "drive request sent (0 disable, 1 enable, 2 quick stop, 3 fault reset)",
+    "command": "operator command applied this cycle (COMMAND_* constants, 0 = none)",
+    "fault_flags": "bitmask of supervision inputs (FAULT_FLAG_* constants)",
+    "state": "controller state (STATE_* constants)",
+    "reason": "safe-stop reason (REASON_* constants, 0 = none)",
+    "request": "drive request sent (REQUEST_* constants)",
     "missed": "consecutive cycles with missing feedback",
-    "counts": "0x6064 position actual as received, user units",
+    "counts": "0x6064 position actual as received, drive user units (encoder counts)",
     "q1M": "measured drive angles, rad",
     "q1M_dot": "drive angular velocities used by the estimator, rad/s",
     "tau_actual": "0x6077 torque actual, joint side, N m",
     "tau_cmd": "commanded joint torques, N m",
-    "tau_raw": "0x6071 target torque sent, per mille of rated torque",
+    "tau_raw": "0x6071 target torque sent, per mille of rated torque (drive units)",
     "statusword": "0x6041 statusword",
     "controlword": "0x6040 controlword sent",
     "fresh": "1 if the TPDO1 of this SYNC was received",
-    "drive_state": "decoded CiA 402 state",
+    "drive_state": "decoded CiA 402 state per drive (DRIVE_STATE_* constants)",
     "x_est": "estimated pose (x m, y m, psi rad)",
     "xd_est": "estimated pose velocity (m/s, m/s, rad/s)",
     "residual": "q1M - q1(x_est), rad",
-    "residual_n": "fourth-encoder residual along the null direction of J1^T, counts",
+    "residual_n": "fourth-encoder residual along the null direction of J1^T, encoder counts",
     "dk_iterations": "Newton iterations (0 for the feedback form)",
     "dk_error": "|q1M - q1(x)| feedback error norm, rad",
     "traj_t": "time along the loaded trajectory, s",
     "x_ref": "desired pose (m, m, rad)",
-    "xd_ref": "desired velocity",
-    "xdd_ref": "desired acceleration",
-    "err": "x_ref - x_est",
+    "xd_ref": "desired velocity (m/s, m/s, rad/s)",
+    "xdd_ref": "desired acceleration (m/s^2, m/s^2, rad/s^2)",
+    "err": "x_ref - x_est (m, m, rad)",
     "wrench": "commanded wrench (F_x N, F_y N, M_psi N m)",
     "preload": "null-space preload lambda, N m",
     "saturated": "1 if the torque limits were active",
     "scale": "wrench scale applied to fit the torque limits (1 = none)",
     "x_true": "true pose from the in-process emulator (m, m, rad)",
     "traj_rate": "time-scaling rate of the reference (1 = nominal, 0 = stopped)",
-    "traj_phase": "0 none, 1 move-to-start, 2 trajectory",
+    "traj_phase": "TRAJ_PHASE_* constants: 0 none, 1 move-to-start, 2 trajectory",
     "x_hold": "pose held when not moving (m, m, rad)",
     "state_cycles": "cycles spent in the current state",
     "sat_cycles": "consecutive cycles with saturated torques",
@@ -159,26 +171,81 @@ def _ros_decl(dtype: np.dtype, name: str) -> str:
     return f"{ros}{suffix} {ros_name(name)}"
 
 
+def _enum_names(enum: type[IntEnum]) -> dict[int, str]:
+    return {int(m): m.name for m in enum}
+
+
+def _command_and_flag() -> tuple[type[IntEnum], type[IntEnum]]:
+    try:
+        from rtcontrol.runtime.events import Command, Flag  # type: ignore[attr-defined]
+    except ImportError:
+        from rtcontrol.runtime.tick import Command, Flag
+    return Command, Flag
+
+
+_COMMAND, _FLAG = _command_and_flag()
+TRAJ_PHASE_NAMES = {0: "NONE", 1: "MOVE_TO_START", 2: "TRAJECTORY"}
+
+# Enum-valued record fields: field -> (constant prefix, value -> name). The schemas carry them as
+# ros2msg constants (`uint8 STATE_IDLE=0`), /status carries the names as strings.
+ENUM_FIELDS: dict[str, tuple[str, dict[int, str]]] = {
+    "state": ("STATE", _enum_names(State)),
+    "reason": ("REASON", _enum_names(Reason)),
+    "request": ("REQUEST", _enum_names(DriveRequest)),
+    "command": ("COMMAND", _enum_names(_COMMAND)),
+    "drive_state": ("DRIVE_STATE", _enum_names(DriveState)),
+    "traj_phase": ("TRAJ_PHASE", TRAJ_PHASE_NAMES),
+}
+FLAG_FIELDS: dict[str, tuple[str, dict[int, str]]] = {
+    "fault_flags": ("FAULT_FLAG", _enum_names(_FLAG)),
+}
+
+
+def enum_name(field: str, value: int) -> str:
+    """The name of an enum field's value (`state`, 3 -> "MOVING"); unknown values as digits."""
+    return ENUM_FIELDS[field][1].get(int(value), str(int(value)))
+
+
+def flag_names(field: str, value: int) -> list[str]:
+    return [n for bit, n in FLAG_FIELDS[field][1].items() if int(value) & bit]
+
+
+def _constants(field: str) -> list[str]:
+    table = ENUM_FIELDS.get(field) or FLAG_FIELDS.get(field)
+    if table is None:
+        return []
+    base = RECORD_DTYPE.fields[field][0]  # type: ignore[index]
+    base = base.subdtype[0] if base.subdtype else base
+    ros = _ROS_TYPE[base.str.lstrip("<>|=")]
+    prefix, names = table
+    return [f"{ros} {prefix}_{name}={value}" for value, name in names.items()]
+
+
 def record_schema_text(fields: tuple[str, ...], title: str) -> str:
-    """ros2msg text for a message holding the given record fields (in order)."""
+    """ros2msg text for a message holding the given record fields (in order), with the named
+    values of its enum fields as constants."""
     lines = [f"# {title}"]
     for f in fields:
         doc = _FIELD_DOC.get(f)
         if doc:
             lines.append(f"# {f}: {doc}")
     for f in fields:
+        lines.extend(_constants(f))
+    for f in fields:
         lines.append(_ros_decl(RECORD_DTYPE.fields[f][0], f))  # type: ignore[index]
     return "\n".join(lines) + "\n"
 
 
 _DECL = re.compile(r"^\s*([A-Za-z0-9_/]+)(?:\[(\d+)\])?\s+([A-Za-z_][A-Za-z0-9_]*)\s*(?:#.*)?$")
+_CONST = re.compile(r"^\s*[A-Za-z0-9_/]+\s+[A-Z][A-Z0-9_]*\s*=\s*\S+\s*$")
 
 
 def parse_ros2msg(text: str) -> list[tuple[str, str, int]]:
     """Fields of a flat ros2msg definition as (name, ros type, count); count 0 = scalar.
 
-    Only the subset this log writes is accepted: fixed-size arrays of primitives. Constants,
-    strings, sequences and nested types raise ValueError (the caller then skips the channel)."""
+    Only the subset this log writes is accepted: fixed-size arrays of primitives; constants
+    (`uint8 STATE_IDLE=0`) take no room in a message and are skipped. Strings, sequences and
+    nested types raise ValueError (the caller then skips the channel)."""
     out: list[tuple[str, str, int]] = []
     for raw in text.splitlines():
         line = raw.split("#", 1)[0].strip()
@@ -186,6 +253,8 @@ def parse_ros2msg(text: str) -> list[tuple[str, str, int]]:
             continue
         if line.startswith("==="):
             break
+        if _CONST.match(line):
+            continue
         m = _DECL.match(line)
         if not m or "=" in line:
             raise ValueError(f"unsupported ros2msg line: {raw!r}")
@@ -297,3 +366,86 @@ STATS_SCHEMA = json.dumps({
 # Metadata record names.
 META_RUN = "rtcontrol"          # version, record layout, emulator flag, file index, ...
 META_CONFIG = "config"          # file name -> full text, plus "sha256"
+
+# /status: the enum fields of a cycle by name, for panels that show strings (Foxglove's State
+# Transitions, Raw Messages). Written when any of them changes and at the scene rate.
+STATUS_TOPIC = "/status"
+STATUS_FIELDS = ("state", "reason", "request", "command", "traj_phase", "drive_state", "fault_flags")
+STATUS_SCHEMA = json.dumps({
+    "title": "rtcontrol.Status",
+    "description": "Enum fields of one cycle by name (the numbers are on /cycle, /drives, /reference)",
+    "type": "object",
+    "properties": {
+        "cycle": {"type": "integer"},
+        "t_ns": {"type": "integer", "description": "loop clock, ns"},
+        "state": {"type": "string", "enum": list(ENUM_FIELDS["state"][1].values())},
+        "reason": {"type": "string", "enum": list(ENUM_FIELDS["reason"][1].values())},
+        "request": {"type": "string", "enum": list(ENUM_FIELDS["request"][1].values())},
+        "command": {"type": "string", "enum": list(ENUM_FIELDS["command"][1].values())},
+        "traj_phase": {"type": "string", "enum": list(ENUM_FIELDS["traj_phase"][1].values())},
+        "drive_state": {"type": "array", "items": {"type": "string"}, "description": "drives 1..4"},
+        "fault_flags": {"type": "array", "items": {"type": "string"}},
+    },
+    "required": ["cycle", "t_ns", "state", "reason", "request", "command", "traj_phase", "drive_state"],
+}, indent=1)
+
+
+def status_json(rec: np.ndarray | np.void) -> bytes:
+    msg: dict[str, Any] = {"cycle": int(rec["cycle"]), "t_ns": int(rec["t_ns"])}
+    for f in ("state", "reason", "request", "command", "traj_phase"):
+        msg[f] = enum_name(f, int(rec[f]))
+    msg["drive_state"] = [enum_name("drive_state", int(v)) for v in np.asarray(rec["drive_state"]).tolist()]
+    msg["fault_flags"] = flag_names("fault_flags", int(rec["fault_flags"]))
+    return json.dumps(msg, separators=(",", ":")).encode()
+
+
+# --- metadata: every value a JSON text -------------------------------------------------------
+
+def jsonable(value: Any) -> Any:
+    """`value` as plain JSON types: tuples and numpy arrays become lists, numpy scalars numbers,
+    non-finite floats strings ("nan", "inf"), anything else unknown its str()."""
+    if isinstance(value, (str, bool)) or value is None:
+        return value
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if math.isfinite(v) else repr(v)
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return [jsonable(v) for v in value]
+    return str(value)
+
+
+def metadata_record(data: Mapping[str, Any]) -> dict[str, str]:
+    """An MCAP metadata record (string -> string) whose every value is JSON: strings become JSON
+    strings, numbers and booleans JSON literals, structures JSON arrays / objects."""
+    return {str(k): json.dumps(jsonable(v), separators=(",", ":")) for k, v in data.items()}
+
+
+def decode_metadata(raw: Mapping[str, str]) -> dict[str, str]:
+    """Read back a version-2 record: JSON strings become their text; other JSON values keep their
+    JSON text (so `true`, `0.002`, `[1, 2]` read as before). A value that is not JSON is kept."""
+    out: dict[str, str] = {}
+    for k, v in raw.items():
+        try:
+            d = json.loads(v)
+        except ValueError:
+            out[k] = v
+            continue
+        out[k] = d if isinstance(d, str) else v
+    return out
+
+
+def log_version(run_record: Mapping[str, str]) -> int:
+    """The log version from the raw `rtcontrol` metadata record (1 when absent)."""
+    raw = run_record.get("log_version")
+    if raw is None:
+        return 1
+    try:
+        return int(json.loads(raw))
+    except (ValueError, TypeError):
+        return 1

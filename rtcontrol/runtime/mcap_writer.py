@@ -14,8 +14,14 @@ the oldest files. A write failure (full disk, ...) closes the file, counts every
 cannot be written as dropped, and retries with a new file every `retry_s`; the loop never waits.
 
 Timestamps: MCAP log_time = the record's wall clock (wall_ns), so files line up with other
-wall-clock data in Foxglove; publish_time = its loop-clock deadline (t_ns, monotonic). Replay
-orders by cycle, never by log_time (the wall clock may step).
+wall-clock data in Foxglove; publish_time = its loop-clock deadline (t_ns, monotonic). In a
+lockstep run (metadata `rtcontrol.lockstep`) the loop clock is a fake one that runs faster than
+the wall clock, so log_time follows the loop clock instead: t_ns plus the offset between the two
+clocks at the first record. Replay orders by cycle, never by log_time (the wall clock may step).
+
+Scene channels (/scene, /scene/path, /status: runtime.scene_channels) are computed here from the
+records, decimated to `scene_hz`; with `live` set, the same channels (per-cycle ones decimated
+to `live_hz`) go to a Foxglove WebSocket server (runtime.live) running in this process.
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ import rtcontrol
 from rtcontrol.runtime import log_schema as ls
 from rtcontrol.runtime import recorder as rc
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, RECORD_VERSION
+
+SCENE_SCHEMA_ENCODING = "protobuf"
 
 _MSG_OVERHEAD = 31      # opcode + length + channel + sequence + log_time + publish_time
 
@@ -99,7 +107,9 @@ class LogWriter:
     def __init__(self, mm: mmap.mmap, init: dict[str, Any]) -> None:
         self.cfg = rc.RecorderConfig.from_json(json.dumps(init["config"]))
         self.emulator = bool(init.get("emulator_in_process", False))
-        self.metadata: dict[str, dict[str, str]] = {k: dict(v) for k, v in init.get("metadata", {}).items()}
+        self.metadata: dict[str, dict[str, Any]] = {k: dict(v) for k, v in init.get("metadata", {}).items()}
+        self.lockstep = self.metadata.get(ls.META_RUN, {}).get("lockstep") in (True, "true")
+        self.clock_offset: int | None = None    # lockstep: log_time - t_ns, fixed at the first record
         self.mm = mm
         self.hdr = np.frombuffer(mm, np.uint64, rc.HEADER_WORDS, 0)
         if int(self.hdr[rc.H_MAGIC]) != rc.MAGIC:
@@ -136,6 +146,58 @@ class LogWriter:
         self.stopping = False
         self.pending_marks: list[tuple[int, int, int, int]] = []
         self.poll_control: Callable[[], None] | None = None
+        self.scene = self._make_scene()
+        self.live: Any = None
+        self.live_bucket: int | None = None
+        self.live_period_ns = max(1, int(round(1e9 / self.cfg.live_hz)))
+
+    def _make_scene(self) -> Any:
+        if not self.cfg.scene_hz:
+            return None
+        try:
+            from rtcontrol.runtime.scene_channels import SceneSource, robot_from_metadata  # noqa: PLC0415
+
+            params = robot_from_metadata(self.metadata)
+            if params is None:
+                return None
+            return SceneSource(params, self.cfg.scene_hz)
+        except Exception as exc:  # noqa: BLE001 - the log itself must not depend on the scene
+            print(f"mcap_writer: no scene channels: {exc}", file=sys.stderr, flush=True)
+            return None
+
+    def start_live(self) -> None:
+        from rtcontrol.runtime.live import LiveServer  # noqa: PLC0415
+
+        assert self.cfg.live is not None
+        self.live = LiveServer(self.cfg.live)
+        for topic, (name, enc, data, msg_enc) in self._channel_defs().items():
+            self.live.channel(topic, name, enc, data, msg_enc)
+
+    def _channel_defs(self) -> dict[str, tuple[str, str, bytes, str]]:
+        """topic -> (schema name, schema encoding, schema data, message encoding) of every channel
+        a file opens with (/snapshot is added only when a file starts with one)."""
+        out: dict[str, tuple[str, str, bytes, str]] = {}
+        for cd in ls.CHANNELS.values():
+            out[cd.topic] = (cd.schema_name, "ros2msg", cd.schema_text.encode(), "cdr")
+        out[ls.EVENTS_TOPIC] = ("foxglove.Log", "jsonschema", ls.FOXGLOVE_LOG_SCHEMA.encode(), "json")
+        out[ls.TEXT_TOPIC] = ("rtcontrol.Text", "jsonschema", ls.TEXT_SCHEMA.encode(), "json")
+        out[ls.STATS_TOPIC] = ("rtcontrol.LogStats", "jsonschema", ls.STATS_SCHEMA.encode(), "json")
+        if self.scene is not None:
+            from rtcontrol.runtime.scene_channels import schemas  # noqa: PLC0415
+
+            out[ls.STATUS_TOPIC] = ("rtcontrol.Status", "jsonschema", ls.STATUS_SCHEMA.encode(), "json")
+            for topic, (name, enc, data) in schemas().items():
+                out[topic] = (name, enc, data, SCENE_SCHEMA_ENCODING)
+        return out
+
+    # --- time base ------------------------------------------------------------------------
+    def log_times(self, batch: np.ndarray) -> np.ndarray:
+        """MCAP log_time of each record: wall clock, or in lockstep the loop clock + offset."""
+        if not self.lockstep:
+            return batch["wall_ns"].astype(np.int64)
+        if self.clock_offset is None:
+            self.clock_offset = int(batch["wall_ns"][0]) - int(batch["t_ns"][0])
+        return batch["t_ns"].astype(np.int64) + self.clock_offset
 
     # --- files ----------------------------------------------------------------------------
     def _new_path(self) -> Path:
@@ -155,22 +217,24 @@ class LogWriter:
             w = Writer(stream, chunk_size=1 << 62, compression=CompressionType.ZSTD)
             w.start(profile="", library=f"rtcontrol/{rtcontrol.__version__}")
             chan: dict[str, int] = {}
-            for cd in list(ls.CHANNELS.values()) + [ls.SNAPSHOT]:
-                sid = w.register_schema(cd.schema_name, "ros2msg", cd.schema_text.encode())
-                chan[cd.topic] = w.register_channel(cd.topic, "cdr", sid)
-            sid = w.register_schema("foxglove.Log", "jsonschema", ls.FOXGLOVE_LOG_SCHEMA.encode())
-            chan[ls.EVENTS_TOPIC] = w.register_channel(ls.EVENTS_TOPIC, "json", sid)
-            sid = w.register_schema("rtcontrol.Text", "jsonschema", ls.TEXT_SCHEMA.encode())
-            chan[ls.TEXT_TOPIC] = w.register_channel(ls.TEXT_TOPIC, "json", sid)
-            sid = w.register_schema("rtcontrol.LogStats", "jsonschema", ls.STATS_SCHEMA.encode())
-            chan[ls.STATS_TOPIC] = w.register_channel(ls.STATS_TOPIC, "json", sid)
+            schema_ids: dict[str, int] = {}
+            for topic, (name, enc, data, msg_enc) in self._channel_defs().items():
+                if name not in schema_ids:
+                    schema_ids[name] = w.register_schema(name, enc, data)
+                chan[topic] = w.register_channel(topic, msg_enc, schema_ids[name])
+            if self.last_rec is not None:      # /snapshot only in a file that starts with one
+                sid = w.register_schema(ls.SNAPSHOT.schema_name, "ros2msg", ls.SNAPSHOT.schema_text.encode())
+                chan[ls.SNAPSHOT_TOPIC] = w.register_channel(ls.SNAPSHOT_TOPIC, "cdr", sid)
             # one `rtcontrol` record: the caller's keys plus the writer's (which win)
-            w.add_metadata(ls.META_RUN, {**self.metadata.get(ls.META_RUN, {}), **self._run_metadata()})
+            w.add_metadata(ls.META_RUN, ls.metadata_record(
+                {**self.metadata.get(ls.META_RUN, {}), **self._run_metadata()}))
             for name, data in self.metadata.items():
                 if name != ls.META_RUN:
-                    w.add_metadata(name, data)
+                    w.add_metadata(name, ls.metadata_record(data))
             for name, data in self.effective.items():
-                w.add_metadata(name, data)
+                w.add_metadata(name, ls.metadata_record(data))
+            if self.scene is not None:
+                self.scene.file_started()
             self.writer, self.stream, self.chan, self.path = w, stream, chan, path
             self.file_opened = time.monotonic()
             self.file_records = 0
@@ -179,8 +243,8 @@ class LogWriter:
             self.chunk_records = 0
             if self.last_rec is not None:
                 snap = ls.SNAPSHOT.encode(self.last_rec.reshape(1)).tobytes()
-                self._add(ls.SNAPSHOT_TOPIC, int(self.last_rec["wall_ns"]), int(self.last_rec["t_ns"]),
-                          snap, int(self.last_rec["cycle"]))
+                lt = int(self.log_times(self.last_rec.reshape(1))[0])
+                self._add(ls.SNAPSHOT_TOPIC, lt, int(self.last_rec["t_ns"]), snap, int(self.last_rec["cycle"]))
             w.flush()
         except BaseException:
             stream.close()
@@ -188,16 +252,19 @@ class LogWriter:
         self.hdr[rc.H_FILES] = int(self.hdr[rc.H_FILES]) + 1
         self._set_path(str(path))
 
-    def _run_metadata(self) -> dict[str, str]:
+    def _run_metadata(self) -> dict[str, Any]:
+        base = ("log_time = loop clock deadline (t_ns) + offset to the wall clock at the first record"
+                if self.lockstep else "log_time = wall clock (wall_ns)")
         return {
-            "software": "rtcontrol", "version": rtcontrol.__version__,
-            "record_version": str(RECORD_VERSION), "record_size": str(RECORD_SIZE),
-            "record_dtype": rc.record_dtype_json(), "period_s": repr(self.cfg.period_s),
-            "emulator_in_process": "true" if self.emulator else "false",
-            "file_index": str(self.file_seq), "session": self.session,
+            "software": "rtcontrol", "version": rtcontrol.__version__, "log_version": ls.LOG_VERSION,
+            "record_version": RECORD_VERSION, "record_size": RECORD_SIZE,
+            "record_dtype": json.loads(rc.record_dtype_json()), "period_s": self.cfg.period_s,
+            "emulator_in_process": self.emulator, "lockstep": self.lockstep,
+            "file_index": self.file_seq, "session": self.session,
             "hostname": socket.gethostname(), "python": sys.version.split()[0],
-            "time_base": "log_time = wall clock (wall_ns); publish_time = loop clock deadline (t_ns)",
-            "opened_wall_ns": str(time.time_ns()),
+            "time_base": base + "; publish_time = loop clock deadline (t_ns)",
+            "opened_wall_ns": time.time_ns(),
+            "scene_hz": self.cfg.scene_hz if self.scene is not None else 0,
         }
 
     def close_file(self, finish: bool = True) -> None:
@@ -310,10 +377,12 @@ class LogWriter:
         n = len(batch)
         if n == 0:
             return
+        lts = self.log_times(batch)
         self.last_rec = batch[-1].copy()
         self.last_t_ns = int(batch["t_ns"][-1])
-        self.last_wall_ns = int(batch["wall_ns"][-1])
-        if self.writer is None:
+        self.last_wall_ns = int(lts[-1])
+        scene = self.scene.messages(batch, lts) if self.scene is not None else []
+        if self.writer is None and self.live is None:
             self.disk_dropped += n
             self.hdr[rc.H_DISK_DROPPED] = self.disk_dropped
             return
@@ -325,10 +394,19 @@ class LogWriter:
         tcd = ls.CHANNELS["/truth"]
         tbuf = tcd.encode(batch).tobytes() if truth.any() else b""
         tsize = tcd.dtype.itemsize
-        walls = batch["wall_ns"].tolist()
+        walls = lts.tolist()
         tns = batch["t_ns"].tolist()
         cycles = batch["cycle"].tolist()
         truth_l = truth.tolist()
+        if self.live is not None:
+            self._publish_live(batch, bufs, (tbuf, tsize, truth_l), scene, walls)
+        if self.writer is None:
+            self.disk_dropped += n
+            self.hdr[rc.H_DISK_DROPPED] = self.disk_dropped
+            return
+        by_row: dict[int, list[Any]] = {}
+        for m in scene:
+            by_row.setdefault(m.index, []).append(m)
         done = 0
         try:
             for i in range(n):
@@ -336,6 +414,8 @@ class LogWriter:
                     self._add(topic, walls[i], tns[i], buf[i * size:(i + 1) * size], cycles[i])
                 if truth_l[i]:
                     self._add("/truth", walls[i], tns[i], tbuf[i * tsize:(i + 1) * tsize], cycles[i])
+                for m in by_row.get(i, ()):
+                    self._add(m.topic, walls[i], tns[i], m.data, cycles[i])
                 self.written += 1
                 self.chunk_records += 1
                 self.file_records += 1
@@ -347,13 +427,40 @@ class LogWriter:
             self.disk_dropped += n - done       # and the rest of this batch
             self.hdr[rc.H_DISK_DROPPED] = self.disk_dropped
 
+    def _publish_live(self, batch: np.ndarray, bufs: list[tuple[str, int, bytes]],
+                      truth: tuple[bytes, int, list[bool]], scene: list[Any], walls: list[int]) -> None:
+        live = self.live
+        bucket = batch["t_ns"].astype(np.int64) // self.live_period_ns
+        prev = np.empty_like(bucket)
+        prev[0] = bucket[0] - 1 if self.live_bucket is None else self.live_bucket
+        prev[1:] = bucket[:-1]
+        self.live_bucket = int(bucket[-1])
+        tbuf, tsize, truth_l = truth
+        for i in np.flatnonzero(bucket != prev).tolist():
+            for topic, size, buf in bufs:
+                live.publish(topic, buf[i * size:(i + 1) * size], walls[i])
+            if truth_l[i]:
+                live.publish("/truth", tbuf[i * tsize:(i + 1) * tsize], walls[i])
+        for m in scene:
+            live.publish(m.topic, m.data, walls[m.index])
+
+    def _emit(self, topic: str, log_time: int, publish_time: int, data: bytes, seq: int) -> None:
+        """A message to the file (when one is open) and the live stream (when serving)."""
+        if self.writer is not None:
+            self._add(topic, log_time, publish_time, data, seq)
+        if self.live is not None:
+            self.live.publish(topic, data, log_time)
+
     def wall_of(self, t_ns: int) -> int:
+        """log_time of a loop-clock instant: exact in lockstep, else through the latest record."""
+        if self.lockstep and self.clock_offset is not None:
+            return t_ns + self.clock_offset
         if self.last_wall_ns:
             return self.last_wall_ns + (t_ns - self.last_t_ns)
         return time.time_ns()
 
     def write_events(self, batch: np.ndarray) -> None:
-        if self.writer is None:
+        if self.writer is None and self.live is None:
             return
         for ev in batch:
             code, cycle, t_ns = int(ev["code"]), int(ev["cycle"]), int(ev["t_ns"])
@@ -364,7 +471,7 @@ class LogWriter:
                 continue
             data = _log_json(wall, level, _event_text(code, node, value), _event_name(code),
                              cycle, code, node, value)
-            self._add(ls.EVENTS_TOPIC, wall, t_ns, data, cycle)
+            self._emit(ls.EVENTS_TOPIC, wall, t_ns, data, cycle)
 
     def text_effective(self, text_id: int, cycle: int, t_ns: int, wall: int) -> None:
         t = self.texts.get(text_id)
@@ -378,9 +485,9 @@ class LogWriter:
         sha = hashlib.sha256(t["text"].encode()).hexdigest()
         msg = {"cycle": cycle, "t_ns": t_ns, "id": text_id, "name": t["name"], "sha256": sha,
                "text": t["text"]}
-        self._add(ls.TEXT_TOPIC, wall, t_ns, json.dumps(msg).encode(), cycle)
-        self.effective[t["name"]] = {"text": t["text"], "sha256": sha, "cycle": str(cycle),
-                                     "id": str(text_id)}
+        if self.writer is not None:
+            self._add(ls.TEXT_TOPIC, wall, t_ns, json.dumps(msg).encode(), cycle)
+        self.effective[t["name"]] = {"text": t["text"], "sha256": sha, "cycle": cycle, "id": text_id}
 
     def handle(self, msg: dict[str, Any]) -> None:
         op = msg.get("op")
@@ -389,7 +496,7 @@ class LogWriter:
         elif op == "metadata":
             self.metadata[msg["name"]] = dict(msg["data"])
             if self.writer is not None:
-                self.writer.add_metadata(msg["name"], dict(msg["data"]))
+                self.writer.add_metadata(msg["name"], ls.metadata_record(msg["data"]))
         elif op == "text":
             self.texts[int(msg["id"])] = {"name": msg["name"], "text": msg["text"]}
             waiting = [m for m in self.pending_marks if m[0] == int(msg["id"])]
@@ -403,10 +510,11 @@ class LogWriter:
                 self.writer.add_attachment(wall, wall, f"{msg['name']}#{msg['id']}", media,
                                            msg["text"].encode())
         elif op == "log":
-            if self.writer is not None:
-                wall = int(msg.get("wall_ns", time.time_ns()))
-                self._add(ls.EVENTS_TOPIC, wall, 0, _log_json(wall, int(msg.get("level", 2)),
-                          str(msg.get("message", "")), str(msg.get("name", "rtcontrol"))), 0)
+            wall = int(msg.get("wall_ns", time.time_ns()))
+            if self.lockstep and self.clock_offset is not None:
+                wall = self.wall_of(self.last_t_ns)   # the loop clock has no wall time: the latest cycle's
+            self._emit(ls.EVENTS_TOPIC, wall, 0, _log_json(wall, int(msg.get("level", 2)),
+                       str(msg.get("message", "")), str(msg.get("name", "rtcontrol"))), 0)
 
     def maybe_rotate(self, now: float) -> None:
         if self.writer is None or self.stream is None:
@@ -436,8 +544,8 @@ class LogWriter:
                  "events_dropped": int(h[rc.H_EV_DROPPED]), "written": self.written,
                  "disk_dropped": self.disk_dropped, "lag": int(h[rc.H_WRITE]) - int(h[rc.H_READ]),
                  "file_index": self.file_seq}
-        self._add(ls.STATS_TOPIC, self.wall_of(self.last_t_ns) if self.last_wall_ns else time.time_ns(),
-                  self.last_t_ns, json.dumps(stats).encode(), 0)
+        self._emit(ls.STATS_TOPIC, self.wall_of(self.last_t_ns) if self.last_wall_ns else time.time_ns(),
+                   self.last_t_ns, json.dumps(stats).encode(), 0)
 
     def publish(self) -> None:
         h = self.hdr
@@ -553,8 +661,19 @@ def run(fd: int) -> int:
     except OSError as exc:
         print(f"error: cannot open a log file in {lw.cfg.directory}: {exc}", flush=True)
         return 1
+    live = ""
+    if lw.cfg.live is not None:
+        from rtcontrol.runtime.live import LiveError  # noqa: PLC0415
+
+        try:
+            lw.start_live()
+        except (LiveError, ImportError) as exc:
+            lw.close_file()
+            print(f"error: {exc}", flush=True)
+            return 1
+        live = f" live={lw.live.address}"
     lw.hdr[rc.H_STATE] = rc.W_RUNNING
-    print(f"ready {lw.path}", flush=True)
+    print(f"ready {lw.path}{live}", flush=True)
     for m in pending:
         lw.handle(m)
     eof = False
@@ -597,6 +716,8 @@ def run(fd: int) -> int:
         lw.close_file()
     except OSError as exc:
         lw.fail(exc)
+    if lw.live is not None:
+        lw.live.close()
     lw.hdr[rc.H_STATE] = rc.W_STOPPED
     lw.publish()
     return 0

@@ -117,6 +117,9 @@ class RecorderConfig:
     writer_cpus: tuple[int, ...] | None = None
     fsync_on_close: bool = True
     start_timeout_s: float = 60.0
+    scene_hz: float = 30.0           # Foxglove scene channels (/scene, /status), loop-clock rate; 0 = none
+    live: str | None = None          # "[HOST:]PORT": serve the channels over Foxglove WebSocket
+    live_hz: float = 50.0            # rate of the per-cycle channels on the live stream
 
     def validate(self) -> None:
         def positive(name: str, value: float | None, optional: bool = False) -> None:
@@ -135,6 +138,13 @@ class RecorderConfig:
         positive("poll_s", self.poll_s)
         positive("stats_s", self.stats_s)
         positive("retry_s", self.retry_s)
+        if not self.scene_hz >= 0 or self.scene_hz > 1000:
+            raise RecorderError(f"recorder: scene_hz must be in [0, 1000] (got {self.scene_hz!r})")
+        positive("live_hz", self.live_hz)
+        if self.live is not None:
+            from rtcontrol.runtime.live import parse_address  # noqa: PLC0415
+
+            parse_address(self.live)
         if not self.prefix or "/" in self.prefix:
             raise RecorderError(f"recorder: bad file prefix {self.prefix!r}")
 
@@ -197,11 +207,14 @@ class Recorder:
     the pipe to the writer). `rotate()` never blocks and is safe in a signal handler.
     """
 
-    def __init__(self, config: RecorderConfig, metadata: Mapping[str, Mapping[str, str]] | None = None,
+    def __init__(self, config: RecorderConfig, metadata: Mapping[str, Mapping[str, Any]] | None = None,
                  *, emulator_in_process: bool = False) -> None:
         config.validate()
         self.config = config
-        self._metadata = {k: dict(v) for k, v in (metadata or {}).items()}
+        from rtcontrol.runtime.log_schema import jsonable  # noqa: PLC0415
+
+        self._metadata = {k: {str(f): jsonable(v) for f, v in dict(d).items()}
+                          for k, d in (metadata or {}).items()}
         self._emulator = bool(emulator_in_process)
         self._cap = config.capacity
         self._ev_cap = int(config.event_slots)
@@ -233,6 +246,7 @@ class Recorder:
         self._text_ids = 0
         self._closed = False
         self._pipe_error = ""
+        self.live_address: str | None = None    # HOST:PORT the writer serves, once started
 
     # --- loop thread ----------------------------------------------------------------------
     def push(self, rec: np.ndarray | np.void) -> bool:
@@ -311,10 +325,13 @@ class Recorder:
         self._h[H_ROTATE_REQ] = self._rotations
 
     # --- other threads --------------------------------------------------------------------
-    def set_metadata(self, name: str, data: Mapping[str, str]) -> None:
+    def set_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Add or replace a metadata record (config, drive identity, SDO read-back, ...). It is
-        written into the current file and repeated at the start of every later file."""
-        clean = {str(k): str(v) for k, v in data.items()}
+        written into the current file and repeated at the start of every later file. Values
+        are any JSON-able data; the file stores each value as JSON text."""
+        from rtcontrol.runtime.log_schema import jsonable  # noqa: PLC0415
+
+        clean = {str(k): jsonable(v) for k, v in data.items()}   # the writer stores each as JSON
         self._metadata[name] = clean
         if self._proc is not None:
             self._send({"op": "metadata", "name": name, "data": clean})
@@ -374,6 +391,8 @@ class Recorder:
             self._proc.wait()
             self._proc = None
             raise RecorderError("recorder: the writer did not start: " + (line or "no answer"))
+        live = [w[5:] for w in line.split() if w.startswith("live=")]
+        self.live_address = live[0] if live else None
 
     @staticmethod
     def _read_line(fd: int, timeout_s: float) -> str:

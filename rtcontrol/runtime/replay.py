@@ -139,6 +139,7 @@ class _Reader:
         self.chunks = 0
         self.complete = False
         self.bytes_read = 0
+        self.log_version = 1
 
     # --- records of the data section ------------------------------------------------------
     def _schema(self, body: memoryview) -> None:
@@ -164,10 +165,15 @@ class _Reader:
         from mcap.records import Metadata
 
         m = _read_with(Metadata, body)
+        data = dict(m.metadata)
+        if m.name == ls.META_RUN:
+            self.log_version = ls.log_version(data)
+        if self.log_version >= 2:           # every value JSON since log version 2
+            data = ls.decode_metadata(data)
         if self.seen_chunk:
-            self.later_metadata.append((m.name, dict(m.metadata)))
+            self.later_metadata.append((m.name, data))
         else:
-            self.metadata[m.name] = dict(m.metadata)
+            self.metadata[m.name] = data
 
     def _messages(self, chunk: bytes, groups: list[tuple[int, np.ndarray]]) -> None:
         """Decode the messages at the record offsets of each (channel id, offsets) group. A
