@@ -46,8 +46,15 @@ def test_every_channel_matches_what_the_loop_produced(real_run):
     assert summary is not None                          # a clean stop leaves an indexed file
     for topic, fields in CHANNEL_FIELDS.items():
         msgs = by_topic[topic]
-        check_channel(msgs, pushed, tuple(f for f in fields if f not in ("cycle", "t_ns")))
+        check_channel(msgs, pushed, tuple(f for f in fields if f not in ("cycle", "t_ns")), lockstep=True)
+    # events sit at their cycle on the loop clock too
+    t0 = int(pushed[0]["wall_ns"]) - int(pushed[0]["t_ns"])
+    t_of_cycle = {int(r["cycle"]): int(r["t_ns"]) for r in pushed}
+    events = [(m, e) for m, e in by_topic["/events"] if e["cycle"] in t_of_cycle]
+    assert events
+    for m, e in events:
+        assert m.log_time == t_of_cycle[e["cycle"]] + t0, e
     truth = [dec for _m, dec in by_topic["/truth"]]
     assert len(truth) == len(pushed)                    # the in-process emulator's ground truth
-    assert meta["rtcontrol"]["emulator_in_process"] == "true"
+    assert meta["rtcontrol"]["emulator_in_process"] is True
     assert "robot.toml" in meta["config"] and "controller.toml" in meta["config"]

@@ -81,7 +81,8 @@ def decode_all(path: Path) -> tuple[dict[str, list], object]:
                 topics=["/cycle", "/drives", "/estimate", "/reference", "/control", "/truth", "/snapshot"]):
             decoded.setdefault(channel.topic, []).append((message, dec))
         by_topic.update(decoded)
-        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        # every metadata value is JSON text (log version 2): decoded here with json alone
+        meta = {m.name: {k: json.loads(v) for k, v in m.metadata.items()} for m in reader.iter_metadata()}
         atts = {a.name: a.data for a in reader.iter_attachments()}
     return by_topic, (summary, meta, atts)
 
@@ -90,12 +91,15 @@ def ros(field: str) -> str:
     return field.lower()
 
 
-def check_channel(msgs: list, recs: np.ndarray, fields: tuple[str, ...]) -> None:
+def check_channel(msgs: list, recs: np.ndarray, fields: tuple[str, ...], lockstep: bool = False) -> None:
+    """Every message matches its record. log_time is the record's wall clock, or in a lockstep run
+    the loop clock shifted by the offset between the clocks at the first record."""
     by_cycle = {int(r["cycle"]): r for r in recs}
+    offset = int(recs[0]["wall_ns"]) - int(recs[0]["t_ns"])
     assert len(msgs) == len(recs)
     for message, dec in msgs:
         r = by_cycle[dec.cycle]
-        assert message.log_time == int(r["wall_ns"])
+        assert message.log_time == (int(r["t_ns"]) + offset if lockstep else int(r["wall_ns"]))
         assert message.publish_time == int(r["t_ns"])
         for f in fields:
             assert bits_equal(getattr(dec, ros(f)), r[f]), (f, getattr(dec, ros(f)), r[f])
@@ -179,7 +183,8 @@ def test_round_trip_independent_decoder(tmp_path: Path) -> None:
     assert meta["config"] == dict(texts, sha256=h.hexdigest())
     assert meta["drives"]["node1.0x6076"] == "1500"
     assert meta["rtcontrol"]["version"] == rtcontrol.__version__
-    assert meta["rtcontrol"]["emulator_in_process"] == "true"
+    assert meta["rtcontrol"]["emulator_in_process"] is True
+    assert meta["rtcontrol"]["log_version"] == 2 and meta["rtcontrol"]["period_s"] == cfg.period_s
 
     # the project's own reader agrees with the independent one
     log = replay.read_log(files[0])
@@ -249,7 +254,10 @@ def test_rotation_snapshot_each_file_standalone(tmp_path: Path) -> None:
     (_, snap), = by2["/snapshot"]
     for name in RECORD_DTYPE.names or ():
         assert bits_equal(getattr(snap, ros(name)), recs[599][name]), name
-    assert meta2["rtcontrol"]["file_index"] == "2"
+    assert meta2["rtcontrol"]["file_index"] == 2
+    # /snapshot is declared only where it has content
+    assert "/snapshot" not in {ch.topic for ch in sum1.channels.values()}
+    assert "/snapshot" in {ch.topic for ch in sum2.channels.values()}
 
 
 def test_size_cap_deletes_oldest_files(tmp_path: Path) -> None:

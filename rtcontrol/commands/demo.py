@@ -58,11 +58,10 @@ def run(args: argparse.Namespace) -> int:
 
     from rtcontrol.core.validate import ConfigError  # noqa: PLC0415
     from rtcontrol.runtime.events import State  # noqa: PLC0415
+    from rtcontrol.runtime.live import LiveError, parse_address  # noqa: PLC0415
     from rtcontrol.runtime.replay import format_summary, read_log, summarize  # noqa: PLC0415
     from rtcontrol.runtime.tick import Command  # noqa: PLC0415
     from rtcontrol.system import System  # noqa: PLC0415
-
-    from rtcontrol.runtime.live import LiveError, parse_address  # noqa: PLC0415
 
     try:
         if args.live:

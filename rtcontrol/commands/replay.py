@@ -19,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerun", action="store_true",
                         help="feed the logged inputs through the tick and report any output that differs")
     parser.add_argument("--scene", metavar="OUT.mcap",
-                        help="write a copy of the log with the Foxglove scene channels added (for older logs)")
+                        help="write a copy of the log with the Foxglove scene channels added "
+                             "(for older logs)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                         help="progress bar on stderr (default: when stderr is a terminal)")
 
@@ -68,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         except (SceneError, OSError) as exc:
             print(f"replay --scene: {exc}", file=sys.stderr)
             return EXIT_UNREADABLE
-        print(f"scene: {rep_scene.out} ({rep_scene.copied} messages copied, {rep_scene.scene} scene messages added)")
+        print(f"scene: {rep_scene.out} ({rep_scene.copied} messages copied, "
+              f"{rep_scene.scene} scene messages added)")
     if args.rerun:
         if len(log.records) == 0:
             print("replay --rerun: no complete cycles in the log", file=sys.stderr)

@@ -140,7 +140,7 @@ class LogWriter:
         self.last_t_ns = 0
         self.last_wall_ns = 0
         self.texts: dict[int, dict[str, Any]] = {}
-        self.effective: dict[str, dict[str, str]] = {}
+        self.effective: dict[str, dict[str, Any]] = {}
         self.rotate_seen = int(self.hdr[rc.H_ROTATE_REQ])
         self.next_stats = 0.0
         self.stopping = False
@@ -218,9 +218,9 @@ class LogWriter:
             w.start(profile="", library=f"rtcontrol/{rtcontrol.__version__}")
             chan: dict[str, int] = {}
             schema_ids: dict[str, int] = {}
-            for topic, (name, enc, data, msg_enc) in self._channel_defs().items():
+            for topic, (name, enc, schema, msg_enc) in self._channel_defs().items():
                 if name not in schema_ids:
-                    schema_ids[name] = w.register_schema(name, enc, data)
+                    schema_ids[name] = w.register_schema(name, enc, schema)
                 chan[topic] = w.register_channel(topic, msg_enc, schema_ids[name])
             if self.last_rec is not None:      # /snapshot only in a file that starts with one
                 sid = w.register_schema(ls.SNAPSHOT.schema_name, "ros2msg", ls.SNAPSHOT.schema_text.encode())
@@ -244,7 +244,8 @@ class LogWriter:
             if self.last_rec is not None:
                 snap = ls.SNAPSHOT.encode(self.last_rec.reshape(1)).tobytes()
                 lt = int(self.log_times(self.last_rec.reshape(1))[0])
-                self._add(ls.SNAPSHOT_TOPIC, lt, int(self.last_rec["t_ns"]), snap, int(self.last_rec["cycle"]))
+                self._add(ls.SNAPSHOT_TOPIC, lt, int(self.last_rec["t_ns"]), snap,
+                          int(self.last_rec["cycle"]))
             w.flush()
         except BaseException:
             stream.close()
@@ -436,13 +437,16 @@ class LogWriter:
         prev[1:] = bucket[:-1]
         self.live_bucket = int(bucket[-1])
         tbuf, tsize, truth_l = truth
+        out: list[tuple[str, bytes, int]] = []
+        wanted = [(topic, size, buf) for topic, size, buf in bufs if live.wanted(topic)]
+        want_truth = live.wanted("/truth")
         for i in np.flatnonzero(bucket != prev).tolist():
-            for topic, size, buf in bufs:
-                live.publish(topic, buf[i * size:(i + 1) * size], walls[i])
-            if truth_l[i]:
-                live.publish("/truth", tbuf[i * tsize:(i + 1) * tsize], walls[i])
-        for m in scene:
-            live.publish(m.topic, m.data, walls[m.index])
+            for topic, size, buf in wanted:
+                out.append((topic, buf[i * size:(i + 1) * size], walls[i]))
+            if truth_l[i] and want_truth:
+                out.append(("/truth", tbuf[i * tsize:(i + 1) * tsize], walls[i]))
+        out.extend((m.topic, m.data, walls[m.index]) for m in scene)
+        live.publish_many(out)
 
     def _emit(self, topic: str, log_time: int, publish_time: int, data: bytes, seq: int) -> None:
         """A message to the file (when one is open) and the live stream (when serving)."""
@@ -667,7 +671,7 @@ def run(fd: int) -> int:
 
         try:
             lw.start_live()
-        except (LiveError, ImportError) as exc:
+        except (LiveError, ImportError, OSError) as exc:
             lw.close_file()
             print(f"error: {exc}", flush=True)
             return 1

@@ -69,7 +69,8 @@ def add_scene(src: str | Path, out: str | Path, hz: float = sc.DEFAULT_HZ) -> Sc
                             or rec.schema_id not in schema_map and rec.schema_id != 0):
                         continue
                     chan_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
-                                                          schema_map.get(rec.schema_id, 0), dict(rec.metadata))
+                                                          schema_map.get(rec.schema_id, 0),
+                                                          dict(rec.metadata))
                     if rec.topic == "/cycle":
                         cycle_chan.add(rec.id)
                 elif isinstance(rec, Message):
@@ -90,8 +91,8 @@ def add_scene(src: str | Path, out: str | Path, hz: float = sc.DEFAULT_HZ) -> Sc
         ids: dict[str, int] = {}
         for topic, (name, enc, data) in sc.schemas().items():
             ids[topic] = w.register_channel(topic, "protobuf", w.register_schema(name, enc, data))
-        ids[ls.STATUS_TOPIC] = w.register_channel(
-            ls.STATUS_TOPIC, "json", w.register_schema("rtcontrol.Status", "jsonschema", ls.STATUS_SCHEMA.encode()))
+        status_schema = w.register_schema("rtcontrol.Status", "jsonschema", ls.STATUS_SCHEMA.encode())
+        ids[ls.STATUS_TOPIC] = w.register_channel(ls.STATUS_TOPIC, "json", status_schema)
         recs = log.records
         t_ns = recs["t_ns"].astype(np.int64)
         lts = np.array([log_time_of.get(int(t), int(wall)) for t, wall in
