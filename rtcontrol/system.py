@@ -69,6 +69,13 @@ class System:
         if lockstep and not emulator:
             raise ValueError("lockstep needs the in-process emulator")
         self.lockstep = lockstep
+        if live is not None:
+            from rtcontrol.runtime.live import LiveError, parse_address  # noqa: PLC0415
+
+            try:
+                parse_address(live)
+            except LiveError as exc:
+                raise ConfigError("--live", str(exc).removeprefix("live: ")) from None
         self.live = live            # "[HOST:]PORT": the log writer serves the channels live
         self.log_dir = Path(log_dir) if log_dir is not None else app.service.log.directory
         self.record = record
@@ -192,7 +199,7 @@ class System:
         self.emulator.start()
 
     def _start_recorder(self) -> None:
-        from rtcontrol.runtime.recorder import Recorder, RecorderConfig  # noqa: PLC0415
+        from rtcontrol.runtime.recorder import LiveServeError, Recorder, RecorderConfig  # noqa: PLC0415
 
         lg = self.app.service.log
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -202,7 +209,12 @@ class System:
                              max_total_bytes=lg.max_total_bytes, scene_hz=lg.scene_hz,
                              live=self.live, live_hz=lg.live_hz)
         self.recorder = Recorder(cfg, self.metadata, emulator_in_process=self.emulator_in_process)
-        self.recorder.start()
+        try:
+            self.recorder.start()
+        except LiveServeError as exc:
+            self.recorder.close()
+            self.recorder = None
+            raise ConfigError("--live", str(exc).removeprefix("live: ")) from None
 
     def load_trajectory(self, path: str | Path) -> tuple[Any, int]:
         """Read, plan and check a trajectory file (off the loop thread, the check in the worker

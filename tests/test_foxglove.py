@@ -440,3 +440,41 @@ def test_live_client_receives_scene_and_estimate_during_a_lockstep_demo(tmp_path
         assert max(d.skipped for _m, d in msgs["/cycle"]) == 0
         stats = msgs["/log_stats"][-1][1]
         assert stats["dropped"] == 0 and stats["events_dropped"] == 0 and stats["disk_dropped"] == 0
+
+
+@pytest.mark.parametrize("text, want", [("8765", ("127.0.0.1", 8765)), ("0.0.0.0:9000", ("0.0.0.0", 9000)),
+                                        ("localhost:0", ("localhost", 0)), ("[::1]:8765", ("::1", 8765)),
+                                        ("robot-pc.lan:8765", ("robot-pc.lan", 8765))])
+def test_live_address_parses(text, want):
+    from rtcontrol.runtime.live import parse_address
+
+    assert parse_address(text) == want
+
+
+@pytest.mark.parametrize("text", ["", "x", "70000", "-1", "::1:8765", "a b:1", "host:", "1.2.3.4:port"])
+def test_live_address_refuses_garbage_with_one_line(text):
+    from rtcontrol.core.validate import ConfigError
+    from rtcontrol.runtime.live import LiveError, parse_address
+
+    with pytest.raises(LiveError) as err:
+        parse_address(text)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ConfigError):
+        System(APP, emulator=True, lockstep=True, live=text)
+
+
+def test_live_port_in_use_stops_start_up_and_leaves_no_log(tmp_path):
+    import socket
+
+    from rtcontrol.core.validate import ConfigError
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        system = System(APP, emulator=True, lockstep=True, log_dir=tmp_path, live=f"127.0.0.1:{port}")
+        with pytest.raises(ConfigError) as err:
+            system.start()
+        system.shutdown()
+    assert "address already in use" in str(err.value) and "\n" not in str(err.value)
+    assert not list(tmp_path.glob("*.mcap"))

@@ -659,23 +659,24 @@ def run(fd: int) -> int:
     mm = mmap.mmap(fd, size)
     lw = LogWriter(mm, init)
     _lower_priority(lw.cfg)
-    try:
-        lw.cfg.directory.mkdir(parents=True, exist_ok=True)
-        lw.open_file()
-    except OSError as exc:
-        print(f"error: cannot open a log file in {lw.cfg.directory}: {exc}", flush=True)
-        return 1
     live = ""
-    if lw.cfg.live is not None:
+    if lw.cfg.live is not None:         # before the first file: a refused address leaves no empty log
         from rtcontrol.runtime.live import LiveError  # noqa: PLC0415
 
         try:
             lw.start_live()
         except (LiveError, ImportError, OSError) as exc:
-            lw.close_file()
             print(f"error: {exc}", flush=True)
             return 1
         live = f" live={lw.live.address}"
+    try:
+        lw.cfg.directory.mkdir(parents=True, exist_ok=True)
+        lw.open_file()
+    except OSError as exc:
+        print(f"error: cannot open a log file in {lw.cfg.directory}: {exc}", flush=True)
+        if lw.live is not None:
+            lw.live.close()
+        return 1
     lw.hdr[rc.H_STATE] = rc.W_RUNNING
     print(f"ready {lw.path}{live}", flush=True)
     for m in pending:

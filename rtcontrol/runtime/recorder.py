@@ -95,6 +95,10 @@ class RecorderError(RuntimeError):
     """The recorder or its writer process could not be started or driven."""
 
 
+class LiveServeError(RecorderError):
+    """The writer could not serve the live stream (`live` address in use or not local)."""
+
+
 @dataclass
 class RecorderConfig:
     """Where and how the log is written. Sizes in bytes, times in seconds."""
@@ -390,6 +394,8 @@ class Recorder:
             self._proc.kill()
             self._proc.wait()
             self._proc = None
+            if line.startswith("error: live:"):
+                raise LiveServeError(line[len("error: "):])
             raise RecorderError("recorder: the writer did not start: " + (line or "no answer"))
         live = [w[5:] for w in line.split() if w.startswith("live=")]
         self.live_address = live[0] if live else None

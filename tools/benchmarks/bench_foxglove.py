@@ -176,10 +176,19 @@ def lateness_run() -> list[tuple[str, dict[str, Any]]]:
         client = None
         split = None
         try:
+            def connect_midway() -> None:
+                nonlocal client, split
+                _wait(system, lambda io: io.state == State.MOVING)
+                time.sleep(3.0)                              # half of the 6.8 s trajectory
+                client = Client(system.recorder.live_address)
+                split = system.loop.io.cycle
+
+            helper = threading.Thread(target=connect_midway, daemon=True)
+            helper.start()
             _drive(system, PAPER)
-            split = system.loop.io.cycle
-            client = Client(system.recorder.live_address)
-            _drive(system, PAPER, enable=False)
+            helper.join(60)
+            assert system.loop.submit(Command.DISABLE, timeout=30)[0]
+            _wait(system, lambda io: io.state == State.IDLE)
         except RuntimeError as exc:          # a loaded machine can make the emulated drives fault
             notes.append(str(exc))
         finally:
@@ -196,6 +205,8 @@ def lateness_run() -> list[tuple[str, dict[str, Any]]]:
             continue
         late = m["lateness_ns"] / 1000.0
         out.append((name, {"cycles": len(m), "moving": int((m["state"] == State.MOVING).sum()),
+                           "moving p99": float(np.percentile(late[m["state"] == State.MOVING], 99))
+                           if (m["state"] == State.MOVING).any() else float("nan"),
                            "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
                            "p99.9": float(np.percentile(late, 99.9)), "max": float(late.max()),
                            "overruns": int(m["overruns"][-1]) - int(m["overruns"][0])}))
@@ -224,8 +235,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{res['live_msgs_s']:>10.0f}")
     if args.writer_only:
         return 0
-    print("\nloop lateness (us), one real-time demo run: paper trajectory, then a client subscribes to "
-          "every channel, paper trajectory again")
+    print("\nloop lateness (us), one real-time demo run of the paper trajectory; 3 s into it a client "
+          "subscribes to every channel")
     for name, res in lateness_run():
         print(f"  {name:<24} " + "  ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}"
                                            for k, v in res.items()))
