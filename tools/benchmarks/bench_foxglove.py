@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import resource
 import signal
@@ -43,60 +42,66 @@ PAPER = CONFIGS / "trajectories/paper_spiral_arc.toml"
 PERIOD_NS = 2_000_000
 
 
+CLIENT = r"""
+import json, signal, sys, threading
+from websockets.sync.client import connect
+
+stop, go = threading.Event(), threading.Event()
+signal.signal(signal.SIGTERM, lambda *_: stop.set())
+threading.Thread(target=lambda: (sys.stdin.readline(), go.set()), daemon=True).start()
+count = size = 0
+channels = []
+with connect("ws://" + sys.argv[1], subprotocols=["foxglove.websocket.v1"]) as ws:
+    print("connected", flush=True)
+    subscribed = False
+    while not stop.is_set():
+        try:
+            frame = ws.recv(timeout=0.05)
+        except TimeoutError:
+            frame = None
+        except Exception:
+            break
+        if isinstance(frame, str):
+            msg = json.loads(frame)
+            if msg.get("op") == "advertise":
+                channels += [c["id"] for c in msg["channels"]]
+        elif frame is not None:
+            count += 1
+            size += len(frame)
+        if go.is_set() and not subscribed and channels:
+            subs = [{"id": i, "channelId": c} for i, c in enumerate(channels, start=1)]
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            subscribed = True
+            print("subscribed", flush=True)
+print(count, size, flush=True)
+"""
+
+
 class Client:
-    """foxglove.websocket.v1 client subscribing to every advertised channel and counting what it
-    receives, in a process of its own (a client thread inside the controller's process would take
-    the loop's interpreter lock, which no real viewer does)."""
+    """foxglove.websocket.v1 client in a process of its own (a client thread inside the
+    controller's process would take the loop's interpreter lock, which no real viewer does):
+    connects at once, subscribes to every advertised channel on `subscribe()`, counts messages."""
 
     def __init__(self, address: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, __file__, "--client", address],
+        self.proc = subprocess.Popen([sys.executable, "-c", CLIENT, address], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()          # "subscribed" once it is
-        self.ok = line.startswith("subscribed")
+        self.proc.stdout.readline()                   # "connected"
         self.count = 0
         self.bytes = 0
+
+    def subscribe(self) -> None:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+        self.proc.stdout.readline()                   # "subscribed"
 
     def close(self) -> None:
         self.proc.send_signal(signal.SIGTERM)
         out, _ = self.proc.communicate(timeout=30)
         parts = out.split()
         if len(parts) >= 2:
-            self.count, self.bytes = int(parts[0]), int(parts[1])
-
-
-def client_main(address: str) -> int:
-    from websockets.sync.client import connect
-
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    count = size = 0
-    channels: list[int] = []
-    with connect(f"ws://{address}", subprotocols=["foxglove.websocket.v1"]) as ws:  # type: ignore[list-item]
-        t_adv = None
-        subscribed = False
-        while not stop.is_set():
-            try:
-                frame = ws.recv(timeout=0.2)
-            except TimeoutError:
-                frame = None
-            except Exception:  # noqa: BLE001 - the server went away
-                break
-            if isinstance(frame, str):
-                msg = json.loads(frame)
-                if msg.get("op") == "advertise":
-                    channels += [c["id"] for c in msg["channels"]]
-                    t_adv = time.monotonic()
-            elif frame is not None:
-                count += 1
-                size += len(frame)
-            if channels and not subscribed and t_adv and time.monotonic() - t_adv > 0.3:
-                subs = [{"id": i, "channelId": c} for i, c in enumerate(channels, start=1)]
-                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-                subscribed = True
-                print("subscribed", flush=True)
-    print(count, size, flush=True)
-    return 0
+            self.count, self.bytes = int(parts[-2]), int(parts[-1])
 
 
 def demo_records() -> tuple[np.ndarray, dict[str, str]]:
@@ -126,7 +131,9 @@ def _drive(system: Any, trajectory: Path, enable: bool = True) -> None:
     _wait(system, lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est))
     traj = system.load_trajectory(trajectory)
     if enable:
-        assert system.loop.submit(Command.ENABLE, timeout=30)[0]
+        ok, msg = system.loop.submit(Command.ENABLE, timeout=30)
+        if not ok:
+            raise RuntimeError(f"enable refused: {msg}")
     _wait(system, lambda io: io.state == State.HOLDING)
     assert system.loop.submit(Command.LOAD, traj, timeout=30)[0]
     assert system.loop.submit(Command.START, system.start_arg(), timeout=30)[0]
@@ -141,6 +148,8 @@ def writer_run(recs: np.ndarray, config: dict[str, str], scene_hz: float, live: 
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         rec.start()
         client = Client(rec.live_address) if live and rec.live_address else None
+        if client is not None:
+            client.subscribe()
         out = recs.copy()
         now_wall, now_mono = time.time_ns(), time.monotonic_ns()
         out["t_ns"] = now_mono + (out["t_ns"] - out["t_ns"][0])
@@ -176,11 +185,14 @@ def lateness_run() -> list[tuple[str, dict[str, Any]]]:
         client = None
         split = None
         try:
+            client = Client(system.recorder.live_address)   # connected, not yet subscribed
+
             def connect_midway() -> None:
-                nonlocal client, split
+                nonlocal split
+                assert client is not None
                 _wait(system, lambda io: io.state == State.MOVING)
                 time.sleep(3.0)                              # half of the 6.8 s trajectory
-                client = Client(system.recorder.live_address)
+                client.subscribe()
                 split = system.loop.io.cycle
 
             helper = threading.Thread(target=connect_midway, daemon=True)
@@ -220,10 +232,10 @@ def lateness_run() -> list[tuple[str, dict[str, Any]]]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tools/bench foxglove")
     p.add_argument("--writer-only", action="store_true")
-    p.add_argument("--client", metavar="HOST:PORT", help=argparse.SUPPRESS)
+    p.add_argument("--lateness-only", action="store_true")
     args = p.parse_args(argv)
-    if args.client:
-        return client_main(args.client)
+    if args.lateness_only:
+        return _print_lateness()
     recs, config = demo_records()
     print(f"writer: {len(recs)} records of a lockstep demo ({len(recs) * PERIOD_NS / 1e9:.1f} s), "
           "replayed at 500 Hz")
@@ -235,6 +247,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{res['live_msgs_s']:>10.0f}")
     if args.writer_only:
         return 0
+    return _print_lateness()
+
+
+def _print_lateness() -> int:
     print("\nloop lateness (us), one real-time demo run of the paper trajectory; 3 s into it a client "
           "subscribes to every channel")
     for name, res in lateness_run():
