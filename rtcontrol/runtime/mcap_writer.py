@@ -146,7 +146,8 @@ class LogWriter:
         self.stopping = False
         self.pending_marks: list[tuple[int, int, int, int]] = []
         self.poll_control: Callable[[], None] | None = None
-        self.scene = self._make_scene()
+        self.scene: Any = None           # made by init_scene() at the first records
+        self.scene_pending = bool(self.cfg.scene_hz)
         self.live: Any = None
         self.live_bucket: int | None = None
         self.live_period_ns = max(1, int(round(1e9 / self.cfg.live_hz)))
@@ -164,6 +165,28 @@ class LogWriter:
         except Exception as exc:  # noqa: BLE001 - the log itself must not depend on the scene
             print(f"mcap_writer: no scene channels: {exc}", file=sys.stderr, flush=True)
             return None
+
+    def init_scene(self) -> None:
+        """Build the scene source and add its channels to the open file and the live server.
+        Called when the first records arrive: its imports take a moment of CPU, which the
+        loop's first cycles should have."""
+        self.scene = self._make_scene()
+        if self.scene is None:
+            return
+        defs = self._scene_defs()
+        if self.writer is not None:
+            self._register(self.writer, self.chan, defs)
+        if self.live is not None:
+            for topic, (name, enc, data, msg_enc) in defs.items():
+                self.live.channel(topic, name, enc, data, msg_enc)
+
+    @staticmethod
+    def _register(w: Writer, chan: dict[str, int], defs: dict[str, tuple[str, str, bytes, str]]) -> None:
+        schema_ids: dict[str, int] = {}
+        for topic, (name, enc, schema, msg_enc) in defs.items():
+            if name not in schema_ids:
+                schema_ids[name] = w.register_schema(name, enc, schema)
+            chan[topic] = w.register_channel(topic, msg_enc, schema_ids[name])
 
     def start_live(self) -> None:
         from rtcontrol.runtime.live import LiveServer  # noqa: PLC0415
@@ -183,11 +206,16 @@ class LogWriter:
         out[ls.TEXT_TOPIC] = ("rtcontrol.Text", "jsonschema", ls.TEXT_SCHEMA.encode(), "json")
         out[ls.STATS_TOPIC] = ("rtcontrol.LogStats", "jsonschema", ls.STATS_SCHEMA.encode(), "json")
         if self.scene is not None:
-            from rtcontrol.runtime.scene_channels import schemas  # noqa: PLC0415
+            out.update(self._scene_defs())
+        return out
 
-            out[ls.STATUS_TOPIC] = ("rtcontrol.Status", "jsonschema", ls.STATUS_SCHEMA.encode(), "json")
-            for topic, (name, enc, data) in schemas().items():
-                out[topic] = (name, enc, data, SCENE_SCHEMA_ENCODING)
+    @staticmethod
+    def _scene_defs() -> dict[str, tuple[str, str, bytes, str]]:
+        from rtcontrol.runtime.scene_channels import schemas  # noqa: PLC0415
+
+        out = {ls.STATUS_TOPIC: ("rtcontrol.Status", "jsonschema", ls.STATUS_SCHEMA.encode(), "json")}
+        for topic, (name, enc, data) in schemas().items():
+            out[topic] = (name, enc, data, SCENE_SCHEMA_ENCODING)
         return out
 
     # --- time base ------------------------------------------------------------------------
@@ -217,11 +245,7 @@ class LogWriter:
             w = Writer(stream, chunk_size=1 << 62, compression=CompressionType.ZSTD)
             w.start(profile="", library=f"rtcontrol/{rtcontrol.__version__}")
             chan: dict[str, int] = {}
-            schema_ids: dict[str, int] = {}
-            for topic, (name, enc, schema, msg_enc) in self._channel_defs().items():
-                if name not in schema_ids:
-                    schema_ids[name] = w.register_schema(name, enc, schema)
-                chan[topic] = w.register_channel(topic, msg_enc, schema_ids[name])
+            self._register(w, chan, self._channel_defs())
             if self.last_rec is not None:      # /snapshot only in a file that starts with one
                 sid = w.register_schema(ls.SNAPSHOT.schema_name, "ros2msg", ls.SNAPSHOT.schema_text.encode())
                 chan[ls.SNAPSHOT_TOPIC] = w.register_channel(ls.SNAPSHOT_TOPIC, "cdr", sid)
@@ -265,7 +289,8 @@ class LogWriter:
             "hostname": socket.gethostname(), "python": sys.version.split()[0],
             "time_base": base + "; publish_time = loop clock deadline (t_ns)",
             "opened_wall_ns": time.time_ns(),
-            "scene_hz": self.cfg.scene_hz if self.scene is not None else 0,
+            "scene_hz": self.cfg.scene_hz if ls.META_CONFIG in self.metadata and
+            "robot.toml" in self.metadata[ls.META_CONFIG] else 0,
         }
 
     def close_file(self, finish: bool = True) -> None:
@@ -573,6 +598,10 @@ class LogWriter:
                 self.open_file()
                 self.hdr[rc.H_STATE] = rc.W_RUNNING
             batch = self.take_records()
+            if len(batch) and self.scene_pending:
+                # Not before: the imports and set-up take CPU the start of the loop should have.
+                self.scene_pending = False
+                self.init_scene()
             if len(batch):
                 self.maybe_rotate(now)      # a new file starts with a record, never empty
             self.write_records(batch)
