@@ -60,7 +60,13 @@ class System:
                  wrap_transport: Callable[[Any], Any] | None = None,
                  emulator_config: dict[str, Any] | None = None,
                  realtime: RealtimeSettings | None = None,
-                 controller: str | None = None, live: str | None = None) -> None:
+                 controller: str | None = None, channel: str | None = None,
+                 live: str | None = None) -> None:
+        if channel is not None and channel != app.bus.channel:
+            # one unit instance per CAN interface (rtcontrol@can0): the instance names the channel
+            from dataclasses import replace  # noqa: PLC0415
+
+            app = replace(app, bus=replace(app.bus, channel=channel))
         self.app = app
         self.emulator_in_process = emulator
         if emulator and app.bus.interface != "virtual":
