@@ -72,6 +72,11 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.trajectory_file import load_trajectory  # noqa: PLC0415
 
     # Everything the run needs is checked before the system starts: nothing is written on bad input.
+    if args.live:
+        try:
+            parse_address(args.live)
+        except LiveError as exc:
+            raise CommandError(ExitCode.USAGE, str(exc)) from None
     if args.timeout <= 0 or not math.isfinite(args.timeout):
         raise CommandError(ExitCode.USAGE, f"--timeout must be positive seconds, got {args.timeout}")
     if args.plot:
@@ -86,11 +91,6 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         output_dir(args.plot, "--plot")
     log_dir = output_dir(args.log_dir, "--log-dir")
-    if args.live:
-        try:
-            parse_address(args.live)
-        except LiveError as exc:
-            raise CommandError(ExitCode.USAGE, str(exc)) from None
     system = System(app, emulator=True, log_dir=log_dir, lockstep=args.lockstep,
                     controller=args.controller, live=args.live)
     print(f"rtcontrol demo: emulator + controller on the virtual bus "
