@@ -154,9 +154,14 @@ class System:
             barrier = None
             emu = self.emulator
             if self.lockstep:
+                deadline = app.bus.feedback_deadline_ns
+                lock_clock = self.clock
+
                 def barrier(k: int) -> None:
                     if not emu.wait_answered(k, 10.0):
                         raise RuntimeError(f"emulator did not answer SYNC {k} within 10 s")
+                    # answers the drives send before the feedback deadline arrive in this cycle
+                    emu.serve_due(lock_clock.now_ns() + deadline)
             elif emu is not None:
                 # Real time with the emulator in this process: it answers each SYNC inside the
                 # loop thread (its thread would trade the interpreter lock with the loop on every
@@ -165,7 +170,12 @@ class System:
 
                 def barrier(k: int) -> None:
                     emu.pump(k, 0.05)
-            transport = self.master.transport(barrier=barrier)
+            options: dict[str, Any] = {}
+            if self.lockstep:
+                # the emulator stamps its frames on the fake clock: attribute them on it too
+                clock = self.clock
+                options["frame_clock"] = lambda: clock.now_ns() * 1e-9
+            transport = self.master.transport(barrier=barrier, **options)
             self.transport = self.wrap_transport(transport) if self.wrap_transport else transport
             self.tick = Tick(app.robot, self.controller_config)
             if self.record:
@@ -201,7 +211,8 @@ class System:
         cfg = EmulatorConfig.from_dict(self.emulator_config, str(self.app.directory / "emulator.toml"))
         self.emulator = Emulator.from_config(
             self.app.robot, cfg, lambda: can.Bus(interface="virtual", channel=channel),
-            clock=self.clock.now_ns if self.lockstep else None)
+            clock=self.clock.now_ns if self.lockstep else None,
+            tx_stamps="clock" if self.lockstep else None)
         self.emulator.start()
 
     def _start_recorder(self) -> None:
@@ -226,16 +237,61 @@ class System:
         """Read, plan and check a trajectory file (off the loop thread, the check in the worker
         process of `checker`); the result is what `loop.submit(Command.LOAD, ...)` takes.
         Raises ConfigError naming the problem."""
-        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
         from rtcontrol.trajectory_file import read_trajectory_toml  # noqa: PLC0415
 
         data, text = read_trajectory_toml(path)
-        traj = trajectory_from_dict(data, str(path), self.controller_config.period_s)
+        return self._plan_checked(data, text, str(path))
+
+    def load_trajectory_text(self, text: str, name: str = "") -> tuple[Any, int]:
+        """As `load_trajectory`, from the text of a file a client read (the daemon never opens an
+        operator's path); `name` only labels messages."""
+        import tomllib  # noqa: PLC0415
+
+        label = name or "<trajectory text>"
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<syntax>", f"invalid TOML: {exc}", label) from None
+        return self._plan_checked(data, text, label)
+
+    def _plan_checked(self, data: dict[str, Any], text: str, label: str) -> tuple[Any, int]:
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+
+        traj = trajectory_from_dict(data, label, self.controller_config.period_s)
         violations = self.checker.check(traj)
         if violations:
-            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(path).name),
-                              str(path))
+            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(label).name),
+                              label)
+        ref_table(traj)
+        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
+        return traj, text_id
+
+    def move_to(self, target: Any) -> tuple[Any, int]:
+        """`ctl move`: the straight move from the held pose to `target` (x, y, psi) at the
+        configured move speeds, as a trajectory: planned and checked like a loaded one (workspace,
+        reach, singularities, torques, collisions), its text logged. What `loop.submit(Command.LOAD,
+        ...)` takes. Raises ConfigError with the reason."""
+        import tomllib  # noqa: PLC0415
+
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+        from rtcontrol.runtime.manual import move_toml  # noqa: PLC0415
+
+        if self.loop is None:
+            raise ConfigError("move", "the control loop is not running")
+        hold = [float(v) for v in self.loop.io.x_hold]
+        goal = [float(v) for v in target]
+        if not all(math.isfinite(v) for v in hold):
+            raise ConfigError("move", "no pose is held (enable first)")
+        if math.hypot(goal[0] - hold[0], goal[1] - hold[1]) < 1e-9 and abs(goal[2] - hold[2]) < 1e-9:
+            raise ConfigError("move", "the robot already holds that pose")
+        ctl = self.controller_config
+        text = move_toml(hold, goal, ctl.move_speed, ctl.move_rate)
+        traj = trajectory_from_dict(tomllib.loads(text), "move", ctl.period_s)
+        violations = self.checker.check(traj)
+        if violations:
+            raise ConfigError("move", format_violations(violations, traj.name or "move"))
         ref_table(traj)
         text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
         return traj, text_id
@@ -301,6 +357,9 @@ class System:
         if self.recorder is not None:
             try:
                 self.recorder.stop()
+                losses = self.recorder.losses()
+                if losses:
+                    problems.append(f"log: {losses}")
             except Exception as exc:
                 problems.append(f"log writer: {exc}")
             self.recorder = None

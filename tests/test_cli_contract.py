@@ -23,6 +23,7 @@ CONFIGS = REPO / "configs"
 NO_CONFIGURATION = {
     "ctl": "talks to the running daemon, which owns the configuration",
     "replay": "reads a log, which carries its own configuration",
+    "calibrate": "reads logs, which carry the robot.toml they were recorded with (--robot FILE overrides)",
     "init-config": "writes a configuration",
 }
 # Positional arguments a command needs before it reaches its configuration.

@@ -152,6 +152,9 @@ class LogWriter:
         self.live_bucket: int | None = None
         self.live_period_ns = max(1, int(round(1e9 / self.cfg.live_hz)))
 
+        if init.get("resume"):
+            self.resume(init["resume"])
+
     def _make_scene(self) -> Any:
         if not self.cfg.scene_hz:
             return None
@@ -226,6 +229,30 @@ class LogWriter:
         if self.clock_offset is None:
             self.clock_offset = int(batch["wall_ns"][0]) - int(batch["t_ns"][0])
         return batch["t_ns"].astype(np.int64) + self.clock_offset
+
+    def resume(self, r: dict[str, Any]) -> None:
+        """Take over from a writer that died: its counters, texts and the last state it read
+        (the first record of the new file is a snapshot of it)."""
+        self.session = str(r["session"])
+        read = int(r.get("read", 0))
+        self.written = self.flushed = read
+        self.bytes_done = int(r.get("bytes_done", 0))
+        self.disk_dropped = int(r.get("disk_dropped", 0))
+        self.write_errors = int(r.get("write_errors", 0))
+        if read > 0:
+            # the slot the dead writer read last; overwritten only if the ring filled meanwhile,
+            # and then with a newer record
+            rec = self.slots[(read - 1) % self.cap].copy()
+            self.last_rec = rec
+            self.last_t_ns = int(rec["t_ns"])
+            self.last_wall_ns = int(rec["wall_ns"])
+        for t in r.get("texts", []):
+            self.texts[int(t["id"])] = {"name": t["name"], "text": t["text"]}
+        marked = self.texts.get(int(r.get("marked", 0)))
+        if marked is not None:
+            self.effective[marked["name"]] = {
+                "text": marked["text"], "sha256": hashlib.sha256(marked["text"].encode()).hexdigest(),
+                "cycle": "before this file", "id": str(r.get("marked"))}
 
     # --- files ----------------------------------------------------------------------------
     def _new_path(self) -> Path:
