@@ -309,15 +309,18 @@ def test_write_failure_drops_counts_and_never_blocks(tmp_path: Path) -> None:
     assert stats.write_errors >= 1 and stats.disk_dropped > 0
     assert stats.last_errno == errno.EFBIG
     assert stats.written + stats.disk_dropped == 3000
-    # every file left behind is readable up to its last complete chunk
-    seen = 0
+    # every file left behind is readable up to its last complete chunk, and the counts say
+    # exactly what is there: each record is in one file or counted dropped, never both
+    seen: list[np.ndarray] = []
     for f in sorted(tmp_path.glob("*.mcap")):
         log = replay.read_log(f)
-        seen += len(log.records)
         got = log.records["cycle"].astype(np.int64)
         assert (np.diff(got) == 1).all()
         assert log.records.tobytes() == recs[got].tobytes()
-    assert 0 < seen <= 3000 - stats.disk_dropped + 1
+        seen.append(got)
+    cycles = np.concatenate(seen)
+    assert len(np.unique(cycles)) == len(cycles)
+    assert 0 < len(cycles) == stats.written
 
 
 def test_text_marks_never_lose_their_text(tmp_path: Path) -> None:

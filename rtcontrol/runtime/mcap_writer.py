@@ -103,6 +103,25 @@ def _log_json(wall_ns: int, level: int, message: str, name: str, cycle: int = 0,
     }, separators=(",", ":")).encode()
 
 
+def _records_after(path: Path, pos: int, cycle_chan: int) -> int:
+    """Records readable in `path` after offset `pos` (a record boundary; 0 = the file's start):
+    the /cycle messages (one per record) of the complete chunks there. Read only after a failed
+    write, and only the part written since the last good flush."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    n = 0
+    try:
+        with open(path, "rb") as f:
+            f.seek(pos)
+            for r in StreamReader(f, skip_magic=pos > 0).records:
+                if isinstance(r, Message) and r.channel_id == cycle_chan:
+                    n += 1
+    except Exception:  # noqa: BLE001 - a cut-off or damaged tail ends what is readable
+        pass
+    return n
+
+
 class LogWriter:
     def __init__(self, mm: mmap.mmap, init: dict[str, Any]) -> None:
         self.cfg = rc.RecorderConfig.from_json(json.dumps(init["config"]))
@@ -131,7 +150,9 @@ class LogWriter:
         self.chunk_bytes = 0
         self.chunk_records = 0
         self.written = 0
-        self.flushed = 0
+        self.flushed = 0             # records known to be on disk, readable
+        self.flushed_pos = 0         # offset in the open file up to which that is known
+        self.unsettled: Path | None = None   # the file whose tail a failure must recount
         self.disk_dropped = 0
         self.bytes_done = 0          # bytes of closed files
         self.write_errors = 0
@@ -287,6 +308,7 @@ class LogWriter:
             if self.scene is not None:
                 self.scene.file_started()
             self.writer, self.stream, self.chan, self.path = w, stream, chan, path
+            self.unsettled, self.flushed_pos = path, 0
             self.file_opened = time.monotonic()
             self.file_records = 0
             self.chunk_open_since = None
@@ -298,6 +320,7 @@ class LogWriter:
                 self._add(ls.SNAPSHOT_TOPIC, lt, int(self.last_rec["t_ns"]), snap,
                           int(self.last_rec["cycle"]))
             w.flush()
+            self.flushed_pos = stream.tell()
         except BaseException:
             stream.close()
             raise
@@ -329,6 +352,7 @@ class LogWriter:
             if finish and w is not None:
                 w.finish()
                 self.flushed = self.written
+                self.unsettled = None
                 stream.flush()
                 if self.cfg.fsync_on_close:
                     os.fsync(stream.fileno())
@@ -367,19 +391,24 @@ class LogWriter:
                 pass
 
     def fail(self, exc: OSError) -> None:
-        """A write failed: drop this file (its chunks so far stay readable), retry later."""
+        """A write failed: drop this file (its chunks so far stay readable), retry later.
+        The records counted written are those really readable in the file: the failed write
+        may have landed a whole chunk before it broke (e.g. in the chunk's message indexes)."""
         self.write_errors += 1
         self.hdr[rc.H_WRITE_ERRORS] = self.write_errors
         self.hdr[rc.H_ERRNO] = exc.errno or errno.EIO
         self.hdr[rc.H_STATE] = rc.W_FAILED
-        lost = self.written - self.flushed
-        self.disk_dropped += lost
-        self.written = self.flushed
-        self.hdr[rc.H_DISK_DROPPED] = self.disk_dropped
+        path, pos, cycle_chan = self.unsettled, self.flushed_pos, self.chan.get("/cycle")
+        self.unsettled = None
         try:
             self.close_file(finish=False)
         except OSError:
             pass
+        if path is not None and cycle_chan is not None and self.written > self.flushed:
+            self.flushed += min(self.written - self.flushed, _records_after(path, pos, cycle_chan))
+        self.disk_dropped += self.written - self.flushed
+        self.written = self.flushed
+        self.hdr[rc.H_DISK_DROPPED] = self.disk_dropped
         self.retry_at = time.monotonic() + self.cfg.retry_s
         print(f"mcap_writer: write failed ({exc}); dropping records, retrying in {self.cfg.retry_s} s",
               file=sys.stderr, flush=True)
@@ -397,6 +426,8 @@ class LogWriter:
             return
         self.writer.flush()
         self.flushed = self.written
+        if self.stream is not None:
+            self.flushed_pos = self.stream.tell()
         self.chunk_open_since = None
         self.chunk_bytes = 0
 
