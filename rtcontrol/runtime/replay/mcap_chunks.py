@@ -168,6 +168,7 @@ class ChunkReader:
         self.chunks_read = 0
         self.complete = False
         self.bytes_read = 0
+        self.log_version = 1
 
     def take(self) -> tuple[dict[str, list[np.ndarray]], dict[str, list[dict[str, Any]]]]:
         parts, msgs = self.parts, self.json_msgs
@@ -202,10 +203,15 @@ class ChunkReader:
         from mcap.records import Metadata
 
         m = _read_with(Metadata, body)
+        data = dict(m.metadata)
+        if m.name == ls.META_RUN:
+            self.log_version = ls.log_version(data)
+        if self.log_version >= 2:           # every value JSON since log version 2
+            data = ls.decode_metadata(data)
         if self.seen_chunk:
-            self.later_metadata.append((m.name, dict(m.metadata)))
+            self.later_metadata.append((m.name, data))
         else:
-            self.metadata[m.name] = dict(m.metadata)
+            self.metadata[m.name] = data
 
     def _messages(self, chunk: bytes, groups: Index) -> None:
         """Decode the messages at the record offsets of each (channel id, offsets) group. A
