@@ -23,7 +23,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 from typing import Any
 
 import numpy as np
@@ -175,12 +175,12 @@ def _ros_decl(dtype: np.dtype, name: str) -> str:
     return f"{ros}{suffix} {ros_name(name)}"
 
 
-def _enum_names(enum: type[IntEnum]) -> dict[int, str]:
-    return {int(m): m.name for m in enum}
+def _enum_names(enum: type[IntEnum] | type[IntFlag]) -> dict[int, str]:
+    return {int(m): str(m.name) for m in enum}
 
 
-_COMMAND: type[IntEnum] = Command
-_FLAG: type[IntEnum] = Flag
+_COMMAND = Command
+_FLAG = Flag
 TRAJ_PHASE_NAMES = {0: "NONE", 1: "MOVE_TO_START", 2: "TRAJECTORY"}
 
 # Enum-valued record fields: field -> (constant prefix, value -> name). The schemas carry them as
