@@ -11,6 +11,11 @@ if TYPE_CHECKING:
 
 __all__ = ["Robot", "__version__"]
 
+# RTCONTROL_PURE=1: the per-cycle modules run from their sources even where compiled ones exist
+from rtcontrol.compiled import install_pure_finder as _install_pure_finder  # noqa: E402
+
+_install_pure_finder()
+
 
 def __getattr__(name: str) -> Any:
     # Lazy, so importing a subpackage does not pull in the whole API.

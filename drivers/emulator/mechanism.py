@@ -29,12 +29,9 @@ import numpy as np
 from rtcontrol.core.dynamics import Dynamics, ModelTerms, Vector
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Unreachable
+from rtcontrol.drivers.emulator.errors import MechanismError
 
 __all__ = ["Mechanism", "MechanismError"]
-
-
-class MechanismError(RuntimeError):
-    """The mechanism was driven where it cannot go (out of reach or into a leg singularity)."""
 
 
 class Mechanism:

@@ -246,7 +246,9 @@ class Dynamics:
         """C(X, Xd) Xd (3,): velocity-product forces (no friction)."""
         return np.array(self.terms(sol_or_X, Xd).h)
 
-    coriolis = velocity_terms
+    def coriolis(self, sol_or_X: LegSolution | Vector, Xd: Vector) -> np.ndarray:
+        """Alias of `velocity_terms` (a method, not a class-level alias: compiled classes have none)."""
+        return self.velocity_terms(sol_or_X, Xd)
 
     def kinetic_energy(self, sol_or_X: LegSolution | Vector, Xd: Vector) -> float:
         """1/2 Xd^T Mx Xd (rotors included)."""

@@ -8,10 +8,6 @@ views of it. Everything the tick needs to be replayed (its inputs) is in here to
 
 from __future__ import annotations
 
-import math
-import struct
-from typing import Any
-
 import numpy as np
 
 RECORD_VERSION = 1
@@ -100,66 +96,22 @@ OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "
                  "initialised", "resetting", "startup_retry", "quick", "shutdown")
 
 
-def _build_io_class() -> tuple[Any, struct.Struct, Any, Any]:
-    """TickIO (one attribute per record field: scalars, lists for arrays) and fast pack/unpack.
+# TickIO (one typed attribute per field) and pack_io / unpack_io (one struct call each) are
+# generated from RECORD_DTYPE into tickio.py (python -m rtcontrol.runtime.tickio_gen; a test keeps
+# them in step): plain typed code that mypy checks and mypyc compiles.
+from rtcontrol.runtime.tickio import RECORD_STRUCT, TickIO, pack_io, unpack_io  # noqa: E402
 
-    Generated from RECORD_DTYPE so the dtype stays the single source of truth; `pack(buf, off, io)`
-    is one struct.pack_into call, cheap enough for the loop thread.
-    """
-    codes = {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i", "u8": "Q", "i8": "q",
-             "f8": "d", "f4": "f"}
-    fmt = "<"
-    pack_args, unpack_lines = [], []
-    names: list[str] = []
-    defaults: dict[str, Any] = {}
-    pos = 0
-    for name in RECORD_DTYPE.names or ():
-        sub = RECORD_DTYPE.fields[name][0]  # type: ignore[index]
-        base = sub.base if sub.shape else sub
-        code = codes[base.str.lstrip("<>|=")]
-        count = int(np.prod(sub.shape)) if sub.shape else 1
-        fmt += (str(count) if count > 1 else "") + code
-        names.append(name)
-        zero = 0.0 if code in "df" else 0
-        if sub.shape:
-            defaults[name] = [zero] * count
-            pack_args.append(f"*o.{name}")
-            unpack_lines.append(f"    o.{name}[:] = v[{pos}:{pos + count}]")
-        else:
-            defaults[name] = zero
-            pack_args.append(f"o.{name}")
-            unpack_lines.append(f"    o.{name} = v[{pos}]")
-        pos += count
-    st = struct.Struct(fmt)
-    assert st.size == RECORD_DTYPE.itemsize, (st.size, RECORD_DTYPE.itemsize)
-
-    def init(self: object) -> None:
-        for n, d in defaults.items():
-            setattr(self, n, list(d) if isinstance(d, list) else d)
-        self.x_true[:] = [math.nan] * 3  # type: ignore[attr-defined]
-
-    cls = type("TickIO", (), {"__slots__": tuple(names), "__init__": init,
-                               "__doc__": "One cycle's values, field for field as RECORD_DTYPE."})
-    src = ("def pack(buf, off, o):\n    S.pack_into(buf, off, " + ", ".join(pack_args) + ")\n"
-           "def unpack(buf, off, o):\n    v = S.unpack_from(buf, off)\n" + "\n".join(unpack_lines) + "\n")
-    ns: dict[str, object] = {"S": st}
-    exec(compile(src, "<record pack>", "exec"), ns)  # generated once at import, for speed
-    return cls, st, ns["pack"], ns["unpack"]
+__all__ = ["INPUT_FIELDS", "OUTPUT_FIELDS", "RECORD_DTYPE", "RECORD_SIZE", "RECORD_STRUCT",
+           "RECORD_VERSION", "TickIO", "empty_record", "io_to_record", "pack_io", "record_to_io", "unpack_io"]
 
 
-TickIO: Any
-pack_io: Any
-unpack_io: Any
-TickIO, RECORD_STRUCT, pack_io, unpack_io = _build_io_class()
-
-
-def io_to_record(io: Any) -> np.ndarray:
+def io_to_record(io: TickIO) -> np.ndarray:
     buf = bytearray(RECORD_SIZE)
-    pack_io(buf, 0, io)  # type: ignore[operator]
+    pack_io(buf, 0, io)
     return np.frombuffer(bytes(buf), dtype=RECORD_DTYPE)[0]
 
 
-def record_to_io(rec: np.ndarray | np.void, io: Any = None) -> Any:
+def record_to_io(rec: np.ndarray | np.void, io: TickIO | None = None) -> TickIO:
     out = io if io is not None else TickIO()
-    unpack_io(np.asarray(rec, dtype=RECORD_DTYPE).tobytes(), 0, out)  # type: ignore[operator]
+    unpack_io(np.asarray(rec, dtype=RECORD_DTYPE).tobytes(), 0, out)
     return out

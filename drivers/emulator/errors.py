@@ -1,0 +1,6 @@
+"""The emulator's exceptions, in a module of their own: the mechanism is compiled (mypyc), and
+compiled classes cannot subclass RuntimeError."""
+
+
+class MechanismError(RuntimeError):
+    """The mechanism was driven where it cannot go (out of reach or into a leg singularity)."""
