@@ -25,9 +25,23 @@ def _module_name(command: str) -> str:
     return "rtcontrol.commands." + command.replace("-", "_")
 
 
+class _VersionAction(argparse.Action):
+    """`--version`: the version and the hot path's build (compiled or pure, per module)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        from rtcontrol import compiled
+
+        kinds = compiled.kinds()
+        lines = [f"rtcontrol {__version__}", f"hot path: {compiled.summary(kinds)}"]
+        lines += [f"  {name}: {kind}" for name, kind in kinds.items()]
+        parser.exit(0, "\n".join(lines) + "\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtcontrol", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"rtcontrol {__version__}")
+    parser.add_argument("--version", action=_VersionAction, nargs=0,
+                        help="show the version and which hot-path modules run compiled, then exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         modname = _module_name(name)

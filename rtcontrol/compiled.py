@@ -88,11 +88,3 @@ def summary(k: dict[str, str] | None = None) -> str:
         return f"compiled (mypyc): all {len(k)} hot modules"
     pure = [n.rpartition(".")[2] for n, v in k.items() if v != "compiled"]
     return f"compiled (mypyc): {len(comp)} of {len(k)} hot modules; pure: {', '.join(pure)}"
-
-
-def metadata() -> dict[str, str]:
-    """The log's `rtcontrol/build` entries: the summary and one entry per module."""
-    k = kinds()
-    out = {"hot_path": summary(k)}
-    out.update({name.removeprefix("rtcontrol."): v for name, v in k.items()})
-    return out

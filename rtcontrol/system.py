@@ -88,6 +88,7 @@ class System:
         self.tick: Tick | None = None
         self.loop: Loop | None = None
         self.thread: threading.Thread | None = None
+        self.script: Any = None   # Loop.script, installed before the loop's first cycle
         self.startup_report: Any = None
         self.clock: Any = None
         # checks of loaded trajectories: in a worker process while the loop runs in real time
@@ -112,7 +113,8 @@ class System:
                           "controller": self.controller_config.controller,
                           "estimator": self.controller_config.estimator,
                           "emulator_in_process": str(self.emulator_in_process).lower(),
-                          "lockstep": str(self.lockstep).lower()},
+                          "lockstep": str(self.lockstep).lower(),
+                          **_build_metadata()},
         }
         if self.controller_config is not app.controller:
             # the controller choice was overridden: log the effective controller.toml
@@ -161,6 +163,7 @@ class System:
             truth = self.emulator.true_pose if self.emulator is not None else None
             self.loop = Loop(self.tick, self.transport, self.clock, app.bus.period_ns,
                              app.bus.feedback_deadline_ns, self.recorder, rt, truth=truth)
+            self.loop.script = self.script
             if self.lockstep:
                 self.clock.freeze()
             self.thread = threading.Thread(target=self._run_loop, name="rtcontrol-loop", daemon=True)
@@ -299,6 +302,15 @@ class System:
             self.checker.close()
         except Exception as exc:
             problems.append(f"trajectory checker: {exc}")
+
+
+def _build_metadata() -> dict[str, str]:
+    """Which hot-path modules ran compiled: `hot_path` (one line) and `hot_modules` (per module)."""
+    from rtcontrol import compiled  # noqa: PLC0415
+
+    kinds = compiled.kinds()
+    return {"hot_path": compiled.summary(kinds),
+            "hot_modules": ", ".join(f"{n.removeprefix('rtcontrol.')}={k}" for n, k in kinds.items())}
 
 
 def _override_controller(text: str, controller: str) -> str:

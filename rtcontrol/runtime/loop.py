@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -196,6 +197,9 @@ class Loop:
         self.running = False
         self.exit_reason: str = ""
         self.stall_hook: Any = None
+        # script(cycle, io) -> (Command, arg) | None, asked on the loop thread each cycle without a
+        # submitted command: commands at fixed cycles, so lockstep runs repeat bit for bit
+        self.script: Callable[[int, Any], tuple[Command, Any] | None] | None = None
         self._tx_seen = 0
         self._tx_burst = 0.0          # test hook: run once in the loop thread
 
@@ -313,6 +317,11 @@ class Loop:
             if self._pending:
                 with self._lock:
                     pending = self._pending.popleft()
+            elif self.script is not None:
+                scripted = self.script(cyc, io)
+                if scripted is not None:
+                    pending = _Pending(Command(scripted[0]), scripted[1])
+            if pending is not None:
                 io.command = int(pending.command)
                 if pending.command == Command.LOAD:
                     # arg = (trajectory, id of its text in the log or 0)

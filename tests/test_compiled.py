@@ -1,0 +1,138 @@
+"""The compiled hot path (mypyc) against the pure-Python reference.
+
+`tools/build-compiled --out DIR` compiles the per-cycle modules of a copy of the package into
+DIR (the checkout stays pure). The same scripted lockstep run (commands at cycles the run fixes
+itself, rtcontrol.scripted_run) is made once with the checkout's pure modules and once with the
+compiled copy, each in its own process; every record field that does not come from the wall
+clock must be bit-identical (same IEEE operations in both: the C code is built with
+-ffp-contract=off, so no multiply-add is fused). Then each log is re-run through the other
+build's tick (`replay --rerun`).
+
+Building needs a C compiler and the Python headers. Without them the tests are skipped with that
+reason, unless RTCONTROL_REQUIRE_COMPILED=1 (CI sets it), which turns a missing compiler into a
+failure.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtcontrol.compiled import HOT_MODULES
+from rtcontrol.runtime.record import RECORD_DTYPE
+from rtcontrol.runtime.replay import read_log
+from rtcontrol.scripted_run import WALL_FIELDS
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUIRED = os.environ.get("RTCONTROL_REQUIRE_COMPILED", "") == "1"
+CONTROLLERS = ("p", "pd_ff", "predictive")
+
+
+def _have_compiler() -> bool:
+    include = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    return (shutil.which("cc") or shutil.which("gcc")) is not None and include.is_file()
+
+
+@pytest.fixture(scope="module")
+def compiled_dir(tmp_path_factory):
+    if not _have_compiler():
+        msg = "no C compiler or Python headers: the compiled hot path cannot be built here"
+        if REQUIRED:
+            pytest.fail(msg + " (RTCONTROL_REQUIRE_COMPILED=1)")
+        pytest.skip(msg)
+    out = tmp_path_factory.mktemp("compiled")
+    r = subprocess.run([sys.executable, str(ROOT / "tools/build-compiled"), "--out", str(out)],
+                       capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+def _env(compiled_dir: Path | None) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "RTCONTROL_PURE")}
+    if compiled_dir is None:
+        env["RTCONTROL_PURE"] = "1"     # the reference, even where a build sits in the checkout
+    else:
+        env["PYTHONPATH"] = str(compiled_dir)
+    return env
+
+
+def _rtcontrol(compiled_dir: Path | None, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, cwd=cwd,
+                          env=_env(compiled_dir), timeout=1800)
+
+
+def test_version_says_which_modules_run(compiled_dir, tmp_path):
+    out = _rtcontrol(compiled_dir, "rtcontrol", "--version", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert f"compiled (mypyc): all {len(HOT_MODULES)} hot modules" in out.stdout
+    for name in HOT_MODULES:
+        assert f"{name}: compiled" in out.stdout
+    env = {**_env(compiled_dir), "RTCONTROL_PURE": "1"}
+    pure = subprocess.run([sys.executable, "-m", "rtcontrol", "--version"], capture_output=True,
+                          text=True, cwd=tmp_path, env=env, timeout=600)
+    assert "hot path: pure Python" in pure.stdout
+    assert all(f"{name}: pure" in pure.stdout for name in HOT_MODULES)
+
+
+@pytest.fixture(scope="module")
+def run_pair(compiled_dir, tmp_path_factory):
+    """controller -> (pure log, compiled log) of the same scripted lockstep run."""
+    logs: dict[str, tuple[Path, Path]] = {}
+
+    def get(controller: str) -> tuple[Path, Path]:
+        if controller not in logs:
+            pair = []
+            for kind, cdir in (("pure", None), ("compiled", compiled_dir)):
+                d = tmp_path_factory.mktemp(f"{controller}-{kind}")
+                r = _rtcontrol(cdir, "rtcontrol.scripted_run", "--log-dir", str(d), "--controller",
+                               controller, cwd=d)
+                assert r.returncode == 0, r.stdout + r.stderr
+                pair.append(Path(r.stdout.strip().splitlines()[-1]))
+            logs[controller] = (pair[0], pair[1])
+        return logs[controller]
+    return get
+
+
+def _from_load(recs: np.ndarray) -> np.ndarray:
+    (loads,) = np.nonzero(recs["command"] == 8)
+    return recs[int(loads[0]):]
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_compiled_and_pure_runs_write_identical_records(run_pair, controller):
+    pure_log, comp_log = run_pair(controller)
+    pure, comp = read_log(pure_log), read_log(comp_log)
+    assert "pure Python" in pure.metadata["rtcontrol"]["hot_path"]
+    assert "compiled (mypyc): all" in comp.metadata["rtcontrol"]["hot_path"]
+    # from the LOAD on (the script issues it at the first answered cycle; how many SYNCs the
+    # emulator misses while it starts up varies from run to run)
+    a, b = _from_load(pure.records), _from_load(comp.records)
+    assert len(a) == len(b) > 2000
+    assert (a["state"] == 3).sum() > 1000, "the trajectory was not followed"
+    # the fake clock starts at the real time of the start-up; intervals must agree
+    assert _same_bits(np.diff(a["t_ns"]), np.diff(b["t_ns"]))
+    different = [name for name in RECORD_DTYPE.names if name not in WALL_FIELDS
+                 and not _same_bits(np.ascontiguousarray(a[name]), np.ascontiguousarray(b[name]))]
+    assert not different, f"fields that differ between compiled and pure: {different}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_rerun_across_builds_is_bit_identical(run_pair, compiled_dir, controller, tmp_path):
+    pure_log, comp_log = run_pair(controller)
+    for log, cdir in ((pure_log, compiled_dir), (comp_log, None)):
+        r = _rtcontrol(cdir, "rtcontrol", "replay", "--rerun", "--no-progress", str(log), cwd=tmp_path)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "bit-identical" in r.stdout
