@@ -29,6 +29,8 @@ class SafetyConfig:
     workspace_margin: float
     start_tolerance: float
     start_tolerance_psi: float
+    miss_window_cycles: int = 64        # intermittent loss: the last M cycles per drive ...
+    max_misses_in_window: int = 8       # ... may hold at most N on-time misses
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,7 @@ class ControllerConfig:
     safety: SafetyConfig
     move_speed: float = 0.05          # m/s for the planned move-to-start
     move_rate: float = 0.2            # rad/s
+    velocity_observer_hz: float = 0.0  # 0 = velocity from differenced counts (or the low-pass)
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @staticmethod
@@ -61,6 +64,12 @@ class ControllerConfig:
         vf = est.number("velocity_filter_hz", 0.0, nonnegative=True)
         if vf > 0.0 and vf >= 0.5 / period:
             raise est.error("velocity_filter_hz", f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        vo = est.number("velocity_observer_hz", 0.0, nonnegative=True)
+        if vo > 0.0 and vo >= 0.5 / period:
+            raise est.error("velocity_observer_hz",
+                            f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        if vo > 0.0 and vf > 0.0:
+            raise est.error("velocity_observer_hz", "use either the observer or velocity_filter_hz, not both")
         ctl = root.table("controller")
         kind = ctl.string("type", "p", choices=CONTROLLERS)
         p = ctl.table("p")
@@ -69,6 +78,10 @@ class ControllerConfig:
         dist = root.table("distribution")
         s = root.table("safety")
         move = root.table("move_to_start", {})
+        max_missed = s.integer("max_missed_feedback", 2, min=0, max=100)
+        window = s.integer("miss_window_cycles", 64, min=1, max=64)
+        # a tolerated run of consecutive misses is also tolerated within the window
+        window_misses = s.integer("max_misses_in_window", max(8, max_missed), min=0, max=1000)
         return ControllerConfig(
             period_s=period,
             estimator=method,
@@ -84,7 +97,7 @@ class ControllerConfig:
             predictive=predictive,
             preload=dist.number("preload", 0.0),
             safety=SafetyConfig(
-                max_missed_feedback=s.integer("max_missed_feedback", 2, min=0, max=100),
+                max_missed_feedback=max_missed,
                 max_stall_s=s.number("max_stall_s", 0.05, positive=True),
                 late_wake_s=s.number("late_wake_s", 0.0005, positive=True),
                 max_residual_counts=s.number("max_residual_counts", 3.0, positive=True),
@@ -98,8 +111,11 @@ class ControllerConfig:
                 workspace_margin=s.number("workspace_margin", 0.005, nonnegative=True),
                 start_tolerance=s.number("start_tolerance", 0.001, positive=True),
                 start_tolerance_psi=s.number("start_tolerance_psi", 0.01, positive=True),
+                miss_window_cycles=window,
+                max_misses_in_window=window_misses,
             ),
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),
+            velocity_observer_hz=vo,
             raw=dict(data),
         )
