@@ -30,6 +30,7 @@ HOT_MODULES = (
     "rtcontrol.core.safety",
     "rtcontrol.core.dynamics",
     "rtcontrol.core.predictive",
+    "rtcontrol.core.velocity_observer",
     "rtcontrol.runtime.tickio",
     "rtcontrol.runtime.tick",
     "rtcontrol.drivers.emulator.mechanism",

@@ -9,7 +9,10 @@ import math
 import struct
 from typing import Any
 
-RECORD_STRUCT = struct.Struct('<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB')
+RECORD_STRUCT = struct.Struct(
+    '<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB4QH3d'
+    '3d'
+)
 
 
 class TickIO:
@@ -24,7 +27,8 @@ class TickIO:
         'x_ref', 'xd_ref', 'xdd_ref', 'err', 'wrench', 'preload',
         'saturated', 'scale', 'compute_ns', 'x_true', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_used', 'initialised',
-        'resetting', 'startup_retry', 'quick', 'shutdown',
+        'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
+        'x_obs', 'wrench_prev',
     )
 
     cycle: int
@@ -79,6 +83,10 @@ class TickIO:
     startup_retry: int
     quick: int
     shutdown: int
+    miss_window: list[int]
+    verdict: int
+    x_obs: list[float]
+    wrench_prev: list[float]
 
     def __init__(self) -> None:
         self.cycle = 0
@@ -133,6 +141,10 @@ class TickIO:
         self.startup_retry = 0
         self.quick = 0
         self.shutdown = 0
+        self.miss_window = [0] * 4
+        self.verdict = 0
+        self.x_obs = [0.0] * 3
+        self.wrench_prev = [0.0] * 3
 
 
 def pack_io(buf: Any, off: int, o: TickIO) -> None:
@@ -157,7 +169,9 @@ def pack_io(buf: Any, off: int, o: TickIO) -> None:
         o.x_true[0], o.x_true[1], o.x_true[2], o.traj_rate, o.traj_phase, o.x_hold[0],
         o.x_hold[1], o.x_hold[2], o.state_cycles, o.sat_cycles, o.missed_on_time, o.q_used[0],
         o.q_used[1], o.q_used[2], o.q_used[3], o.initialised, o.resetting, o.startup_retry,
-        o.quick, o.shutdown,
+        o.quick, o.shutdown, o.miss_window[0], o.miss_window[1], o.miss_window[2], o.miss_window[3],
+        o.verdict, o.x_obs[0], o.x_obs[1], o.x_obs[2], o.wrench_prev[0], o.wrench_prev[1],
+        o.wrench_prev[2],
     )
 
 
@@ -216,3 +230,7 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.startup_retry = v[107]
     o.quick = v[108]
     o.shutdown = v[109]
+    o.miss_window[:] = v[110:114]
+    o.verdict = v[114]
+    o.x_obs[:] = v[115:118]
+    o.wrench_prev[:] = v[118:121]
