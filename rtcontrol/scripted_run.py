@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -76,8 +77,10 @@ class Script:
 
 
 def run(log_dir: Path, *, config: Path = PACKAGE_CONFIGS, controller: str | None = None,
-        trajectory: Path = PAPER, hold_cycles: int = 100, timeout: float = 600.0) -> Path:
-    """One scripted lockstep run with the in-process emulator; returns the MCAP log written."""
+        trajectory: Path = PAPER, hold_cycles: int = 100, timeout: float = 600.0,
+        on_start: Callable[[System], None] | None = None) -> Path:
+    """One scripted lockstep run with the in-process emulator; returns the MCAP log written.
+    `on_start(system)` runs once the system is up (benchmarks attach their probes there)."""
     app = load_config_dir(config)
     log_dir.mkdir(parents=True, exist_ok=True)
     before = set(log_dir.glob("*.mcap"))
@@ -85,6 +88,8 @@ def run(log_dir: Path, *, config: Path = PACKAGE_CONFIGS, controller: str | None
     system.script = Script(system, trajectory, hold_cycles)
     system.start()
     try:
+        if on_start is not None:
+            on_start(system)
         if not system.wait_finished(timeout):
             raise RuntimeError(f"scripted run did not finish within {timeout:g} s")
     finally:

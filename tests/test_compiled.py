@@ -10,7 +10,7 @@ build's tick (`replay --rerun`).
 
 Building needs a C compiler and the Python headers. Without them the tests are skipped with that
 reason, unless RTCONTROL_REQUIRE_COMPILED=1 (CI sets it), which turns a missing compiler into a
-failure.
+failure. RTCONTROL_COMPILED_DIR=DIR uses a copy built before with `tools/build-compiled --out DIR`.
 """
 
 from __future__ import annotations
@@ -42,6 +42,9 @@ def _have_compiler() -> bool:
 
 @pytest.fixture(scope="module")
 def compiled_dir(tmp_path_factory):
+    prebuilt = os.environ.get("RTCONTROL_COMPILED_DIR")
+    if prebuilt:   # a copy already built with tools/build-compiled --out (saves the build)
+        return Path(prebuilt)
     if not _have_compiler():
         msg = "no C compiler or Python headers: the compiled hot path cannot be built here"
         if REQUIRED:
