@@ -24,7 +24,7 @@ from rtcontrol.system import System
 PACKAGE_CONFIGS = Path(__file__).resolve().parent / "configs"
 PAPER = PACKAGE_CONFIGS / "trajectories" / "paper_spiral_arc.toml"
 # fields that depend on the machine, not on the computation (and `cycle`: the runs are compared
-# from their LOAD command on)
+# from their ENABLE on, which comes after a start-up of varying length)
 WALL_FIELDS = ("cycle", "t_ns", "wall_ns", "phase_ns", "compute_ns", "lateness_ns")
 
 
@@ -76,6 +76,41 @@ class Script:
         return None
 
 
+# A period other than 2 ms: what scales with it (the rest is in seconds or milliseconds of
+# supervision that do not depend on the period). key -> value as a function of the period in us.
+PERIOD_KEYS: dict[str, tuple[str, Callable[[int], str]]] = {
+    "period_us": ("bus.toml", lambda us: str(us)),
+    "feedback_deadline_us": ("bus.toml", lambda us: str(us // 2)),
+    "sync_window_us": ("bus.toml", lambda us: str(us * 9 // 10)),
+    "interpolation_period_ms": ("bus.toml", lambda us: str(max(1, round(us / 1000)))),
+    "tpdo2_every": ("bus.toml", lambda us: str(max(1, min(240, round(20_000 / us))))),  # ~20 ms
+    "period_s": ("controller.toml", lambda us: repr(us * 1e-6)),
+    "late_wake_s": ("controller.toml", lambda us: repr(us * 0.25e-6)),
+    "max_missed_feedback": ("controller.toml", lambda us: str(max(1, round(4000 / us)))),  # ~4 ms
+}
+
+
+def write_period_config(src: Path, dst: Path, period_us: int) -> Path:
+    """A copy of the configuration directory `src` at another loop period, in `dst`."""
+    import re  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+
+    if not 250 <= period_us <= 10_000:
+        raise ValueError(f"period {period_us} us outside 250..10000 us")
+    shutil.copytree(src, dst, dirs_exist_ok=True)
+    for key, (fname, value) in PERIOD_KEYS.items():
+        f = dst / fname
+        text = f.read_text()
+        v = value(period_us)
+        new, n = re.subn(rf"^(\s*{key}\s*=\s*)[^#\n]*?(\s*(#.*)?)$",
+                         lambda m: m.group(1) + v + m.group(2), text, count=1, flags=re.M)  # noqa: B023
+        if n != 1:
+            raise ValueError(f"{fname}: no key {key} to scale")
+        f.write_text(new)
+    load_config_dir(dst)   # the result must be a valid configuration
+    return dst
+
+
 def run(log_dir: Path, *, config: Path = PACKAGE_CONFIGS, controller: str | None = None,
         trajectory: Path = PAPER, hold_cycles: int = 100, timeout: float = 600.0,
         on_start: Callable[[System], None] | None = None) -> Path:
@@ -109,7 +144,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controller", choices=("p", "pd_ff", "predictive"))
     ap.add_argument("--trajectory", type=Path, default=PAPER)
     ap.add_argument("--hold-cycles", type=int, default=100)
+    ap.add_argument("--period-us", type=int, help="run at this loop period (a scaled copy of --config)")
+    ap.add_argument("--write-config", type=Path, metavar="DIR",
+                    help="with --period-us: only write the scaled configuration to DIR")
     a = ap.parse_args(argv)
+    if a.period_us:
+        import tempfile  # noqa: PLC0415
+
+        dst = a.write_config or Path(tempfile.mkdtemp(prefix="rtcontrol-period-"))
+        try:
+            a.config = write_period_config(a.config, dst, a.period_us)
+        except (ValueError, OSError) as exc:
+            print(f"scripted run: {exc}", file=sys.stderr)
+            return 2
+        if a.write_config:
+            print(dst)
+            return 0
     try:
         log = run(a.log_dir, config=a.config, controller=a.controller, trajectory=a.trajectory,
                   hold_cycles=a.hold_cycles)

@@ -103,9 +103,10 @@ def run_pair(compiled_dir, tmp_path_factory):
     return get
 
 
-def _from_load(recs: np.ndarray) -> np.ndarray:
-    (loads,) = np.nonzero(recs["command"] == 8)
-    return recs[int(loads[0]):]
+def _from_enable(recs: np.ndarray) -> np.ndarray:
+    (enables,) = np.nonzero(recs["command"] == 1)
+    assert recs["command"][int(enables[0]) - 1] == 8, "LOAD did not come right before ENABLE"
+    return recs[int(enables[0]):]
 
 
 def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
@@ -119,9 +120,10 @@ def test_compiled_and_pure_runs_write_identical_records(run_pair, controller):
     pure, comp = read_log(pure_log), read_log(comp_log)
     assert "pure Python" in pure.metadata["rtcontrol"]["hot_path"]
     assert "compiled (mypyc): all" in comp.metadata["rtcontrol"]["hot_path"]
-    # from the LOAD on (the script issues it at the first answered cycle; how many SYNCs the
-    # emulator misses while it starts up varies from run to run)
-    a, b = _from_load(pure.records), _from_load(comp.records)
+    # from the ENABLE on (the script issues LOAD at the first answered cycle and ENABLE at the
+    # next; how many SYNCs the emulator misses while it starts up varies from run to run, and
+    # with it the count of cycles spent IDLE before)
+    a, b = _from_enable(pure.records), _from_enable(comp.records)
     assert len(a) == len(b) > 2000
     assert (a["state"] == 3).sum() > 1000, "the trajectory was not followed"
     # the fake clock starts at the real time of the start-up; intervals must agree
