@@ -28,7 +28,7 @@ class TickIO:
         'saturated', 'scale', 'compute_ns', 'x_true', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_used', 'initialised',
         'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
-        'x_obs', 'wrench_prev',
+        'x_obs', 'wrench_prev', 'payload',
     )
 
     cycle: int
@@ -87,6 +87,9 @@ class TickIO:
     verdict: int
     x_obs: list[float]
     wrench_prev: list[float]
+    # not in the record: what a LOAD (the trajectory) or a START (the checked move to the
+    # start, or None) brings along with `command`; the log has the trajectory's text
+    payload: Any
 
     def __init__(self) -> None:
         self.cycle = 0
@@ -145,6 +148,7 @@ class TickIO:
         self.verdict = 0
         self.x_obs = [0.0] * 3
         self.wrench_prev = [0.0] * 3
+        self.payload = None
 
 
 def pack_io(buf: Any, off: int, o: TickIO) -> None:

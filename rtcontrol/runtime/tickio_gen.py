@@ -57,14 +57,17 @@ def source() -> str:
         "",
         "    __slots__ = (",
     ]
-    names = [repr(n) + "," for n, _, _ in fields]
+    names = [repr(n) + "," for n, _, _ in fields] + ["'payload',"]
     for i in range(0, len(names), 6):
         lines.append("        " + " ".join(names[i:i + 6]))
     lines += ["    )", ""]
     for name, code, n in fields:
         t = "float" if code in "df" else "int"
         lines.append(f"    {name}: {'list[' + t + ']' if n else t}")
-    lines += ["", "    def __init__(self) -> None:"]
+    lines += ["    # not in the record: what a LOAD (the trajectory) or a START (the checked move to the",
+              "    # start, or None) brings along with `command`; the log has the trajectory's text",
+              "    payload: Any",
+              "", "    def __init__(self) -> None:"]
     for name, code, n in fields:
         zero = "0.0" if code in "df" else "0"
         if name == "x_true":
@@ -73,6 +76,7 @@ def source() -> str:
             lines.append(f"        self.{name} = [{zero}] * {n}")
         else:
             lines.append(f"        self.{name} = {zero}")
+    lines.append("        self.payload = None")
     args: list[str] = []
     for name, _, n in fields:
         args += [f"o.{name}[{i}]" for i in range(n)] if n else [f"o.{name}"]
