@@ -54,10 +54,11 @@ def simulate(n, script, traj=None, fault=None):
     recs = []
     for k in range(1, n + 1):
         cmd = script.get(k, 0)
+        io.payload = None   # a LOAD's trajectory, a START's move: only in their own cycle
         if cmd == Command.LOAD:
-            tick.pending_load = traj
+            io.payload = traj
         elif cmd == Command.START and tick.loaded is not None:
-            tick.pending_start = tick.plan_move(tick.x_hold, tick.loaded.start)
+            io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
         fresh, flags, late = (1, 1, 1, 1), 0, 0
         if fault is not None:
             fresh, flags, *rest = fault(k)
@@ -204,7 +205,7 @@ def test_misses_during_a_stall_are_bridged_until_the_stall_limit():
 def _drive(tick, mech, states, k, cmd=0, fresh=(1, 1, 1, 1), flags=0, late=0, arg=None):
     io = TickIO()
     if cmd == Command.LOAD:
-        tick.pending_load = arg
+        io.payload = arg
     _inputs(io, k, mech, states, cmd, fresh, flags)
     io.lateness_ns = late
     tick.step(io)

@@ -56,9 +56,9 @@ def simulate(n, script=None, *, traj=None, fresh=None, jump=None, tick=None, par
         io = TickIO()
         cmd = script.get(k, 0)
         if cmd == Command.LOAD:
-            tick.pending_load = traj
+            io.payload = traj
         elif cmd == Command.START and tick.loaded is not None:
-            tick.pending_start = tick.plan_move(tick.x_hold, tick.loaded.start)
+            io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
         off = jump(k) if jump else (0, 0, 0, 0)
         io.cycle = k
         io.t_ns = k * round(TS * 1e9)

@@ -26,10 +26,11 @@ import numpy as np
 from rtcontrol.runtime.events import EventCode, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState, DriveTransport, Feedback
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
-from rtcontrol.runtime.tick import Command, Flag, Tick
+from rtcontrol.runtime.tick import Command, Flag, Stage, Tick
 
 NS = 1_000_000_000
 _I32 = 2**31 - 1
+_EST_STAGE = int(Stage.ESTIMATE) - 1   # Tick.stage_end_ns index of the end of the estimate
 
 
 class Clock(Protocol):
@@ -265,6 +266,7 @@ class Loop:
         period = self.period
         rec = self.recorder
         perf = time.perf_counter_ns
+        tick.stage_clock = perf   # stage times of the tick, on the same clock as the phases
         next_t = clock.now_ns() + period
         while not self._stop.is_set():
             clock.sleep_until(next_t)
@@ -315,6 +317,7 @@ class Loop:
             io.fault_flags = flags
             pending = None
             io.command = 0
+            io.payload = None
             if self._pending:
                 with self._lock:
                     pending = self._pending.popleft()
@@ -326,11 +329,11 @@ class Loop:
                 io.command = int(pending.command)
                 if pending.command == Command.LOAD:
                     # arg = (trajectory, id of its text in the log or 0)
-                    tick.pending_load = pending.arg[0]
+                    io.payload = pending.arg[0]
                     if rec is not None and pending.arg[1]:
                         rec.mark_text(pending.arg[1], cyc, next_t)
                 elif pending.command == Command.START:
-                    tick.pending_start = pending.arg   # the checked move to the start, or None
+                    io.payload = pending.arg   # the checked move to the start, or None
             tick.step(io)
             p3 = perf()
             if pending is not None:
@@ -343,7 +346,9 @@ class Loop:
             # int32 fields: a phase stalled for seconds (a debugger, a VM) saturates, never crashes
             io.phase_ns[0] = min(p1 - w0, _I32)
             io.phase_ns[1] = min(p2 - w0, _I32)
-            io.phase_ns[2] = min(p3 - w0, _I32)
+            # the tick's own stage clock: estimate apart from control and safety
+            p_est = tick.stage_end_ns[_EST_STAGE]
+            io.phase_ns[2] = min((p_est if p2 <= p_est <= p3 else p3) - w0, _I32)
             io.phase_ns[3] = min(p3 - w0, _I32)
             io.phase_ns[4] = min(p4 - w0, _I32)
             io.compute_ns = min(p3 - p2, _I32)

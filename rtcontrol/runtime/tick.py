@@ -1,8 +1,12 @@
 """One control cycle as a pure function of (state, inputs, t, Ts).
 
 `Tick.step(io)` reads the input fields of a `TickIO` (measured drive angles, freshness, drive
-states, supervision flags, the operator command) and writes the outputs (estimate, reference,
-wrench, torques, drive request, state). All state carried from one cycle to the next is also in the
+states, supervision flags, the operator command and its payload: a LOAD's trajectory, a START's
+checked move) and writes the outputs (estimate, reference, wrench, torques, drive request, state).
+A cycle is a pipeline of stages (`Tick.pipeline`: feedback, estimate, supervision, command,
+verdicts, reference, control, limits, output), each a method over the cycle's `_Cycle`, timed one
+by one when `stage_clock` is set. Operator commands follow a transition table (`_ACCEPTED`,
+`_TRANSITIONS`). All state carried from one cycle to the next is also in the
 record, so `restore(record)` puts a fresh Tick exactly where the logged one was: that is what makes
 a log replay bit for bit and lets each rotated log file start from a snapshot.
 
@@ -18,7 +22,7 @@ the feedback invalid quick-stop the drives at once.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from enum import IntEnum, IntFlag
 from typing import Any
 
@@ -184,6 +188,63 @@ def _restore_estimator(est: Any, x: list[float], q_prev: list[float]) -> None:
     est.reset(x, q1M_prev=list(q_prev))
 
 
+def _states(*states: State) -> frozenset[int]:
+    return frozenset(int(s) for s in states)
+
+
+# The operator's transition table (design.md 4): the states each command is accepted in, as the
+# refusal names them. SHUTDOWN is accepted everywhere.
+_ACCEPTED: dict[int, tuple[frozenset[int], str]] = {
+    Command.LOAD: (_states(State.IDLE, State.HOLDING, State.SAFE_STOPPED), "IDLE, HOLDING or SAFE_STOPPED"),
+    Command.ENABLE: (_states(State.IDLE), "IDLE"),
+    Command.START: (_states(State.HOLDING), "HOLDING"),
+    Command.PAUSE: (_states(State.MOVING), "MOVING"),
+    Command.RESUME: (_states(State.PAUSED), "PAUSED"),
+    Command.STOP: (_states(State.MOVING, State.PAUSED), "MOVING or PAUSED"),
+    Command.DISABLE: (_states(State.HOLDING, State.ENABLING), "HOLDING (stop first)"),
+    Command.RESET: (_states(State.SAFE_STOPPED), "SAFE_STOPPED"),
+}
+# commands that only change the mode: the state they lead to and the reply
+_TRANSITIONS: dict[int, tuple[State, str]] = {
+    Command.PAUSE: (State.PAUSED, "pausing"),
+    Command.RESUME: (State.MOVING, "resuming"),
+    Command.STOP: (State.STOPPING, "stopping"),
+}
+
+
+class _Cycle:
+    """What one cycle's stages hand on to the next ones; nothing of it outlives the cycle (the
+    state carried to the next cycle is the Tick's, and the record's)."""
+
+    __slots__ = ("dt", "all_fresh", "window_over", "q_used", "qdot", "dk_ok", "J1", "n_null",
+                 "residual", "residual_n", "verdict", "ref_x", "ref_xd", "ref_xdd", "st", "tau",
+                 "wrench", "preload", "scale", "saturated", "request", "control_on")
+
+    def __init__(self) -> None:
+        self.dt = 0.0
+        self.all_fresh = False
+        self.window_over = False
+        self.q_used: list[float] = []
+        self.qdot: list[float] = []
+        self.dk_ok = True
+        self.J1: list[list[float]] | None = None
+        self.n_null: list[float] | None = None
+        self.residual = [0.0, 0.0, 0.0, 0.0]
+        self.residual_n = 0.0
+        self.verdict = 0
+        self.ref_x: list[float] = []
+        self.ref_xd: list[float] = []
+        self.ref_xdd: list[float] = []
+        self.st = State.IDLE
+        self.tau = [0.0, 0.0, 0.0, 0.0]
+        self.wrench = [0.0, 0.0, 0.0]
+        self.preload = 0.0
+        self.scale = 1.0
+        self.saturated = False
+        self.request = int(DriveRequest.DISABLE)
+        self.control_on = False
+
+
 class Tick:
     """The controller of one robot: estimator, reference, control, distribution, safety."""
 
@@ -240,10 +301,17 @@ class Tick:
         self.loaded: Any = None          # Trajectory waiting for START
         self.active: Any = None          # trajectory being followed (phase 2)
         self.move: Any = None            # planned move-to-start (phase 1)
-        self.pending_load: Any = None    # set by the loop together with Command.LOAD
         self.rate_slope = 1.0
         self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
         self.reply: tuple[bool, str] = (True, "")
+        # the stages of one cycle, in order (step); stage_clock() after each, when set
+        self.pipeline: tuple[tuple[Stage, Callable[[Any, _Cycle], None]], ...] = (
+            (Stage.FEEDBACK, self._feedback), (Stage.ESTIMATE, self._estimate),
+            (Stage.SUPERVISION, self._supervise), (Stage.COMMAND, self._commands),
+            (Stage.VERDICTS, self._verdicts), (Stage.REFERENCE, self._reference_stage),
+            (Stage.CONTROL, self._control), (Stage.LIMITS, self._limits), (Stage.OUTPUT, self._output))
+        self.stage_clock: Callable[[], int] | None = None
+        self.stage_end_ns = [0] * len(self.pipeline)
         self._reset_state()
 
     # -- state --------------------------------------------------------------------------------
@@ -390,146 +458,152 @@ class Tick:
                     EventCode.COMMAND_ACCEPTED if ok else EventCode.COMMAND_REFUSED, 0, int(cmd))
 
     def _apply_command(self, cmd: Command, io: Any) -> tuple[bool, str]:
+        """The operator's transition table: a command is refused outside the states `_ACCEPTED`
+        lists for it; a plain mode change is `_TRANSITIONS`; the rest run their checks first."""
         st = self.state
-        if cmd == Command.SHUTDOWN:
+        if cmd == Command.SHUTDOWN:   # in every state
             self.shutdown = True
             self._safe_stop(Reason.SIGNAL)
             return True, "stopping"
+        rule = _ACCEPTED.get(int(cmd))
+        if rule is None:
+            return False, f"unknown command {int(cmd)}"
+        if cmd == Command.LOAD and io.payload is None:
+            return False, "no trajectory given"
+        states, needs = rule
+        if int(st) not in states:
+            return False, f"{cmd.name.lower()} needs {needs}, state is {st.name}"
+        goto = _TRANSITIONS.get(int(cmd))
+        if goto is not None:
+            self._enter(goto[0])
+            return True, goto[1]
         if cmd == Command.LOAD:
-            traj = self.pending_load
-            self.pending_load = None
-            if traj is None:
-                return False, "no trajectory given"
-            if st not in (State.IDLE, State.HOLDING, State.SAFE_STOPPED):
-                return False, f"load needs IDLE, HOLDING or SAFE_STOPPED, state is {st.name}"
-            self.loaded = traj
-            ref_table(traj)
-            return True, f"trajectory loaded ({traj.duration:.3f} s)"
+            return self._load(io.payload)
         if cmd == Command.ENABLE:
-            if st != State.IDLE:
-                return False, f"enable needs IDLE, state is {st.name}"
-            if self._resetting:
-                return False, "fault reset in progress"
-            if not self.initialised or not self._dk_ok_now:
-                return False, "no valid start-up pose from the encoders"
-            if not all(io.fresh):
-                return False, "feedback from all four drives is required"
-            if io.fault_flags:
-                return False, f"supervision flags active (0x{int(io.fault_flags):02X})"
-            if any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
-                return False, "a drive is in FAULT: reset first"
-            if abs(self._residual_n) > self.safety.max_residual_counts:
-                return False, (f"fourth-encoder residual {self._residual_n:.2f} counts exceeds "
-                               f"{self.safety.max_residual_counts}: encoder fault or wrong calibration")
-            if safety.check_pose(self.safety, self.x):
-                return False, "estimated pose outside the workspace"
-            if self.verdict:
-                return False, f"a safety check fails: {REASON_TEXT[Reason(self.verdict)]}"
-            self._enter(State.ENABLING)
-            return True, "enabling"
+            return self._enable(io)
         if cmd == Command.START:
-            if st != State.HOLDING:
-                return False, f"start needs HOLDING, state is {st.name}"
-            if self.loaded is None:
-                return False, "no trajectory loaded"
-            start = [float(v) for v in self.loaded.start]
-            s = self.cfg.safety
-            move = self.pending_start
-            self.pending_start = None
-            if not _near(start, self.x_hold, s.start_tolerance, s.start_tolerance_psi):
-                if move is None:
-                    d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
-                    return False, (f"the trajectory starts {d * 1e3:.1f} mm / "
-                                   f"{abs(start[2] - self.x_hold[2]):.3f} rad from the held pose "
-                                   "and no checked move to its start was given")
-                if not (_near(move.start, self.x_hold, s.start_tolerance, s.start_tolerance_psi)
-                        and _near(move.end, start, 1e-9, 1e-9)):
-                    return False, "the move to the start does not join the held pose to the trajectory"
-                self.move = ref_table(move)
-                self._set_rate_slope(self.move)
-                self.traj_phase = 1
-            else:
-                self.active = ref_table(self.loaded)
-                self._set_rate_slope(self.active)
-                self.traj_phase = 2
-            self.traj_t = 0.0
-            self.traj_rate = 1.0
-            self._enter(State.MOVING)
-            self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, self.traj_phase)
-            return True, "moving to the start pose" if self.traj_phase == 1 else "trajectory started"
-        if cmd == Command.PAUSE:
-            if st != State.MOVING:
-                return False, f"pause needs MOVING, state is {st.name}"
-            self._enter(State.PAUSED)
-            return True, "pausing"
-        if cmd == Command.RESUME:
-            if st != State.PAUSED:
-                return False, f"resume needs PAUSED, state is {st.name}"
-            self._enter(State.MOVING)
-            return True, "resuming"
-        if cmd == Command.STOP:
-            if st not in (State.MOVING, State.PAUSED):
-                return False, f"stop needs MOVING or PAUSED, state is {st.name}"
-            self._enter(State.STOPPING)
-            return True, "stopping"
+            return self._start(io.payload)
         if cmd == Command.DISABLE:
-            if st not in (State.HOLDING, State.ENABLING):
-                return False, f"disable needs HOLDING (stop first), state is {st.name}"
             self.quick = st == State.ENABLING   # not yet holding anything: straight off
             self._enter(State.DISABLING)
             return True, "disabling"
-        if cmd == Command.RESET:
-            if st != State.SAFE_STOPPED:
-                return False, f"reset needs SAFE_STOPPED, state is {st.name}"
-            if self.shutdown:
-                return False, "shutting down"
-            self._enter(State.IDLE)
-            self.reason = Reason.NONE
-            self.quick = False
-            self.initialised = False  # fresh start-up pose after a fault
-            self.startup_retry = 0
-            self.state_cycles = 0
-            self._resetting = max(RESET_MIN_CYCLES, round(RESET_MAX_S / self.Ts))
-            return True, "fault reset"
-        return False, f"unknown command {int(cmd)}"
+        return self._reset()   # RESET
+
+    def _load(self, traj: Any) -> tuple[bool, str]:
+        self.loaded = traj
+        ref_table(traj)
+        return True, f"trajectory loaded ({traj.duration:.3f} s)"
+
+    def _enable(self, io: Any) -> tuple[bool, str]:
+        if self._resetting:
+            return False, "fault reset in progress"
+        if not self.initialised or not self._dk_ok_now:
+            return False, "no valid start-up pose from the encoders"
+        if not all(io.fresh):
+            return False, "feedback from all four drives is required"
+        if io.fault_flags:
+            return False, f"supervision flags active (0x{int(io.fault_flags):02X})"
+        if any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
+            return False, "a drive is in FAULT: reset first"
+        if abs(self._residual_n) > self.safety.max_residual_counts:
+            return False, (f"fourth-encoder residual {self._residual_n:.2f} counts exceeds "
+                           f"{self.safety.max_residual_counts}: encoder fault or wrong calibration")
+        if safety.check_pose(self.safety, self.x):
+            return False, "estimated pose outside the workspace"
+        if self.verdict:
+            return False, f"a safety check fails: {REASON_TEXT[Reason(self.verdict)]}"
+        self._enter(State.ENABLING)
+        return True, "enabling"
+
+    def _start(self, move: Any) -> tuple[bool, str]:
+        """START with `move`, the checked move from the held pose to the trajectory's start (None
+        when the robot holds the start already)."""
+        if self.loaded is None:
+            return False, "no trajectory loaded"
+        start = [float(v) for v in self.loaded.start]
+        s = self.cfg.safety
+        if not _near(start, self.x_hold, s.start_tolerance, s.start_tolerance_psi):
+            if move is None:
+                d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
+                return False, (f"the trajectory starts {d * 1e3:.1f} mm / "
+                               f"{abs(start[2] - self.x_hold[2]):.3f} rad from the held pose "
+                               "and no checked move to its start was given")
+            if not (_near(move.start, self.x_hold, s.start_tolerance, s.start_tolerance_psi)
+                    and _near(move.end, start, 1e-9, 1e-9)):
+                return False, "the move to the start does not join the held pose to the trajectory"
+            self.move = ref_table(move)
+            self._set_rate_slope(self.move)
+            self.traj_phase = 1
+        else:
+            self.active = ref_table(self.loaded)
+            self._set_rate_slope(self.active)
+            self.traj_phase = 2
+        self.traj_t = 0.0
+        self.traj_rate = 1.0
+        self._enter(State.MOVING)
+        self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, self.traj_phase)
+        return True, "moving to the start pose" if self.traj_phase == 1 else "trajectory started"
+
+    def _reset(self) -> tuple[bool, str]:
+        if self.shutdown:
+            return False, "shutting down"
+        self._enter(State.IDLE)
+        self.reason = Reason.NONE
+        self.quick = False
+        self.initialised = False  # fresh start-up pose after a fault
+        self.startup_retry = 0
+        self.state_cycles = 0
+        self._resetting = max(RESET_MIN_CYCLES, round(RESET_MAX_S / self.Ts))
+        return True, "fault reset"
 
     _residual_n = 0.0
     _dk_ok_now = True
-    pending_start: Any = None      # set by the loop together with Command.START (a planned move)
     rerun_trajectory: Any = None   # the logged trajectory text, planned again (replay)
 
     # -- the cycle ----------------------------------------------------------------------------
     def step(self, io: Any) -> None:
-        """One cycle. Whatever a stage raises ends in an orderly quick stop (zero torque, reason
-        STAGE_ERROR, logged), never in an exception out of the loop."""
+        """One cycle: the stages of `pipeline` in order over this cycle's `_Cycle`. With
+        `stage_clock` set, `stage_end_ns[i]` is its reading after stage i + 1 (the loop times the
+        estimate apart from control and safety). Whatever a stage raises ends in an orderly quick
+        stop (zero torque, reason STAGE_ERROR, logged), never in an exception out of the loop."""
         self.events.clear()
-        self._stage = Stage.FEEDBACK
+        c = _Cycle()
+        clock = self.stage_clock
+        ends = self.stage_end_ns
         try:
-            self._step(io)
+            for stage, run in self.pipeline:
+                self._stage = stage
+                run(io, c)
+                if clock is not None:
+                    ends[stage - 1] = clock()
         except Exception as exc:  # noqa: BLE001 - any failure of a stage is a safe stop
             self._stage_failed(io, exc)
+            if clock is not None:
+                t = clock()
+                for i in range(int(self._stage) - 1, len(ends)):
+                    ends[i] = t
 
-    def _step(self, io: Any) -> None:
+    def _feedback(self, io: Any, c: _Cycle) -> None:
+        """Measured drive angles where fresh, predicted from the last velocity where missing. A
+        miss in a cycle the loop woke late may be the process's own stall (design.md 4): it is
+        bridged like any miss but counts towards the stall limit, not the lost-frame limit. Per
+        drive, the on-time misses of the last miss_window_cycles are bits of an integer: an
+        intermittent loss (fresh one cycle in three) trips although no run of misses is long."""
         Ts = self.Ts
         dt = (io.t_ns - self.t_prev_ns) * 1e-9 if self.t_prev_ns is not None else Ts
         if dt <= 0.0:
             dt = Ts
+        c.dt = dt
         self.t_prev_ns = io.t_ns
         fresh = io.fresh
-        all_fresh = fresh[0] and fresh[1] and fresh[2] and fresh[3]
-
-        # feedback: measured where fresh, predicted from the last velocity where missing. A miss in
-        # a cycle the loop woke late may be the process's own stall (design.md 4): it is bridged
-        # like any miss but counts towards the stall limit, not the lost-frame limit.
-        # Per drive, the on-time misses of the last miss_window_cycles are bits of an integer: an
-        # intermittent loss (fresh one cycle in three) trips although no run of misses is long.
+        all_fresh = bool(fresh[0] and fresh[1] and fresh[2] and fresh[3])
+        c.all_fresh = all_fresh
         q = io.q1M
         mw = self.miss_window
-        window_over = False
         if all_fresh:
             self.missed = 0
             self.missed_on_time = 0
-            q_used = q
+            c.q_used = q
             if mw[0] or mw[1] or mw[2] or mw[3]:
                 m = self.window_mask
                 mw[0], mw[1], mw[2], mw[3] = (mw[0] << 1) & m, (mw[1] << 1) & m, (mw[2] << 1) & m, \
@@ -546,17 +620,18 @@ class Tick:
                 w = ((mw[i] << 1) | (1 if on_time and not fresh[i] else 0)) & m
                 mw[i] = w
                 if w.bit_count() > n_max:
-                    window_over = True
-            q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
+                    c.window_over = True
+            c.q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
             if self.missed == 1 or self.missed % 100 == 0:
                 node = next(i for i in range(4) if not fresh[i]) + 1
                 self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, self.missed)
 
-        # estimate
-        self._stage = Stage.ESTIMATE
+    def _estimate(self, io: Any, c: _Cycle) -> None:
+        """Pose and velocity from the drive angles; q1(x), J1(x), the residuals at the estimate."""
+        Ts, dt, q_used = self.Ts, c.dt, c.q_used
         dk_ok = True
         if not self.initialised:
-            if all_fresh and self.startup_retry <= 0:
+            if c.all_fresh and self.startup_retry <= 0:
                 self._startup_pose(q_used)
             elif self.startup_retry > 0:
                 self.startup_retry -= 1
@@ -582,35 +657,37 @@ class Tick:
                     self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
             except (Unreachable, ZeroDivisionError, ValueError, ArithmeticError):
                 dk_ok = False
+        c.qdot = qdot
         self.q_prev = list(q_used)
         self.qd_prev = qdot
         self._dk_ok_now = dk_ok
 
-        residual = [0.0] * 4
         residual_n = 0.0
-        J1: list[list[float]] | None = None
-        n_null: list[float] | None = None
         if self.initialised and dk_ok:
             x = self.x
             try:
                 lin = self._at_estimate() if self._at_estimate is not None else None
                 q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
+                c.J1 = J1
                 residual = [q_used[i] - q_model[i] for i in range(4)]
-                n = n_null = null_jt(J1)
+                c.residual = residual
+                n = c.n_null = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
                 if self.observer is not None:
                     self._observe(J1, dt)
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
-                J1 = None
+                c.J1 = None
             if not all(math.isfinite(v) for v in x):
                 dk_ok = False
-                J1 = None
+                c.J1 = None
+        c.dk_ok = dk_ok
+        c.residual_n = residual_n
         self._residual_n = residual_n
 
-        # supervision inputs -> faults (checked before commands so a fault wins)
-        self._stage = Stage.SUPERVISION
+    def _supervise(self, io: Any, c: _Cycle) -> None:
+        """Supervision inputs -> faults (checked before commands so a fault wins)."""
         flags = int(io.fault_flags)
         ds = io.drive_state
         reason = Reason.NONE
@@ -631,55 +708,53 @@ class Tick:
             if _FAULT in ds or _FAULT_REACTION in ds:
                 reason = Reason.DRIVE_FAULT
             elif (self.missed_on_time > self.safety.max_missed_feedback
-                  or self.missed > self.max_stall_cycles or window_over):
+                  or self.missed > self.max_stall_cycles or c.window_over):
                 reason = Reason.FEEDBACK_LOST
-            elif self.initialised and not dk_ok:
+            elif self.initialised and not c.dk_ok:
                 reason = Reason.DK_FAILURE
         if reason != Reason.NONE and (self.state != State.IDLE or reason == Reason.DRIVE_FAULT):
             # during a fault reset the drives are still leaving FAULT: only that is expected
             if not (reason == Reason.DRIVE_FAULT and self._resetting) and self.state != State.SAFE_STOPPED:
                 self._safe_stop(reason)
 
-        self._stage = Stage.COMMAND
+    def _commands(self, io: Any, c: _Cycle) -> None:
         if io.command:
             self._command(io.command, io)
 
-        # Checks of the estimate run in every state; they act wherever the drives may be powered,
-        # also during a staged stop (a quick-stop reason then escalates it: _verdict).
-        self._stage = Stage.VERDICTS
-        verdict = 0
-        if self.initialised and dk_ok and J1 is not None and all_fresh:
-            r = safety.check_residual(self.safety, residual_n)
+    def _verdicts(self, io: Any, c: _Cycle) -> None:
+        """Checks of the estimate run in every state; they act wherever the drives may be powered,
+        also during a staged stop (a quick-stop reason then escalates it: _verdict)."""
+        J1 = c.J1
+        if self.initialised and c.dk_ok and J1 is not None and c.all_fresh:
+            r = safety.check_residual(self.safety, c.residual_n)
             if not r:
                 r = safety.check_pose(self.safety, self.x)
             if not r:
                 r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
                                               sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
             if not r:
-                r = safety.check_velocity(self.safety, qdot, self.xd)
+                r = safety.check_velocity(self.safety, c.qdot, self.xd)
             if r:
-                verdict = r
+                c.verdict = r
                 if self.state in _POWERED:
                     self._verdict(r)
+            ds = io.drive_state
             enabled = self.state in _ENABLED_STATES or (
                 self.state == State.DISABLING and not self.quick and self.state_cycles < self._hold_cycles())
             if enabled and (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
                             or ds[3] != _OP_ENABLED):
                 self._safe_stop(Reason.DRIVE_DISABLED)
 
-        # reference and state progression
-        self._stage = Stage.REFERENCE
-        ref_x, ref_xd, ref_xdd = self._reference(io)
+    def _reference_stage(self, io: Any, c: _Cycle) -> None:
+        """The reference of this cycle and the progression of the motion states."""
+        c.ref_x, c.ref_xd, c.ref_xdd = self._reference(io)
 
-        # control
-        self._stage = Stage.CONTROL
-        tau = [0.0, 0.0, 0.0, 0.0]
-        wrench = [0.0, 0.0, 0.0]
-        preload = 0.0
-        scale = 1.0
-        saturated = False
+    def _control(self, io: Any, c: _Cycle) -> None:
+        """Wrench from the controller, torques from the distribution, the drive request."""
+        J1 = c.J1
         request = DriveRequest.DISABLE
         st = self.state
+        c.st = st
         control_on = st in _ENABLED_STATES or (st == State.DISABLING and not self.quick
                                                and self.state_cycles < self._hold_cycles())
         if st == State.ENABLING:
@@ -692,68 +767,75 @@ class Tick:
                     tau = self._predictive(x_c, xd_c)
                     p = self.predictive
                     wrench = list(p.wrench)
-                    preload = float(p.preload)
-                    saturated = bool(p.saturated)
+                    c.preload = float(p.preload)
+                    c.saturated = bool(p.saturated)
                 else:
                     if self.ref_lead:  # the torque acts from the next SYNC: aim one period ahead
                         rx, rxd, rxdd = self._sample_ahead(self.ref_lead)
                     else:
-                        rx, rxd, rxdd = ref_x, ref_xd, ref_xdd
+                        rx, rxd, rxdd = c.ref_x, c.ref_xd, c.ref_xdd
                     wrench = self.controller.update(x_c, xd_c, rx, rxd, rxdd)
-                    d = distribute(J1, wrench, self.cfg.preload, self.limit, n_null)
-                    tau, preload, scale, saturated = d.tau, d.preload, d.scale, d.saturated
-                    if scale != 1.0:
-                        wrench = [w * scale for w in wrench]
+                    d = distribute(J1, wrench, self.cfg.preload, self.limit, c.n_null)
+                    tau, c.preload, c.scale, c.saturated = d.tau, d.preload, d.scale, d.saturated
+                    if c.scale != 1.0:
+                        wrench = [w * c.scale for w in wrench]
                 t_sum = tau[0] + tau[1] + tau[2] + tau[3]
                 if t_sum - t_sum != 0.0:   # NaN or +-inf somewhere: never sent, never kept
                     tau = [0.0, 0.0, 0.0, 0.0]
                     wrench = [0.0, 0.0, 0.0]
-                    verdict = verdict or int(Reason.NON_FINITE)
+                    c.verdict = c.verdict or int(Reason.NON_FINITE)
                     self._verdict(int(Reason.NON_FINITE))
                     request = DriveRequest.QUICK_STOP
                     control_on = False
+                c.tau = tau
+                c.wrench = wrench
             else:
                 request = DriveRequest.QUICK_STOP
         elif st == State.DISABLING:
             request = DriveRequest.QUICK_STOP if self.quick else DriveRequest.DISABLE
         elif st == State.IDLE and self._resetting:
+            ds = io.drive_state
             request = DriveRequest.FAULT_RESET
             self._resetting -= 1
             if self.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
                 self._resetting = 0
         elif st == State.SAFE_STOPPED:
             request = DriveRequest.DISABLE
+        c.request = request
+        c.control_on = control_on
 
-        # limits on the output
-        self._stage = Stage.LIMITS
-        if control_on and J1 is not None:
-            self.sat_cycles = self.sat_cycles + 1 if saturated else 0
+    def _limits(self, io: Any, c: _Cycle) -> None:
+        """Limits on the output (torque rate, saturation, following error), then the end of a
+        disable once the drives confirm it."""
+        if c.control_on and c.J1 is not None:
+            self.sat_cycles = self.sat_cycles + 1 if c.saturated else 0
             r = 0
+            tau, dt = c.tau, c.dt
             if safety.check_torque_rate(self.safety, tau, self.tau_prev, dt):
                 # never send the step itself: limit it to the allowed rate, and stop
                 lim = self.safety.max_torque_rate * dt
                 tp = self.tau_prev
-                tau = [min(max(tau[i], tp[i] - lim), tp[i] + lim) for i in range(4)]
-                saturated = True
+                c.tau = [min(max(tau[i], tp[i] - lim), tp[i] + lim) for i in range(4)]
+                c.saturated = True
                 r = safety.TORQUE_RATE
             elif self.sat_cycles > self.safety.max_saturation_cycles:
                 r = safety.SATURATION
-            elif st in (State.MOVING, State.HOLDING, State.PAUSED):
+            elif c.st in (State.MOVING, State.HOLDING, State.PAUSED):
+                ref_x = c.ref_x
                 err = [ref_x[j] - self.x[j] for j in range(3)]
                 r = safety.check_following(self.safety, err)
             if r:
-                verdict = verdict or r
+                c.verdict = c.verdict or r
                 self._verdict(r)
         else:
             self.sat_cycles = 0
-
         # drives confirmed off -> final state
         self._progress_disable(io)
 
-        self._stage = Stage.OUTPUT
-        self.verdict = verdict
-        self._write(io, request, tau, q_used, qdot, residual, residual_n, ref_x, ref_xd, ref_xdd,
-                    wrench, preload, saturated, scale)
+    def _output(self, io: Any, c: _Cycle) -> None:
+        self.verdict = c.verdict
+        self._write(io, c.request, c.tau, c.q_used, c.qdot, c.residual, c.residual_n, c.ref_x, c.ref_xd,
+                    c.ref_xdd, c.wrench, c.preload, c.saturated, c.scale)
 
     def _write(self, io: Any, request: int, tau: list[float], q_used: Any, qdot: list[float],
                residual: list[float], residual_n: float, ref_x: list[float], ref_xd: list[float],
@@ -997,9 +1079,9 @@ class Tick:
 
         io = record_to_io(rec_in, TickIO())
         if io.command == Command.LOAD:
-            self.pending_load = self.rerun_trajectory
+            io.payload = self.rerun_trajectory
         elif io.command == Command.START and self.loaded is not None and self.state == State.HOLDING:
             # the move to the start is planned from the held pose, as the live system did
-            self.pending_start = self.plan_move(self.x_hold, self.loaded.start)
+            io.payload = self.plan_move(self.x_hold, self.loaded.start)
         self.step(io)
         return io

@@ -112,7 +112,7 @@ def tick_bench(n_rep: int = 3) -> None:
             perf = time.perf_counter_ns
             for io in ios:
                 if io.command == 8:
-                    tick.pending_load = traj
+                    io.payload = traj
                 t0 = perf()
                 tick.step(io)
                 times.append(perf() - t0)

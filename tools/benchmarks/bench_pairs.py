@@ -16,6 +16,8 @@ Parts (median / p99 in us unless said otherwise):
 - transport: start_cycle + collect + send of one cycle on python-can's virtual bus (lockstep,
   the responder's time inside the barrier excluded) -- tools/benchmarks/bench_transport;
 - re-run: `replay --rerun` throughput, x real time; summary: `replay` summary, x real time;
+- demo at 1 ms: `rtcontrol demo` in real time at period_s = 0.001 with the in-process emulator,
+  per phase (SYNC, waiting for the feedback, estimate, control + safety, RPDO) from its log;
 - latency at 1 ms: `rtcontrol check-latency --period-us 1000` with each build, then cyclictest
   at 1 ms (Debian package rt-tests) in the same run, as the machine's own reference.
 Benchmarks measure; nothing passes or fails on a timing.
@@ -76,6 +78,38 @@ def _latency(compiled: Path | None, seconds: float, cwd: Path) -> str:
                         "--period-us", "1000", "--config", str(ROOT / "configs")],
                        capture_output=True, text=True, cwd=cwd, env=_env(compiled))
     return (r.stdout.strip() or r.stderr.strip())
+
+
+def _demo_1ms(compiled: Path | None, tmp: Path, label: str) -> list[str]:
+    """`rtcontrol demo` in real time at 1 ms (in-process emulator): per-phase times from its log."""
+    import numpy as np
+
+    from rtcontrol.runtime.replay import read_log
+
+    cfg = tmp / f"cfg-1ms-{label}"
+    logs = tmp / f"demo-1ms-{label}"
+    subprocess.run([sys.executable, "-m", "rtcontrol.scripted_run", "--period-us", "1000", "--write-config",
+                    str(cfg), "--log-dir", str(logs)], check=True, capture_output=True, cwd=tmp)
+    r = subprocess.run([sys.executable, "-m", "rtcontrol", "demo", "--config", str(cfg), "--trajectory",
+                        str(ROOT / "configs/trajectories/paper_spiral_arc.toml"), "--log-dir", str(logs)],
+                       capture_output=True, text=True, cwd=tmp, env=_env(compiled))
+    files = sorted(logs.glob("*.mcap"))
+    if not files:
+        return [f"demo at 1 ms ({label}) wrote no log: {r.stderr[-800:]}"]
+    rec = read_log(files[-1]).records
+    ph = rec["phase_ns"].astype(np.int64)
+    parts = {"SYNC sent": ph[:, 0], "feedback wait (emulator)": ph[:, 1] - ph[:, 0],
+             "estimate": ph[:, 2] - ph[:, 1], "control + safety": ph[:, 3] - ph[:, 2],
+             "RPDO sent": ph[:, 4] - ph[:, 3], "wake -> RPDO sent": ph[:, 4],
+             "wake lateness": rec["lateness_ns"]}
+    out = [f"demo at 1 ms, real time, in-process emulator ({label}; {len(rec)} cycles, "
+           f"overruns {int(rec['overruns'][-1])}, skipped {int(rec['skipped'][-1])}, cycles with a "
+           f"missing TPDO1 {int((rec['fresh'] == 0).any(axis=1).sum())}, exit {r.returncode})"]
+    for name, v in parts.items():
+        v = np.asarray(v, dtype=float) / 1e3
+        out.append(f"  {name:26s} p50 {np.median(v):8.1f}  p99 {np.percentile(v, 99):8.1f}  "
+                   f"max {v.max():9.1f} us")
+    return out
 
 
 def _cyclictest(cycles: int) -> str:
@@ -146,6 +180,8 @@ def main(argv: list[str]) -> int:
                 extra = f"  {1 / ratio if name.endswith('x real time') else ratio:8.2f}x"
             print(f"{name:34s}{cells}{extra}")
         if not quick:
+            for k in kinds:
+                print("\n" + "\n".join(_demo_1ms(compiled if k == "compiled" else None, tmp, k)))
             print(f"\nwake-up lateness at 1 ms, {latency_s:g} s each (check-latency: null transport)")
             for k in kinds:
                 print(f"-- {k}\n" + _latency(compiled if k == "compiled" else None, latency_s, tmp))

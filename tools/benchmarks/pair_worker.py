@@ -38,9 +38,9 @@ def tick_times(log_path: str, reps: int) -> list[int]:
         gc.freeze()
         for io in ios:
             if io.command == Command.LOAD:
-                tick.pending_load = tick.rerun_trajectory
+                io.payload = tick.rerun_trajectory
             elif io.command == Command.START and tick.loaded is not None and tick.state == State.HOLDING:
-                tick.pending_start = tick.plan_move(tick.x_hold, tick.loaded.start)
+                io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
             t0 = PERF()
             tick.step(io)
             out.append(PERF() - t0)
