@@ -40,7 +40,10 @@ CACHE = ROOT / "build" / "compiled-bench"
 
 
 def _compiled_root() -> Path | None:
-    """A directory whose rtcontrol package has the compiled modules (None: build failed)."""
+    """A directory whose rtcontrol package has the compiled modules (None: build failed);
+    RTCONTROL_COMPILED_DIR names one built before (tools/build-compiled --out DIR)."""
+    if os.environ.get("RTCONTROL_COMPILED_DIR"):
+        return Path(os.environ["RTCONTROL_COMPILED_DIR"])
     probe = subprocess.run([sys.executable, "-c", "import rtcontrol.compiled as c; print(c.summary())"],
                            capture_output=True, text=True, cwd=ROOT,
                            env={k: v for k, v in os.environ.items() if k != "RTCONTROL_PURE"})
