@@ -56,7 +56,8 @@ class _VersionAction(argparse.Action):
         kinds = compiled.kinds()
         lines = [f"rtcontrol {__version__}", f"hot path: {compiled.summary(kinds)}"]
         lines += [f"  {name}: {kind}" for name, kind in kinds.items()]
-        parser.exit(0, "\n".join(lines) + "\n")
+        print("\n".join(lines))   # stdout, as argparse's own version action
+        parser.exit(0)
 
 
 def build_parser() -> argparse.ArgumentParser:
