@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rtcontrol", description=DESCRIPTION,
                                      epilog=CONFIG_NOTE + "\n" + epilog(), formatter_class=fmt)
     parser.add_argument("--version", action=_VersionAction, nargs=0,
-                        help="show the version and which hot-path modules run compiled, then exit")
+                        help="show the version and whether the per-cycle code runs compiled, then exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     for name in COMMANDS:
         modname = _module_name(name)
