@@ -227,16 +227,61 @@ class System:
         """Read, plan and check a trajectory file (off the loop thread, the check in the worker
         process of `checker`); the result is what `loop.submit(Command.LOAD, ...)` takes.
         Raises ConfigError naming the problem."""
-        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
         from rtcontrol.trajectory_file import read_trajectory_toml  # noqa: PLC0415
 
         data, text = read_trajectory_toml(path)
-        traj = trajectory_from_dict(data, str(path), self.controller_config.period_s)
+        return self._plan_checked(data, text, str(path))
+
+    def load_trajectory_text(self, text: str, name: str = "") -> tuple[Any, int]:
+        """As `load_trajectory`, from the text of a file a client read (the daemon never opens an
+        operator's path); `name` only labels messages."""
+        import tomllib  # noqa: PLC0415
+
+        label = name or "<trajectory text>"
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<syntax>", f"invalid TOML: {exc}", label) from None
+        return self._plan_checked(data, text, label)
+
+    def _plan_checked(self, data: dict[str, Any], text: str, label: str) -> tuple[Any, int]:
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+
+        traj = trajectory_from_dict(data, label, self.controller_config.period_s)
         violations = self.checker.check(traj)
         if violations:
-            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(path).name),
-                              str(path))
+            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(label).name),
+                              label)
+        ref_table(traj)
+        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
+        return traj, text_id
+
+    def move_to(self, target: Any) -> tuple[Any, int]:
+        """`ctl move`: the straight move from the held pose to `target` (x, y, psi) at the
+        configured move speeds, as a trajectory: planned and checked like a loaded one (workspace,
+        reach, singularities, torques, collisions), its text logged. What `loop.submit(Command.LOAD,
+        ...)` takes. Raises ConfigError with the reason."""
+        import tomllib  # noqa: PLC0415
+
+        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
+        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+        from rtcontrol.runtime.manual import move_toml  # noqa: PLC0415
+
+        if self.loop is None:
+            raise ConfigError("move", "the control loop is not running")
+        hold = [float(v) for v in self.loop.io.x_hold]
+        goal = [float(v) for v in target]
+        if not all(math.isfinite(v) for v in hold):
+            raise ConfigError("move", "no pose is held (enable first)")
+        if math.hypot(goal[0] - hold[0], goal[1] - hold[1]) < 1e-9 and abs(goal[2] - hold[2]) < 1e-9:
+            raise ConfigError("move", "the robot already holds that pose")
+        ctl = self.controller_config
+        text = move_toml(hold, goal, ctl.move_speed, ctl.move_rate)
+        traj = trajectory_from_dict(tomllib.loads(text), "move", ctl.period_s)
+        violations = self.checker.check(traj)
+        if violations:
+            raise ConfigError("move", format_violations(violations, traj.name or "move"))
         ref_table(traj)
         text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
         return traj, text_id
@@ -302,6 +347,9 @@ class System:
         if self.recorder is not None:
             try:
                 self.recorder.stop()
+                losses = self.recorder.losses()
+                if losses:
+                    problems.append(f"log: {losses}")
             except Exception as exc:
                 problems.append(f"log writer: {exc}")
             self.recorder = None

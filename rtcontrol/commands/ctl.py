@@ -9,14 +9,17 @@ import sys
 
 from rtcontrol.exitcodes import ExitCode, report
 
-HELP = "send a command to the running daemon (status, load FILE, enable, start, pause, resume, stop, ...)"
+HELP = ("send a command to the running daemon (status, load FILE, move X Y PSI, enable, start, pause, "
+        "resume, stop, ...)")
 
-COMMANDS = ("status", "load", "enable", "start", "pause", "resume", "stop", "reset", "disable", "help")
+COMMANDS = ("status", "load", "move", "enable", "start", "pause", "resume", "stop", "reset", "disable",
+            "help")
 
 EXIT_OK = ExitCode.OK
 EXIT_REFUSED = ExitCode.REFUSED          # the daemon answered "error ..."
 EXIT_USAGE = ExitCode.USAGE
 EXIT_UNREACHABLE = ExitCode.UNREACHABLE  # no daemon on the socket, or no answer in time
+EXIT_BAD_FILE = ExitCode.CONFIG          # `load FILE`: unreadable, not a regular file, too big, not text
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds to wait for the reply (default 10)")
     parser.add_argument("--json", action="store_true", help="print the status reply as JSON")
     parser.add_argument("command", choices=COMMANDS, help="what to ask the daemon")
-    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'")
+    parser.add_argument("file", nargs="?", help="trajectory file (TOML) for 'load'; X for 'move'")
+    parser.add_argument("more", nargs="*", metavar="Y PSI",
+                        help="the rest of the target of 'move' (m, m, rad)")
 
 
 def _format_status(payload: str) -> str:
@@ -47,22 +52,37 @@ def _format_status(payload: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rtcontrol.runtime.control_socket import client_socket_path, request
+    from rtcontrol.runtime.control_socket import (
+        TextFileError,
+        client_socket_path,
+        load_request,
+        request,
+    )
 
+    line = args.command
     if args.command == "load":
-        if not args.file:
+        if not args.file or args.more:
             report("ctl", "'load' needs a trajectory FILE")
             return EXIT_USAGE
-        # The daemon has its own working directory: send an absolute path.
-        line = f"load {os.path.abspath(args.file)}"
-    elif args.file:
+    elif args.command == "move":
+        values = ([args.file] if args.file else []) + list(args.more)
+        if len(values) != 3:
+            report("ctl", "'move' needs a target X Y PSI (m, m, rad)")
+            return EXIT_USAGE
+        line = "move " + " ".join(values)
+    elif args.file or args.more:
         report("ctl", f"'{args.command}' takes no argument")
         return EXIT_USAGE
-    else:
-        line = args.command
     path = args.socket or client_socket_path()
     try:
-        reply = request(path, line, timeout=args.timeout)
+        if args.command == "load":
+            # read here, with the operator's permissions; the daemon gets the text, never the path
+            reply = load_request(path, args.file, timeout=args.timeout)
+        else:
+            reply = request(path, line, timeout=args.timeout)
+    except TextFileError as exc:
+        report("ctl", f"load: {exc}")
+        return EXIT_BAD_FILE
     except TimeoutError:
         report("ctl", f"no reply from {path} within {args.timeout:g} s")
         return EXIT_UNREACHABLE

@@ -39,7 +39,9 @@ def _wait(system: Any, pred: Any, timeout: float, what: str) -> None:
             raise CommandError(ExitCode.REFUSED,
                                f"{what}: the controller stopped ({_reason(loop.io.reason)})")
         if time.monotonic() > end:
-            raise CommandError(ExitCode.INTERNAL, f"{what}: timed out after {timeout:g} s")
+            why = getattr(system.tick, "startup_reason", "") if what == "start-up pose" else ""
+            raise CommandError(ExitCode.INTERNAL,
+                               f"{what}: timed out after {timeout:g} s" + (f": {why}" if why else ""))
         time.sleep(0.01)
 
 
