@@ -46,11 +46,26 @@ def _module_name(command: str) -> str:
     return "rtcontrol.commands." + command.replace("-", "_")
 
 
+class _VersionAction(argparse.Action):
+    """`--version`: the version and the hot path's build (compiled or pure, per module)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        from rtcontrol import compiled
+
+        kinds = compiled.kinds()
+        lines = [f"rtcontrol {__version__}", f"hot path: {compiled.summary(kinds)}"]
+        lines += [f"  {name}: {kind}" for name, kind in kinds.items()]
+        print("\n".join(lines))   # stdout, as argparse's own version action
+        parser.exit(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(prog="rtcontrol", description=DESCRIPTION,
                                      epilog=CONFIG_NOTE + "\n" + epilog(), formatter_class=fmt)
-    parser.add_argument("--version", action="version", version=f"rtcontrol {__version__}")
+    parser.add_argument("--version", action=_VersionAction, nargs=0,
+                        help="show the version and whether the per-cycle code runs compiled, then exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     for name in COMMANDS:
         modname = _module_name(name)

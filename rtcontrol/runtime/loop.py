@@ -17,6 +17,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -25,10 +26,11 @@ import numpy as np
 from rtcontrol.runtime.events import Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState, DriveTransport, Feedback
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
-from rtcontrol.runtime.tick import Tick
+from rtcontrol.runtime.tick import Stage, Tick
 
 NS = 1_000_000_000
 _I32 = 2**31 - 1
+_EST_STAGE = int(Stage.ESTIMATE) - 1   # Tick.stage_end_ns index of the end of the estimate
 
 
 class Clock(Protocol):
@@ -196,6 +198,9 @@ class Loop:
         self.running = False
         self.exit_reason: str = ""
         self.stall_hook: Any = None
+        # script(cycle, io) -> (Command, arg) | None, asked on the loop thread each cycle without a
+        # submitted command: commands at fixed cycles, so lockstep runs repeat bit for bit
+        self.script: Callable[[int, Any], tuple[Command, Any] | None] | None = None
         self._tx_seen = 0
         self._tx_burst = 0.0          # test hook: run once in the loop thread
 
@@ -275,6 +280,7 @@ class Loop:
         period = self.period
         rec = self.recorder
         perf = time.perf_counter_ns
+        tick.stage_clock = perf   # stage times of the tick, on the same clock as the phases
         next_t = clock.now_ns() + period
         while not self._stop.is_set():
             clock.sleep_until(next_t)
@@ -325,18 +331,23 @@ class Loop:
             io.fault_flags = flags
             pending = None
             io.command = 0
+            io.payload = None
             if self._pending:
                 with self._lock:   # a timed-out submit may have withdrawn it meanwhile
                     pending = self._pending.popleft() if self._pending else None
+            elif self.script is not None:
+                scripted = self.script(cyc, io)
+                if scripted is not None:
+                    pending = _Pending(Command(scripted[0]), scripted[1])
             if pending is not None:
                 io.command = int(pending.command)
                 if pending.command == Command.LOAD:
                     # arg = (trajectory, id of its text in the log or 0)
-                    tick.pending_load = pending.arg[0]
+                    io.payload = pending.arg[0]
                     if rec is not None and pending.arg[1]:
                         rec.mark_text(pending.arg[1], cyc, next_t)
                 elif pending.command == Command.START:
-                    tick.pending_start = pending.arg   # the checked move to the start, or None
+                    io.payload = pending.arg   # the checked move to the start, or None
             tick.step(io)
             p3 = perf()
             if pending is not None:
@@ -349,7 +360,9 @@ class Loop:
             # int32 fields: a phase stalled for seconds (a debugger, a VM) saturates, never crashes
             io.phase_ns[0] = min(p1 - w0, _I32)
             io.phase_ns[1] = min(p2 - w0, _I32)
-            io.phase_ns[2] = min(p3 - w0, _I32)
+            # the tick's own stage clock: estimate apart from control and safety
+            p_est = tick.stage_end_ns[_EST_STAGE]
+            io.phase_ns[2] = min((p_est if p2 <= p_est <= p3 else p3) - w0, _I32)
             io.phase_ns[3] = min(p3 - w0, _I32)
             io.phase_ns[4] = min(p4 - w0, _I32)
             io.compute_ns = min(p3 - p2, _I32)
