@@ -6,7 +6,8 @@ precomputed structs, frames dispatched by one dict lookup. Time is the loop's cl
 `start_cycle`), so supervision is deterministic under a fake clock in lockstep tests.
 
 Frames: a TPDO1 counts as fresh only if it answers this cycle's SYNC. Frames still queued from
-before are drained before the SYNC is sent and counted as late. A frame read after the SYNC may
+before are drained before the SYNC is sent and counted as late; before the first SYNC that is the
+whole start-up backlog, however long start-up took. A frame read after the SYNC may
 still be older (a late answer to the previous SYNC, served by the bus after this one), so where the
 interface stamps frames in the host's clock (SocketCAN: the kernel's receive time; the virtual
 bus: the sender's) the stamp decides: a TPDO1 stamped before this SYNC was sent is late, one
@@ -69,6 +70,9 @@ _TPDO2_SHORT = struct.Struct("<ib")   # 0x606C velocity actual, 0x6061 mode disp
 HOST_STAMPED_INTERFACES = frozenset({"socketcan", "virtual"})
 STAMP_TOLERANCE_S = 1e-6
 UNATTRIBUTED_AFTER_S = 1.0
+# Before the first SYNC the whole start-up backlog is read (heartbeats queued since the master
+# stopped reading: their number grows with the start-up's duration, i.e. with machine load).
+STARTUP_BACKLOG_LIMIT = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -227,6 +231,10 @@ class CanTransport:
             self._last_hb = [t_ns] * 4    # drive heartbeat supervision starts with the loop
             self._last_hb_sent = t_ns - self._hb_period_ns
             self._last_guard = t_ns - self._guard_period_ns
+            self._t_ns = t_ns
+            self._in_cycle = False
+            # left behind the first SYNC, the backlog would hide its TPDOs past the drains' limits
+            self._drain(STARTUP_BACKLOG_LIMIT)
         self._t_ns = t_ns
         # Whatever is queued now was sent before this SYNC: supervision data, or late TPDOs.
         self._in_cycle = False

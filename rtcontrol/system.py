@@ -45,8 +45,11 @@ class LockstepClock(FakeClock):
         self.free = True
 
     def now_ns(self) -> int:
+        # read before the check: a reader preempted across freeze() then gets a time at or before
+        # the frozen one, never real time ahead of the lockstep clock
+        real = time.monotonic_ns()
         if self.free:
-            return time.monotonic_ns()
+            return real
         return self.t
 
     def freeze(self) -> None:

@@ -154,6 +154,24 @@ def test_transport_takes_only_frames_stamped_after_their_sync(stamped):
     assert fb.fresh == [True] * 4 and fb.counts == [3000] * 4
 
 
+def test_first_sync_answers_are_fresh_behind_any_start_up_backlog(stamped):
+    """A slow start-up (a loaded machine) queues thousands of heartbeats before the first SYNC,
+    more than the per-cycle drains read: the first SYNC's answers are still this cycle's."""
+    drives, tr = stamped
+    hb = [can.Message(arbitration_id=0x700 + n, data=b"\x05", is_extended_id=False)
+          for n in (1, 2, 3, 4)]
+    for i in range(5000):
+        msg = hb[i % 4]
+        msg.timestamp = drives.now - 1.0
+        drives.bus.send(msg)
+    fb = Feedback()
+    _cycle(drives, tr, 1, fb)
+    assert fb.fresh == [True] * 4 and fb.counts == [1000] * 4
+    assert tr.late_frames == 0
+    _cycle(drives, tr, 2, fb)
+    assert fb.fresh == [True] * 4 and fb.counts == [2000] * 4
+
+
 def test_without_a_frame_clock_frames_are_attributed_by_order(stamped):
     drives, tr = stamped
     tr._frame_clock = None                      # an interface with stamps in another time base
