@@ -17,7 +17,6 @@ the monotonic clock by a fake one, so runs do not depend on the machine's timing
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 import time
@@ -31,9 +30,10 @@ from rtcontrol.config import AppConfig, load_config_dir
 from rtcontrol.core.validate import ConfigError
 from rtcontrol.drivers.bus import open_bus
 from rtcontrol.drivers.master import DriveMaster
-from rtcontrol.runtime.events import Reason
+from rtcontrol.runtime.events import Command, Reason
+from rtcontrol.runtime.log_schema import jsonable
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
-from rtcontrol.runtime.tick import Command, Tick, ref_table
+from rtcontrol.runtime.tick import Tick, ref_table
 
 
 class LockstepClock(FakeClock):
@@ -64,7 +64,7 @@ class System:
                  emulator_config: dict[str, Any] | None = None,
                  realtime: RealtimeSettings | None = None,
                  controller: str | None = None, channel: str | None = None,
-                 drive_profile: str | None = None) -> None:
+                 drive_profile: str | None = None, live: str | None = None) -> None:
         if channel is not None and channel != app.bus.channel:
             # one unit instance per CAN interface (rtcontrol@can0): the instance names the channel
             from dataclasses import replace  # noqa: PLC0415
@@ -86,6 +86,14 @@ class System:
         if lockstep and not emulator:
             raise ValueError("lockstep needs the in-process emulator")
         self.lockstep = lockstep
+        if live is not None:
+            from rtcontrol.runtime.live import LiveError, parse_address  # noqa: PLC0415
+
+            try:
+                parse_address(live)
+            except LiveError as exc:
+                raise ConfigError("--live", str(exc).removeprefix("live: ")) from None
+        self.live = live            # "[HOST:]PORT": the log writer serves the channels live
         self.log_dir = Path(log_dir) if log_dir is not None else app.service.log.directory
         self.record = record
         self.wrap_transport = wrap_transport
@@ -137,11 +145,9 @@ class System:
             meta["config"]["controller.toml"] = _override_controller(app.texts["controller.toml"],
                                                                      self.controller_config.controller)
         if self.bus_info is not None:
-            meta["bus"] = {k: str(v) for k, v in self.bus_info.as_dict().items()}
+            meta["bus"] = jsonable(self.bus_info.as_dict())      # the log stores every value as JSON
         if self.startup_report is not None:
-            # JSON, so any reader parses it without Python's repr rules
-            meta["drives"] = {k: json.dumps(v, default=str)
-                              for k, v in self.startup_report.as_dict().items()}
+            meta["drives"] = jsonable(self.startup_report.as_dict())
         return meta
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -221,16 +227,22 @@ class System:
         self.emulator.start()
 
     def _start_recorder(self) -> None:
-        from rtcontrol.runtime.recorder import Recorder, RecorderConfig  # noqa: PLC0415
+        from rtcontrol.runtime.recorder import LiveServeError, Recorder, RecorderConfig  # noqa: PLC0415
 
         lg = self.app.service.log
         self.log_dir.mkdir(parents=True, exist_ok=True)
         cfg = RecorderConfig(directory=self.log_dir, prefix=lg.prefix,
                              period_s=self.controller_config.period_s, ring_s=lg.ring_s,
                              chunk_s=lg.chunk_s, rotate_s=lg.rotate_s, rotate_bytes=lg.rotate_bytes,
-                             max_total_bytes=lg.max_total_bytes)
+                             max_total_bytes=lg.max_total_bytes, scene_hz=lg.scene_hz,
+                             live=self.live, live_hz=lg.live_hz)
         self.recorder = Recorder(cfg, self.metadata, emulator_in_process=self.emulator_in_process)
-        self.recorder.start()
+        try:
+            self.recorder.start()
+        except LiveServeError as exc:
+            self.recorder.close()
+            self.recorder = None
+            raise ConfigError("--live", str(exc).removeprefix("live: ")) from None
 
     def load_trajectory(self, path: str | Path) -> tuple[Any, int]:
         """Read, plan and check a trajectory file (off the loop thread, the check in the worker

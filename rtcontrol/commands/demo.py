@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "it and the controller starts it up as such")
     p.add_argument("--plot", metavar="DIR", help="also write the replay plots to DIR")
     p.add_argument("--timeout", type=float, default=120.0, help="give up after this many seconds")
+    p.add_argument("--live", metavar="[HOST:]PORT",
+                   help="serve the channels live over the Foxglove WebSocket protocol (HOST defaults "
+                        "to 127.0.0.1); open ws://HOST:PORT in Foxglove")
 
 
 def _wait(system: Any, pred: Any, timeout: float, what: str) -> None:
@@ -66,13 +69,18 @@ def run(args: argparse.Namespace) -> int:
     from rtcontrol.config import load_config_dir  # noqa: PLC0415
     from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
     from rtcontrol.core.validate import ConfigError  # noqa: PLC0415
-    from rtcontrol.runtime.events import State  # noqa: PLC0415
+    from rtcontrol.runtime.events import Command, State  # noqa: PLC0415
+    from rtcontrol.runtime.live import LiveError, parse_address  # noqa: PLC0415
     from rtcontrol.runtime.replay import format_summary, read_log, summarize  # noqa: PLC0415
-    from rtcontrol.runtime.tick import Command  # noqa: PLC0415
     from rtcontrol.system import System  # noqa: PLC0415
     from rtcontrol.trajectory_file import load_trajectory  # noqa: PLC0415
 
     # Everything the run needs is checked before the system starts: nothing is written on bad input.
+    if args.live:
+        try:
+            parse_address(args.live)
+        except LiveError as exc:
+            raise CommandError(ExitCode.USAGE, str(exc)) from None
     if args.timeout <= 0 or not math.isfinite(args.timeout):
         raise CommandError(ExitCode.USAGE, f"--timeout must be positive seconds, got {args.timeout}")
     if args.plot:
@@ -88,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         output_dir(args.plot, "--plot")
     log_dir = output_dir(args.log_dir, "--log-dir")
     system = System(app, emulator=True, log_dir=log_dir, lockstep=args.lockstep,
-                    controller=args.controller, drive_profile=args.drive_profile)
+                    controller=args.controller, drive_profile=args.drive_profile, live=args.live)
     print(f"rtcontrol demo: emulator + controller on the virtual bus "
           f"({'lockstep' if args.lockstep else 'real time'}, controller "
           f"{system.controller_config.controller}, estimator {system.controller_config.estimator}"
@@ -98,9 +106,15 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     before = set(log_dir.glob("*.mcap"))
     try:
-        system.start()
+        try:
+            system.start()
+        except ConfigError as exc:   # --live: the address cannot be served
+            raise CommandError(ExitCode.CONFIG, str(exc)) from None
         assert system.loop is not None
         print(f"  real time: {system.loop.rt_report.summary() if system.loop.rt_report else ''}")
+        if system.recorder is not None and system.recorder.live_address:
+            print(f"  live: ws://{system.recorder.live_address} (Foxglove: open connection, "
+                  "Foxglove WebSocket)", flush=True)
         _wait(system, lambda io: all(math.isfinite(v) for v in io.x_est) and io.cycle > 5, 20.0,
               "start-up pose")
         traj = system.load_trajectory(trajectory)

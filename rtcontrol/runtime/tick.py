@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from enum import IntEnum, IntFlag
+from enum import IntEnum
 from typing import Any
 
 from rtcontrol.core import safety
@@ -31,21 +31,8 @@ from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
 from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
-from rtcontrol.runtime.events import REASON_TEXT, EventCode, Level, Reason, State
+from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
-
-
-class Command(IntEnum):
-    NONE = 0
-    ENABLE = 1
-    START = 2
-    PAUSE = 3
-    RESUME = 4
-    STOP = 5
-    RESET = 6
-    DISABLE = 7
-    LOAD = 8
-    SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
 
 
 class Stage(IntEnum):
@@ -60,17 +47,6 @@ class Stage(IntEnum):
     CONTROL = 7
     LIMITS = 8
     OUTPUT = 9
-
-
-class Flag(IntFlag):
-    """Supervision inputs of the tick (record field `fault_flags`)."""
-
-    EMCY = 1
-    HEARTBEAT = 2
-    BUS_OFF = 4
-    TX_ERRORS = 8
-    ENABLE_FAILED = 16
-    STALL = 32
 
 
 # Reasons after which the feedback cannot be trusted: quick stop instead of braking.
