@@ -59,7 +59,9 @@ def test_a_down_interface_is_refused_by_the_bus_and_the_service(down_interface: 
                            "--log-dir", str(tmp_path / "logs")],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == ExitCode.BUS, proc.stderr
-    assert f"bus error: CAN interface {down_interface} is down" in proc.stderr
-    assert proc.stderr.strip().splitlines()[-1] == "rtcontrol run: bus error (exit 4)"
+    # one line (logging's time and level before the shared prefix), naming the interface
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert f"rtcontrol run: bus error: CAN interface {down_interface} is down" in lines[0]
     assert "Traceback" not in proc.stderr
     assert not list((tmp_path / "logs").glob("*.mcap")), "no log for a service that never started"
