@@ -36,6 +36,7 @@ class LogConfig:
     ring_s: float
     scene_hz: float = 30.0          # Foxglove scene channels in the log (0 = none), see docs/foxglove.md
     live_hz: float = 50.0           # per-cycle channels on the live stream (`run --live`)
+    writer_start_timeout_s: float = 60.0   # the writer process must answer within this at start
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,9 @@ class ServiceConfig:
                           max_total_bytes=int(cap_mb * 2**20) or None,
                           ring_s=lg.number("ring_s", 10.0, positive=True),
                           scene_hz=lg.number("scene_hz", 30.0, min=0.0, max=1000.0),
-                          live_hz=lg.number("live_hz", 50.0, positive=True, max=1000.0)),
+                          live_hz=lg.number("live_hz", 50.0, positive=True, max=1000.0),
+                          writer_start_timeout_s=lg.number("writer_start_timeout_s", 60.0, positive=True,
+                                                           max=3600.0)),
             socket_path=Path(sock.string("path", "/run/rtcontrol/control.sock")),
             socket_mode=sock.integer("mode", 0o660, min=0, max=0o777),
             realtime=RealtimeSettings(fifo_priority=rt.integer("fifo_priority", 0, min=0, max=99),

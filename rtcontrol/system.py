@@ -238,7 +238,8 @@ class System:
                              period_s=self.controller_config.period_s, ring_s=lg.ring_s,
                              chunk_s=lg.chunk_s, rotate_s=lg.rotate_s, rotate_bytes=lg.rotate_bytes,
                              max_total_bytes=lg.max_total_bytes, scene_hz=lg.scene_hz,
-                             live=self.live, live_hz=lg.live_hz)
+                             live=self.live, live_hz=lg.live_hz,
+                             start_timeout_s=lg.writer_start_timeout_s)
         self.recorder = Recorder(cfg, self.metadata, emulator_in_process=self.emulator_in_process)
         try:
             self.recorder.start()
