@@ -121,7 +121,8 @@ def test_demo_runs_from_an_empty_directory(installed: Installed) -> None:
     drives = {k: json.loads(v) for k, v in meta["drives"].items()}
     assert {"identity", "sdo_readback", "scaling", "warnings"} <= set(drives)
     assert isinstance(drives["sdo_readback"], dict) and drives["sdo_readback"]
-    assert meta["rtcontrol"]["config_dir"].endswith("rtcontrol/configs")
+    # every metadata value is JSON (log version 2)
+    assert json.loads(meta["rtcontrol"]["config_dir"]).endswith("rtcontrol/configs")
 
 
 def test_demo_with_an_absolute_config_takes_its_trajectory_from_there(installed: Installed) -> None:
