@@ -56,7 +56,7 @@ def run(rig_factory) -> ProfileRun:
     out.scan_span = (start, rig.capture_mark())
     rig.start_daemon()
     trajectory = rig.config / "trajectories" / "out_and_back.toml"
-    rig.ctl_ok(f"load {trajectory}")
+    rig.load_ok(trajectory)
     rig.enable()
     rig.wait_state("HOLDING")
     rig.ctl_ok("start")
