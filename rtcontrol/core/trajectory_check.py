@@ -406,3 +406,69 @@ def check_trajectory(traj: Trajectory, kinematics: Kinematics, dynamics: Any = N
                      friction: bool | None = None) -> list[Violation]:
     """The violations of `traj` on this robot (empty when feasible); see `analyze_trajectory`."""
     return analyze_trajectory(traj, kinematics, dynamics, params, stride, friction).violations
+
+
+# --------------------------------------------------------------------------------------------
+# One pose at a time (the jog checks each reference pose before it uses it)
+POSE_OK, POSE_WORKSPACE, POSE_REACH, POSE_LEG_SINGULARITY, POSE_JACOBIAN_SIGMA, POSE_ARM_COLLISION, \
+    POSE_JOINT_VELOCITY = range(7)
+POSE_KINDS = ("ok", "workspace", "reach", "leg_singularity", "jacobian_sigma", "arm_collision",
+              "joint_velocity")
+
+
+def pose_violation(kin: Kinematics, x: float, y: float, psi: float,
+                   velocity: Sequence[float] | None = None,
+                   params: RobotParams | None = None) -> tuple[int, float]:
+    """The static checks of `analyze_trajectory` for one pose: workspace box, reach, leg
+    singularity, sigma_min(J1), arm clearance (every arm pair of neighbouring legs) and, with a
+    velocity, the joint velocity limit. Returns (kind, excess): kind is POSE_OK (excess 0) or the
+    first failing check (POSE_* constant), excess how far beyond its limit the pose is in that
+    check's unit (inf for an unreachable pose), so a caller can tell a move that gets worse from
+    one that gets better."""
+    lim = (params if params is not None else kin.params).limits
+    over = max(lim.x[0] - x, x - lim.x[1], lim.y[0] - y, y - lim.y[1], lim.psi[0] - psi,
+               psi - lim.psi[1])
+    if over > 0.0 or over != over:
+        return POSE_WORKSPACE, over if over == over else math.inf
+    try:
+        sol = kin.solve(x, y, psi)
+    except Unreachable:
+        return POSE_REACH, math.inf
+    s_min = sol.min_abs_sin
+    if s_min < lim.min_leg_singularity:
+        return POSE_LEG_SINGULARITY, lim.min_leg_singularity - s_min
+    sig = sigma_min43(sol.J1)
+    if sig < lim.min_jacobian_sigma:
+        return POSE_JACOBIAN_SIGMA, lim.min_jacobian_sigma - sig
+    d_min = min_arm_distance(kin, sol.q, x, y, psi, lim.arm_clearance)
+    if d_min < lim.arm_clearance:
+        return POSE_ARM_COLLISION, lim.arm_clearance - d_min
+    if velocity is not None:
+        xd, yd, psid = (float(v) for v in velocity)
+        qd = max(abs(r[0] * xd + r[1] * yd + r[2] * psid) for r in sol.J1)
+        if qd > lim.max_joint_velocity:
+            return POSE_JOINT_VELOCITY, qd - lim.max_joint_velocity
+    return POSE_OK, 0.0
+
+
+def min_arm_distance(kin: Kinematics, q: Sequence[float], x: float, y: float, psi: float,
+                     clearance: float) -> float:
+    """The smallest distance between arms of neighbouring legs where it is below `clearance`,
+    else a value >= clearance. A pair whose midpoints are farther apart than clearance plus the
+    two half-lengths cannot be closer than clearance (every point of a segment lies within its
+    half-length of the midpoint): only the other pairs get the exact segment distance."""
+    A = kin.A
+    B = kin.elbows(q)
+    C = kin.attachment_points(x, y, psi)
+    arms = [((A[i], B[i]), (B[i], C[i])) for i in range(4)]
+    mids = [[((s[0][0] + s[1][0]) * 0.5, (s[0][1] + s[1][1]) * 0.5,
+              0.5 * math.hypot(s[1][0] - s[0][0], s[1][1] - s[0][1])) for s in leg] for leg in arms]
+    best = math.inf
+    for i, j, a, b in ARM_PAIRS:
+        mi, mj = mids[i][a], mids[j][b]
+        bound = math.hypot(mi[0] - mj[0], mi[1] - mj[1]) - mi[2] - mj[2]
+        if bound >= clearance:
+            best = min(best, bound)
+            continue
+        best = min(best, segment_distance(arms[i][a][0], arms[i][a][1], arms[j][b][0], arms[j][b][1]))
+    return best

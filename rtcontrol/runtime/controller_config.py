@@ -35,6 +35,17 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
+class JogConfig:
+    """`[jog]`: moving by hand (`ctl jog`); it brakes at [safety] braking_deceleration."""
+
+    speed: float = 0.02                 # m/s, cap on the requested (vx, vy)
+    rate: float = 0.1                   # rad/s, cap on the requested psi rate
+    acceleration: float = 0.2           # m/s^2 for starting and changing a jog
+    angular_acceleration: float = 1.0   # rad/s^2
+    deadman_s: float = 0.2              # a request not renewed within this brakes to rest
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     period_s: float
     estimator: str
@@ -50,6 +61,7 @@ class ControllerConfig:
     move_rate: float = 0.2            # rad/s
     velocity_observer_hz: float = 0.0  # 0 = velocity from differenced counts (or the low-pass)
     controller_observer_hz: dict[str, float] = field(default_factory=dict)  # per controller type
+    jog: JogConfig = field(default_factory=JogConfig)
 
     @property
     def observer_hz(self) -> float:
@@ -92,6 +104,10 @@ class ControllerConfig:
         dist = root.table("distribution")
         s = root.table("safety")
         move = root.table("move_to_start", {})
+        jog = root.table("jog", {})
+        deadman = jog.number("deadman_s", 0.2, positive=True, max=5.0)
+        if deadman < period:
+            raise jog.error("deadman_s", f"must be at least one period ({period:g} s)")
         max_missed = s.integer("max_missed_feedback", 2, min=0, max=100)
         window = s.integer("miss_window_cycles", 64, min=1, max=64)
         # a tolerated run of consecutive misses is also tolerated within the window
@@ -133,5 +149,10 @@ class ControllerConfig:
             move_rate=move.number("rate", 0.2, positive=True),
             velocity_observer_hz=vo,
             controller_observer_hz={"p": p_obs, "pd_ff": pd_obs},
+            jog=JogConfig(speed=jog.number("speed", 0.02, positive=True),
+                          rate=jog.number("rate", 0.1, positive=True),
+                          acceleration=jog.number("acceleration", 0.2, positive=True),
+                          angular_acceleration=jog.number("angular_acceleration", 1.0, positive=True),
+                          deadman_s=deadman),
             raw=dict(data),
         )

@@ -45,6 +45,7 @@ class Command(IntEnum):
     DISABLE = 7
     LOAD = 8
     SHUTDOWN = 9     # SIGTERM / SIGINT: staged safe stop, then the loop ends
+    JOG = 10         # jog at the velocity in record field `jog_request`, renewed within the deadman
 
 
 class Flag(IntFlag):
@@ -126,6 +127,10 @@ class EventCode(IntEnum):
     DISABLED = 12
     VERDICT = 13             # value = Reason: a check failed while a stop was already under way
     STAGE_ERROR = 14         # value = stage of the cycle that raised (runtime.tick.Stage)
+    JOG_STARTED = 15
+    JOG_DEADMAN = 16         # the jog request was not renewed in time: braking to rest
+    JOG_LIMITED = 17         # value = check (core.trajectory_check POSE_*) the jog brakes before
+    JOG_DONE = 18
 
 
 EVENT_TEXT = {
@@ -143,4 +148,8 @@ EVENT_TEXT = {
     EventCode.DISABLED: "drives disabled",
     EventCode.VERDICT: "during the stop: {reason}",
     EventCode.STAGE_ERROR: "control cycle stage {value} raised an error: quick stop",
+    EventCode.JOG_STARTED: "jog started",
+    EventCode.JOG_DEADMAN: "jog not renewed within the deadman window: braking to rest",
+    EventCode.JOG_LIMITED: "jog braking before a limit ahead: {limit}",
+    EventCode.JOG_DONE: "jog done, holding",
 }

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from rtcontrol.core.trajectory_check import POSE_KINDS
 from rtcontrol.runtime.events import Command, Flag, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.record import RECORD_DTYPE
@@ -65,7 +66,8 @@ _CHANNEL_FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "/estimate": ("Estimate", ("x_est", "xd_est", "residual", "residual_n", "dk_iterations",
                                "dk_error", "q_used", "x_obs")),
     "/reference": ("Reference", ("traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
-                                 "x_hold")),
+                                 "x_hold", "jog_request", "jog_x", "jog_v", "jog_target", "jog_left",
+                                 "jog_limited")),
     "/control": ("Control", ("err", "wrench", "preload", "saturated", "scale", "wrench_prev")),
     "/truth": ("Truth", ("x_true",)),
 }
@@ -113,7 +115,7 @@ _FIELD_DOC = {
     "scale": "wrench scale applied to fit the torque limits (1 = none)",
     "x_true": "true pose from the in-process emulator (m, m, rad)",
     "traj_rate": "time-scaling rate of the reference (1 = nominal, 0 = stopped)",
-    "traj_phase": "TRAJ_PHASE_* constants: 0 none, 1 move-to-start, 2 trajectory",
+    "traj_phase": "TRAJ_PHASE_* constants: 0 none, 1 move-to-start, 2 trajectory, 3 jog",
     "x_hold": "pose held when not moving (m, m, rad)",
     "state_cycles": "cycles spent in the current state",
     "sat_cycles": "consecutive cycles with saturated torques",
@@ -128,6 +130,12 @@ _FIELD_DOC = {
     "verdict": "safety check failing this cycle (reason code, 0 = none), also during a stop",
     "x_obs": "velocity observer's pose state (m, m, rad); the estimate itself when none runs",
     "wrench_prev": "wrench commanded the cycle before this one (N, N, N m)",
+    "jog_request": "velocity asked for by this cycle's JOG command (m/s, m/s, rad/s); 0 without one",
+    "jog_x": "jog reference pose (m, m, rad)",
+    "jog_v": "jog reference velocity (m/s, m/s, rad/s)",
+    "jog_target": "jog velocity requested and in force, zero once the deadman lapsed (m/s, m/s, rad/s)",
+    "jog_left": "cycles until the jog deadman lapses unless the request is renewed",
+    "jog_limited": "check the jog brakes before (JOG_LIMIT_* constants, 0 = none)",
 }
 
 
@@ -181,7 +189,8 @@ def _enum_names(enum: type[IntEnum] | type[IntFlag]) -> dict[int, str]:
 
 _COMMAND = Command
 _FLAG = Flag
-TRAJ_PHASE_NAMES = {0: "NONE", 1: "MOVE_TO_START", 2: "TRAJECTORY"}
+TRAJ_PHASE_NAMES = {0: "NONE", 1: "MOVE_TO_START", 2: "TRAJECTORY", 3: "JOG"}
+JOG_LIMIT_NAMES = {i: k.upper() for i, k in enumerate(POSE_KINDS)}
 
 # Enum-valued record fields: field -> (constant prefix, value -> name). The schemas carry them as
 # ros2msg constants (`uint8 STATE_IDLE=0`), /status carries the names as strings.
@@ -192,6 +201,7 @@ ENUM_FIELDS: dict[str, tuple[str, dict[int, str]]] = {
     "command": ("COMMAND", _enum_names(_COMMAND)),
     "drive_state": ("DRIVE_STATE", _enum_names(DriveState)),
     "traj_phase": ("TRAJ_PHASE", TRAJ_PHASE_NAMES),
+    "jog_limited": ("JOG_LIMIT", JOG_LIMIT_NAMES),
 }
 FLAG_FIELDS: dict[str, tuple[str, dict[int, str]]] = {
     "fault_flags": ("FAULT_FLAG", _enum_names(_FLAG)),

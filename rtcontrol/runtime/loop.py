@@ -25,6 +25,7 @@ import numpy as np
 
 from rtcontrol.runtime.events import Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState, DriveTransport, Feedback
+from rtcontrol.runtime.jog import request_vector
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
 from rtcontrol.runtime.tick import Stage, Tick
 
@@ -332,6 +333,9 @@ class Loop:
             pending = None
             io.command = 0
             io.payload = None
+            jr = io.jog_request
+            if jr[0] or jr[1] or jr[2]:
+                jr[0] = jr[1] = jr[2] = 0.0
             if self._pending:
                 with self._lock:   # a timed-out submit may have withdrawn it meanwhile
                     pending = self._pending.popleft() if self._pending else None
@@ -348,6 +352,8 @@ class Loop:
                         rec.mark_text(pending.arg[1], cyc, next_t)
                 elif pending.command == Command.START:
                     io.payload = pending.arg   # the checked move to the start, or None
+                elif pending.command == Command.JOG:
+                    jr[:] = request_vector(pending.arg)   # recorded: a re-run has it
             tick.step(io)
             p3 = perf()
             if pending is not None:

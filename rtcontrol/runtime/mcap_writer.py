@@ -75,8 +75,12 @@ def _event_text(code: int, node: int, value: int) -> str:
         command = Command(value).name
     except ValueError:
         pass
+    from rtcontrol.core.trajectory_check import POSE_KINDS
+
+    limit = POSE_KINDS[value].replace("_", " ") if 0 <= value < len(POSE_KINDS) else str(value)
     try:
-        return template.format(state=state, reason=reason, command=command, node=node, value=value)
+        return template.format(state=state, reason=reason, command=command, node=node, value=value,
+                               limit=limit)
     except (ValueError, KeyError, IndexError):
         return f"{ec.name}: node {node} value {value}"
 

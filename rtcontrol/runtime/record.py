@@ -78,6 +78,14 @@ RECORD_DTYPE = np.dtype([
     ("verdict", "<u2"),           # the check failing this cycle (Reason), 0 = none; also during a stop
     ("x_obs", "<f8", (3,)),       # velocity observer: its pose state (m, m, rad)
     ("wrench_prev", "<f8", (3,)), # the wrench commanded the cycle before (acts until the next SYNC)
+    # jog (`ctl jog`): the request is an input of the cycle a JOG command applies in, the rest is
+    # carried state of the jog in progress (core.jog.JogState)
+    ("jog_request", "<f8", (3,)), # velocity the JOG command of this cycle asks for (m/s, m/s, rad/s)
+    ("jog_x", "<f8", (3,)),       # jog reference pose
+    ("jog_v", "<f8", (3,)),       # jog reference velocity
+    ("jog_target", "<f8", (3,)),  # velocity requested and in force (zero once the deadman lapsed)
+    ("jog_left", "<u4"),          # cycles until the deadman lapses
+    ("jog_limited", "u1"),        # check the jog brakes before (trajectory_check POSE_*), 0 = none
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -92,13 +100,14 @@ def empty_record() -> np.ndarray:
 
 # Fields the tick reads (its inputs) and the fields it computes (compared by `replay --rerun`).
 INPUT_FIELDS = ("cycle", "t_ns", "lateness_ns", "command", "q1M", "tau_actual", "fresh", "drive_state",
-                "fault_flags", "counts", "statusword")
+                "fault_flags", "counts", "statusword", "jog_request")
 OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "x_est", "xd_est",
                  "residual", "residual_n", "dk_iterations", "dk_error", "traj_t", "x_ref", "xd_ref",
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
                  "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time", "q_used",
                  "initialised", "resetting", "startup_retry", "quick", "shutdown", "miss_window",
-                 "verdict", "x_obs", "wrench_prev")
+                 "verdict", "x_obs", "wrench_prev", "jog_x", "jog_v", "jog_target", "jog_left",
+                 "jog_limited")
 
 
 # TickIO (one typed attribute per field) and pack_io / unpack_io (one struct call each) are

@@ -13,6 +13,7 @@ a log replay bit for bit and lets each rotated log file start from a snapshot.
 State machine (design.md 4):
     IDLE --enable--> ENABLING --all drives enabled--> HOLDING --start--> MOVING (--pause--> PAUSED)
     MOVING --end--> HOLDING;  stop: MOVING -> STOPPING (brake along the path) -> HOLDING
+    HOLDING --jog--> MOVING (traj_phase JOG, runtime.jog) --deadman lapsed, at rest--> HOLDING
     disable: HOLDING -> DISABLING -> IDLE;  fault: -> STOPPING/DISABLING -> SAFE_STOPPED --reset--> IDLE
 Faults that leave the feedback valid brake in operational space along the path (the reference is
 time-scaled down to rest, so the platform stays on the path), hold, then disable. Faults that make
@@ -37,6 +38,7 @@ from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
+from rtcontrol.runtime.jog import JOG_PHASE, TickJog
 
 
 class Stage(IntEnum):
@@ -63,6 +65,7 @@ _ENABLED_STATES = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.
 # drives enabled or on their way: a failed check stops them (also during a staged stop)
 _POWERED = frozenset(int(s) for s in (State.ENABLING, State.HOLDING, State.MOVING, State.PAUSED,
                                       State.STOPPING, State.DISABLING))
+_MOTION = frozenset(int(s) for s in (State.MOVING, State.PAUSED, State.STOPPING))
 _HOLD_MOVE_PAUSE = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED))
 _FAULT = int(DriveState.FAULT)
 _FAULT_REACTION = int(DriveState.FAULT_REACTION_ACTIVE)
@@ -180,6 +183,7 @@ _ACCEPTED: dict[int, tuple[frozenset[int], str]] = {
     Command.STOP: (_states(State.MOVING, State.PAUSED), "MOVING or PAUSED"),
     Command.DISABLE: (_states(State.HOLDING, State.ENABLING), "HOLDING (stop first)"),
     Command.RESET: (_states(State.SAFE_STOPPED), "SAFE_STOPPED"),
+    Command.JOG: (_states(State.HOLDING, State.MOVING), "HOLDING (or a jog in progress)"),
 }
 # commands that only change the mode: the state they lead to and the reply
 _TRANSITIONS: dict[int, tuple[State, str]] = {
@@ -281,6 +285,7 @@ class Tick:
         self.rate_slope = 1.0
         self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
         self.reply: tuple[bool, str] = (True, "")
+        self.jog = TickJog(self.kin, cfg, self._event)
         # the stages of one cycle, in order (step); stage_clock() after each, when set
         self.pipeline: tuple[tuple[Stage, Callable[[Any, _Cycle], None]], ...] = (
             (Stage.FEEDBACK, self._feedback), (Stage.ESTIMATE, self._estimate),
@@ -321,6 +326,7 @@ class Tick:
         self.startup_reason = ""
         self.quick = False
         self._resetting = 0
+        self.jog.clear()
 
     def restore(self, rec: Any) -> None:
         """Continue from a logged cycle (a TickIO or a numpy record of RECORD_DTYPE)."""
@@ -355,6 +361,7 @@ class Tick:
         self.state_cycles = int(io.state_cycles)
         self.sat_cycles = int(io.sat_cycles)
         self.shutdown = bool(io.shutdown)
+        self.jog.restore(io)
         if self.traj_phase == 1 and self.loaded is not None:
             self.move = ref_table(self.plan_move(self.x_hold, self.loaded.start))
             self._set_rate_slope(self.move)
@@ -432,6 +439,8 @@ class Tick:
     def _command(self, cmd: int, io: Any) -> None:
         ok, msg = self._apply_command(Command(cmd), io)
         self.reply = (ok, msg)
+        if ok and cmd == Command.JOG and self.jog.repeat:
+            return   # a deadman renewal: the record's command field has it, the events need not
         self._event(Level.INFO if ok else Level.WARNING,
                     EventCode.COMMAND_ACCEPTED if ok else EventCode.COMMAND_REFUSED, 0, int(cmd))
 
@@ -461,6 +470,15 @@ class Tick:
             return self._enable(io)
         if cmd == Command.START:
             return self._start(io.payload)
+        if cmd == Command.JOG:
+            if st == State.MOVING and self.traj_phase != JOG_PHASE:
+                return False, "jog needs HOLDING (or a jog in progress), a trajectory is running"
+            jogging = st == State.MOVING
+            ok, msg = self.jog.request(io.jog_request, None if jogging else self.x_hold)
+            if ok and not jogging and msg.startswith("jogging"):
+                self.traj_phase = JOG_PHASE
+                self._enter(State.MOVING)
+            return ok, msg
         if cmd == Command.DISABLE:
             self.quick = st == State.ENABLING   # not yet holding anything: straight off
             self._enter(State.DISABLING)
@@ -864,6 +882,7 @@ class Tick:
             self.x_obs = self.x
         io.x_obs[:] = self.x_obs
         io.wrench_prev[:] = self.wrench_prev
+        self.jog.write(io)
         self.tau_prev = tau
 
     def _verdict(self, r: int) -> None:
@@ -951,6 +970,8 @@ class Tick:
     def _sample_ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
         """Reference `lead` seconds ahead at the current time scaling (rate held)."""
         traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        if self.traj_phase == JOG_PHASE and self.state in _MOTION:
+            return self.jog.ahead(lead)
         if traj is None or self.state not in (State.MOVING, State.PAUSED, State.STOPPING):
             return list(self.x_hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         r = self.traj_rate
@@ -960,6 +981,8 @@ class Tick:
     def _reference(self, io: Any) -> tuple[list[float], list[float], list[float]]:
         st = self.state
         zero = [0.0, 0.0, 0.0]
+        if self.traj_phase == JOG_PHASE and st in _MOTION:
+            return self._jog_reference(st)
         traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
         if st in (State.MOVING, State.PAUSED, State.STOPPING) and traj is not None:
             target = 1.0 if st == State.MOVING else 0.0
@@ -999,6 +1022,14 @@ class Tick:
         if not self._hold_valid():
             self.x_hold = list(self.x)
         return list(self.x_hold), list(zero), list(zero)
+
+    def _jog_reference(self, st: State) -> tuple[list[float], list[float], list[float]]:
+        """The jog's reference; at rest with its request lapsed (or stopped) it ends, holding."""
+        ref = self.jog.step(stopping=st != State.MOVING)
+        if st != State.PAUSED and self.jog.over():
+            self.jog.done()
+            self._finish_motion(ref[0], done=False)
+        return ref
 
     def _hold_valid(self) -> bool:
         return all(math.isfinite(v) for v in self.x_hold)
