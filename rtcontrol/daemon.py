@@ -281,7 +281,7 @@ class Daemon:
         if command == "help":
             extra = " debug-stall SECONDS" if self.opt.emulator else ""
             return ("ok status load-text LENGTH [NAME] (+ the text; 'rtcontrol ctl load FILE' sends it) "
-                    "move X Y PSI " + " ".join(OPERATOR_COMMANDS) + " help" + extra)
+                    "move X Y PSI jog AXIS SPEED|stop " + " ".join(OPERATOR_COMMANDS) + " help" + extra)
         if command == "status":
             if argument:
                 return "error 'status' takes no argument"
@@ -311,6 +311,8 @@ class Daemon:
                     "(use 'rtcontrol ctl load FILE' of this version)")
         if command == "move":
             return self._move(argument)
+        if command == "jog":
+            return self._jog(argument)
         if command == "debug-stall":
             return self._debug_stall(argument)
         return f"error unknown command '{command}' (try 'help')"
@@ -368,6 +370,32 @@ class Daemon:
         if loaded.startswith("error"):
             return loaded
         return self._submit("START", None)
+
+    def _jog(self, argument: str) -> str:
+        """`jog AXIS SPEED` (renewed by the client within the deadman window) or `jog stop`; the
+        tick refuses it outside HOLDING or a jog in progress, and above the jog caps."""
+        from rtcontrol.runtime.events import Command
+        from rtcontrol.runtime.manual import JOG_UNITS, parse_jog
+
+        try:
+            axis, speed, v = parse_jog(argument)
+        except ValueError as exc:
+            return f"error {exc}"
+        recorder = self.system.recorder if self.system is not None else None
+        if axis and recorder is not None and not recorder.healthy:
+            return f"error jog refused: no log writer runs ({recorder.stats().problem or 'down'})"
+        ok, message = self.loop.submit(Command.JOG, v, timeout=self.opt.command_timeout_s)
+        if (ok, argument) != self._last_jog:   # renewals arrive every few tens of ms: log changes
+            self._last_jog = (ok, argument)
+            log.info("command jog %s: %s%s", argument.strip(), "accepted" if ok else "refused",
+                     f" ({message})" if message else "")
+        if not ok:
+            return f"error {message or 'refused'}"
+        if axis and message.startswith("jogging"):
+            return f"ok jogging {axis} at {speed:+g} {JOG_UNITS[axis]} ({message})"
+        return f"ok {message}"
+
+    _last_jog: tuple[bool, str] = (False, "")
 
     def _debug_stall(self, argument: str) -> str:
         if not self.opt.emulator:

@@ -97,12 +97,17 @@ def _brake(v: Sequence[float], dv_lin: float, dv_ang: float) -> list[float]:
     return [v[0] * f, v[1] * f, w]
 
 
+_ROUNDING = 1e-9   # relative, on the rest distance: the braking steps sum in floating point
+
+
 def rest_point(lim: JogLimits, x: Sequence[float], v: Sequence[float]) -> list[float]:
-    """Where the reference comes to rest if it starts braking at (x, v)."""
+    """Where the reference comes to rest if it starts braking at (x, v) (a hair beyond, so the
+    summed braking steps never end past the point that was checked)."""
     s = math.hypot(v[0], v[1])
-    d = stop_distance(s, lim.braking, lim.Ts)
+    d = stop_distance(s, lim.braking, lim.Ts) * (1.0 + _ROUNDING) + (1e-15 if s > 0.0 else 0.0)
     ux, uy = (v[0] / s, v[1] / s) if s > 0.0 else (0.0, 0.0)
-    dw = stop_distance(abs(v[2]), lim.angular_braking, lim.Ts)
+    dw = stop_distance(abs(v[2]), lim.angular_braking, lim.Ts) * (1.0 + _ROUNDING) + (
+        1e-15 if v[2] != 0.0 else 0.0)
     return [x[0] + ux * d, x[1] + uy * d, x[2] + math.copysign(dw, v[2])]
 
 
@@ -121,6 +126,8 @@ def step(state: JogState, lim: JogLimits, check: Check, stopping: bool = False
     active = state.left > 0
     if active:
         state.left -= 1
+    elif state.target[0] != 0.0 or state.target[1] != 0.0 or state.target[2] != 0.0:
+        state.target = [0.0, 0.0, 0.0]     # lapsed (or stopped): nothing requested any more
     x, v = state.x, state.v
     zero = not active or (state.target[0] == 0.0 and state.target[1] == 0.0 and state.target[2] == 0.0)
     if zero:

@@ -87,7 +87,8 @@ class TickJog:
 
     def step(self, stopping: bool) -> tuple[list[float], list[float], list[float]]:
         st = self.state
-        lapses = st.left == 1 and not stopping
+        t = st.target
+        lapses = st.left == 0 and not stopping and (t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0)
         limited_before = st.limited
         ref = core_jog.step(st, self.limits, self.check, stopping)
         if lapses:

@@ -34,3 +34,30 @@ def move_toml(start: Sequence[float], target: Sequence[float], v_max: float, w_m
             'type = "line"\n'
             f"to = [{t[0]!r}, {t[1]!r}]\n"
             f"psi = {t[2]!r}\n")
+
+
+JOG_AXES = ("x", "y", "psi")
+JOG_UNITS = {"x": "m/s", "y": "m/s", "psi": "rad/s"}
+
+
+def parse_jog(argument: str) -> tuple[str, float, tuple[float, float, float]]:
+    """'AXIS SPEED' (x, y: m/s; psi: rad/s; signed) or 'stop' -> (axis, speed, (vx, vy, w));
+    ValueError with a one-line reason otherwise. 'stop' is ('', 0.0, (0, 0, 0))."""
+    parts = argument.split()
+    if parts == ["stop"]:
+        return "", 0.0, (0.0, 0.0, 0.0)
+    if len(parts) != 2:
+        raise ValueError("'jog' needs AXIS SPEED (AXIS x, y or psi; SPEED m/s or rad/s, signed) "
+                         "or 'stop'")
+    axis, text = parts[0].lower(), parts[1]
+    if axis not in JOG_AXES:
+        raise ValueError(f"'jog': unknown axis {parts[0]!r} (x, y or psi)")
+    try:
+        speed = float(text)
+    except ValueError:
+        raise ValueError(f"'jog': SPEED must be a number ({JOG_UNITS[axis]}), got {text!r}") from None
+    if not math.isfinite(speed):
+        raise ValueError(f"'jog': SPEED must be finite, got {text!r}")
+    v = [0.0, 0.0, 0.0]
+    v[JOG_AXES.index(axis)] = speed
+    return axis, speed, (v[0], v[1], v[2])
