@@ -66,7 +66,7 @@ def test_deadman_stop_within_the_braking_distance(v, brake, window, accel):
     speeds = [r[1][0] for r in xs]
     assert all(s == pytest.approx(v, rel=1e-12) for s in speeds[:window])
     assert len(xs) == window + math.ceil(v / (brake * TS) - 1e-9)
-    assert all(0.0 <= a - b <= brake * TS * (1 + 1e-9) for a, b in zip(speeds, speeds[1:]))
+    assert all(0.0 <= a - b <= brake * TS * (1 + 1e-9) for a, b in zip(speeds, speeds[1:], strict=False))
 
 
 @settings(max_examples=40, deadline=None)
@@ -83,9 +83,13 @@ def test_requests_change_the_velocity_within_the_acceleration_limits(requests):
         jog.renew(state, lim, req)
         for _ in range(cycles):
             x, v, a = jog.step(state, lim, _free)
+            # toward a request at the jog accelerations; toward rest (a zero request) braking
+            rest = req == [0.0, 0.0, 0.0]
+            a_lin = lim.braking if rest else lim.acceleration
+            a_ang = lim.angular_braking if rest else lim.angular_acceleration
             dv = math.hypot(v[0] - prev[0], v[1] - prev[1])
-            assert dv <= lim.acceleration * TS * (1 + 1e-9)
-            assert abs(v[2] - prev[2]) <= lim.angular_acceleration * TS * (1 + 1e-9)
+            assert dv <= a_lin * TS * (1 + 1e-9)
+            assert abs(v[2] - prev[2]) <= a_ang * TS * (1 + 1e-9)
             assert math.hypot(v[0], v[1]) <= lim.speed * (1 + 1e-9) and abs(v[2]) <= lim.rate * (1 + 1e-9)
             # the acceleration reported is the finite difference of the velocity
             assert a == pytest.approx([(v[j] - prev[j]) / TS for j in range(3)], abs=1e-9)

@@ -92,8 +92,9 @@ def _toward(v: Sequence[float], target: Sequence[float], dv_lin: float, dv_ang: 
 def _brake(v: Sequence[float], dv_lin: float, dv_ang: float) -> list[float]:
     """v reduced by dv_lin in speed (direction kept) and by dv_ang in |w|."""
     s = math.hypot(v[0], v[1])
-    f = 0.0 if s <= dv_lin else (s - dv_lin) / s
-    w = 0.0 if abs(v[2]) <= dv_ang else v[2] - math.copysign(dv_ang, v[2])
+    # (a remainder of a few ulps left by the subtractions is rest, not one more cycle)
+    f = 0.0 if s <= dv_lin * (1.0 + 1e-12) else (s - dv_lin) / s
+    w = 0.0 if abs(v[2]) <= dv_ang * (1.0 + 1e-12) else v[2] - math.copysign(dv_ang, v[2])
     return [v[0] * f, v[1] * f, w]
 
 

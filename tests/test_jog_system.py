@@ -1,0 +1,159 @@
+"""`ctl jog` end to end: the emulated drives on python-can's virtual bus in lockstep, the jog's
+renewals issued by the loop's script at fixed cycles, the MCAP log read back and re-run; and the
+daemon process taking `jog` over its control socket, with the `rtcontrol ctl jog` client.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from test_daemon import START_TIMEOUT, DaemonProcess, NotifyListener, make_config, set_key
+from test_integration import APP, ROOT
+
+from rtcontrol.runtime import replay
+from rtcontrol.runtime.events import Command, State
+from rtcontrol.runtime.jog import JOG_PHASE
+from rtcontrol.runtime.tick import Tick
+from rtcontrol.system import System
+
+JOG = APP.controller.jog
+TS = APP.controller.period_s
+WINDOW = round(JOG.deadman_s / TS)
+RENEW = 25
+RENEWALS = 12
+
+
+def _wait(system, pred, timeout=120.0):
+    end = time.monotonic() + timeout
+    while not pred(system.loop.io):
+        assert system.thread.is_alive() and time.monotonic() < end
+        time.sleep(0.002)
+
+
+class JogScript:
+    """JOG (0, -v, 0) every RENEW cycles, RENEWALS times from the first cycle it is asked."""
+
+    def __init__(self) -> None:
+        self.first: int | None = None
+        self.sent: list[int] = []
+
+    def __call__(self, cycle, io):
+        if self.first is None:
+            self.first = cycle
+        k = cycle - self.first
+        if k % RENEW == 0 and k // RENEW < RENEWALS:
+            self.sent.append(cycle)
+            return Command.JOG, (0.0, -JOG.speed, 0.0)
+        return None
+
+
+@pytest.fixture(scope="module")
+def jog_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("jog")
+    system = System(APP, emulator=True, lockstep=True, log_dir=d, emulator_config=dict(APP.emulator or {}))
+    system.start()
+    script = JogScript()
+    try:
+        _wait(system, lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est))
+        assert system.loop.submit(Command.ENABLE, timeout=30)[0]
+        _wait(system, lambda io: io.state == State.HOLDING)
+        system.loop.script = script
+        _wait(system, lambda io: io.state == State.MOVING)
+        _wait(system, lambda io: io.state == State.HOLDING)
+        system.loop.script = None
+        c = system.loop.io.cycle
+        _wait(system, lambda io: io.cycle > c + 250)        # settle at rest
+        assert system.loop.submit(Command.DISABLE, timeout=30)[0]
+        _wait(system, lambda io: io.state == State.IDLE)
+    finally:
+        assert not system.shutdown()
+    (f,) = sorted(d.glob("*.mcap"))
+    return f, script.sent
+
+
+def test_jog_is_logged_and_stops_within_the_bound(jog_log):
+    f, sent = jog_log
+    log = replay.read_log(f)
+    r = log.records
+    texts = [str(e.get("message", "")) for e in log.events]
+    for needed in ("command accepted: JOG", "jog started",
+                   "jog not renewed within the deadman window: braking to rest", "jog done, holding"):
+        assert any(needed in t for t in texts), (needed, texts)
+    jogs = r[r["command"] == Command.JOG]
+    assert [int(c) for c in jogs["cycle"]] == sent and len(sent) == RENEWALS
+    np.testing.assert_array_equal(jogs["jog_request"], [[0.0, -JOG.speed, 0.0]] * RENEWALS)
+    moving = r[r["state"] == State.MOVING]
+    assert np.all(moving["traj_phase"] == JOG_PHASE)
+    # the reference from the last renewal to rest: the window at v, then the braking ramp
+    v, a = JOG.speed, APP.controller.safety.braking_deceleration
+    bound = WINDOW * v * TS + v * v / (2 * a)
+    i_last = int(np.flatnonzero(r["cycle"] == sent[-1])[0])
+    i_end = int(np.flatnonzero(r["state"] == State.MOVING)[-1]) + 1
+    travel = r["x_ref"][i_last - 1][1] - r["x_ref"][i_end][1]
+    assert bound - 1e-9 <= travel <= bound + a * TS * TS / 8 + 1e-9
+    # the emulated platform (its true pose) stops within the bound plus the following error
+    i_rest = int(np.flatnonzero(r["state"] == State.HOLDING)[-1])   # before the disable
+    assert i_rest - i_end >= 200
+    true_travel = r["x_true"][i_last - 1][1] - r["x_true"][i_rest][1]
+    assert true_travel <= bound + APP.controller.safety.max_following_error
+    assert abs(r["x_true"][i_rest][1] - r["x_true"][i_rest - 50][1]) < 2e-5       # at rest
+    print(f"jog at {v} m/s, braking {a} m/s^2, window {WINDOW * TS:g} s: reference travel after "
+          f"the last renewal {travel * 1e3:.4f} mm, platform {true_travel * 1e3:.4f} mm, bound "
+          f"{bound * 1e3:.4f} mm")
+    assert np.all(r["reason"][:i_rest + 1] == 0)   # (the shutdown at the end is SIGNAL)
+
+
+def test_jog_log_reruns_bit_identical(jog_log):
+    f, _ = jog_log
+    log = replay.read_log(f)
+    rep = replay.rerun(log, Tick.from_metadata)
+    assert rep.identical, replay.format_rerun(rep)
+    assert rep.cycles == len(log.records)
+
+
+def _ctl(sock, *args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "rtcontrol", "ctl", "--socket", str(sock), *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def daemon_config(dst):
+    """test_daemon's 10 ms configuration, with P gains for 10 ms (omega_n = 20 rad/s, damping
+    ratio 0.9: the 2 ms gains, omega_n ~ 60 rad/s, oscillate with a 10 ms delay once moved)."""
+    cfg = make_config(dst)
+    set_key(cfg / "controller.toml", "stiffness", "[870.0, 870.0, 3.3]")
+    set_key(cfg / "controller.toml", "damping", "[78.0, 78.0, 0.3]")
+    return cfg
+
+
+def test_jog_through_the_daemon_and_the_client(tmp_path):
+    cfg = daemon_config(tmp_path / "cfg")
+    notify = NotifyListener()
+    d = DaemonProcess(cfg, tmp_path, notify)
+    try:
+        notify.wait_for(lambda m: m.get("READY") == "1", START_TIMEOUT)
+        d.wait_status(lambda st: st.get("state") == "IDLE")
+        assert d.ctl("jog x 0.01") == "error jog needs HOLDING (or a jog in progress), state is IDLE"
+        assert d.ctl("jog z 0.01") == "error 'jog': unknown axis 'z' (x, y or psi)"
+        assert d.ctl("enable") == "ok enabling"
+        d.wait_status(lambda st: st["state"] == "HOLDING")
+        reply = d.ctl("jog x 1")
+        assert reply.startswith("error jog speed 1 m/s above the jog speed cap"), reply
+        # the client: renews for 0.3 s, then the deadman brakes the jog to rest
+        out = _ctl(d.socket_path, "jog", "y", "0.005", "--for", "0.3")
+        assert out.returncode == 0, out.stdout + out.stderr + str(d.status())
+        assert out.stdout.startswith("jogging y at +0.005 m/s"), out.stdout
+        assert "deadman" in out.stdout
+        d.wait_status(lambda st: st["state"] == "HOLDING")
+        out = _ctl(d.socket_path, "jog", "psi", "nan")
+        assert out.returncode == 2
+        assert out.stderr.strip() == "rtcontrol ctl: 'jog': SPEED must be finite, got 'nan'"
+        out = _ctl(d.socket_path, "jog", "stop")
+        assert out.returncode == 0 and out.stdout.strip() == "no jog in progress, holding"
+    finally:
+        d.kill()
+        notify.close()
