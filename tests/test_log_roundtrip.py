@@ -115,7 +115,7 @@ CHANNEL_FIELDS = {
     "/estimate": ("cycle", "t_ns", "x_est", "xd_est", "residual", "residual_n", "dk_iterations",
                   "dk_error", "q_used", "x_obs"),
     "/reference": ("cycle", "t_ns", "traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
-                   "x_hold"),
+                   "x_hold", "jog_request", "jog_x", "jog_v", "jog_target", "jog_left", "jog_limited"),
     "/control": ("cycle", "t_ns", "err", "wrench", "preload", "saturated", "scale", "wrench_prev"),
 }
 
