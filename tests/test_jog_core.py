@@ -154,3 +154,64 @@ def test_requests_beyond_the_caps_or_not_finite_are_refused(v, why):
 def test_stop_distance_closed_form_bounds(v, a):
     d = jog.stop_distance(v, a, TS)
     assert v * v / (2 * a) - 1e-12 <= d <= v * v / (2 * a) + a * TS * TS / 8 + 1e-12
+
+
+# -- the single-pose check against the trajectory checker's own measures ----------------------
+def _robot():
+    from rtcontrol.config import load_config_dir
+    from rtcontrol.core.kinematics import Kinematics
+    from test_integration import CONFIGS
+
+    app = load_config_dir(CONFIGS)
+    return app.robot, Kinematics(app.robot)
+
+
+ROBOT, KIN = _robot()
+
+
+@settings(max_examples=300, deadline=None)
+@given(x=st.floats(-0.13, 0.13), y=st.floats(-0.13, 0.13), psi=st.floats(-0.3, 0.3),
+       clearance=st.sampled_from([0.02, 0.05, 0.07]), leg=st.sampled_from([0.35, 0.6, 0.8]))
+def test_pose_violation_agrees_with_the_trajectory_checks(x, y, psi, clearance, leg):
+    """The kind reported is the first failing check, computed here from kin.solve, sigma_min43
+    and arm_distances (what analyze_trajectory uses per sample)."""
+    import dataclasses
+
+    from rtcontrol.core import trajectory_check as tc
+    from rtcontrol.core.kinematics import Kinematics, Unreachable
+    from rtcontrol.core.smallmath import sigma_min43
+
+    robot = dataclasses.replace(ROBOT, limits=dataclasses.replace(
+        ROBOT.limits, arm_clearance=clearance, min_leg_singularity=leg))
+    kin = Kinematics(robot)
+    lim = robot.limits
+    kind, excess = tc.pose_violation(kin, x, y, psi)
+    if not (lim.x[0] <= x <= lim.x[1] and lim.y[0] <= y <= lim.y[1] and lim.psi[0] <= psi <= lim.psi[1]):
+        assert kind == tc.POSE_WORKSPACE and excess > 0.0
+        return
+    try:
+        sol = kin.solve(x, y, psi)
+    except Unreachable:
+        assert kind == tc.POSE_REACH
+        return
+    margins = [
+        (tc.POSE_LEG_SINGULARITY, lim.min_leg_singularity - sol.min_abs_sin),
+        (tc.POSE_JACOBIAN_SIGMA, lim.min_jacobian_sigma - sigma_min43(sol.J1)),
+        (tc.POSE_ARM_COLLISION, lim.arm_clearance - min(d[0] for d in tc.arm_distances(kin, x, y, psi, sol.q))),
+    ]
+    expected = next(((k, m) for k, m in margins if m > 1e-12), (tc.POSE_OK, 0.0))
+    if any(abs(m) <= 1e-12 for _, m in margins):
+        return   # on a limit to rounding: either answer is right
+    assert kind == expected[0]
+    assert excess == pytest.approx(expected[1], abs=1e-9)
+
+
+def test_joint_velocity_is_checked_with_the_velocity():
+    from rtcontrol.core import trajectory_check as tc
+
+    J1 = KIN.ik_jacobian(0.0, 0.0, 0.0)[1]
+    qd = max(abs(r[0]) for r in J1)           # joint speed per m/s along x
+    ok = [0.99 * ROBOT.limits.max_joint_velocity / qd, 0.0, 0.0]
+    bad = [1.01 * ROBOT.limits.max_joint_velocity / qd, 0.0, 0.0]
+    assert tc.pose_violation(KIN, 0.0, 0.0, 0.0, ok)[0] == tc.POSE_OK
+    assert tc.pose_violation(KIN, 0.0, 0.0, 0.0, bad)[0] == tc.POSE_JOINT_VELOCITY

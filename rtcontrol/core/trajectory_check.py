@@ -33,7 +33,7 @@ import numpy as np
 
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
-from rtcontrol.core.smallmath import min_norm43, null_jt, sigma_min43
+from rtcontrol.core.smallmath import min_norm43, null_jt, sigma_min43, sigma_min_at_least43
 from rtcontrol.core.trajectory import Trajectory
 
 ARM_NAMES = ("proximal", "distal")
@@ -431,21 +431,26 @@ def pose_violation(kin: Kinematics, x: float, y: float, psi: float,
     if over > 0.0 or over != over:
         return POSE_WORKSPACE, over if over == over else math.inf
     try:
-        sol = kin.solve(x, y, psi)
-    except Unreachable:
+        q, J1 = kin.ik_jacobian(x, y, psi)
+    except (Unreachable, ZeroDivisionError):
         return POSE_REACH, math.inf
-    s_min = sol.min_abs_sin
+    # |sin(beta_i - q_i)| from J1's rows (u_i / (l1_i s_i), |u_i| = 1), as solve() has it
+    s_min = math.inf
+    for row, l1 in zip(J1, kin.l1, strict=True):
+        g = math.hypot(row[0], row[1])
+        s_min = min(s_min, 1.0 / (l1 * g) if g > 0.0 else 0.0)
     if s_min < lim.min_leg_singularity:
         return POSE_LEG_SINGULARITY, lim.min_leg_singularity - s_min
-    sig = sigma_min43(sol.J1)
-    if sig < lim.min_jacobian_sigma:
-        return POSE_JACOBIAN_SIGMA, lim.min_jacobian_sigma - sig
-    d_min = min_arm_distance(kin, sol.q, x, y, psi, lim.arm_clearance)
+    if not sigma_min_at_least43(J1, lim.min_jacobian_sigma):
+        return POSE_JACOBIAN_SIGMA, lim.min_jacobian_sigma - sigma_min43(J1)
+    d_min = min_arm_distance(kin, q, x, y, psi, lim.arm_clearance)
     if d_min < lim.arm_clearance:
         return POSE_ARM_COLLISION, lim.arm_clearance - d_min
     if velocity is not None:
-        xd, yd, psid = (float(v) for v in velocity)
-        qd = max(abs(r[0] * xd + r[1] * yd + r[2] * psid) for r in sol.J1)
+        xd, yd, psid = float(velocity[0]), float(velocity[1]), float(velocity[2])
+        qd = 0.0
+        for r in J1:
+            qd = max(qd, abs(r[0] * xd + r[1] * yd + r[2] * psid))
         if qd > lim.max_joint_velocity:
             return POSE_JOINT_VELOCITY, qd - lim.max_joint_velocity
     return POSE_OK, 0.0
