@@ -6,6 +6,7 @@ daemon process taking `jog` over its control socket, with the `rtcontrol ctl jog
 from __future__ import annotations
 
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -148,6 +149,26 @@ def test_jog_through_the_daemon_and_the_client(tmp_path):
         assert out.returncode == 0, out.stdout + out.stderr + str(d.status())
         assert out.stdout.startswith("jogging y at +0.005 m/s"), out.stdout
         assert "deadman" in out.stdout
+        d.wait_status(lambda st: st["state"] == "HOLDING")
+        # without --for: until the end of standard input (here: at once) ...
+        out = _ctl(d.socket_path, "jog", "x", "-0.005")
+        assert out.returncode == 0 and out.stdout.splitlines() == [
+            out.stdout.splitlines()[0], "jog released: the deadman brakes it to rest"], out.stdout
+        d.wait_status(lambda st: st["state"] == "HOLDING")
+        # ... or until Ctrl-C (a real SIGINT to the client while it renews)
+        client = subprocess.Popen([sys.executable, "-m", "rtcontrol", "ctl", "--socket", str(d.socket_path),
+                                   "jog", "psi", "0.02"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        try:
+            st = d.wait_status(lambda st: st["state"] == "MOVING" and "jog" in st)
+            assert st["jog"]["requested"] == [0.0, 0.0, 0.02] and st["jog"]["limited"] == "ok"
+            assert 0.0 < st["jog"]["deadman_left_s"] <= JOG.deadman_s
+            client.send_signal(signal.SIGINT)
+            stdout, stderr = client.communicate(timeout=60)
+        finally:
+            client.kill()
+        assert client.returncode == 0, stdout + stderr
+        assert stdout.endswith("jog released: the deadman brakes it to rest\n"), stdout
         d.wait_status(lambda st: st["state"] == "HOLDING")
         out = _ctl(d.socket_path, "jog", "psi", "nan")
         assert out.returncode == 2

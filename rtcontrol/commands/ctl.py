@@ -199,25 +199,26 @@ def _jog(path: str, line: str, moving: bool, args: argparse.Namespace) -> int:
         renew = min(RENEW_S, float(m.group(1)) / 3.0) if m else RENEW_S
         end = time.monotonic() + args.for_s if args.for_s is not None else math.inf
         watch_stdin = args.for_s is None
-        try:
-            while True:
-                wait = min(renew, end - time.monotonic())
-                if wait <= 0.0:
+        while True:
+            wait = min(renew, end - time.monotonic())
+            if wait <= 0.0:
+                break
+            if watch_stdin:
+                if _stdin_ended(wait):
                     break
-                if watch_stdin:
-                    if _stdin_ended(wait):
-                        break
-                else:
-                    time.sleep(wait)
-                if time.monotonic() >= end:
-                    break
-                word, _, text = session.ask(line).partition(" ")
-                if word != "ok":
-                    report("ctl", f"jog: {text}")
-                    return EXIT_REFUSED
-        except KeyboardInterrupt:
-            pass
+            else:
+                time.sleep(wait)
+            if time.monotonic() >= end:
+                break
+            word, _, text = session.ask(line).partition(" ")
+            if word != "ok":
+                report("ctl", f"jog: {text}")
+                return EXIT_REFUSED
         print("jog released: the deadman brakes it to rest", flush=True)
+        return EXIT_OK
+    except KeyboardInterrupt:   # Ctrl-C: the operator lets go; nothing more is sent
+        if moving:
+            print("jog released: the deadman brakes it to rest", flush=True)
         return EXIT_OK
     except TimeoutError:
         report("ctl", f"no reply from {path} within {args.timeout:g} s")

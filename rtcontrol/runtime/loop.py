@@ -23,9 +23,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from rtcontrol.core.trajectory_check import POSE_KINDS
 from rtcontrol.runtime.events import Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState, DriveTransport, Feedback
-from rtcontrol.runtime.jog import request_vector
+from rtcontrol.runtime.jog import JOG_PHASE, request_vector
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
 from rtcontrol.runtime.tick import Stage, Tick
 
@@ -244,6 +245,15 @@ class Loop:
 
     def status(self) -> dict[str, Any]:
         io = self.io
+        out = self._status(io)
+        if io.traj_phase == JOG_PHASE and io.state in (State.MOVING, State.PAUSED, State.STOPPING):
+            out["jog"] = {"velocity": list(io.jog_v), "requested": list(io.jog_target),
+                          "deadman_left_s": round(io.jog_left * self.period / NS, 3),
+                          "limited": POSE_KINDS[io.jog_limited] if io.jog_limited < len(POSE_KINDS)
+                          else str(io.jog_limited)}
+        return out
+
+    def _status(self, io: TickIO) -> dict[str, Any]:
         return {
             "state": State(int(io.state)).name, "reason": Reason(int(io.reason)).name,
             "cycle": self.cycles, "overruns": self.overruns, "skipped": self.skipped,
