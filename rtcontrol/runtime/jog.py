@@ -53,6 +53,7 @@ class TickJog:
         self.state = core_jog.JogState()
         self._event = event
         self.repeat = False    # the last request repeated the one in force (no event for it)
+        self.started = False   # the last request started a jog (the tick enters MOVING)
 
         def check(x: Sequence[float], v: Sequence[float]) -> tuple[int, float]:
             return pose_violation(kin, x[0], x[1], x[2], v)
@@ -65,6 +66,7 @@ class TickJog:
     def request(self, v: Sequence[float], hold: Sequence[float] | None) -> tuple[bool, str]:
         """A JOG command: `hold` is the held pose when no jog is in progress (None in a jog)."""
         self.repeat = False
+        self.started = False
         why = core_jog.request_error(self.limits, v)
         if why:
             return False, why
@@ -74,6 +76,7 @@ class TickJog:
             if stop:
                 return True, "no jog in progress, holding"
             self.state = core_jog.start(hold)
+            self.started = True
             self._event(Level.INFO, EventCode.JOG_STARTED, 0, 0)
         st = self.state
         if stop:

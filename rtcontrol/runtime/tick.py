@@ -475,7 +475,7 @@ class Tick:
                 return False, "jog needs HOLDING (or a jog in progress), a trajectory is running"
             jogging = st == State.MOVING
             ok, msg = self.jog.request(io.jog_request, None if jogging else self.x_hold)
-            if ok and not jogging and msg.startswith("jogging"):
+            if self.jog.started:
                 self.traj_phase = JOG_PHASE
                 self._enter(State.MOVING)
             return ok, msg
