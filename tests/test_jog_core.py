@@ -6,13 +6,18 @@ exactly; the tick-level tests use the robot's own checks.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_integration import APP
 
 from rtcontrol.core import jog
+from rtcontrol.core import trajectory_check as tc
+from rtcontrol.core.kinematics import Kinematics, Unreachable
+from rtcontrol.core.smallmath import sigma_min43
 
 TS = 0.002
 
@@ -157,16 +162,8 @@ def test_stop_distance_closed_form_bounds(v, a):
 
 
 # -- the single-pose check against the trajectory checker's own measures ----------------------
-def _robot():
-    from rtcontrol.config import load_config_dir
-    from rtcontrol.core.kinematics import Kinematics
-    from test_integration import CONFIGS
-
-    app = load_config_dir(CONFIGS)
-    return app.robot, Kinematics(app.robot)
-
-
-ROBOT, KIN = _robot()
+ROBOT = APP.robot
+KIN = Kinematics(ROBOT)
 
 
 @settings(max_examples=300, deadline=None)
@@ -175,12 +172,6 @@ ROBOT, KIN = _robot()
 def test_pose_violation_agrees_with_the_trajectory_checks(x, y, psi, clearance, leg):
     """The kind reported is the first failing check, computed here from kin.solve, sigma_min43
     and arm_distances (what analyze_trajectory uses per sample)."""
-    import dataclasses
-
-    from rtcontrol.core import trajectory_check as tc
-    from rtcontrol.core.kinematics import Kinematics, Unreachable
-    from rtcontrol.core.smallmath import sigma_min43
-
     robot = dataclasses.replace(ROBOT, limits=dataclasses.replace(
         ROBOT.limits, arm_clearance=clearance, min_leg_singularity=leg))
     kin = Kinematics(robot)
@@ -197,7 +188,8 @@ def test_pose_violation_agrees_with_the_trajectory_checks(x, y, psi, clearance, 
     margins = [
         (tc.POSE_LEG_SINGULARITY, lim.min_leg_singularity - sol.min_abs_sin),
         (tc.POSE_JACOBIAN_SIGMA, lim.min_jacobian_sigma - sigma_min43(sol.J1)),
-        (tc.POSE_ARM_COLLISION, lim.arm_clearance - min(d[0] for d in tc.arm_distances(kin, x, y, psi, sol.q))),
+        (tc.POSE_ARM_COLLISION,
+         lim.arm_clearance - min(d[0] for d in tc.arm_distances(kin, x, y, psi, sol.q))),
     ]
     expected = next(((k, m) for k, m in margins if m > 1e-12), (tc.POSE_OK, 0.0))
     if any(abs(m) <= 1e-12 for _, m in margins):
@@ -207,8 +199,6 @@ def test_pose_violation_agrees_with_the_trajectory_checks(x, y, psi, clearance, 
 
 
 def test_joint_velocity_is_checked_with_the_velocity():
-    from rtcontrol.core import trajectory_check as tc
-
     J1 = KIN.ik_jacobian(0.0, 0.0, 0.0)[1]
     qd = max(abs(r[0]) for r in J1)           # joint speed per m/s along x
     ok = [0.99 * ROBOT.limits.max_joint_velocity / qd, 0.0, 0.0]

@@ -16,7 +16,7 @@ from test_tick import APP, LINE_ARC, TS, _drives_after, _inputs, _same
 from rtcontrol.core.kinematics import Kinematics
 from rtcontrol.core.trajectory_check import POSE_ARM_COLLISION, POSE_WORKSPACE, pose_violation
 from rtcontrol.drivers.emulator.mechanism import Mechanism
-from rtcontrol.runtime.events import Command, EventCode, Reason, State
+from rtcontrol.runtime.events import Command, EventCode, Flag, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.jog import JOG_PHASE
 from rtcontrol.runtime.record import TickIO, io_to_record
@@ -30,7 +30,7 @@ RENEW = 25                        # cycles between renewals (50 ms), well inside
 ENABLED_AT = 3
 
 
-def simulate(n, script, app=APP, traj=None):
+def simulate(n, script, app=APP, traj=None, flags=None):
     """Tick + mechanism for n cycles. script: cycle -> Command or (Command.JOG, (vx, vy, w)).
     Returns (tick, records, replies by cycle, events as (cycle, code, value), true poses)."""
     tick = Tick(app.robot, app.controller)
@@ -50,7 +50,7 @@ def simulate(n, script, app=APP, traj=None):
             io.payload = traj
         elif cmd == Command.START:
             io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
-        _inputs(io, k, mech, states, cmd)
+        _inputs(io, k, mech, states, cmd, flags=(flags or {}).get(k, 0))
         tick.step(io)
         if cmd:
             replies[k] = tick.reply
@@ -254,3 +254,28 @@ def test_stop_and_pause_brake_a_jog_like_a_trajectory():
     # resumed without a new request: nothing to continue, the jog ends holding where it rests
     assert recs["state"][-1] == State.HOLDING
     np.testing.assert_array_equal(recs["x_hold"][-1], recs["x_ref"][p + 98])
+
+
+def test_safe_stops_during_a_jog():
+    """A shutdown (feedback valid) brakes the jog at the braking ramp, then disables; an EMCY
+    fault (feedback not trusted) quick-stops at once, as during a trajectory."""
+    v = (JOG.speed, 0.0, 0.0)
+    k = 40 + 5 * RENEW + 3
+    script = jog_script(v, 40, renewals=6)
+    script[k] = Command.SHUTDOWN
+    _, recs, replies, events, _ = simulate(k + 400, script)
+    assert replies[k] == (True, "stopping")
+    st = recs["state"]
+    stopping = np.flatnonzero(st == State.STOPPING)
+    assert stopping[0] == k - 1 and recs["reason"][k - 1] == Reason.SIGNAL
+    a = SAFETY.braking_deceleration
+    xd = recs["xd_ref"][k - 2:stopping[-1] + 2, 0]
+    assert np.allclose(np.diff(xd), -a * TS, rtol=1e-9, atol=1e-15) and xd[-1] == 0.0
+    assert st[stopping[-1] + 1] == State.DISABLING
+    assert st[-1] in (State.IDLE, State.SAFE_STOPPED) and recs["request"][-1] == DriveRequest.DISABLE
+
+    flags = {k: int(Flag.EMCY)}
+    _, recs, _, events, _ = simulate(k + 100, jog_script(v, 40, renewals=6), flags=flags)
+    assert recs["reason"][k - 1] == Reason.EMCY_FAULT and recs["state"][k - 1] == State.DISABLING
+    assert recs["quick"][k - 1] == 1 and not np.any(recs["state"][k - 1:] == State.STOPPING)
+    assert recs["state"][-1] == State.SAFE_STOPPED
