@@ -60,9 +60,9 @@ def test_deadman_stop_within_the_braking_distance(v, brake, window, accel):
     for _ in range(int(v / (accel * TS)) + 2):   # reach full speed, renewing every cycle
         jog.renew(state, lim, [v, 0.0, 0.0])
         jog.step(state, lim, _free)
-    assert state.v[0] == pytest.approx(v, rel=1e-12)
+    assert state.jog_v[0] == pytest.approx(v, rel=1e-12)
     jog.renew(state, lim, [v, 0.0, 0.0])          # the last renewal
-    x0 = state.x[0]
+    x0 = state.jog_x[0]
     xs = _run_until_rest(state, lim)
     travel = xs[-1][0][0] - x0
     bound = window * v * TS + v * v / (2 * brake)
@@ -110,13 +110,13 @@ def test_the_jog_stops_before_a_limit_ahead(limit, v, brake):
     check = _half_space(limit)
     xs = [jog.step(state, lim, check)[0][0] for _ in range(int(2 * limit / (v * TS)) + 2000)]
     assert max(xs) <= limit
-    assert state.v == [0.0, 0.0, 0.0] and state.limited == 1
+    assert state.jog_v == [0.0, 0.0, 0.0] and state.jog_limited == 1
     # at rest within one cycle's travel at full speed of the limit, not somewhere short of it
     assert limit - xs[-1] <= v * TS
     # pushing on does not move it; the opposite direction does, at once
     jog.renew(state, lim, [-v, 0.0, 0.0])
     jog.step(state, lim, check)
-    assert state.v[0] < 0.0 and state.limited == 0
+    assert state.jog_v[0] < 0.0 and state.jog_limited == 0
 
 
 def test_a_jog_may_leave_a_pose_beyond_a_limit_but_not_go_further():
@@ -125,12 +125,12 @@ def test_a_jog_may_leave_a_pose_beyond_a_limit_but_not_go_further():
     out = jog.start([0.01, 0.0, 0.0])                # already 10 mm beyond
     jog.renew(out, lim, [0.02, 0.0, 0.0])
     jog.step(out, lim, check)
-    assert out.v == [0.0, 0.0, 0.0] and out.x[0] == 0.01 and out.limited == 1
+    assert out.jog_v == [0.0, 0.0, 0.0] and out.jog_x[0] == 0.01 and out.jog_limited == 1
     back = jog.start([0.01, 0.0, 0.0])
     jog.renew(back, lim, [-0.02, 0.0, 0.0])
     for _ in range(10):
         jog.step(back, lim, check)
-    assert back.v[0] < 0.0 and back.x[0] < 0.01 and back.limited == 0
+    assert back.jog_v[0] < 0.0 and back.jog_x[0] < 0.01 and back.jog_limited == 0
 
 
 def test_stopping_brakes_at_once_and_ends_the_request():
@@ -139,10 +139,10 @@ def test_stopping_brakes_at_once_and_ends_the_request():
     for _ in range(200):
         jog.renew(state, lim, [0.0, 0.0, 0.1])
         jog.step(state, lim, _free)
-    w = state.v[2]
+    w = state.jog_v[2]
     assert w == pytest.approx(0.1)
     jog.step(state, lim, _free, stopping=True)
-    assert state.left == 0 and state.v[2] == pytest.approx(w - lim.angular_braking * TS)
+    assert state.jog_left == 0 and state.jog_v[2] == pytest.approx(w - lim.angular_braking * TS)
     xs = _run_until_rest(state, lim)
     assert len(xs) == math.ceil(w / (lim.angular_braking * TS) - 1e-9) - 1
 

@@ -152,7 +152,8 @@ def test_jog_through_the_daemon_and_the_client(tmp_path):
         d.wait_status(lambda st: st["state"] == "HOLDING")
         # without --for: until the end of standard input (here: at once) ...
         out = _ctl(d.socket_path, "jog", "x", "-0.005")
-        assert out.returncode == 0 and out.stdout.splitlines() == [
+        assert out.returncode == 0, out.stdout + out.stderr + str(d.status())
+        assert out.stdout.splitlines() == [
             out.stdout.splitlines()[0], "jog released: the deadman brakes it to rest"], out.stdout
         d.wait_status(lambda st: st["state"] == "HOLDING")
         # ... or until Ctrl-C (a real SIGINT to the client while it renews)

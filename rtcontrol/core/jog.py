@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 Check = Callable[[Sequence[float], Sequence[float]], tuple[int, float]]
 
@@ -33,15 +34,24 @@ class JogLimits:
     deadman_cycles: int        # cycles a request stays in force without renewal
 
 
+class JogStateLike(Protocol):
+    """What a jog carries from one cycle to the next (the tick keeps it in its TickState, so it
+    is in the log record; `JogState` is a stand-alone one)."""
+
+    jog_x: list[float]        # reference pose
+    jog_v: list[float]        # reference velocity
+    jog_target: list[float]   # velocity requested and in force (zero once the deadman lapsed)
+    jog_left: int             # cycles until the deadman lapses (0: lapsed, braking to rest)
+    jog_limited: int          # kind of the check holding the jog back now (0: none)
+
+
 @dataclass(slots=True)
 class JogState:
-    """What a jog carries from one cycle to the next (all of it is in the log record)."""
-
-    x: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])       # reference pose
-    v: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])       # reference velocity
-    target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # velocity requested
-    left: int = 0              # cycles until the deadman lapses (0: lapsed, braking to rest)
-    limited: int = 0           # kind of the check holding the jog back now (0: none)
+    jog_x: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    jog_v: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    jog_target: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    jog_left: int = 0
+    jog_limited: int = 0
 
 
 def request_error(lim: JogLimits, v: Sequence[float]) -> str:
@@ -56,15 +66,26 @@ def request_error(lim: JogLimits, v: Sequence[float]) -> str:
     return ""
 
 
-def start(x: Sequence[float]) -> JogState:
+def begin(state: JogStateLike, x: Sequence[float]) -> None:
     """A jog at rest at pose x (the held pose), no request in force."""
-    return JogState(x=[float(c) for c in x])
+    state.jog_x = [float(c) for c in x]
+    state.jog_v = [0.0, 0.0, 0.0]
+    state.jog_target = [0.0, 0.0, 0.0]
+    state.jog_left = 0
+    state.jog_limited = 0
 
 
-def renew(state: JogState, lim: JogLimits, v: Sequence[float]) -> None:
+def start(x: Sequence[float]) -> JogState:
+    """A stand-alone JogState at rest at x."""
+    state = JogState()
+    begin(state, x)
+    return state
+
+
+def renew(state: JogStateLike, lim: JogLimits, v: Sequence[float]) -> None:
     """A (new or repeated) request: this velocity for the next deadman window."""
-    state.target = [float(c) for c in v]
-    state.left = lim.deadman_cycles
+    state.jog_target = [float(c) for c in v]
+    state.jog_left = lim.deadman_cycles
 
 
 def stop_distance(v: float, a: float, Ts: float) -> float:
@@ -112,7 +133,7 @@ def rest_point(lim: JogLimits, x: Sequence[float], v: Sequence[float]) -> list[f
     return [x[0] + ux * d, x[1] + uy * d, x[2] + math.copysign(dw, v[2])]
 
 
-def step(state: JogState, lim: JogLimits, check: Check, stopping: bool = False
+def step(state: JogStateLike, lim: JogLimits, check: Check, stopping: bool = False
          ) -> tuple[list[float], list[float], list[float]]:
     """Advance one cycle; returns the reference (x, xd, xdd) of this cycle.
 
@@ -120,22 +141,23 @@ def step(state: JogState, lim: JogLimits, check: Check, stopping: bool = False
     the jog accelerations; rest is approached at the braking decelerations. A step is taken only
     if its pose (with its velocity) and its rest point pass `check`, or, when the current pose
     fails already, if they fail the same check by no more (so a jog can leave a marginal pose); otherwise
-    the reference brakes and `state.limited` names the check."""
+    the reference brakes and `state.jog_limited` names the check."""
     Ts = lim.Ts
     if stopping:
-        state.left = 0      # a stopped or paused jog goes on only when requested again
-    active = state.left > 0
+        state.jog_left = 0      # a stopped or paused jog goes on only when requested again
+    active = state.jog_left > 0
+    target = state.jog_target
     if active:
-        state.left -= 1
-    elif state.target[0] != 0.0 or state.target[1] != 0.0 or state.target[2] != 0.0:
-        state.target = [0.0, 0.0, 0.0]     # lapsed (or stopped): nothing requested any more
-    x, v = state.x, state.v
-    zero = not active or (state.target[0] == 0.0 and state.target[1] == 0.0 and state.target[2] == 0.0)
+        state.jog_left -= 1
+    elif target[0] != 0.0 or target[1] != 0.0 or target[2] != 0.0:
+        state.jog_target = target = [0.0, 0.0, 0.0]   # lapsed (or stopped): nothing requested
+    x, v = state.jog_x, state.jog_v
+    zero = target[0] == 0.0 and target[1] == 0.0 and target[2] == 0.0
     if zero:
         v_new = _brake(v, lim.braking * Ts, lim.angular_braking * Ts)
         limited = 0
     else:
-        v_new = _toward(v, state.target, lim.acceleration * Ts, lim.angular_acceleration * Ts)
+        v_new = _toward(v, target, lim.acceleration * Ts, lim.angular_acceleration * Ts)
         x_new = [x[j] + 0.5 * (v[j] + v_new[j]) * Ts for j in range(3)]
         kind, excess = check(x_new, v_new)
         if kind == 0:
@@ -149,19 +171,20 @@ def step(state: JogState, lim: JogLimits, check: Check, stopping: bool = False
             v_new = _brake(v, lim.braking * Ts, lim.angular_braking * Ts)
     x_new = [x[j] + 0.5 * (v[j] + v_new[j]) * Ts for j in range(3)]
     a = [(v_new[j] - v[j]) / Ts for j in range(3)]
-    state.x = x_new
-    state.v = v_new
-    state.limited = limited
+    state.jog_x = x_new
+    state.jog_v = v_new
+    state.jog_limited = limited
     return list(x_new), list(v_new), a
 
 
-def at_rest(state: JogState) -> bool:
+def at_rest(state: JogStateLike) -> bool:
     """The deadman lapsed (or a stop) and the reference has come to rest: the jog is over."""
-    return state.left == 0 and state.v[0] == 0.0 and state.v[1] == 0.0 and state.v[2] == 0.0
+    v = state.jog_v
+    return state.jog_left == 0 and v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0
 
 
-def ahead(state: JogState, lead: float) -> tuple[list[float], list[float], list[float]]:
+def ahead(state: JogStateLike, lead: float) -> tuple[list[float], list[float], list[float]]:
     """The reference `lead` seconds ahead at the current velocity (for delay compensation and
     prediction horizons)."""
-    x, v = state.x, state.v
+    x, v = state.jog_x, state.jog_v
     return [x[j] + v[j] * lead for j in range(3)], list(v), [0.0, 0.0, 0.0]

@@ -44,13 +44,14 @@ def jog_limits(cfg: ControllerConfig, max_platform_speed: float, max_platform_ra
 
 
 class TickJog:
-    """The jog state of one tick and its per-cycle step."""
+    """The jog of one tick: its per-cycle step over the jog fields of `state` (the tick's carried
+    state, written to and restored from the record with the rest of it)."""
 
-    def __init__(self, kin: Kinematics, cfg: ControllerConfig,
+    def __init__(self, kin: Kinematics, cfg: ControllerConfig, state: core_jog.JogStateLike,
                  event: Callable[[int, int, int, int], None]) -> None:
         lim = kin.params.limits
         self.limits = jog_limits(cfg, lim.max_platform_speed, lim.max_platform_rate)
-        self.state = core_jog.JogState()
+        self.state = state
         self._event = event
         self.repeat = False    # the last request repeated the one in force (no event for it)
         self.started = False   # the last request started a jog (the tick enters MOVING)
@@ -61,7 +62,7 @@ class TickJog:
         self.check = check
 
     def clear(self) -> None:
-        self.state = core_jog.JogState()
+        core_jog.begin(self.state, (0.0, 0.0, 0.0))
 
     def request(self, v: Sequence[float], hold: Sequence[float] | None) -> tuple[bool, str]:
         """A JOG command: `hold` is the held pose when no jog is in progress (None in a jog)."""
@@ -72,32 +73,32 @@ class TickJog:
             return False, why
         v = [float(c) for c in v]
         stop = v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0
+        st = self.state
         if hold is not None:
             if stop:
                 return True, "no jog in progress, holding"
-            self.state = core_jog.start(hold)
+            core_jog.begin(st, hold)
             self.started = True
             self._event(Level.INFO, EventCode.JOG_STARTED, 0, 0)
-        st = self.state
         if stop:
-            st.target = [0.0, 0.0, 0.0]
-            st.left = 0
+            st.jog_target = [0.0, 0.0, 0.0]
+            st.jog_left = 0
             return True, "jog stopping"
-        self.repeat = hold is None and st.left > 0 and st.target == v
+        self.repeat = hold is None and st.jog_left > 0 and st.jog_target == v
         core_jog.renew(st, self.limits, v)
         return True, (f"jogging at ({v[0]:+.4g} m/s, {v[1]:+.4g} m/s, {v[2]:+.4g} rad/s), deadman "
                       f"{self.limits.deadman_cycles * self.limits.Ts:g} s")
 
     def step(self, stopping: bool) -> tuple[list[float], list[float], list[float]]:
         st = self.state
-        t = st.target
-        lapses = st.left == 0 and not stopping and (t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0)
-        limited_before = st.limited
+        t = st.jog_target
+        lapses = st.jog_left == 0 and not stopping and (t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0)
+        limited_before = st.jog_limited
         ref = core_jog.step(st, self.limits, self.check, stopping)
         if lapses:
             self._event(Level.INFO, EventCode.JOG_DEADMAN, 0, 0)
-        if st.limited and st.limited != limited_before:
-            self._event(Level.WARNING, EventCode.JOG_LIMITED, 0, st.limited)
+        if st.jog_limited and st.jog_limited != limited_before:
+            self._event(Level.WARNING, EventCode.JOG_LIMITED, 0, st.jog_limited)
         return ref
 
     def over(self) -> bool:
@@ -109,14 +110,20 @@ class TickJog:
     def ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
         return core_jog.ahead(self.state, lead)
 
-    def write(self, io: Any) -> None:
-        st = self.state
-        io.jog_x[:] = st.x
-        io.jog_v[:] = st.v
-        io.jog_target[:] = st.target
-        io.jog_left = st.left
-        io.jog_limited = st.limited
 
-    def restore(self, io: Any) -> None:
-        self.state = core_jog.JogState(x=list(io.jog_x), v=list(io.jog_v), target=list(io.jog_target),
-                                       left=int(io.jog_left), limited=int(io.jog_limited))
+def write_state(state: core_jog.JogStateLike, io: Any) -> None:
+    """The jog's fields into this cycle's record."""
+    io.jog_x[:] = state.jog_x
+    io.jog_v[:] = state.jog_v
+    io.jog_target[:] = state.jog_target
+    io.jog_left = state.jog_left
+    io.jog_limited = state.jog_limited
+
+
+def load_state(state: core_jog.JogStateLike, io: Any) -> None:
+    """The jog's fields from a logged cycle's record (restore)."""
+    state.jog_x = list(io.jog_x)
+    state.jog_v = list(io.jog_v)
+    state.jog_target = list(io.jog_target)
+    state.jog_left = int(io.jog_left)
+    state.jog_limited = int(io.jog_limited)

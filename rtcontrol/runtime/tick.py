@@ -32,13 +32,14 @@ from rtcontrol.core.control import ComputedTorqueController, ProportionalControl
 from rtcontrol.core.distribution import distribute
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.jog import JogState
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
 from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
-from rtcontrol.runtime.jog import JOG_PHASE, TickJog
+from rtcontrol.runtime.jog import JOG_PHASE, TickJog, load_state, write_state
 
 
 class Stage(IntEnum):
@@ -285,7 +286,8 @@ class Tick:
         self.rate_slope = 1.0
         self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
         self.reply: tuple[bool, str] = (True, "")
-        self.jog = TickJog(self.kin, cfg, self._event)
+        self.jog_state = JogState()
+        self.jog = TickJog(self.kin, cfg, self.jog_state, self._event)
         # the stages of one cycle, in order (step); stage_clock() after each, when set
         self.pipeline: tuple[tuple[Stage, Callable[[Any, _Cycle], None]], ...] = (
             (Stage.FEEDBACK, self._feedback), (Stage.ESTIMATE, self._estimate),
@@ -361,7 +363,7 @@ class Tick:
         self.state_cycles = int(io.state_cycles)
         self.sat_cycles = int(io.sat_cycles)
         self.shutdown = bool(io.shutdown)
-        self.jog.restore(io)
+        load_state(self.jog_state, io)
         if self.traj_phase == 1 and self.loaded is not None:
             self.move = ref_table(self.plan_move(self.x_hold, self.loaded.start))
             self._set_rate_slope(self.move)
@@ -882,7 +884,7 @@ class Tick:
             self.x_obs = self.x
         io.x_obs[:] = self.x_obs
         io.wrench_prev[:] = self.wrench_prev
-        self.jog.write(io)
+        write_state(self.jog_state, io)
         self.tau_prev = tau
 
     def _verdict(self, r: int) -> None:
