@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import math
 import re
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from hypothesis import given
@@ -13,6 +15,7 @@ from hypothesis import strategies as st
 from test_integration import ROOT
 
 from rtcontrol.exitcodes import ExitCode
+from rtcontrol.runtime.control_socket import ControlServer
 from rtcontrol.runtime.manual import JOG_AXES, parse_jog
 
 
@@ -66,3 +69,113 @@ def test_client_refusals_are_one_line(args, code, line):
 
 def test_speed_zero_is_finite():
     assert math.isfinite(parse_jog("x 0")[1])
+
+
+# -- the client's renewals, against the real control socket server with a recording handler ---
+class JogHandler:
+    """Answers `jog` like the daemon (the daemon's side is tested in test_jog_system), recording
+    every request; refuses from request `refuse_from` on, like a daemon that safe-stopped."""
+
+    def __init__(self, refuse_from: int | None = None) -> None:
+        self.requests: list[str] = []
+        self.refuse_from = refuse_from
+
+    def __call__(self, command: str, argument: str) -> str:
+        self.requests.append(f"{command} {argument}")
+        if self.refuse_from is not None and len(self.requests) >= self.refuse_from:
+            return "error jog needs HOLDING (or a jog in progress), state is SAFE_STOPPED"
+        if argument == "stop":
+            return "ok no jog in progress, holding"
+        return "ok jogging x at +0.01 m/s (jogging at (+0.01 m/s, +0 m/s, +0 rad/s), deadman 0.2 s)"
+
+    def wait_for(self, n: int, timeout: float = 60.0) -> None:
+        end = time.monotonic() + timeout
+        while len(self.requests) < n:
+            assert time.monotonic() < end, self.requests
+            time.sleep(0.01)
+
+
+@pytest.fixture
+def jog_server(tmp_path):
+    def make(refuse_from=None):
+        handler = JogHandler(refuse_from)
+        srv = ControlServer(tmp_path / "ctl.sock", handler)
+        srv.start()
+        servers.append(srv)
+        return srv, handler
+    servers: list[ControlServer] = []
+    yield make
+    for srv in servers:
+        srv.close()
+
+
+def _client(sock, *args, stdin=subprocess.DEVNULL):
+    return subprocess.Popen([sys.executable, "-m", "rtcontrol", "ctl", "--socket", str(sock), *args],
+                            stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+
+RELEASED = "jog released: the deadman brakes it to rest"
+FIRST = "jogging x at +0.01 m/s (jogging at (+0.01 m/s, +0 m/s, +0 rad/s), deadman 0.2 s)"
+
+
+def test_client_renews_until_for_ends(jog_server):
+    srv, handler = jog_server()
+    p = _client(srv.path, "jog", "x", "0.01", "--for", "0.5")
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, out + err
+    assert out.splitlines() == [FIRST, RELEASED]
+    assert len(handler.requests) >= 2 and set(handler.requests) == {"jog x 0.01"}
+
+
+def test_client_renews_until_stdin_ends(jog_server):
+    srv, handler = jog_server()
+    p = _client(srv.path, "jog", "x", "0.01", stdin=subprocess.PIPE)
+    handler.wait_for(4)                     # it keeps renewing while its input stays open ...
+    assert p.poll() is None
+    p.stdin.close()                         # ... and lets go at its end
+    p.stdin = None
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0 and out.splitlines() == [FIRST, RELEASED], out + err
+    assert set(handler.requests) == {"jog x 0.01"}
+
+
+def test_client_lets_go_on_ctrl_c(jog_server):
+    srv, handler = jog_server()
+    p = _client(srv.path, "jog", "x", "0.01", stdin=subprocess.PIPE)
+    handler.wait_for(3)
+    p.send_signal(signal.SIGINT)                      # its input stays open: only the signal ends it
+    out, err = p.stdout.read(), p.stderr.read()
+    p.wait(timeout=120)
+    p.stdin.close()
+    assert p.returncode == 0 and out.splitlines() == [FIRST, RELEASED], out + err
+    n = len(handler.requests)
+    time.sleep(0.3)                         # nothing more arrives once it has let go
+    assert len(handler.requests) == n
+
+
+def test_a_refused_renewal_ends_the_client_with_the_reason(jog_server):
+    srv, handler = jog_server(refuse_from=3)
+    p = _client(srv.path, "jog", "x", "0.01", stdin=subprocess.PIPE)   # input kept open
+    out, err = p.stdout.read(), p.stderr.read()      # (both end when the client exits)
+    p.wait(timeout=120)
+    p.stdin.close()
+    assert p.returncode == ExitCode.REFUSED and out.splitlines() == [FIRST]
+    assert err.splitlines() == [
+        "rtcontrol ctl: jog: jog needs HOLDING (or a jog in progress), state is SAFE_STOPPED"]
+    assert len(handler.requests) == 3
+
+
+def test_a_refused_first_request_is_one_line(jog_server):
+    srv, handler = jog_server(refuse_from=1)
+    p = _client(srv.path, "jog", "x", "0.01", "--for", "5")
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == ExitCode.REFUSED and not out and len(err.splitlines()) == 1
+    assert handler.requests == ["jog x 0.01"]
+
+
+def test_jog_stop_is_sent_once(jog_server):
+    srv, handler = jog_server()
+    p = _client(srv.path, "jog", "stop", stdin=subprocess.PIPE)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0 and out.strip() == "no jog in progress, holding", out + err
+    assert handler.requests == ["jog stop"]
