@@ -223,7 +223,7 @@ class Daemon:
         out["stopping"] = self._stopping
         tick: Any = getattr(self.system, "tick", None) if self.system is not None else None
         why = str(getattr(tick, "startup_reason", "") or "") if tick is not None else ""
-        if why and not tick.initialised:
+        if why and not tick.s.initialised:
             out["startup"] = why   # why no start-up pose (e.g. the geometry is off: calibrate)
         bus_info = getattr(self.system, "bus_info", None) if self.system is not None else None
         if bus_info is not None:

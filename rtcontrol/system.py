@@ -318,10 +318,10 @@ class System:
         from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
 
         tick, loop = self.tick, self.loop
-        if tick is None or loop is None or tick.loaded is None:
+        if tick is None or loop is None or tick.s.loaded is None:
             return None
         hold = list(loop.io.x_hold)
-        start = [float(v) for v in tick.loaded.start]
+        start = [float(v) for v in tick.s.loaded.start]
         s = self.controller_config.safety
         if not all(math.isfinite(v) for v in hold):
             return None

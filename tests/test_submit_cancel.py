@@ -77,7 +77,7 @@ def test_commands_that_timed_out_while_the_loop_was_held_never_run(tmp_path):
         gate.open.set()
         _cycles(system, 200)                    # ENABLING would have taken far fewer cycles
         assert loop.io.state == State.IDLE
-        assert system.tick.loaded is None
+        assert system.tick.s.loaded is None
         for ok, message in replies:             # and the caller was told so
             assert not ok and "cancelled" in message, message
 

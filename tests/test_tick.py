@@ -57,8 +57,8 @@ def simulate(n, script, traj=None, fault=None):
         io.payload = None   # a LOAD's trajectory, a START's move: only in their own cycle
         if cmd == Command.LOAD:
             io.payload = traj
-        elif cmd == Command.START and tick.loaded is not None:
-            io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
+        elif cmd == Command.START and tick.s.loaded is not None:
+            io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
         fresh, flags, late = (1, 1, 1, 1), 0, 0
         if fault is not None:
             fresh, flags, *rest = fault(k)
@@ -92,7 +92,7 @@ def _replay(recs, traj, start=0):
     tick.rerun_trajectory = traj
     if start:
         if recs[start - 1]["traj_phase"]:
-            tick.loaded = traj   # what replay's rebuild from the log's trajectory text does
+            tick.s.loaded = traj   # what replay's rebuild from the log's trajectory text does
         tick.restore(recs[start - 1])
     out = []
     for rec in recs[start:]:
@@ -223,7 +223,7 @@ def test_enable_right_after_reset_is_refused_and_supervision_stays_on():
     io = _drive(tick, mech, on, 4, flags=int(Flag.EMCY))
     assert io.reason == Reason.EMCY_FAULT
     k = 5
-    while tick.state != State.SAFE_STOPPED:
+    while tick.s.state != State.SAFE_STOPPED:
         _drive(tick, mech, off, k)
         k += 1
     io = _drive(tick, mech, off, k, Command.RESET)
@@ -231,7 +231,7 @@ def test_enable_right_after_reset_is_refused_and_supervision_stays_on():
     _drive(tick, mech, off, k + 1, Command.ENABLE)
     assert not tick.reply[0] and "reset" in tick.reply[1]
     k += 2
-    while tick._resetting:
+    while tick.s.resetting:
         _drive(tick, mech, off, k)
         k += 1
     _drive(tick, mech, off, k, Command.ENABLE)
@@ -254,9 +254,9 @@ def test_load_refused_while_paused_and_first_reason_kept():
     # a valid-feedback fault brakes; a later one does not replace the reason
     tick._safe_stop(Reason.FOLLOWING_ERROR)
     tick._safe_stop(Reason.SIGNAL)
-    assert tick.reason == Reason.FOLLOWING_ERROR and tick.state == State.STOPPING and not tick.quick
+    assert tick.s.reason == Reason.FOLLOWING_ERROR and tick.s.state == State.STOPPING and not tick.s.quick
     tick._safe_stop(Reason.FEEDBACK_LOST)          # but an untrusted feedback escalates
-    assert tick.reason == Reason.FOLLOWING_ERROR and tick.quick and tick.state == State.DISABLING
+    assert tick.s.reason == Reason.FOLLOWING_ERROR and tick.s.quick and tick.s.state == State.DISABLING
 
 
 def test_disable_during_enabling_never_enables():
@@ -291,7 +291,7 @@ def test_restore_from_every_record_with_misses_faults_and_reset():
         tick = Tick(APP.robot, APP.controller)
         tick.rerun_trajectory = traj
         if (recs["command"][:k] == Command.LOAD).any():
-            tick.loaded = traj
+            tick.s.loaded = traj
         tick.restore(recs[k - 1])
         io = tick.rerun_step(recs[k])
         _same(recs[k:k + 1], np.array([io_to_record(io)]))

@@ -57,8 +57,8 @@ def simulate(n, script=None, *, traj=None, fresh=None, jump=None, tick=None, par
         cmd = script.get(k, 0)
         if cmd == Command.LOAD:
             io.payload = traj
-        elif cmd == Command.START and tick.loaded is not None:
-            io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
+        elif cmd == Command.START and tick.s.loaded is not None:
+            io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
         off = jump(k) if jump else (0, 0, 0, 0)
         io.cycle = k
         io.t_ns = k * round(TS * 1e9)
@@ -226,7 +226,7 @@ def _controller_output(value):
         def update(*args):
             w = real(*args)
             calls["n"] += 1
-            if tick.state_cycles and tick.t_prev_ns == at * round(TS * 1e9):
+            if tick.s.state_cycles and tick.s.t_prev_ns == at * round(TS * 1e9):
                 w = [value, 0.0, 0.0]
             return w
         tick.controller.update = update
@@ -237,7 +237,7 @@ def _controller_output(value):
 def test_non_finite_torque_is_never_sent_nor_kept(value):
     tick, recs, events = _hold_then(BAD_AT, _controller_output(value))
     assert np.isfinite(recs["tau_cmd"]).all()
-    assert all(math.isfinite(t) for t in tick.tau_prev)
+    assert all(math.isfinite(t) for t in tick.s.tau_prev)
     j = BAD_AT - 1
     assert recs["state"][j - 1] == State.HOLDING
     assert np.all(recs["tau_cmd"][j:] == 0.0)
@@ -256,7 +256,7 @@ def test_non_finite_torque_maps_to_zero_per_mille():
 def test_exactly_singular_jacobian_in_the_distribution_is_an_orderly_quick_stop(monkeypatch):
     """The real distribution fed an exactly rank-2 J1 (its first two rows equal, third and fourth
     zero) raises; the tick must turn that into a quick stop with a reason, not an exception."""
-    import rtcontrol.runtime.tick as tick_mod
+    import rtcontrol.core.control as control_mod
     from rtcontrol.core.distribution import distribute
 
     J_sing = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]]
@@ -266,7 +266,7 @@ def test_exactly_singular_jacobian_in_the_distribution_is_an_orderly_quick_stop(
 
     def dist(J1, *args):
         return distribute(J_sing if state["on"] else J1, *args)
-    monkeypatch.setattr(tick_mod, "distribute", dist)
+    monkeypatch.setattr(control_mod, "distribute", dist)
 
     def fresh(k):
         state["on"] = k >= BAD_AT
@@ -279,7 +279,7 @@ def test_exactly_singular_jacobian_in_the_distribution_is_an_orderly_quick_stop(
     assert recs["reason"][j] == Reason["STAGE_ERROR"]
     stage_events = _codes(events, EventCode["STAGE_ERROR"])
     assert stage_events[0][0] == BAD_AT and len(stage_events) == 1     # logged once, not per cycle
-    assert "control" in tick.last_error
+    assert "control" in tick.s.last_error
 
 
 @pytest.mark.parametrize("where", ["estimator", "reference"])
@@ -289,7 +289,7 @@ def test_exception_in_any_stage_is_an_orderly_quick_stop(where):
         real = tick.estimator.step
 
         def step(*args):
-            if tick.t_prev_ns == BAD_AT * round(TS * 1e9):
+            if tick.s.t_prev_ns == BAD_AT * round(TS * 1e9):
                 raise RuntimeError("injected")
             return real(*args)
         tick.estimator.step = step
@@ -367,7 +367,7 @@ def test_observer_state_survives_a_restore():
     start = 100
     tick = Tick(APP.robot, cfg)
     tick.rerun_trajectory = traj
-    tick.loaded = traj
+    tick.s.loaded = traj
     tick.restore(recs[start - 1])
     for rec in recs[start:]:
         out = io_to_record(tick.rerun_step(rec))

@@ -1,8 +1,12 @@
 """Operational-space controllers: wrench (F_x, F_y, M_psi) from the estimate and the reference.
 
-All controllers share one call, `update(x, xd, ref_x, ref_xd, ref_xdd) -> wrench (3,)`, with poses
-and velocities in SI. The torque computed at cycle k is applied by the drives at SYNC k+1, so the
-controllers that compensate the delay predict the state one period ahead.
+The tick calls every controller (P, PD + FF here, predictive in core.predictive) through one
+protocol, `Controller.torques(x, xd, J1, n_null, tau_prev, ref, preload, limit) -> ControlOutput`
+(joint torques (4,) and the wrench, preload, scale and saturation the log keeps), plus `reset()`.
+The wrench laws here share `update(x, xd, ref_x, ref_xd, ref_xdd) -> wrench (3,)` and get their
+torques from the distribution; poses and velocities in SI. The torque computed at cycle k is
+applied by the drives at SYNC k+1, so the controllers that compensate the delay predict the state
+one period ahead.
 """
 
 from __future__ import annotations
@@ -10,8 +14,66 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
+
+from rtcontrol.core.distribution import distribute
 
 Vec3 = Sequence[float]
+Ref3 = tuple[list[float], list[float], list[float]]
+
+
+class ControlOutput:
+    """One cycle's output of a controller: joint torques and what the log keeps of them."""
+
+    __slots__ = ("tau", "wrench", "preload", "scale", "saturated")
+
+    def __init__(self, tau: list[float], wrench: list[float], preload: float, scale: float,
+                 saturated: bool) -> None:
+        self.tau = tau              # (4,) N m for the next SYNC
+        self.wrench = wrench        # (3,) the wrench these torques apply
+        self.preload = preload      # null-space preload lambda, N m
+        self.scale = scale          # wrench scale applied to fit the limits (1 = none)
+        self.saturated = saturated
+
+
+class Reference(Protocol):
+    """The reference as a controller sees it: this cycle's sample and what lies ahead (at the
+    current time scaling)."""
+
+    x: list[float]
+    xd: list[float]
+    xdd: list[float]
+
+    def ahead(self, lead: float) -> Ref3:
+        """(x, xd, xdd) `lead` seconds ahead."""
+        ...
+
+    def window(self, n: int) -> tuple[Any, Any, Any]:
+        """(n, 3) arrays of x, xd, xdd at t + Ts, ..., t + n Ts."""
+        ...
+
+
+class Controller(Protocol):
+    """One cycle of control, whatever the law: torques from the estimate and the reference.
+    J1 and n_null are the linearisation at the estimate (n_null: unit null vector of J1^T);
+    `preload` is the preload target and `limit` the drives' torque limit (N m)."""
+
+    def torques(self, x: Vec3, xd: Vec3, J1: list[list[float]], n_null: list[float] | None,
+                tau_prev: Sequence[float], ref: Reference, preload: float, limit: float) -> ControlOutput:
+        ...
+
+    def reset(self) -> None:
+        """Forget anything kept from earlier cycles (a restore continues from a logged cycle)."""
+        ...
+
+
+def distributed(wrench: list[float], J1: list[list[float]], n_null: list[float] | None, preload: float,
+                limit: float) -> ControlOutput:
+    """A wrench law's torques: the distribution of its wrench (scaled down when it does not fit)."""
+    d = distribute(J1, wrench, preload, limit, n_null)
+    if d.scale != 1.0:
+        wrench = [w * d.scale for w in wrench]
+    return ControlOutput(d.tau, wrench, d.preload, d.scale, d.saturated)
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,6 +98,13 @@ class ProportionalController:
     def update(self, x: Vec3, xd: Vec3, ref_x: Vec3, ref_xd: Vec3, ref_xdd: Vec3) -> list[float]:
         kp, kd = self.kp, self.kd
         return [kp[j] * (ref_x[j] - x[j]) + kd[j] * (ref_xd[j] - xd[j]) for j in range(3)]
+
+    def torques(self, x: Vec3, xd: Vec3, J1: list[list[float]], n_null: list[float] | None,
+                tau_prev: Sequence[float], ref: Reference, preload: float, limit: float) -> ControlOutput:
+        return distributed(self.update(x, xd, ref.x, ref.xd, ref.xdd), J1, n_null, preload, limit)
+
+    def reset(self) -> None:
+        pass
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,3 +156,12 @@ class ComputedTorqueController:
         kp, kd = self.kp, self.kd
         a = [ref_xdd[j] + kd * (ref_xd[j] - xd[j]) + kp * (ref_x[j] - x[j]) for j in range(3)]
         return self.inverse_dynamics(x, xd, a, ref_xd if self.friction else None)
+
+    def torques(self, x: Vec3, xd: Vec3, J1: list[list[float]], n_null: list[float] | None,
+                tau_prev: Sequence[float], ref: Reference, preload: float, limit: float) -> ControlOutput:
+        # with delay compensation: against the reference at the instant the torque acts
+        rx, rxd, rxdd = ref.ahead(self.Ts) if self.delay else (ref.x, ref.xd, ref.xdd)
+        return distributed(self.update(x, xd, rx, rxd, rxdd), J1, n_null, preload, limit)
+
+    def reset(self) -> None:
+        pass

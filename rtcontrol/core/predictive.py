@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 
+from rtcontrol.core.control import ControlOutput, Reference
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
@@ -352,6 +353,16 @@ class PredictiveController:
         self.plan = U.reshape(len(self.blocks), 4)
         self._last = (U, G, np.array(ep), np.array(ev), wi)
         return tau
+
+    def torques(self, x: Sequence[float], xd: Sequence[float], J1: list[list[float]],
+                n_null: list[float] | None, tau_prev: Sequence[float], ref: Reference, preload: float,
+                limit: float) -> ControlOutput:
+        """The core.control.Controller protocol: `update` over the reference window ahead (the
+        distribution is part of the problem; its own torque limit is at most `limit`)."""
+        RX, RXd, RXdd = ref.window(self.horizon)
+        tau = [float(v) for v in self.update(x, xd, tau_prev, RX, RXd, RXdd, preload)]
+        return ControlOutput(tau, [float(v) for v in self.wrench], float(self.preload), 1.0,
+                             bool(self.saturated))
 
 
 def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,

@@ -247,7 +247,7 @@ class Loop:
             "state": State(int(io.state)).name, "reason": Reason(int(io.reason)).name,
             "cycle": self.cycles, "overruns": self.overruns, "skipped": self.skipped,
             "x_est": list(io.x_est), "drive_state": [DriveState(int(s)).name for s in io.drive_state],
-            "loaded": self.tick.loaded is not None, "rt": self.rt_report.summary(),
+            "loaded": self.tick.s.loaded is not None, "rt": self.rt_report.summary(),
             "frames": {"foreign_frames": self.fb.foreign_frames, "error_frames": self.fb.error_frames,
                        "emcy_count": self.fb.emcy_count, "tx_errors": self.fb.tx_errors,
                        "late_frames": getattr(self.transport, "late_frames", None),
@@ -382,7 +382,7 @@ class Loop:
             self.lateness_hist.append(late)
             self.cycles = cyc
             if tick.finished:
-                self.exit_reason = Reason(tick.reason).name
+                self.exit_reason = Reason(tick.s.reason).name
                 break
             if self.stall_hook is not None:
                 hook, self.stall_hook = self.stall_hook, None

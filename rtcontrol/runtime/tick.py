@@ -4,11 +4,14 @@
 states, supervision flags, the operator command and its payload: a LOAD's trajectory, a START's
 checked move) and writes the outputs (estimate, reference, wrench, torques, drive request, state).
 A cycle is a pipeline of stages (`Tick.pipeline`: feedback, estimate, supervision, command,
-verdicts, reference, control, limits, output), each a method over the cycle's `_Cycle`, timed one
-by one when `stage_clock` is set. Operator commands follow a transition table (`_ACCEPTED`,
-`_TRANSITIONS`). All state carried from one cycle to the next is also in the
-record, so `restore(record)` puts a fresh Tick exactly where the logged one was: that is what makes
-a log replay bit for bit and lets each rotated log file start from a snapshot.
+verdicts, reference, control, limits, output), each a method over the cycle's `_Cycle` (what one
+stage hands to the next), timed one by one when `stage_clock` is set. Everything carried from one
+cycle to the next is the tick's `TickState` (`self.s`, generated from runtime.record.CARRIED), which
+the output stage writes into the record (`TickState.store`), so `restore(record)` puts a fresh
+Tick exactly where the logged one was (`TickState.load`): that is what makes a log replay bit for
+bit and lets each rotated log file start from a snapshot. The control stage calls the controller,
+whichever it is, through one protocol (core.control.Controller). Operator commands follow a
+transition table (`_ACCEPTED`, `_TRANSITIONS`).
 
 State machine (design.md 4):
     IDLE --enable--> ENABLING --all drives enabled--> HOLDING --start--> MOVING (--pause--> PAUSED)
@@ -27,8 +30,7 @@ from enum import IntEnum
 from typing import Any
 
 from rtcontrol.core import safety
-from rtcontrol.core.control import ComputedTorqueController, ProportionalController
-from rtcontrol.core.distribution import distribute
+from rtcontrol.core.control import ComputedTorqueController, Controller, ProportionalController
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
@@ -37,6 +39,7 @@ from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
+from rtcontrol.runtime.tickio import TickIO, TickState
 
 
 class Stage(IntEnum):
@@ -222,6 +225,25 @@ class _Cycle:
         self.control_on = False
 
 
+class _Preview:
+    """The reference as the controllers see it (core.control.Reference): this cycle's sample, set
+    by the control stage, and what lies ahead, from the tick's trajectory and time scaling."""
+
+    __slots__ = ("tick", "x", "xd", "xdd")
+
+    def __init__(self, tick: Tick) -> None:
+        self.tick = tick
+        self.x: list[float] = []
+        self.xd: list[float] = []
+        self.xdd: list[float] = []
+
+    def ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
+        return self.tick._sample_ahead(lead)
+
+    def window(self, n: int) -> tuple[Any, Any, Any]:
+        return self.tick._window(n)
+
+
 class Tick:
     """The controller of one robot: estimator, reference, control, distribution, safety."""
 
@@ -251,18 +273,16 @@ class Tick:
             max_saturation_cycles=max(1, round(s.max_saturation_s / self.Ts)),
             max_missed_feedback=s.max_missed_feedback)
         self.controller_name = cfg.controller
-        self.ref_lead = 0.0
-        self.predictive: Any = None
+        self.controller: Controller
         if cfg.controller == "p":
-            self.controller: Any = ProportionalController(cfg.p)
+            self.controller = ProportionalController(cfg.p)
         elif cfg.controller == "pd_ff":
             self.controller = ComputedTorqueController(cfg.pd_ff, self._inverse_dynamics, self.Ts)
-            self.ref_lead = self.Ts if cfg.pd_ff.delay_compensation else 0.0
         else:
             from rtcontrol.core.predictive import PredictiveController  # noqa: PLC0415
 
-            self.controller = None
-            self.predictive = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
+            self.controller = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
+        self.preview = _Preview(self)     # the reference as the controller sees it
         self.late_wake_ns = round(s.late_wake_s * 1e9)
         self.max_stall_cycles = max(self.safety.max_missed_feedback, round(s.max_stall_s / self.Ts))
         self.window_mask = (1 << s.miss_window_cycles) - 1
@@ -275,10 +295,8 @@ class Tick:
 
             minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
             self.observer = VelocityObserver(self.Ts, cfg.observer_hz, minv)
-        self.loaded: Any = None          # Trajectory waiting for START
-        self.active: Any = None          # trajectory being followed (phase 2)
-        self.move: Any = None            # planned move-to-start (phase 1)
-        self.rate_slope = 1.0
+        # everything carried from one cycle to the next (runtime.record.CARRIED, generated)
+        self.s = TickState()
         self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
         self.reply: tuple[bool, str] = (True, "")
         # the stages of one cycle, in order (step); stage_clock() after each, when set
@@ -289,114 +307,65 @@ class Tick:
             (Stage.CONTROL, self._control), (Stage.LIMITS, self._limits), (Stage.OUTPUT, self._output))
         self.stage_clock: Callable[[], int] | None = None
         self.stage_end_ns = [0] * len(self.pipeline)
-        self._reset_state()
 
     # -- state --------------------------------------------------------------------------------
-    def _reset_state(self) -> None:
-        self.initialised = False
-        self.t_prev_ns: int | None = None
-        self.q_prev = [0.0] * 4
-        self.qd_prev = [0.0] * 4
-        self.x = list(_NAN3)
-        self.xd = [0.0, 0.0, 0.0]
-        self.tau_prev = [0.0] * 4
-        self.x_obs = list(_NAN3)
-        self.wrench_last = [0.0, 0.0, 0.0]
-        self.wrench_prev = [0.0, 0.0, 0.0]
-        self.state = State.IDLE
-        self.reason = Reason.NONE
-        self.missed = 0
-        self.missed_on_time = 0
-        self.miss_window = [0, 0, 0, 0]
-        self.verdict = 0
-        self.last_error = ""
-        self.traj_t = 0.0
-        self.traj_rate = 0.0
-        self.traj_phase = 0
-        self.x_hold = list(_NAN3)
-        self.state_cycles = 0
-        self.sat_cycles = 0
-        self.shutdown = False
-        self.startup_retry = 0
-        self.startup_reason = ""
-        self.quick = False
-        self._resetting = 0
-
     def restore(self, rec: Any) -> None:
         """Continue from a logged cycle (a TickIO or a numpy record of RECORD_DTYPE)."""
-        from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
+        from rtcontrol.runtime.record import record_to_io  # noqa: PLC0415
 
         io = rec if isinstance(rec, TickIO) else record_to_io(rec)
-        self.t_prev_ns = int(io.t_ns)
-        self.q_prev = list(io.q_used)
-        self.qd_prev = list(io.q1M_dot)
-        self.x = list(io.x_est)
-        self.xd = list(io.xd_est)
-        self.initialised = bool(io.initialised) and all(math.isfinite(v) for v in self.x)
-        self._resetting = int(io.resetting)
-        self.startup_retry = int(io.startup_retry)
-        self.quick = bool(io.quick)
-        if self.initialised:
-            _restore_estimator(self.estimator, self.x, self.q_prev)
-        self.tau_prev = list(io.tau_cmd)
-        self.x_obs = list(io.x_obs)
-        self.wrench_last = list(io.wrench)
-        self.wrench_prev = list(io.wrench_prev)
-        self.state = State(int(io.state))
-        self.reason = Reason(int(io.reason))
-        self.missed = int(io.missed)
-        self.missed_on_time = int(io.missed_on_time)
-        self.miss_window = [int(v) & self.window_mask for v in io.miss_window]
-        self.verdict = int(io.verdict)
-        self.traj_t = float(io.traj_t)
-        self.traj_rate = float(io.traj_rate)
-        self.traj_phase = int(io.traj_phase)
-        self.x_hold = list(io.x_hold)
-        self.state_cycles = int(io.state_cycles)
-        self.sat_cycles = int(io.sat_cycles)
-        self.shutdown = bool(io.shutdown)
-        if self.traj_phase == 1 and self.loaded is not None:
-            self.move = ref_table(self.plan_move(self.x_hold, self.loaded.start))
-            self._set_rate_slope(self.move)
-        elif self.traj_phase == 2 and self.loaded is not None:
-            self.active = ref_table(self.loaded)
-            self._set_rate_slope(self.active)
+        s = self.s
+        s.load(io)
+        s.initialised = s.initialised and all(math.isfinite(v) for v in s.x)
+        s.miss_window = [v & self.window_mask for v in s.miss_window]
+        if s.initialised:
+            _restore_estimator(self.estimator, s.x, s.q_prev)
+        self.controller.reset()
+        if s.traj_phase == 1 and s.loaded is not None:
+            s.move = ref_table(self.plan_move(s.x_hold, s.loaded.start))
+            self._set_rate_slope(s.move)
+        elif s.traj_phase == 2 and s.loaded is not None:
+            s.active = ref_table(s.loaded)
+            self._set_rate_slope(s.active)
 
     @property
     def finished(self) -> bool:
         """True once a shutdown request has brought the robot to rest with the drives off."""
-        return self.shutdown and self.state in (State.IDLE, State.SAFE_STOPPED)
+        s = self.s
+        return s.shutdown and s.state in (State.IDLE, State.SAFE_STOPPED)
 
     # -- helpers ------------------------------------------------------------------------------
     def _event(self, level: int, code: int, node: int = 0, value: int = 0) -> None:
         self.events.append((level, code, node, value))
 
     def _enter(self, state: State) -> None:
-        if state != self.state:
-            self.state = state
-            self.state_cycles = 0
+        s = self.s
+        if state != s.state:
+            s.state = state
+            s.state_cycles = 0
             self._event(Level.INFO, EventCode.STATE_CHANGE, 0, int(state))
 
     def _safe_stop(self, reason: Reason) -> None:
         """Start a staged stop for `reason`. The first reason is kept; a later one can only make
         it a quick stop (feedback no longer trusted)."""
+        s = self.s
         quick = int(reason) in QUICK_STOP_REASONS
-        st = self.state
-        if self.reason != Reason.NONE:
-            if quick and not self.quick and st in (State.STOPPING, State.DISABLING, State.ENABLING):
-                self.quick = True
+        st = s.state
+        if s.reason != Reason.NONE:
+            if quick and not s.quick and st in (State.STOPPING, State.DISABLING, State.ENABLING):
+                s.quick = True
                 self._event(Level.ERROR, EventCode.SAFE_STOP, 0, int(reason))
                 self._enter(State.DISABLING)
             return
-        self.reason = reason
+        s.reason = reason
         self._event(Level.INFO if reason == Reason.SIGNAL else Level.ERROR, EventCode.SAFE_STOP, 0,
                     int(reason))
         if st in (State.IDLE, State.SAFE_STOPPED):
             self._enter(State.SAFE_STOPPED)
             return
         # drives only partly enabled: no controlled braking possible, quick stop them
-        self.quick = quick or st == State.ENABLING
-        if self.quick:
+        s.quick = quick or st == State.ENABLING
+        if s.quick:
             self._enter(State.DISABLING)
         elif st in (State.MOVING, State.PAUSED, State.HOLDING):
             self._enter(State.STOPPING)
@@ -423,7 +392,7 @@ class Tick:
             slope = min(slope, s.braking_deceleration / v)
         if w > 0.0:
             slope = min(slope, s.braking_angular_deceleration / w)
-        self.rate_slope = slope
+        self.s.rate_slope = slope
 
     def _inverse_dynamics(self, x: Any, xd: Any, xdd: Any, xd_friction: Any) -> list[float]:
         return self.dyn.inverse_friction_at(x, xd, xdd, xd_friction)[0]
@@ -438,9 +407,10 @@ class Tick:
     def _apply_command(self, cmd: Command, io: Any) -> tuple[bool, str]:
         """The operator's transition table: a command is refused outside the states `_ACCEPTED`
         lists for it; a plain mode change is `_TRANSITIONS`; the rest run their checks first."""
-        st = self.state
+        s = self.s
+        st = s.state
         if cmd == Command.SHUTDOWN:   # in every state
-            self.shutdown = True
+            s.shutdown = True
             self._safe_stop(Reason.SIGNAL)
             return True, "stopping"
         rule = _ACCEPTED.get(int(cmd))
@@ -462,78 +432,81 @@ class Tick:
         if cmd == Command.START:
             return self._start(io.payload)
         if cmd == Command.DISABLE:
-            self.quick = st == State.ENABLING   # not yet holding anything: straight off
+            s.quick = st == State.ENABLING   # not yet holding anything: straight off
             self._enter(State.DISABLING)
             return True, "disabling"
         return self._reset()   # RESET
 
     def _load(self, traj: Any) -> tuple[bool, str]:
-        self.loaded = traj
+        self.s.loaded = traj
         ref_table(traj)
         return True, f"trajectory loaded ({traj.duration:.3f} s)"
 
     def _enable(self, io: Any) -> tuple[bool, str]:
-        if self._resetting:
+        s = self.s
+        if s.resetting:
             return False, "fault reset in progress"
-        if not self.initialised or not self._dk_ok_now:
-            why = self.startup_reason if not self.initialised else ""
+        if not s.initialised or not self._dk_ok_now:
+            why = s.startup_reason if not s.initialised else ""
             return False, "no valid start-up pose from the encoders" + (f": {why}" if why else "")
         if not all(io.fresh):
             return False, "feedback from all four drives is required"
         if io.fault_flags:
             return False, f"supervision flags active (0x{int(io.fault_flags):02X})"
-        if any(s == DriveState.FAULT or s == DriveState.FAULT_REACTION_ACTIVE for s in io.drive_state):
+        if any(d == DriveState.FAULT or d == DriveState.FAULT_REACTION_ACTIVE for d in io.drive_state):
             return False, "a drive is in FAULT: reset first"
         if abs(self._residual_n) > self.safety.max_residual_counts:
             return False, (f"fourth-encoder residual {self._residual_n:.2f} counts exceeds "
                            f"{self.safety.max_residual_counts}: encoder fault, or the geometry in "
                            f"robot.toml does not fit the mechanism ({CALIBRATE_HINT})")
-        if safety.check_pose(self.safety, self.x):
+        if safety.check_pose(self.safety, s.x):
             return False, "estimated pose outside the workspace"
-        if self.verdict:
-            return False, f"a safety check fails: {REASON_TEXT[Reason(self.verdict)]}"
+        if s.verdict:
+            return False, f"a safety check fails: {REASON_TEXT[Reason(s.verdict)]}"
         self._enter(State.ENABLING)
         return True, "enabling"
 
     def _start(self, move: Any) -> tuple[bool, str]:
         """START with `move`, the checked move from the held pose to the trajectory's start (None
         when the robot holds the start already)."""
-        if self.loaded is None:
+        s = self.s
+        if s.loaded is None:
             return False, "no trajectory loaded"
-        start = [float(v) for v in self.loaded.start]
-        s = self.cfg.safety
-        if not _near(start, self.x_hold, s.start_tolerance, s.start_tolerance_psi):
+        start = [float(v) for v in s.loaded.start]
+        lim = self.cfg.safety
+        if not _near(start, s.x_hold, lim.start_tolerance, lim.start_tolerance_psi):
             if move is None:
-                d = math.hypot(start[0] - self.x_hold[0], start[1] - self.x_hold[1])
+                d = math.hypot(start[0] - s.x_hold[0], start[1] - s.x_hold[1])
                 return False, (f"the trajectory starts {d * 1e3:.1f} mm / "
-                               f"{abs(start[2] - self.x_hold[2]):.3f} rad from the held pose "
+                               f"{abs(start[2] - s.x_hold[2]):.3f} rad from the held pose "
                                "and no checked move to its start was given")
-            if not (_near(move.start, self.x_hold, s.start_tolerance, s.start_tolerance_psi)
+            if not (_near(move.start, s.x_hold, lim.start_tolerance, lim.start_tolerance_psi)
                     and _near(move.end, start, 1e-9, 1e-9)):
                 return False, "the move to the start does not join the held pose to the trajectory"
-            self.move = ref_table(move)
-            self._set_rate_slope(self.move)
-            self.traj_phase = 1
+            s.move = ref_table(move)
+            self._set_rate_slope(s.move)
+            s.traj_phase = 1
         else:
-            self.active = ref_table(self.loaded)
-            self._set_rate_slope(self.active)
-            self.traj_phase = 2
-        self.traj_t = 0.0
-        self.traj_rate = 1.0
+            s.active = ref_table(s.loaded)
+            self._set_rate_slope(s.active)
+            s.traj_phase = 2
+        s.traj_t = 0.0
+        s.traj_rate = 1.0
         self._enter(State.MOVING)
-        self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, self.traj_phase)
-        return True, "moving to the start pose" if self.traj_phase == 1 else "trajectory started"
+        self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, s.traj_phase)
+        return True, "moving to the start pose" if s.traj_phase == 1 else "trajectory started"
 
     def _reset(self) -> tuple[bool, str]:
-        if self.shutdown:
+        s = self.s
+        if s.shutdown:
             return False, "shutting down"
         self._enter(State.IDLE)
-        self.reason = Reason.NONE
-        self.quick = False
-        self.initialised = False  # fresh start-up pose after a fault
-        self.startup_retry = 0
-        self.state_cycles = 0
-        self._resetting = max(RESET_MIN_CYCLES, round(RESET_MAX_S / self.Ts))
+        s.reason = Reason.NONE
+        s.quick = False
+        s.initialised = False  # fresh start-up pose after a fault
+        s.startup_retry = 0
+        s.state_cycles = 0
+        s.resetting = max(RESET_MIN_CYCLES, round(RESET_MAX_S / self.Ts))
         return True, "fault reset"
 
     _residual_n = 0.0
@@ -569,20 +542,21 @@ class Tick:
         bridged like any miss but counts towards the stall limit, not the lost-frame limit. Per
         drive, the on-time misses of the last miss_window_cycles are bits of an integer: an
         intermittent loss (fresh one cycle in three) trips although no run of misses is long."""
+        s = self.s
         Ts = self.Ts
-        dt = (io.t_ns - self.t_prev_ns) * 1e-9 if self.t_prev_ns is not None else Ts
+        dt = (io.t_ns - s.t_prev_ns) * 1e-9 if s.t_prev_ns is not None else Ts
         if dt <= 0.0:
             dt = Ts
         c.dt = dt
-        self.t_prev_ns = io.t_ns
+        s.t_prev_ns = io.t_ns
         fresh = io.fresh
         all_fresh = bool(fresh[0] and fresh[1] and fresh[2] and fresh[3])
         c.all_fresh = all_fresh
         q = io.q1M
-        mw = self.miss_window
+        mw = s.miss_window
         if all_fresh:
-            self.missed = 0
-            self.missed_on_time = 0
+            s.missed = 0
+            s.missed_on_time = 0
             c.q_used = q
             if mw[0] or mw[1] or mw[2] or mw[3]:
                 m = self.window_mask
@@ -590,10 +564,10 @@ class Tick:
                     (mw[3] << 1) & m
         else:
             # (u16 in the record: saturate, a drive can stay silent for hours in SAFE_STOPPED)
-            self.missed = min(self.missed + 1, 65535)
+            s.missed = min(s.missed + 1, 65535)
             on_time = io.lateness_ns <= self.late_wake_ns
             if on_time:
-                self.missed_on_time = min(self.missed_on_time + 1, 65535)
+                s.missed_on_time = min(s.missed_on_time + 1, 65535)
             m = self.window_mask
             n_max = self.max_window_misses
             for i in range(4):
@@ -601,30 +575,31 @@ class Tick:
                 mw[i] = w
                 if w.bit_count() > n_max:
                     c.window_over = True
-            c.q_used = [q[i] if fresh[i] else self.q_prev[i] + self.qd_prev[i] * dt for i in range(4)]
-            if self.missed == 1 or self.missed % 100 == 0:
+            c.q_used = [q[i] if fresh[i] else s.q_prev[i] + s.qd_prev[i] * dt for i in range(4)]
+            if s.missed == 1 or s.missed % 100 == 0:
                 node = next(i for i in range(4) if not fresh[i]) + 1
-                self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, self.missed)
+                self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, s.missed)
 
     def _estimate(self, io: Any, c: _Cycle) -> None:
         """Pose and velocity from the drive angles; q1(x), J1(x), the residuals at the estimate."""
+        s = self.s
         Ts, dt, q_used = self.Ts, c.dt, c.q_used
         dk_ok = True
-        if not self.initialised:
-            if c.all_fresh and self.startup_retry <= 0:
+        if not s.initialised:
+            if c.all_fresh and s.startup_retry <= 0:
                 self._startup_pose(q_used)
-            elif self.startup_retry > 0:
-                self.startup_retry -= 1
+            elif s.startup_retry > 0:
+                s.startup_retry -= 1
             qdot = [0.0] * 4
         else:
             inv = 1.0 / dt
-            qp = self.q_prev
+            qp = s.q_prev
             qdot = [(q_used[i] - qp[i]) * inv for i in range(4)]
             # the estimator integrates its rate over one nominal period: after skipped periods
             # it must get the whole displacement, the velocity stays displacement / elapsed time
             per_sample = qdot if dt == Ts else [(q_used[i] - qp[i]) / Ts for i in range(4)]
             try:
-                self.x = self.estimator.step(q_used, per_sample)
+                s.x = self.estimator.step(q_used, per_sample)
                 xd_raw = self.estimator.xd
                 if dt != Ts:
                     xd_raw = [v * (Ts / dt) for v in xd_raw]
@@ -632,19 +607,19 @@ class Tick:
                 if self.observer is not None:
                     pass   # updated below, once J1 at the estimate is known
                 elif a == 1.0:
-                    self.xd = list(xd_raw)
+                    s.xd = list(xd_raw)
                 else:
-                    self.xd = [self.xd[j] + a * (xd_raw[j] - self.xd[j]) for j in range(3)]
+                    s.xd = [s.xd[j] + a * (xd_raw[j] - s.xd[j]) for j in range(3)]
             except (Unreachable, ZeroDivisionError, ValueError, ArithmeticError):
                 dk_ok = False
         c.qdot = qdot
-        self.q_prev = list(q_used)
-        self.qd_prev = qdot
+        s.q_prev = list(q_used)
+        s.qd_prev = qdot
         self._dk_ok_now = dk_ok
 
         residual_n = 0.0
-        if self.initialised and dk_ok:
-            x = self.x
+        if s.initialised and dk_ok:
+            x = s.x
             try:
                 lin = self._at_estimate() if self._at_estimate is not None else None
                 q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
@@ -668,6 +643,7 @@ class Tick:
 
     def _supervise(self, io: Any, c: _Cycle) -> None:
         """Supervision inputs -> faults (checked before commands so a fault wins)."""
+        s = self.s
         flags = int(io.fault_flags)
         ds = io.drive_state
         reason = Reason.NONE
@@ -682,19 +658,19 @@ class Tick:
                 reason = Reason.TX_ERRORS
             elif flags & _F_STALL:
                 reason = Reason.STALL
-            elif flags & _F_ENABLE and self.state == State.ENABLING:
+            elif flags & _F_ENABLE and s.state == State.ENABLING:
                 reason = Reason.ENABLE_TIMEOUT
         if reason == Reason.NONE:
             if _FAULT in ds or _FAULT_REACTION in ds:
                 reason = Reason.DRIVE_FAULT
-            elif (self.missed_on_time > self.safety.max_missed_feedback
-                  or self.missed > self.max_stall_cycles or c.window_over):
+            elif (s.missed_on_time > self.safety.max_missed_feedback
+                  or s.missed > self.max_stall_cycles or c.window_over):
                 reason = Reason.FEEDBACK_LOST
-            elif self.initialised and not c.dk_ok:
+            elif s.initialised and not c.dk_ok:
                 reason = Reason.DK_FAILURE
-        if reason != Reason.NONE and (self.state != State.IDLE or reason == Reason.DRIVE_FAULT):
+        if reason != Reason.NONE and (s.state != State.IDLE or reason == Reason.DRIVE_FAULT):
             # during a fault reset the drives are still leaving FAULT: only that is expected
-            if not (reason == Reason.DRIVE_FAULT and self._resetting) and self.state != State.SAFE_STOPPED:
+            if not (reason == Reason.DRIVE_FAULT and s.resetting) and s.state != State.SAFE_STOPPED:
                 self._safe_stop(reason)
 
     def _commands(self, io: Any, c: _Cycle) -> None:
@@ -704,23 +680,24 @@ class Tick:
     def _verdicts(self, io: Any, c: _Cycle) -> None:
         """Checks of the estimate run in every state; they act wherever the drives may be powered,
         also during a staged stop (a quick-stop reason then escalates it: _verdict)."""
+        s = self.s
         J1 = c.J1
-        if self.initialised and c.dk_ok and J1 is not None and c.all_fresh:
+        if s.initialised and c.dk_ok and J1 is not None and c.all_fresh:
             r = safety.check_residual(self.safety, c.residual_n)
             if not r:
-                r = safety.check_pose(self.safety, self.x)
+                r = safety.check_pose(self.safety, s.x)
             if not r:
                 r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
                                               sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
             if not r:
-                r = safety.check_velocity(self.safety, c.qdot, self.xd)
+                r = safety.check_velocity(self.safety, c.qdot, s.xd)
             if r:
                 c.verdict = r
-                if self.state in _POWERED:
+                if s.state in _POWERED:
                     self._verdict(r)
             ds = io.drive_state
-            enabled = self.state in _ENABLED_STATES or (
-                self.state == State.DISABLING and not self.quick and self.state_cycles < self._hold_cycles())
+            enabled = s.state in _ENABLED_STATES or (
+                s.state == State.DISABLING and not s.quick and s.state_cycles < self._hold_cycles())
             if enabled and (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
                             or ds[3] != _OP_ENABLED):
                 self._safe_stop(Reason.DRIVE_DISABLED)
@@ -730,35 +707,26 @@ class Tick:
         c.ref_x, c.ref_xd, c.ref_xdd = self._reference(io)
 
     def _control(self, io: Any, c: _Cycle) -> None:
-        """Wrench from the controller, torques from the distribution, the drive request."""
+        """Torques from the controller (core.control.Controller, one call whatever the law), the drive
+        request."""
+        s = self.s
         J1 = c.J1
         request = DriveRequest.DISABLE
-        st = self.state
+        st = s.state
         c.st = st
-        control_on = st in _ENABLED_STATES or (st == State.DISABLING and not self.quick
-                                               and self.state_cycles < self._hold_cycles())
+        control_on = st in _ENABLED_STATES or (st == State.DISABLING and not s.quick
+                                               and s.state_cycles < self._hold_cycles())
         if st == State.ENABLING:
             request = DriveRequest.ENABLE
         elif control_on:
             request = DriveRequest.ENABLE
             if J1 is not None:
-                x_c, xd_c = self.x, self.xd
-                if self.predictive is not None:
-                    tau = self._predictive(x_c, xd_c)
-                    p = self.predictive
-                    wrench = list(p.wrench)
-                    c.preload = float(p.preload)
-                    c.saturated = bool(p.saturated)
-                else:
-                    if self.ref_lead:  # the torque acts from the next SYNC: aim one period ahead
-                        rx, rxd, rxdd = self._sample_ahead(self.ref_lead)
-                    else:
-                        rx, rxd, rxdd = c.ref_x, c.ref_xd, c.ref_xdd
-                    wrench = self.controller.update(x_c, xd_c, rx, rxd, rxdd)
-                    d = distribute(J1, wrench, self.cfg.preload, self.limit, c.n_null)
-                    tau, c.preload, c.scale, c.saturated = d.tau, d.preload, d.scale, d.saturated
-                    if c.scale != 1.0:
-                        wrench = [w * c.scale for w in wrench]
+                pv = self.preview
+                pv.x, pv.xd, pv.xdd = c.ref_x, c.ref_xd, c.ref_xdd
+                out = self.controller.torques(s.x, s.xd, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
+                                              self.limit)
+                tau, wrench = out.tau, out.wrench
+                c.preload, c.scale, c.saturated = out.preload, out.scale, out.saturated
                 t_sum = tau[0] + tau[1] + tau[2] + tau[3]
                 if t_sum - t_sum != 0.0:   # NaN or +-inf somewhere: never sent, never kept
                     tau = [0.0, 0.0, 0.0, 0.0]
@@ -772,13 +740,13 @@ class Tick:
             else:
                 request = DriveRequest.QUICK_STOP
         elif st == State.DISABLING:
-            request = DriveRequest.QUICK_STOP if self.quick else DriveRequest.DISABLE
-        elif st == State.IDLE and self._resetting:
+            request = DriveRequest.QUICK_STOP if s.quick else DriveRequest.DISABLE
+        elif st == State.IDLE and s.resetting:
             ds = io.drive_state
             request = DriveRequest.FAULT_RESET
-            self._resetting -= 1
-            if self.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
-                self._resetting = 0
+            s.resetting -= 1
+            if s.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
+                s.resetting = 0
         elif st == State.SAFE_STOPPED:
             request = DriveRequest.DISABLE
         c.request = request
@@ -787,130 +755,113 @@ class Tick:
     def _limits(self, io: Any, c: _Cycle) -> None:
         """Limits on the output (torque rate, saturation, following error), then the end of a
         disable once the drives confirm it."""
+        s = self.s
         if c.control_on and c.J1 is not None:
-            self.sat_cycles = self.sat_cycles + 1 if c.saturated else 0
+            s.sat_cycles = s.sat_cycles + 1 if c.saturated else 0
             r = 0
             tau, dt = c.tau, c.dt
-            if safety.check_torque_rate(self.safety, tau, self.tau_prev, dt):
+            if safety.check_torque_rate(self.safety, tau, s.tau_prev, dt):
                 # never send the step itself: limit it to the allowed rate, and stop
                 lim = self.safety.max_torque_rate * dt
-                tp = self.tau_prev
+                tp = s.tau_prev
                 c.tau = [min(max(tau[i], tp[i] - lim), tp[i] + lim) for i in range(4)]
                 c.saturated = True
                 r = safety.TORQUE_RATE
-            elif self.sat_cycles > self.safety.max_saturation_cycles:
+            elif s.sat_cycles > self.safety.max_saturation_cycles:
                 r = safety.SATURATION
             elif c.st in (State.MOVING, State.HOLDING, State.PAUSED):
                 ref_x = c.ref_x
-                err = [ref_x[j] - self.x[j] for j in range(3)]
+                err = [ref_x[j] - s.x[j] for j in range(3)]
                 r = safety.check_following(self.safety, err)
             if r:
                 c.verdict = c.verdict or r
                 self._verdict(r)
         else:
-            self.sat_cycles = 0
+            s.sat_cycles = 0
         # drives confirmed off -> final state
         self._progress_disable(io)
 
     def _output(self, io: Any, c: _Cycle) -> None:
-        self.verdict = c.verdict
-        self._write(io, c.request, c.tau, c.q_used, c.qdot, c.residual, c.residual_n, c.ref_x, c.ref_xd,
-                    c.ref_xdd, c.wrench, c.preload, c.saturated, c.scale)
+        self.s.verdict = c.verdict
+        self._write(io, c.request, c.tau, c.residual, c.residual_n, c.ref_x, c.ref_xd, c.ref_xdd,
+                    c.wrench, c.preload, c.saturated, c.scale)
 
-    def _write(self, io: Any, request: int, tau: list[float], q_used: Any, qdot: list[float],
-               residual: list[float], residual_n: float, ref_x: list[float], ref_xd: list[float],
-               ref_xdd: list[float], wrench: list[float], preload: float, saturated: bool,
-               scale: float) -> None:
-        io.state = int(self.state)
-        io.reason = int(self.reason)
+    def _write(self, io: Any, request: int, tau: list[float], residual: list[float], residual_n: float,
+               ref_x: list[float], ref_xd: list[float], ref_xdd: list[float], wrench: list[float],
+               preload: float, saturated: bool, scale: float) -> None:
+        """The end of a cycle: the carried state takes this cycle's torques and wrench and goes into
+        the record (TickState.store), then the values of this cycle alone."""
+        s = self.s
+        s.tau_prev = tau
+        s.wrench_prev = s.wrench_last
+        s.wrench_last = wrench
+        if self.observer is None:
+            s.x_obs = s.x
+        if s.state_cycles < 0xFFFFFFFF:   # u32 in the record (99 days at 2 ms)
+            s.state_cycles += 1
+        s.store(io)
         io.request = int(request)
-        io.missed = self.missed
-        io.missed_on_time = self.missed_on_time
-        io.q_used[:] = q_used
-        io.initialised = int(self.initialised)
-        io.resetting = self._resetting
-        io.startup_retry = self.startup_retry
-        io.quick = int(self.quick)
-        io.shutdown = int(self.shutdown)
-        io.q1M_dot[:] = qdot
-        io.tau_cmd[:] = tau
-        io.x_est[:] = self.x
-        io.xd_est[:] = self.xd
         io.residual[:] = residual
         io.residual_n = residual_n
         io.dk_iterations = int(getattr(self.estimator, "iterations", 0))
         io.dk_error = float(getattr(self.estimator, "error_norm", 0.0))
-        io.traj_t = self.traj_t
         io.x_ref[:] = ref_x
         io.xd_ref[:] = ref_xd
         io.xdd_ref[:] = ref_xdd
-        io.err[:] = [ref_x[j] - self.x[j] for j in range(3)]
-        io.wrench[:] = wrench
+        x = s.x
+        io.err[:] = [ref_x[j] - x[j] for j in range(3)]
         io.preload = preload
         io.saturated = int(saturated)
         io.scale = scale
-        io.traj_rate = self.traj_rate
-        io.traj_phase = self.traj_phase
-        io.x_hold[:] = self.x_hold
-        if self.state_cycles < 0xFFFFFFFF:   # u32 in the record (99 days at 2 ms)
-            self.state_cycles += 1
-        io.state_cycles = self.state_cycles
-        io.sat_cycles = self.sat_cycles
-        io.miss_window[:] = self.miss_window
-        io.verdict = self.verdict
-        self.wrench_prev = self.wrench_last
-        self.wrench_last = wrench
-        if self.observer is None:
-            self.x_obs = self.x
-        io.x_obs[:] = self.x_obs
-        io.wrench_prev[:] = self.wrench_prev
-        self.tau_prev = tau
 
     def _verdict(self, r: int) -> None:
         """A failed check: the safe stop for it, or, with a stop already under way, its escalation
         to a quick stop (feedback no longer trusted) or at least an event when it first fails."""
-        if self.reason == Reason.NONE or (r in QUICK_STOP_REASONS and not self.quick):
+        s = self.s
+        if s.reason == Reason.NONE or (r in QUICK_STOP_REASONS and not s.quick):
             self._safe_stop(Reason(r))
-        elif r != self.verdict:
+        elif r != s.verdict:
             self._event(Level.WARNING, EventCode.VERDICT, 0, r)
 
     def _stage_failed(self, io: Any, exc: Exception) -> None:
         """A stage raised: zero torque, quick stop with reason STAGE_ERROR (logged once per run of
         failing cycles), outputs written from the state as it is."""
+        s = self.s
         stage = int(self._stage)
-        self.last_error = f"{Stage(stage).name.lower()}: {type(exc).__name__}: {exc}"
-        if self.verdict != Reason.STAGE_ERROR:
+        s.last_error = f"{Stage(stage).name.lower()}: {type(exc).__name__}: {exc}"
+        if s.verdict != Reason.STAGE_ERROR:
             self._event(Level.ERROR, EventCode.STAGE_ERROR, 0, stage)
-        self.verdict = int(Reason.STAGE_ERROR)
-        st = self.state
-        if st != State.SAFE_STOPPED and (st != State.IDLE or self.reason == Reason.NONE):
-            if self.reason == Reason.NONE or not self.quick:
+        s.verdict = int(Reason.STAGE_ERROR)
+        st = s.state
+        if st != State.SAFE_STOPPED and (st != State.IDLE or s.reason == Reason.NONE):
+            if s.reason == Reason.NONE or not s.quick:
                 self._safe_stop(Reason.STAGE_ERROR)
         request = DriveRequest.DISABLE
-        if self.state == State.DISABLING:
+        if s.state == State.DISABLING:
             request = DriveRequest.QUICK_STOP
-            self.quick = True
+            s.quick = True
         try:
             self._progress_disable(io)
         except Exception:  # noqa: BLE001 - the drive states are unusable: the timeout ends the stop
             pass
-        self.sat_cycles = 0
-        hold = list(self.x_hold) if self._hold_valid() else list(_NAN3)
+        s.sat_cycles = 0
+        hold = list(s.x_hold) if self._hold_valid() else list(_NAN3)
         zero3 = [0.0, 0.0, 0.0]
-        self._write(io, request, [0.0] * 4, list(self.q_prev), list(self.qd_prev), [0.0] * 4, 0.0,
-                    hold, zero3, list(zero3), list(zero3), 0.0, False, 1.0)
+        self._write(io, request, [0.0] * 4, [0.0] * 4, 0.0, hold, zero3, list(zero3), list(zero3), 0.0,
+                    False, 1.0)
 
     def _observe(self, J1: list[list[float]], dt: float) -> None:
         """Velocity observer step: the wrench commanded two cycles ago acted from the last SYNC to
         this one, less the model's joint friction at the observed velocity."""
-        v = self.xd
+        s = self.s
+        v = s.xd
         qd = [J1[i][0] * v[0] + J1[i][1] * v[1] + J1[i][2] * v[2] for i in range(4)]
         tf = self.dyn.friction_scalar(qd)
-        w = self.wrench_prev
+        w = s.wrench_prev
         f = [w[j] - (J1[0][j] * tf[0] + J1[1][j] * tf[1] + J1[2][j] * tf[2] + J1[3][j] * tf[3])
              for j in range(3)]
-        x_obs = self.x_obs if self.x_obs[0] == self.x_obs[0] else self.x
-        self.x_obs, self.xd = self.observer.step(x_obs, v, self.x, f, dt)  # type: ignore[union-attr]
+        x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else s.x
+        s.x_obs, s.xd = self.observer.step(x_obs, v, s.x, f, dt)  # type: ignore[union-attr]
 
     def _hold_cycles(self) -> int:
         return round(self.cfg.safety.hold_before_disable_s / self.Ts)
@@ -918,67 +869,70 @@ class Tick:
     def _startup_pose(self, q: list[float]) -> None:
         from rtcontrol.core.direct_kinematics import startup_pose  # noqa: PLC0415
 
+        s = self.s
         res = startup_pose(self.kin, q, max_residual_counts=self.cfg.safety.startup_residual_counts)
-        self.startup_reason = res.reason
+        s.startup_reason = res.reason
         if res.ok and res.x is not None:
-            self.x = [float(v) for v in res.x]
-            self.xd = [0.0, 0.0, 0.0]
-            self.x_obs = list(self.x)
-            _restore_estimator(self.estimator, self.x, list(q))
-            self.initialised = True
-            self.x_hold = list(self.x)
+            s.x = [float(v) for v in res.x]
+            s.xd = [0.0, 0.0, 0.0]
+            s.x_obs = list(s.x)
+            _restore_estimator(self.estimator, s.x, list(q))
+            s.initialised = True
+            s.x_hold = list(s.x)
         else:
-            self.startup_retry = STARTUP_RETRY_CYCLES
+            s.startup_retry = STARTUP_RETRY_CYCLES
 
-    def _predictive(self, x: list[float], xd: list[float]) -> list[float]:
+    def _window(self, N: int) -> tuple[Any, Any, Any]:
+        """The reference at t + Ts, ..., t + N Ts: the trajectory's own samples when it runs at the
+        nominal rate on its grid, else sampled at the current time scaling."""
         import numpy as np  # noqa: PLC0415
 
-        p = self.predictive
-        N = p.horizon
+        s = self.s
         Ts = self.Ts
-        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
         win = None
-        if (traj is not None and self.traj_rate == 1.0
-                and self.state in (State.MOVING, State.PAUSED, State.STOPPING)):
-            win = traj.window(self.traj_t, N)
+        if (traj is not None and s.traj_rate == 1.0
+                and s.state in (State.MOVING, State.PAUSED, State.STOPPING)):
+            win = traj.window(s.traj_t, N)
         if win is None:  # holding, or the time scaling is braking / resuming
             refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
             win = (np.array([r[0] for r in refs]), np.array([r[1] for r in refs]),
                    np.array([r[2] for r in refs]))
-        RX, RXd, RXdd = win
-        return [float(v) for v in p.update(x, xd, self.tau_prev, RX, RXd, RXdd, self.cfg.preload)]
+        return win
 
     def _sample_ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
         """Reference `lead` seconds ahead at the current time scaling (rate held)."""
-        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
-        if traj is None or self.state not in (State.MOVING, State.PAUSED, State.STOPPING):
-            return list(self.x_hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
-        r = self.traj_rate
-        X, Xd, Xdd = traj.sample(min(self.traj_t + r * lead, traj.duration))
+        s = self.s
+        traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
+        if traj is None or s.state not in (State.MOVING, State.PAUSED, State.STOPPING):
+            return list(s.x_hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        r = s.traj_rate
+        X, Xd, Xdd = traj.sample(min(s.traj_t + r * lead, traj.duration))
         return ([float(v) for v in X], [r * float(v) for v in Xd], [r * r * float(v) for v in Xdd])
 
     def _reference(self, io: Any) -> tuple[list[float], list[float], list[float]]:
-        st = self.state
+        s = self.s
+        st = s.state
         zero = [0.0, 0.0, 0.0]
-        traj = self.move if self.traj_phase == 1 else self.active if self.traj_phase == 2 else None
+        traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
         if st in (State.MOVING, State.PAUSED, State.STOPPING) and traj is not None:
             target = 1.0 if st == State.MOVING else 0.0
-            step = self.rate_slope * self.Ts
-            r_old = self.traj_rate
+            step = s.rate_slope * self.Ts
+            r_old = s.traj_rate
             r = min(target, r_old + step) if target > r_old else max(target, r_old - step)
             rdot = (r - r_old) / self.Ts
-            self.traj_rate = r
-            self.traj_t = min(self.traj_t + r * self.Ts, traj.duration)
-            X, Xd, Xdd = traj.sample(self.traj_t)
+            s.traj_rate = r
+            s.traj_t = min(s.traj_t + r * self.Ts, traj.duration)
+            X, Xd, Xdd = traj.sample(s.traj_t)
             ref_x = [float(v) for v in X]
             ref_xd = [r * float(v) for v in Xd]
             ref_xdd = [r * r * float(Xdd[j]) + rdot * float(Xd[j]) for j in range(3)]
-            if self.traj_t >= traj.duration:
-                if self.traj_phase == 1:
-                    self.traj_phase = 2
-                    self.active = ref_table(self.loaded)
-                    self._set_rate_slope(self.active)
-                    self.traj_t = 0.0
+            if s.traj_t >= traj.duration:
+                if s.traj_phase == 1:
+                    s.traj_phase = 2
+                    s.active = ref_table(s.loaded)
+                    self._set_rate_slope(s.active)
+                    s.traj_t = 0.0
                     self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, 2)
                 else:
                     self._finish_motion(ref_x, done=True)
@@ -988,45 +942,47 @@ class Tick:
                 ref_xd, ref_xdd = list(zero), list(zero)
             return ref_x, ref_xd, ref_xdd
         if st == State.STOPPING:  # nothing to brake along: hold where we are
-            self._finish_motion(list(self.x_hold) if self._hold_valid() else list(self.x), done=False)
+            self._finish_motion(list(s.x_hold) if self._hold_valid() else list(s.x), done=False)
         if st == State.ENABLING:
-            self.x_hold = list(self.x)
-            if all(s == DriveState.OPERATION_ENABLED for s in io.drive_state):
+            s.x_hold = list(s.x)
+            if all(d == DriveState.OPERATION_ENABLED for d in io.drive_state):
                 self._enter(State.HOLDING)
                 self._event(Level.INFO, EventCode.ENABLED)
-            elif self.state_cycles * self.Ts > ENABLE_TIMEOUT_S:
+            elif s.state_cycles * self.Ts > ENABLE_TIMEOUT_S:
                 self._safe_stop(Reason.ENABLE_TIMEOUT)
         if not self._hold_valid():
-            self.x_hold = list(self.x)
-        return list(self.x_hold), list(zero), list(zero)
+            s.x_hold = list(s.x)
+        return list(s.x_hold), list(zero), list(zero)
 
     def _hold_valid(self) -> bool:
-        return all(math.isfinite(v) for v in self.x_hold)
+        return all(math.isfinite(v) for v in self.s.x_hold)
 
     def _finish_motion(self, pose: list[float], done: bool) -> None:
-        self.x_hold = list(pose)
-        self.traj_phase = 0
-        self.traj_rate = 0.0
-        self.active = None
-        self.move = None
+        s = self.s
+        s.x_hold = list(pose)
+        s.traj_phase = 0
+        s.traj_rate = 0.0
+        s.active = None
+        s.move = None
         if done:
             self._event(Level.INFO, EventCode.TRAJECTORY_DONE)
-        if self.state == State.STOPPING and self.reason != Reason.NONE:
+        if s.state == State.STOPPING and s.reason != Reason.NONE:
             self._enter(State.DISABLING)
         else:
             self._enter(State.HOLDING)
 
     def _progress_disable(self, io: Any) -> None:
-        if self.state != State.DISABLING:
+        s = self.s
+        if s.state != State.DISABLING:
             return
-        quick = self.quick
-        if not quick and self.state_cycles < self._hold_cycles():
+        quick = s.quick
+        if not quick and s.state_cycles < self._hold_cycles():
             return
-        off = all(s not in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
-                  for s in io.drive_state)
-        timeout = self.state_cycles * self.Ts > DISABLE_TIMEOUT_S + self.cfg.safety.hold_before_disable_s
-        if (off and self.state_cycles > 0) or timeout:
-            if self.reason == Reason.NONE:
+        off = all(d not in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
+                  for d in io.drive_state)
+        timeout = s.state_cycles * self.Ts > DISABLE_TIMEOUT_S + self.cfg.safety.hold_before_disable_s
+        if (off and s.state_cycles > 0) or timeout:
+            if s.reason == Reason.NONE:
                 self._enter(State.IDLE)
                 self._event(Level.INFO, EventCode.DISABLED)
             else:
@@ -1051,18 +1007,19 @@ class Tick:
             traj = trajectory_from_dict(tomllib.loads(text), "trajectory (log)", ctl.period_s)
             ref_table(traj)
             tick.rerun_trajectory = traj
-            tick.loaded = traj
+            tick.s.loaded = traj
         return tick
 
     def rerun_step(self, rec_in: Any, rec_out: Any | None = None) -> Any:
         """Feed a logged record's inputs through the tick; returns a TickIO with the outputs."""
         from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
 
+        s = self.s
         io = record_to_io(rec_in, TickIO())
         if io.command == Command.LOAD:
             io.payload = self.rerun_trajectory
-        elif io.command == Command.START and self.loaded is not None and self.state == State.HOLDING:
+        elif io.command == Command.START and s.loaded is not None and s.state == State.HOLDING:
             # the move to the start is planned from the held pose, as the live system did
-            io.payload = self.plan_move(self.x_hold, self.loaded.start)
+            io.payload = self.plan_move(s.x_hold, s.loaded.start)
         self.step(io)
         return io

@@ -9,6 +9,8 @@ import math
 import struct
 from typing import Any
 
+from rtcontrol.runtime.events import Reason, State
+
 RECORD_STRUCT = struct.Struct(
     '<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB4QH3d'
     '3d'
@@ -238,3 +240,144 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.verdict = v[114]
     o.x_obs[:] = v[115:118]
     o.wrench_prev[:] = v[118:121]
+
+
+class TickState:
+    """The tick's state carried from one cycle to the next (runtime.record.CARRIED)."""
+
+    __slots__ = (
+        't_prev_ns', 'state', 'reason', 'missed', 'qd_prev', 'tau_prev',
+        'x', 'xd', 'traj_t', 'wrench_last', 'traj_rate', 'traj_phase',
+        'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_prev', 'initialised',
+        'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
+        'x_obs', 'wrench_prev', 'last_error', 'startup_reason', 'loaded', 'active',
+        'move', 'rate_slope',
+    )
+
+    t_prev_ns: int | None
+    state: State
+    reason: Reason
+    missed: int
+    qd_prev: list[float]
+    tau_prev: list[float]
+    x: list[float]
+    xd: list[float]
+    traj_t: float
+    wrench_last: list[float]
+    traj_rate: float
+    traj_phase: int
+    x_hold: list[float]
+    state_cycles: int
+    sat_cycles: int
+    missed_on_time: int
+    q_prev: list[float]
+    initialised: bool
+    resetting: int
+    startup_retry: int
+    quick: bool
+    shutdown: bool
+    miss_window: list[int]
+    verdict: int
+    x_obs: list[float]
+    wrench_prev: list[float]
+    last_error: str
+    startup_reason: str
+    loaded: Any
+    active: Any
+    move: Any
+    rate_slope: float
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """The state of a fresh tick."""
+        self.t_prev_ns = None
+        self.state = State.IDLE
+        self.reason = Reason.NONE
+        self.missed = 0
+        self.qd_prev = [0.0] * 4
+        self.tau_prev = [0.0] * 4
+        self.x = [math.nan] * 3
+        self.xd = [0.0] * 3
+        self.traj_t = 0.0
+        self.wrench_last = [0.0] * 3
+        self.traj_rate = 0.0
+        self.traj_phase = 0
+        self.x_hold = [math.nan] * 3
+        self.state_cycles = 0
+        self.sat_cycles = 0
+        self.missed_on_time = 0
+        self.q_prev = [0.0] * 4
+        self.initialised = False
+        self.resetting = 0
+        self.startup_retry = 0
+        self.quick = False
+        self.shutdown = False
+        self.miss_window = [0] * 4
+        self.verdict = 0
+        self.x_obs = [math.nan] * 3
+        self.wrench_prev = [0.0] * 3
+        self.last_error = ""
+        self.startup_reason = ""
+        self.loaded = None
+        self.active = None
+        self.move = None
+        self.rate_slope = 1.0
+
+    def load(self, io: TickIO) -> None:
+        """The logged fields of a cycle's record (restore; the rest is left as it is)."""
+        self.t_prev_ns = int(io.t_ns)
+        self.state = State(io.state)
+        self.reason = Reason(io.reason)
+        self.missed = int(io.missed)
+        self.qd_prev = list(io.q1M_dot)
+        self.tau_prev = list(io.tau_cmd)
+        self.x = list(io.x_est)
+        self.xd = list(io.xd_est)
+        self.traj_t = float(io.traj_t)
+        self.wrench_last = list(io.wrench)
+        self.traj_rate = float(io.traj_rate)
+        self.traj_phase = int(io.traj_phase)
+        self.x_hold = list(io.x_hold)
+        self.state_cycles = int(io.state_cycles)
+        self.sat_cycles = int(io.sat_cycles)
+        self.missed_on_time = int(io.missed_on_time)
+        self.q_prev = list(io.q_used)
+        self.initialised = bool(io.initialised)
+        self.resetting = int(io.resetting)
+        self.startup_retry = int(io.startup_retry)
+        self.quick = bool(io.quick)
+        self.shutdown = bool(io.shutdown)
+        self.miss_window = list(io.miss_window)
+        self.verdict = int(io.verdict)
+        self.x_obs = list(io.x_obs)
+        self.wrench_prev = list(io.wrench_prev)
+
+    def store(self, io: TickIO) -> None:
+        """Write the logged fields into this cycle's record."""
+        io.state = int(self.state)
+        io.reason = int(self.reason)
+        io.missed = self.missed
+        io.q1M_dot[:] = self.qd_prev
+        io.tau_cmd[:] = self.tau_prev
+        io.x_est[:] = self.x
+        io.xd_est[:] = self.xd
+        io.traj_t = self.traj_t
+        io.wrench[:] = self.wrench_last
+        io.traj_rate = self.traj_rate
+        io.traj_phase = self.traj_phase
+        io.x_hold[:] = self.x_hold
+        io.state_cycles = self.state_cycles
+        io.sat_cycles = self.sat_cycles
+        io.missed_on_time = self.missed_on_time
+        io.q_used[:] = self.q_prev
+        io.initialised = int(self.initialised)
+        io.resetting = self.resetting
+        io.startup_retry = self.startup_retry
+        io.quick = int(self.quick)
+        io.shutdown = int(self.shutdown)
+        io.miss_window[:] = self.miss_window
+        io.verdict = self.verdict
+        io.x_obs[:] = self.x_obs
+        io.wrench_prev[:] = self.wrench_prev

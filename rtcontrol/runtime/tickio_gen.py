@@ -1,11 +1,13 @@
-"""Writes rtcontrol/runtime/tickio.py from RECORD_DTYPE (the record stays the one source of truth).
+"""Writes rtcontrol/runtime/tickio.py from RECORD_DTYPE and CARRIED (runtime.record: the one source).
 
     python -m rtcontrol.runtime.tickio_gen            # rewrite tickio.py
     python -m rtcontrol.runtime.tickio_gen --check    # exit 1 when tickio.py is out of date
 
-The generated module is plain typed Python (one attribute per record field, explicit pack and
-unpack), so mypy checks it and mypyc compiles it to a native class with unboxed fields; a test
-keeps it in step with the dtype.
+The generated module is plain typed Python, so mypy checks it and mypyc compiles it to native
+classes with unboxed fields; a test keeps it in step with the record:
+- `TickIO`: one attribute per record field, with explicit pack and unpack (one struct call each);
+- `TickState`: the tick's carried state, one attribute per CARRIED entry, with `reset()`,
+  `load(io)` (restore from a logged cycle) and `store(io)` (write into this cycle's record).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtcontrol.runtime.record import RECORD_DTYPE
+from rtcontrol.runtime.record import CARRIED, RECORD_DTYPE, Carried
 
 TARGET = Path(__file__).with_name("tickio.py")
 _CODES = {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i", "u8": "Q", "i8": "q",
@@ -46,6 +48,8 @@ def source() -> str:
         "import math",
         "import struct",
         "from typing import Any",
+        "",
+        "from rtcontrol.runtime.events import Reason, State",
         "",
         "RECORD_STRUCT = struct.Struct(",
         *[f"    {fmt[i:i + 80]!r}" for i in range(0, len(fmt), 80)],
@@ -96,7 +100,55 @@ def source() -> str:
         else:
             lines.append(f"    o.{name} = v[{pos}]")
             pos += 1
+    lines += _state_source()
     return "\n".join(lines) + "\n"
+
+
+_ENUMS = ("State", "Reason")
+
+
+def _load(c: Carried) -> str:
+    src = f"io.{c.record}"
+    if c.type.startswith("list["):
+        return f"list({src})"
+    if c.type in _ENUMS:
+        return f"{c.type}({src})"
+    if c.type == "int | None":
+        return f"int({src})"
+    return f"{c.type}({src})"
+
+
+def _store(c: Carried) -> str:
+    if c.type.startswith("list["):
+        return f"io.{c.record}[:] = self.{c.name}"
+    if c.type in _ENUMS or c.type == "bool":
+        return f"io.{c.record} = int(self.{c.name})"
+    return f"io.{c.record} = self.{c.name}"
+
+
+def _state_source() -> list[str]:
+    record = set(RECORD_DTYPE.names or ())
+    for c in CARRIED:
+        if c.record and c.record not in record:
+            raise ValueError(f"CARRIED {c.name}: no record field {c.record!r}")
+    lines = ["", "", "class TickState:",
+             '    """The tick\'s state carried from one cycle to the next (runtime.record.CARRIED)."""',
+             "", "    __slots__ = ("]
+    names = [repr(c.name) + "," for c in CARRIED]
+    for i in range(0, len(names), 6):
+        lines.append("        " + " ".join(names[i:i + 6]))
+    lines += ["    )", ""]
+    lines += [f"    {c.name}: {c.type}" for c in CARRIED]
+    lines += ["", "    def __init__(self) -> None:", "        self.reset()", "",
+              "    def reset(self) -> None:", '        """The state of a fresh tick."""']
+    lines += [f"        self.{c.name} = {c.reset}" for c in CARRIED]
+    lines += ["", "    def load(self, io: TickIO) -> None:",
+              '        """The logged fields of a cycle\'s record (restore; the rest is left as it is)."""']
+    lines += [f"        self.{c.name} = {_load(c)}" for c in CARRIED if c.record]
+    lines += ["", "    def store(self, io: TickIO) -> None:",
+              '        """Write the logged fields into this cycle\'s record."""']
+    lines += [f"        {_store(c)}" for c in CARRIED if c.record and not c.restore_only]
+    return lines
 
 
 def main(argv: list[str]) -> int:

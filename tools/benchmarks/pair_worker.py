@@ -39,8 +39,8 @@ def tick_times(log_path: str, reps: int) -> list[int]:
         for io in ios:
             if io.command == Command.LOAD:
                 io.payload = tick.rerun_trajectory
-            elif io.command == Command.START and tick.loaded is not None and tick.state == State.HOLDING:
-                io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
+            elif io.command == Command.START and tick.s.loaded is not None and tick.s.state == State.HOLDING:
+                io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
             t0 = PERF()
             tick.step(io)
             out.append(PERF() - t0)
