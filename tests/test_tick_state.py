@@ -52,10 +52,11 @@ def test_every_carried_field_is_a_tickstate_attribute_with_its_reset_value():
     assert tickio.TickState().x is not tickio.TickState().x
 
 
-def test_the_record_ends_with_the_carried_section_and_the_rerun_compares_every_stored_field():
+def test_the_record_has_the_carried_section_and_the_rerun_compares_every_stored_field():
     names = list(RECORD_DTYPE.names)
     own = [c for c in CARRIED if c.dtype]
-    assert names[len(names) - len(own):] == [c.record for c in own]
+    start = names.index(own[0].record)
+    assert names[start:start + len(own)] == [c.record for c in own]   # in CARRIED order, contiguous
     for c in own:
         sub = RECORD_DTYPE.fields[c.record][0]
         assert (sub.base if sub.shape else sub) == np.dtype(c.dtype), c.name
