@@ -49,7 +49,7 @@ def simulate(n, script, app=APP, traj=None, flags=None):
         if cmd == Command.LOAD:
             io.payload = traj
         elif cmd == Command.START:
-            io.payload = tick.plan_move(tick.x_hold, tick.loaded.start)
+            io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
         _inputs(io, k, mech, states, cmd, flags=(flags or {}).get(k, 0))
         tick.step(io)
         if cmd:

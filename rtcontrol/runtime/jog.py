@@ -44,14 +44,14 @@ def jog_limits(cfg: ControllerConfig, max_platform_speed: float, max_platform_ra
 
 
 class TickJog:
-    """The jog of one tick: its per-cycle step over the jog fields of `state` (the tick's carried
-    state, written to and restored from the record with the rest of it)."""
+    """The jog of one tick: its per-cycle step over the jog fields (`jog_x`, `jog_v`,
+    `jog_target`, `jog_left`, `jog_limited`) of the tick's carried state `s`, which the record
+    carries with the rest of it (runtime.record.CARRIED)."""
 
-    def __init__(self, kin: Kinematics, cfg: ControllerConfig, state: core_jog.JogStateLike,
+    def __init__(self, kin: Kinematics, cfg: ControllerConfig,
                  event: Callable[[int, int, int, int], None]) -> None:
         lim = kin.params.limits
         self.limits = jog_limits(cfg, lim.max_platform_speed, lim.max_platform_rate)
-        self.state = state
         self._event = event
         self.repeat = False    # the last request repeated the one in force (no event for it)
         self.started = False   # the last request started a jog (the tick enters MOVING)
@@ -61,10 +61,8 @@ class TickJog:
 
         self.check = check
 
-    def clear(self) -> None:
-        core_jog.begin(self.state, (0.0, 0.0, 0.0))
-
-    def request(self, v: Sequence[float], hold: Sequence[float] | None) -> tuple[bool, str]:
+    def request(self, s: core_jog.JogStateLike, v: Sequence[float], hold: Sequence[float] | None
+                ) -> tuple[bool, str]:
         """A JOG command: `hold` is the held pose when no jog is in progress (None in a jog)."""
         self.repeat = False
         self.started = False
@@ -73,57 +71,32 @@ class TickJog:
             return False, why
         v = [float(c) for c in v]
         stop = v[0] == 0.0 and v[1] == 0.0 and v[2] == 0.0
-        st = self.state
         if hold is not None:
             if stop:
                 return True, "no jog in progress, holding"
-            core_jog.begin(st, hold)
+            core_jog.begin(s, hold)
             self.started = True
             self._event(Level.INFO, EventCode.JOG_STARTED, 0, 0)
         if stop:
-            st.jog_target = [0.0, 0.0, 0.0]
-            st.jog_left = 0
+            s.jog_target = [0.0, 0.0, 0.0]
+            s.jog_left = 0
             return True, "jog stopping"
-        self.repeat = hold is None and st.jog_left > 0 and st.jog_target == v
-        core_jog.renew(st, self.limits, v)
+        self.repeat = hold is None and s.jog_left > 0 and s.jog_target == v
+        core_jog.renew(s, self.limits, v)
         return True, (f"jogging at ({v[0]:+.4g} m/s, {v[1]:+.4g} m/s, {v[2]:+.4g} rad/s), deadman "
                       f"{self.limits.deadman_cycles * self.limits.Ts:g} s")
 
-    def step(self, stopping: bool) -> tuple[list[float], list[float], list[float]]:
-        st = self.state
-        t = st.jog_target
-        lapses = st.jog_left == 0 and not stopping and (t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0)
-        limited_before = st.jog_limited
-        ref = core_jog.step(st, self.limits, self.check, stopping)
+    def step(self, s: core_jog.JogStateLike, stopping: bool
+             ) -> tuple[list[float], list[float], list[float]]:
+        t = s.jog_target
+        lapses = s.jog_left == 0 and not stopping and (t[0] != 0.0 or t[1] != 0.0 or t[2] != 0.0)
+        limited_before = s.jog_limited
+        ref = core_jog.step(s, self.limits, self.check, stopping)
         if lapses:
             self._event(Level.INFO, EventCode.JOG_DEADMAN, 0, 0)
-        if st.jog_limited and st.jog_limited != limited_before:
-            self._event(Level.WARNING, EventCode.JOG_LIMITED, 0, st.jog_limited)
+        if s.jog_limited and s.jog_limited != limited_before:
+            self._event(Level.WARNING, EventCode.JOG_LIMITED, 0, s.jog_limited)
         return ref
-
-    def over(self) -> bool:
-        return core_jog.at_rest(self.state)
 
     def done(self) -> None:
         self._event(Level.INFO, EventCode.JOG_DONE, 0, 0)
-
-    def ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
-        return core_jog.ahead(self.state, lead)
-
-
-def write_state(state: core_jog.JogStateLike, io: Any) -> None:
-    """The jog's fields into this cycle's record."""
-    io.jog_x[:] = state.jog_x
-    io.jog_v[:] = state.jog_v
-    io.jog_target[:] = state.jog_target
-    io.jog_left = state.jog_left
-    io.jog_limited = state.jog_limited
-
-
-def load_state(state: core_jog.JogStateLike, io: Any) -> None:
-    """The jog's fields from a logged cycle's record (restore)."""
-    state.jog_x = list(io.jog_x)
-    state.jog_v = list(io.jog_v)
-    state.jog_target = list(io.jog_target)
-    state.jog_left = int(io.jog_left)
-    state.jog_limited = int(io.jog_limited)

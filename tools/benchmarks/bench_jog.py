@@ -81,7 +81,7 @@ def compute_table(cycles: int = 3000) -> None:
     for r in (hold, follow, jog):
         r.enable()
     follow.step(Command.LOAD, traj)
-    follow.step(Command.START, follow.tick.plan_move(follow.tick.x_hold, traj.start))
+    follow.step(Command.START, follow.tick.plan_move(follow.tick.s.x_hold, traj.start))
     times: dict[str, list[int]] = {"holding": [], "trajectory": [], "jogging": []}
     speed = APP.controller.jog.speed
     for i in range(cycles):
