@@ -4,8 +4,10 @@ A JOG command (`ctl jog AXIS SPEED`) in HOLDING starts a jog from the held pose;
 renews or changes the request (acceleration-limited). STOP, PAUSE and safe stops act on a jog as
 on a trajectory: it brakes to rest at the braking deceleration. The jog ends, holding where it
 came to rest, once its request lapsed (deadman) or was withdrawn (`jog stop`, a zero velocity)
-and the reference is at rest. Its state is written to and restored from the record, so a log
-with a jog re-runs bit for bit.
+and the reference is at rest. Its state is five fields of the tick's TickState (jog_x, jog_v,
+jog_target, jog_left, jog_limited: runtime.record.CARRIED), written to and restored from the
+record with the rest of it, and the request is the record's input `jog_request`: a log with a jog
+re-runs bit for bit.
 """
 
 from __future__ import annotations
