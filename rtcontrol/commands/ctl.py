@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_REFUSED
 
 
-class _Session:
+class _Connection:
     """One connection to the control socket for a stream of requests (a jog's renewals): one
     connection instead of one per renewal, within the daemon's request rate."""
 
@@ -185,9 +185,9 @@ def _stdin_ended(wait_s: float) -> bool:
 def _jog(path: str, line: str, moving: bool, args: argparse.Namespace) -> int:
     """Send the jog and, while this command runs, renew it well within the deadman window; then
     stop renewing: the daemon's deadman brakes the jog to rest."""
-    session = _Session(path, args.timeout)
+    conn = _Connection(path, args.timeout)
     try:
-        reply = session.ask(line)
+        reply = conn.ask(line)
         word, _, text = reply.partition(" ")
         if word != "ok":
             report("ctl", f"jog: {text or reply}")
@@ -210,7 +210,7 @@ def _jog(path: str, line: str, moving: bool, args: argparse.Namespace) -> int:
                 time.sleep(wait)
             if time.monotonic() >= end:
                 break
-            word, _, text = session.ask(line).partition(" ")
+            word, _, text = conn.ask(line).partition(" ")
             if word != "ok":
                 report("ctl", f"jog: {text}")
                 return EXIT_REFUSED
@@ -227,4 +227,4 @@ def _jog(path: str, line: str, moving: bool, args: argparse.Namespace) -> int:
         report("ctl", f"cannot reach the daemon at {path}: {exc.strerror or exc}")
         return EXIT_UNREACHABLE
     finally:
-        session.close()
+        conn.close()
