@@ -113,7 +113,7 @@ CHANNEL_FIELDS = {
     "/drives": ("cycle", "t_ns", "counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                 "statusword", "controlword", "fresh", "drive_state"),
     "/estimate": ("cycle", "t_ns", "x_est", "xd_est", "residual", "residual_n", "dk_iterations",
-                  "dk_error", "q_used", "x_obs"),
+                  "dk_error", "q_used", "x_obs", "d_obs"),
     "/reference": ("cycle", "t_ns", "traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
                    "x_hold"),
     "/control": ("cycle", "t_ns", "err", "wrench", "preload", "saturated", "scale", "wrench_prev"),

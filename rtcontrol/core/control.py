@@ -28,6 +28,11 @@ class ProportionalController:
     """
 
     name = "p"
+    # Age (periods) of the velocity the law expects: its gains were tuned on differenced counts,
+    # the mean over the last period. That half period is a lead of Kd Ts / 2 on the acceleration
+    # (~11 % of the inertia here) which a P law without feedforward needs; a velocity observer
+    # therefore reports its velocity half a period back (docs/safety.md).
+    velocity_lag = 0.5
 
     def __init__(self, gains: PGains) -> None:
         self.kp = gains.stiffness
@@ -71,6 +76,9 @@ class ComputedTorqueController:
     """
 
     name = "pd_ff"
+    # Age (periods) of the velocity the law expects: the delay compensation predicts x + xd Ts
+    # from the sample instant.
+    velocity_lag = 0.0
 
     def __init__(self, gains: PDGains, inverse_dynamics: InverseDynamics, Ts: float) -> None:
         self.kp = gains.kp

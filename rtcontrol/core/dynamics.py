@@ -270,6 +270,18 @@ class Dynamics:
                for j in range(3)]
         return _solve_sym3(t.M, rhs)
 
+    def accel_from_wrench(self, t: ModelTerms, F: Sequence[float]) -> list[float]:
+        """Xdd = Mx^-1 (F - J1^T tau_f(qd) - C Xd) for an operational wrench F (3,) from precomputed
+        terms (friction as configured)."""
+        J = t.J1
+        if self.friction_on:
+            tf = self.friction_scalar(t.qd)
+            rhs = [F[j] - (J[0][j] * tf[0] + J[1][j] * tf[1] + J[2][j] * tf[2] + J[3][j] * tf[3]) - t.h[j]
+                   for j in range(3)]
+        else:
+            rhs = [F[j] - t.h[j] for j in range(3)]
+        return _solve_sym3(t.M, rhs)
+
     def forward(self, sol_or_X: LegSolution | Vector, Xd: Vector,
                 tau: Vector, friction: bool | None = None) -> np.ndarray:
         """Forward dynamics: Xdd (3,) for joint torques tau (4,)."""

@@ -11,6 +11,7 @@ from rtcontrol.core.validate import Table
 
 ESTIMATORS = ("feedback_consistent", "feedback_literal", "feedback_gn", "eq26", "eq27", "newton")
 CONTROLLERS = ("p", "pd_ff", "predictive")
+OBSERVER_MODELS = ("dynamics", "home_mass")
 
 
 @dataclass(frozen=True)
@@ -50,11 +51,23 @@ class ControllerConfig:
     move_rate: float = 0.2            # rad/s
     velocity_observer_hz: float = 0.0  # 0 = velocity from differenced counts (or the low-pass)
     controller_observer_hz: dict[str, float] = field(default_factory=dict)  # per controller type
+    # [observer]: the model of the observer's prediction ("home_mass": Mx at home, no velocity
+    # terms, no disturbance state: the observer of logs without an [observer] table), the
+    # bandwidth of its disturbance state (0 = none), and per controller whether the stiffness
+    # term acts on the observer's pose instead of the estimate
+    observer_model: str = "home_mass"
+    observer_disturbance_hz: float = 0.0
+    observer_pose: dict[str, bool] = field(default_factory=dict)
 
     @property
     def observer_hz(self) -> float:
         """Bandwidth of the velocity observer for the controller in use (0 = none)."""
         return self.velocity_observer_hz or self.controller_observer_hz.get(self.controller, 0.0)
+
+    @property
+    def observer_on_pose(self) -> bool:
+        """The controller in use takes the observer's pose for its stiffness term."""
+        return self.observer_hz > 0.0 and self.observer_pose.get(self.controller, False)
     raw: dict[str, Any] = field(default_factory=dict, compare=False)
 
     @staticmethod
@@ -89,6 +102,30 @@ class ControllerConfig:
             if value >= 0.5 / period:
                 raise table.error("velocity_observer_hz",
                                   f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        observer_hz = {"p": p_obs, "pd_ff": pd_obs, "predictive": 0.0}
+        obs = root.table("observer", {})
+        obs_present = "observer" in data
+        obs_model = obs.string("model", "dynamics" if obs_present else "home_mass", choices=OBSERVER_MODELS)
+        obs_dist = obs.number("disturbance_hz", 0.0, nonnegative=True)
+        if obs_dist >= 0.5 / period:
+            raise obs.error("disturbance_hz", f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+        obs_pose: dict[str, bool] = {}
+        for kind_name in CONTROLLERS:
+            sub = obs.table(kind_name, {})
+            bw = sub.number("bandwidth_hz", 0.0, nonnegative=True)
+            if bw >= 0.5 / period:
+                raise sub.error("bandwidth_hz", f"must be below the Nyquist frequency {0.5 / period:g} Hz")
+            if bw > 0.0:
+                if observer_hz[kind_name] > 0.0:
+                    raise sub.error("bandwidth_hz", f"also set as [controller.{kind_name}] "
+                                                    "velocity_observer_hz: set it in one place")
+                observer_hz[kind_name] = bw
+            obs_pose[kind_name] = sub.boolean("pose", False)
+            if obs_pose[kind_name] and obs_model == "home_mass":
+                raise sub.error("pose", "needs model = \"dynamics\" (the home-mass model is too coarse "
+                                        "for the stiffness term)")
+        if obs_dist > 0.0 and obs_model == "home_mass":
+            raise obs.error("disturbance_hz", "needs model = \"dynamics\"")
         dist = root.table("distribution")
         s = root.table("safety")
         move = root.table("move_to_start", {})
@@ -132,6 +169,9 @@ class ControllerConfig:
             move_speed=move.number("speed", 0.05, positive=True),
             move_rate=move.number("rate", 0.2, positive=True),
             velocity_observer_hz=vo,
-            controller_observer_hz={"p": p_obs, "pd_ff": pd_obs},
+            controller_observer_hz=observer_hz,
+            observer_model=obs_model,
+            observer_disturbance_hz=obs_dist,
+            observer_pose=obs_pose,
             raw=dict(data),
         )

@@ -63,7 +63,7 @@ _CHANNEL_FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "/drives": ("Drives", ("counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                            "statusword", "controlword", "fresh", "drive_state")),
     "/estimate": ("Estimate", ("x_est", "xd_est", "residual", "residual_n", "dk_iterations",
-                               "dk_error", "q_used", "x_obs")),
+                               "dk_error", "q_used", "x_obs", "d_obs")),
     "/reference": ("Reference", ("traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
                                  "x_hold")),
     "/control": ("Control", ("err", "wrench", "preload", "saturated", "scale", "wrench_prev")),
@@ -128,6 +128,7 @@ _FIELD_DOC = {
     "verdict": "safety check failing this cycle (reason code, 0 = none), also during a stop",
     "x_obs": "velocity observer's pose state (m, m, rad); the estimate itself when none runs",
     "wrench_prev": "wrench commanded the cycle before this one (N, N, N m)",
+    "d_obs": "velocity observer's disturbance state: acceleration the model misses (m/s^2, m/s^2, rad/s^2)",
 }
 
 

@@ -78,6 +78,7 @@ RECORD_DTYPE = np.dtype([
     ("verdict", "<u2"),           # the check failing this cycle (Reason), 0 = none; also during a stop
     ("x_obs", "<f8", (3,)),       # velocity observer: its pose state (m, m, rad)
     ("wrench_prev", "<f8", (3,)), # the wrench commanded the cycle before (acts until the next SYNC)
+    ("d_obs", "<f8", (3,)),       # velocity observer: its disturbance state (m/s^2, m/s^2, rad/s^2)
 ], align=False)
 
 RECORD_SIZE = RECORD_DTYPE.itemsize
@@ -98,7 +99,7 @@ OUTPUT_FIELDS = ("state", "reason", "request", "missed", "q1M_dot", "tau_cmd", "
                  "xdd_ref", "err", "wrench", "preload", "saturated", "scale", "traj_rate",
                  "traj_phase", "x_hold", "state_cycles", "sat_cycles", "missed_on_time", "q_used",
                  "initialised", "resetting", "startup_retry", "quick", "shutdown", "miss_window",
-                 "verdict", "x_obs", "wrench_prev")
+                 "verdict", "x_obs", "wrench_prev", "d_obs")
 
 
 # TickIO (one typed attribute per field) and pack_io / unpack_io (one struct call each) are

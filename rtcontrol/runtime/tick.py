@@ -270,11 +270,23 @@ class Tick:
         fc = cfg.velocity_filter_hz
         self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
         self.observer: VelocityObserver | None = None
+        # observer on the rigid-body model (with its disturbance state): the controller gets the
+        # observer's velocity at the age its law expects and, where configured, its pose
+        self.obs_dynamics = False
+        self.obs_lag = 0.0
+        self.obs_pose = False
         if cfg.observer_hz > 0.0 and cfg.velocity_filter_hz == 0.0:
-            import numpy as np  # noqa: PLC0415
+            if cfg.observer_model == "dynamics":
+                self.observer = VelocityObserver(self.Ts, cfg.observer_hz, None, cfg.observer_disturbance_hz)
+                self.obs_dynamics = True
+                law = self.predictive if self.predictive is not None else self.controller
+                self.obs_lag = float(law.velocity_lag) * self.Ts
+                self.obs_pose = cfg.observer_on_pose
+            else:
+                import numpy as np  # noqa: PLC0415
 
-            minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
-            self.observer = VelocityObserver(self.Ts, cfg.observer_hz, minv)
+                minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
+                self.observer = VelocityObserver(self.Ts, cfg.observer_hz, minv)
         self.loaded: Any = None          # Trajectory waiting for START
         self.active: Any = None          # trajectory being followed (phase 2)
         self.move: Any = None            # planned move-to-start (phase 1)
@@ -301,6 +313,9 @@ class Tick:
         self.xd = [0.0, 0.0, 0.0]
         self.tau_prev = [0.0] * 4
         self.x_obs = list(_NAN3)
+        self.d_obs = [0.0, 0.0, 0.0]
+        self.x_ctl = list(_NAN3)          # pose and velocity the controller gets this cycle
+        self.xd_ctl = [0.0, 0.0, 0.0]
         self.wrench_last = [0.0, 0.0, 0.0]
         self.wrench_prev = [0.0, 0.0, 0.0]
         self.state = State.IDLE
@@ -340,6 +355,7 @@ class Tick:
             _restore_estimator(self.estimator, self.x, self.q_prev)
         self.tau_prev = list(io.tau_cmd)
         self.x_obs = list(io.x_obs)
+        self.d_obs = list(io.d_obs)
         self.wrench_last = list(io.wrench)
         self.wrench_prev = list(io.wrench_prev)
         self.state = State(int(io.state))
@@ -654,7 +670,9 @@ class Tick:
                 n = c.n_null = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
-                if self.observer is not None:
+                if self.obs_dynamics:
+                    self._observe_dynamics(dt)
+                elif self.observer is not None:
                     self._observe(J1, dt)
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
@@ -742,7 +760,7 @@ class Tick:
         elif control_on:
             request = DriveRequest.ENABLE
             if J1 is not None:
-                x_c, xd_c = self.x, self.xd
+                x_c, xd_c = (self.x_ctl, self.xd_ctl) if self.obs_dynamics else (self.x, self.xd)
                 if self.predictive is not None:
                     tau = self._predictive(x_c, xd_c)
                     p = self.predictive
@@ -863,6 +881,7 @@ class Tick:
         if self.observer is None:
             self.x_obs = self.x
         io.x_obs[:] = self.x_obs
+        io.d_obs[:] = self.d_obs
         io.wrench_prev[:] = self.wrench_prev
         self.tau_prev = tau
 
@@ -912,6 +931,20 @@ class Tick:
         x_obs = self.x_obs if self.x_obs[0] == self.x_obs[0] else self.x
         self.x_obs, self.xd = self.observer.step(x_obs, v, self.x, f, dt)  # type: ignore[union-attr]
 
+    def _observe_dynamics(self, dt: float) -> None:
+        """Observer step on the rigid-body model: the wrench commanded two cycles ago acted from the
+        last SYNC to this one; Mx, C Xd and the joint friction at the estimate and the observed
+        velocity. The controller's velocity is the observer's `obs_lag` back along the period's
+        acceleration."""
+        x, v, d = self.x, self.xd, self.d_obs
+        x_obs = self.x_obs if self.x_obs[0] == self.x_obs[0] else x
+        a = self.dyn.accel_from_wrench(self.dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False),
+                                       self.wrench_prev)
+        self.x_obs, self.xd, self.d_obs = self.observer.step_accel(x_obs, v, d, x, a, dt)  # type: ignore[union-attr]
+        lag, vn = self.obs_lag, self.xd
+        self.xd_ctl = [vn[0] - lag * (a[0] + d[0]), vn[1] - lag * (a[1] + d[1]), vn[2] - lag * (a[2] + d[2])]
+        self.x_ctl = self.x_obs if self.obs_pose else x
+
     def _hold_cycles(self) -> int:
         return round(self.cfg.safety.hold_before_disable_s / self.Ts)
 
@@ -924,6 +957,7 @@ class Tick:
             self.x = [float(v) for v in res.x]
             self.xd = [0.0, 0.0, 0.0]
             self.x_obs = list(self.x)
+            self.d_obs = [0.0, 0.0, 0.0]
             _restore_estimator(self.estimator, self.x, list(q))
             self.initialised = True
             self.x_hold = list(self.x)

@@ -11,7 +11,7 @@ from typing import Any
 
 RECORD_STRUCT = struct.Struct(
     '<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB4QH3d'
-    '3d'
+    '3d3d'
 )
 
 
@@ -28,7 +28,7 @@ class TickIO:
         'saturated', 'scale', 'compute_ns', 'x_true', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_used', 'initialised',
         'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
-        'x_obs', 'wrench_prev', 'payload',
+        'x_obs', 'wrench_prev', 'd_obs', 'payload',
     )
 
     cycle: int
@@ -87,6 +87,7 @@ class TickIO:
     verdict: int
     x_obs: list[float]
     wrench_prev: list[float]
+    d_obs: list[float]
     # not in the record: what a LOAD (the trajectory) or a START (the checked move to the
     # start, or None) brings along with `command`; the log has the trajectory's text
     payload: Any
@@ -148,6 +149,7 @@ class TickIO:
         self.verdict = 0
         self.x_obs = [0.0] * 3
         self.wrench_prev = [0.0] * 3
+        self.d_obs = [0.0] * 3
         self.payload = None
 
 
@@ -175,7 +177,7 @@ def pack_io(buf: Any, off: int, o: TickIO) -> None:
         o.q_used[1], o.q_used[2], o.q_used[3], o.initialised, o.resetting, o.startup_retry,
         o.quick, o.shutdown, o.miss_window[0], o.miss_window[1], o.miss_window[2], o.miss_window[3],
         o.verdict, o.x_obs[0], o.x_obs[1], o.x_obs[2], o.wrench_prev[0], o.wrench_prev[1],
-        o.wrench_prev[2],
+        o.wrench_prev[2], o.d_obs[0], o.d_obs[1], o.d_obs[2],
     )
 
 
@@ -238,3 +240,4 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.verdict = v[114]
     o.x_obs[:] = v[115:118]
     o.wrench_prev[:] = v[118:121]
+    o.d_obs[:] = v[121:124]

@@ -1,0 +1,135 @@
+"""Torque chatter at rest and tracking on the paper trajectory, per controller, before and after
+the rest-noise measures (issue 13 item 4).
+
+Every run is the whole system in lockstep (design.md 9): controller, python-can virtual bus, the
+in-process drive emulator (quantised encoders, per-mille torque), MCAP log read back. A run enables,
+follows the paper trajectory, holds still for `--hold` seconds and disables. So the figures are
+deterministic: they depend on the configuration, not on the machine or its load.
+
+    tools/bench rest                 # p, pd_ff, predictive: raw velocities vs the defaults
+    tools/bench rest --hold=3        # seconds held after the trajectory (default 3)
+
+Rest: HOLDING cycles after the trajectory, the first 0.4 s skipped (the settling of the stop);
+std and peak |tau - mean| of the commanded torque per drive. Tracking: MOVING cycles, the
+emulator's true pose against the reference and against the estimate, xy RMS and max (um).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from rtcontrol.config import AppConfig, load_config_dir  # noqa: E402
+from rtcontrol.runtime.events import Command, State  # noqa: E402
+from rtcontrol.runtime.replay import read_log  # noqa: E402
+from rtcontrol.system import System  # noqa: E402
+
+CONFIGS = ROOT / "configs"
+PAPER = CONFIGS / "trajectories" / "paper_spiral_arc.toml"
+SETTLE_S = 0.4
+
+
+def _wait(system: System, pred: Any, timeout: float = 300.0) -> None:
+    end = time.monotonic() + timeout
+    while not pred(system.loop.io):  # type: ignore[union-attr]
+        if not system.thread.is_alive():  # type: ignore[union-attr]
+            raise RuntimeError("control loop ended")
+        if time.monotonic() > end:
+            raise RuntimeError("timed out")
+        time.sleep(0.002)
+
+
+def run(app: AppConfig, hold_s: float = 3.0, trajectory: Path = PAPER) -> np.ndarray:
+    """Enable, follow the trajectory, hold hold_s, disable: the log's records."""
+    with tempfile.TemporaryDirectory() as tmp:
+        system = System(app, emulator=True, lockstep=True, log_dir=tmp, emulator_config=app.emulator or {})
+        system.start()
+        try:
+            _wait(system, lambda io: io.cycle > 3 and all(math.isfinite(v) for v in io.x_est))
+            traj = system.load_trajectory(trajectory)
+            assert system.loop.submit(Command.ENABLE, timeout=60)[0]  # type: ignore[union-attr]
+            _wait(system, lambda io: io.state == State.HOLDING)
+            assert system.loop.submit(Command.LOAD, traj, timeout=60)[0]  # type: ignore[union-attr]
+            assert system.loop.submit(Command.START, system.start_arg(), timeout=60)[0]  # type: ignore[union-attr]
+            _wait(system, lambda io: io.state == State.MOVING)
+            _wait(system, lambda io: io.state in (State.HOLDING, State.SAFE_STOPPED))
+            if system.loop.io.state == State.HOLDING:  # type: ignore[union-attr]
+                n = round(hold_s / app.controller.period_s)
+                _wait(system, lambda io: io.state != State.HOLDING or io.state_cycles >= n)
+        finally:
+            system.shutdown()
+        files = sorted(Path(tmp).glob("*.mcap"))
+        return read_log(files[0]).records
+
+
+def figures(recs: np.ndarray, Ts: float) -> dict[str, Any]:
+    """Rest std/peak per drive (N m), tracking RMS/max (um, xy) and psi RMS (mrad)."""
+    st = recs["state"]
+    moving = np.flatnonzero(st == State.MOVING)
+    out: dict[str, Any] = {"stopped": bool((recs["reason"][:-1] != 0).any())}
+    m = recs[moving]
+    for name, a in (("track", m["x_ref"] - m["x_true"]), ("est", m["x_est"] - m["x_true"])):
+        e = np.hypot(a[:, 0], a[:, 1])
+        out[f"{name}_rms"] = float(np.sqrt(np.mean(e * e))) * 1e6
+        out[f"{name}_max"] = float(e.max()) * 1e6
+        out[f"{name}_psi"] = float(np.sqrt(np.mean(a[:, 2] ** 2))) * 1e3
+    after = np.arange(len(recs)) > (moving[-1] if len(moving) else 0)
+    rest = recs[after & (st == State.HOLDING)]
+    rest = rest[round(SETTLE_S / Ts):]
+    tau = rest["tau_cmd"]
+    out["rest_n"] = len(rest)
+    out["rest_std"] = tau.std(axis=0) if len(rest) else np.full(4, np.nan)
+    out["rest_peak"] = np.abs(tau - tau.mean(axis=0)).max(axis=0) if len(rest) else np.full(4, np.nan)
+    return out
+
+
+def variant(app: AppConfig, controller: str, **est: Any) -> AppConfig:
+    ctl = dataclasses.replace(app.controller, controller=controller, **est)
+    return dataclasses.replace(app, controller=ctl)
+
+
+def _row(label: str, f: dict[str, Any]) -> str:
+    std = " ".join(f"{v:.3f}" for v in f["rest_std"])
+    peak = " ".join(f"{v:.3f}" for v in f["rest_peak"])
+    flag = "  STOPPED" if f["stopped"] else ""
+    return (f"| {label} | {std} | {peak} | {f['track_rms']:.1f} / {f['track_max']:.1f} | "
+            f"{f['est_rms']:.1f} / {f['est_max']:.1f} | {f['track_psi']:.3f} |{flag}")
+
+
+def main(argv: list[str]) -> int:
+    hold = 3.0
+    for a in argv:
+        if a.startswith("--hold="):
+            hold = float(a.split("=", 1)[1])
+    app = load_config_dir(CONFIGS)
+    Ts = app.controller.period_s
+    print(f"lockstep, paper trajectory then {hold:g} s holding (first {SETTLE_S} s skipped)")
+    print("| controller / configuration | rest std per drive (N m) | rest peak per drive (N m) | "
+          "ref-true xy RMS / max (um) | est-true xy RMS / max (um) | ref-true psi RMS (mrad) |")
+    print("|---|---|---|---|---|---|")
+    for controller in ("p", "pd_ff", "predictive"):
+        before = raw_variant(app, controller)
+        after = variant(app, controller)
+        for label, cfg in ((f"{controller} raw velocities", before), (f"{controller} default", after)):
+            print(_row(label, figures(run(cfg, hold), Ts)), flush=True)
+    return 0
+
+
+def raw_variant(app: AppConfig, controller: str) -> AppConfig:
+    """The controller on differenced-count velocities and the plain estimate (no rest measure)."""
+    return variant(app, controller, velocity_observer_hz=0.0, controller_observer_hz={})
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
