@@ -8,19 +8,23 @@ deterministic: they depend on the configuration, not on the machine or its load.
 
     tools/bench rest                 # p, pd_ff, predictive: raw velocities vs the defaults
     tools/bench rest --hold=3        # seconds held after the trajectory (default 3)
+    tools/bench rest --options       # the alternatives measured (docs/safety.md)
 
-Rest: HOLDING cycles after the trajectory, the first 0.4 s skipped (the settling of the stop);
+Rest: HOLDING cycles (before and after the trajectory), the first 0.4 s of each skipped (the
+settling of a stop);
 std and peak |tau - mean| of the commanded torque per drive. Tracking: MOVING cycles, the
 emulator's true pose against the reference and against the estimate, xy RMS and max (um).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +35,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from rtcontrol.config import AppConfig, load_config_dir  # noqa: E402
+from rtcontrol.core.control import ProportionalController  # noqa: E402
 from rtcontrol.runtime.events import Command, State  # noqa: E402
 from rtcontrol.runtime.replay import read_log  # noqa: E402
 from rtcontrol.system import System  # noqa: E402
@@ -67,6 +72,8 @@ def run(app: AppConfig, hold_s: float = 3.0, trajectory: Path = PAPER) -> np.nda
             if system.loop.io.state == State.HOLDING:  # type: ignore[union-attr]
                 n = round(hold_s / app.controller.period_s)
                 _wait(system, lambda io: io.state != State.HOLDING or io.state_cycles >= n)
+                assert system.loop.submit(Command.DISABLE, timeout=60)[0]  # type: ignore[union-attr]
+                _wait(system, lambda io: io.state in (State.IDLE, State.SAFE_STOPPED))
         finally:
             system.shutdown()
         files = sorted(Path(tmp).glob("*.mcap"))
@@ -84,9 +91,7 @@ def figures(recs: np.ndarray, Ts: float) -> dict[str, Any]:
         out[f"{name}_rms"] = float(np.sqrt(np.mean(e * e))) * 1e6
         out[f"{name}_max"] = float(e.max()) * 1e6
         out[f"{name}_psi"] = float(np.sqrt(np.mean(a[:, 2] ** 2))) * 1e3
-    after = np.arange(len(recs)) > (moving[-1] if len(moving) else 0)
-    rest = recs[after & (st == State.HOLDING)]
-    rest = rest[round(SETTLE_S / Ts):]
+    rest = recs[(st == State.HOLDING) & (recs["state_cycles"] >= round(SETTLE_S / Ts))]
     tau = rest["tau_cmd"]
     out["rest_n"] = len(rest)
     out["rest_std"] = tau.std(axis=0) if len(rest) else np.full(4, np.nan)
@@ -94,9 +99,68 @@ def figures(recs: np.ndarray, Ts: float) -> dict[str, Any]:
     return out
 
 
-def variant(app: AppConfig, controller: str, **est: Any) -> AppConfig:
-    ctl = dataclasses.replace(app.controller, controller=controller, **est)
-    return dataclasses.replace(app, controller=ctl)
+def variant(app: AppConfig, controller: str, **ctl: Any) -> AppConfig:
+    return dataclasses.replace(app, controller=dataclasses.replace(app.controller, controller=controller, **ctl))
+
+
+def raw_variant(app: AppConfig, controller: str) -> AppConfig:
+    """The controller on differenced-count velocities and the plain estimate (no rest measure)."""
+    return variant(app, controller, velocity_observer_hz=0.0, controller_observer_hz={})
+
+
+def observer_variant(app: AppConfig, controller: str, bandwidth_hz: float, *, model: str = "dynamics",
+                     disturbance_hz: float = 1.0, pose: bool = False,
+                     predictive: dict[str, Any] | None = None) -> AppConfig:
+    ctl = app.controller
+    return variant(app, controller, velocity_observer_hz=0.0, controller_observer_hz={controller: bandwidth_hz},
+                   observer_model=model, observer_disturbance_hz=disturbance_hz if model == "dynamics" else 0.0,
+                   observer_pose={controller: pose},
+                   predictive={**ctl.predictive, **(predictive or {})})
+
+
+@contextlib.contextmanager
+def p_velocity_lag(lag: float) -> Iterator[None]:
+    """The P law's velocity age (a property of the law, not a setting) changed for one run."""
+    old = ProportionalController.velocity_lag
+    ProportionalController.velocity_lag = lag
+    try:
+        yield
+    finally:
+        ProportionalController.velocity_lag = old
+
+
+def options(app: AppConfig) -> list[tuple[str, AppConfig, float | None]]:
+    """(label, configuration, P velocity age or None) of the alternatives measured."""
+    ov = observer_variant
+    lowpass = variant(app, "p", velocity_observer_hz=0.0, controller_observer_hz={}, velocity_filter_hz=30.0)
+    return [
+        ("p: differenced counts", raw_variant(app, "p"), None),
+        ("p: low-pass 30 Hz on the velocity", lowpass, None),
+        ("p: earlier observer (Mx at home) 10 Hz", ov(app, "p", 10.0, model="home_mass"), 0.0),
+        ("p: model observer 10 Hz, no disturbance, velocity at the sample", ov(app, "p", 10.0, disturbance_hz=0.0), 0.0),
+        ("p: model observer 10 Hz, no disturbance", ov(app, "p", 10.0, disturbance_hz=0.0), None),
+        ("p: model observer 10 Hz + disturbance 1 Hz (default)", ov(app, "p", 10.0), None),
+        ("p: model observer 10 Hz, triple pole (disturbance 10 Hz)", ov(app, "p", 10.0, disturbance_hz=10.0), None),
+        ("p: model observer 10 Hz + disturbance, pose", ov(app, "p", 10.0, pose=True), None),
+        ("p: model observer 5 Hz + disturbance", ov(app, "p", 5.0), None),
+        ("p: model observer 20 Hz + disturbance", ov(app, "p", 20.0), None),
+        ("pd_ff: differenced counts", raw_variant(app, "pd_ff"), None),
+        ("pd_ff: earlier observer (Mx at home) 10 Hz", ov(app, "pd_ff", 10.0, model="home_mass"), None),
+        ("pd_ff: model observer 10 Hz + disturbance", ov(app, "pd_ff", 10.0), None),
+        ("pd_ff: model observer 10 Hz + disturbance, pose", ov(app, "pd_ff", 10.0, pose=True), None),
+        ("pd_ff: model observer 5 Hz, no disturbance, pose", ov(app, "pd_ff", 5.0, disturbance_hz=0.0, pose=True), None),
+        ("pd_ff: model observer 5 Hz + disturbance, pose (default)", ov(app, "pd_ff", 5.0, pose=True), None),
+        ("pd_ff: model observer 3 Hz + disturbance, pose", ov(app, "pd_ff", 3.0, pose=True), None),
+        ("predictive: differenced counts", raw_variant(app, "predictive"), None),
+        ("predictive: earlier observer (Mx at home) 20 Hz",
+         ov(app, "predictive", 20.0, model="home_mass"), None),
+        ("predictive: model observer 10 Hz, no disturbance", ov(app, "predictive", 10.0, disturbance_hz=0.0), None),
+        ("predictive: model observer 10 Hz + disturbance (default)", ov(app, "predictive", 10.0), None),
+        ("predictive: model observer 10 Hz + disturbance, velocity_lag 0",
+         ov(app, "predictive", 10.0, predictive={"velocity_lag": 0.0}), None),
+        ("predictive: model observer 10 Hz + disturbance, pose", ov(app, "predictive", 10.0, pose=True), None),
+        ("predictive: model observer 20 Hz + disturbance", ov(app, "predictive", 20.0), None),
+    ]
 
 
 def _row(label: str, f: dict[str, Any]) -> str:
@@ -114,21 +178,20 @@ def main(argv: list[str]) -> int:
             hold = float(a.split("=", 1)[1])
     app = load_config_dir(CONFIGS)
     Ts = app.controller.period_s
-    print(f"lockstep, paper trajectory then {hold:g} s holding (first {SETTLE_S} s skipped)")
+    print(f"lockstep, paper trajectory then {hold:g} s holding (first {SETTLE_S} s of a hold skipped)")
     print("| controller / configuration | rest std per drive (N m) | rest peak per drive (N m) | "
           "ref-true xy RMS / max (um) | est-true xy RMS / max (um) | ref-true psi RMS (mrad) |")
     print("|---|---|---|---|---|---|")
+    if "--options" in argv:
+        for label, cfg, lag in options(app):
+            with p_velocity_lag(lag if lag is not None else ProportionalController.velocity_lag):
+                print(_row(label, figures(run(cfg, hold), Ts)), flush=True)
+        return 0
     for controller in ("p", "pd_ff", "predictive"):
-        before = raw_variant(app, controller)
-        after = variant(app, controller)
-        for label, cfg in ((f"{controller} raw velocities", before), (f"{controller} default", after)):
+        for label, cfg in ((f"{controller}: differenced counts (before)", raw_variant(app, controller)),
+                           (f"{controller}: configs/controller.toml (after)", variant(app, controller))):
             print(_row(label, figures(run(cfg, hold), Ts)), flush=True)
     return 0
-
-
-def raw_variant(app: AppConfig, controller: str) -> AppConfig:
-    """The controller on differenced-count velocities and the plain estimate (no rest measure)."""
-    return variant(app, controller, velocity_observer_hz=0.0, controller_observer_hz={})
 
 
 if __name__ == "__main__":
