@@ -60,3 +60,19 @@ def test_replay_command_rerun_exit_code(log_file):
                           str(log_file)], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "bit-identical" in out.stdout
+
+
+def test_rerun_of_a_log_of_the_earlier_observer_is_bit_identical():
+    """tests/data/rerun_fixture_pd_ff_observer.mcap: a lockstep run of tests/data/short_line.toml
+    with PD + feedforward and the earlier velocity observer (controller.toml without an [observer]
+    table, `[controller.pd_ff] velocity_observer_hz = 10`), written by the code before the observer
+    took the rigid-body model and a disturbance state. Rebuilt from the log's own config, the tick
+    runs that observer again: every output the log holds comes out bit for bit."""
+    log = replay.read_log(ROOT / "tests/data/rerun_fixture_pd_ff_observer.mcap")
+    tick = Tick.from_metadata(log.metadata)
+    assert tick.observer is not None and not tick.obs_dynamics
+    rep = replay.rerun(log, Tick.from_metadata)
+    assert rep.identical, replay.format_rerun(rep)
+    assert rep.cycles == 907 and rep.rebuilds
+    assert log.fields_missing == ["d_obs"]      # the new state, absent from the old log, not compared
+    assert "d_obs" not in {d.field for d in rep.fields}

@@ -142,7 +142,8 @@ def _run(app, hold_s=HOLD_S):
 
 
 def _with(controller, **ctl):
-    return dataclasses.replace(APP, controller=dataclasses.replace(APP.controller, controller=controller, **ctl))
+    ctl_cfg = dataclasses.replace(APP.controller, controller=controller, **ctl)
+    return dataclasses.replace(APP, controller=ctl_cfg)
 
 
 def _raw(controller):

@@ -41,7 +41,8 @@ def observer_gains(Ts: float, bandwidth_hz: float, disturbance_hz: float = 0.0) 
     if not 0.0 < bandwidth_hz < 0.5 / Ts:
         raise ValueError(f"observer bandwidth must be in (0, {0.5 / Ts:g}) Hz, got {bandwidth_hz}")
     if not 0.0 <= disturbance_hz < 0.5 / Ts:
-        raise ValueError(f"observer disturbance bandwidth must be in [0, {0.5 / Ts:g}) Hz, got {disturbance_hz}")
+        raise ValueError(f"observer disturbance bandwidth must be in [0, {0.5 / Ts:g}) Hz, "
+                         f"got {disturbance_hz}")
     lam = math.exp(-2.0 * math.pi * bandwidth_hz * Ts)
     if disturbance_hz == 0.0:       # the closed form of the double pole (bit for bit as before)
         return 1.0 - lam * lam, (1.0 - lam) * (1.0 - lam), 0.0

@@ -100,7 +100,8 @@ def figures(recs: np.ndarray, Ts: float) -> dict[str, Any]:
 
 
 def variant(app: AppConfig, controller: str, **ctl: Any) -> AppConfig:
-    return dataclasses.replace(app, controller=dataclasses.replace(app.controller, controller=controller, **ctl))
+    ctl_cfg = dataclasses.replace(app.controller, controller=controller, **ctl)
+    return dataclasses.replace(app, controller=ctl_cfg)
 
 
 def raw_variant(app: AppConfig, controller: str) -> AppConfig:
@@ -112,8 +113,9 @@ def observer_variant(app: AppConfig, controller: str, bandwidth_hz: float, *, mo
                      disturbance_hz: float = 1.0, pose: bool = False,
                      predictive: dict[str, Any] | None = None) -> AppConfig:
     ctl = app.controller
-    return variant(app, controller, velocity_observer_hz=0.0, controller_observer_hz={controller: bandwidth_hz},
-                   observer_model=model, observer_disturbance_hz=disturbance_hz if model == "dynamics" else 0.0,
+    return variant(app, controller, velocity_observer_hz=0.0,
+                   controller_observer_hz={controller: bandwidth_hz}, observer_model=model,
+                   observer_disturbance_hz=disturbance_hz if model == "dynamics" else 0.0,
                    observer_pose={controller: pose},
                    predictive={**ctl.predictive, **(predictive or {})})
 
@@ -137,29 +139,38 @@ def options(app: AppConfig) -> list[tuple[str, AppConfig, float | None]]:
         ("p: differenced counts", raw_variant(app, "p"), None),
         ("p: low-pass 30 Hz on the velocity", lowpass, None),
         ("p: earlier observer (Mx at home) 10 Hz", ov(app, "p", 10.0, model="home_mass"), 0.0),
-        ("p: model observer 10 Hz, no disturbance, velocity at the sample", ov(app, "p", 10.0, disturbance_hz=0.0), 0.0),
+        ("p: model observer 10 Hz, no disturbance, velocity at the sample",
+         ov(app, "p", 10.0, disturbance_hz=0.0), 0.0),
         ("p: model observer 10 Hz, no disturbance", ov(app, "p", 10.0, disturbance_hz=0.0), None),
-        ("p: model observer 10 Hz + disturbance 1 Hz (default)", ov(app, "p", 10.0), None),
-        ("p: model observer 10 Hz, triple pole (disturbance 10 Hz)", ov(app, "p", 10.0, disturbance_hz=10.0), None),
-        ("p: model observer 10 Hz + disturbance, pose", ov(app, "p", 10.0, pose=True), None),
+        ("p: model observer 10 Hz + disturbance 1 Hz", ov(app, "p", 10.0), None),
+        ("p: model observer 10 Hz, triple pole (disturbance 10 Hz)",
+         ov(app, "p", 10.0, disturbance_hz=10.0), None),
+        ("p: model observer 10 Hz + disturbance, pose (default)", ov(app, "p", 10.0, pose=True), None),
+        ("p: model observer 5 Hz + disturbance, pose", ov(app, "p", 5.0, pose=True), None),
         ("p: model observer 5 Hz + disturbance", ov(app, "p", 5.0), None),
         ("p: model observer 20 Hz + disturbance", ov(app, "p", 20.0), None),
         ("pd_ff: differenced counts", raw_variant(app, "pd_ff"), None),
         ("pd_ff: earlier observer (Mx at home) 10 Hz", ov(app, "pd_ff", 10.0, model="home_mass"), None),
         ("pd_ff: model observer 10 Hz + disturbance", ov(app, "pd_ff", 10.0), None),
         ("pd_ff: model observer 10 Hz + disturbance, pose", ov(app, "pd_ff", 10.0, pose=True), None),
-        ("pd_ff: model observer 5 Hz, no disturbance, pose", ov(app, "pd_ff", 5.0, disturbance_hz=0.0, pose=True), None),
+        ("pd_ff: model observer 5 Hz, no disturbance, pose",
+         ov(app, "pd_ff", 5.0, disturbance_hz=0.0, pose=True), None),
         ("pd_ff: model observer 5 Hz + disturbance, pose (default)", ov(app, "pd_ff", 5.0, pose=True), None),
         ("pd_ff: model observer 3 Hz + disturbance, pose", ov(app, "pd_ff", 3.0, pose=True), None),
         ("predictive: differenced counts", raw_variant(app, "predictive"), None),
         ("predictive: earlier observer (Mx at home) 20 Hz",
          ov(app, "predictive", 20.0, model="home_mass"), None),
-        ("predictive: model observer 10 Hz, no disturbance", ov(app, "predictive", 10.0, disturbance_hz=0.0), None),
-        ("predictive: model observer 10 Hz + disturbance (default)", ov(app, "predictive", 10.0), None),
+        ("predictive: model observer 10 Hz, no disturbance",
+         ov(app, "predictive", 10.0, disturbance_hz=0.0), None),
+        ("predictive: model observer 10 Hz + disturbance", ov(app, "predictive", 10.0), None),
         ("predictive: model observer 10 Hz + disturbance, velocity_lag 0",
          ov(app, "predictive", 10.0, predictive={"velocity_lag": 0.0}), None),
-        ("predictive: model observer 10 Hz + disturbance, pose", ov(app, "predictive", 10.0, pose=True), None),
+        ("predictive: model observer 10 Hz + disturbance, pose",
+         ov(app, "predictive", 10.0, pose=True), None),
         ("predictive: model observer 20 Hz + disturbance", ov(app, "predictive", 20.0), None),
+        ("predictive: model observer 5 Hz + disturbance (default)", ov(app, "predictive", 5.0), None),
+        ("predictive: model observer 5 Hz + disturbance, pose", ov(app, "predictive", 5.0, pose=True), None),
+        ("predictive: model observer 3 Hz + disturbance", ov(app, "predictive", 3.0), None),
     ]
 
 
@@ -168,7 +179,7 @@ def _row(label: str, f: dict[str, Any]) -> str:
     peak = " ".join(f"{v:.3f}" for v in f["rest_peak"])
     flag = "  STOPPED" if f["stopped"] else ""
     return (f"| {label} | {std} | {peak} | {f['track_rms']:.1f} / {f['track_max']:.1f} | "
-            f"{f['est_rms']:.1f} / {f['est_max']:.1f} | {f['track_psi']:.3f} |{flag}")
+            f"{f['est_rms']:.1f} / {f['est_max']:.1f} | {f['track_psi']:.4f} |{flag}")
 
 
 def main(argv: list[str]) -> int:
