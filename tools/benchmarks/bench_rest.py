@@ -13,7 +13,8 @@ deterministic: they depend on the configuration, not on the machine or its load.
 Rest: HOLDING cycles (before and after the trajectory), the first 0.4 s of each skipped (the
 settling of a stop);
 std and peak |tau - mean| of the commanded torque per drive. Tracking: MOVING cycles, the
-emulator's true pose against the reference and against the estimate, xy RMS and max (um).
+emulator's true pose against the reference, against the estimate and against the observer's pose
+(the estimate when no observer runs), xy RMS and max (um).
 """
 
 from __future__ import annotations
@@ -86,7 +87,8 @@ def figures(recs: np.ndarray, Ts: float) -> dict[str, Any]:
     moving = np.flatnonzero(st == State.MOVING)
     out: dict[str, Any] = {"stopped": bool((recs["reason"][:-1] != 0).any())}
     m = recs[moving]
-    for name, a in (("track", m["x_ref"] - m["x_true"]), ("est", m["x_est"] - m["x_true"])):
+    for name, a in (("track", m["x_ref"] - m["x_true"]), ("est", m["x_est"] - m["x_true"]),
+                    ("obs", m["x_obs"] - m["x_true"])):
         e = np.hypot(a[:, 0], a[:, 1])
         out[f"{name}_rms"] = float(np.sqrt(np.mean(e * e))) * 1e6
         out[f"{name}_max"] = float(e.max()) * 1e6
@@ -179,7 +181,8 @@ def _row(label: str, f: dict[str, Any]) -> str:
     peak = " ".join(f"{v:.3f}" for v in f["rest_peak"])
     flag = "  STOPPED" if f["stopped"] else ""
     return (f"| {label} | {std} | {peak} | {f['track_rms']:.1f} / {f['track_max']:.1f} | "
-            f"{f['est_rms']:.1f} / {f['est_max']:.1f} | {f['track_psi']:.4f} |{flag}")
+            f"{f['est_rms']:.1f} / {f['est_max']:.1f} | {f['obs_rms']:.1f} / {f['obs_max']:.1f} | "
+            f"{f['track_psi']:.4f} |{flag}")
 
 
 def main(argv: list[str]) -> int:
@@ -191,8 +194,9 @@ def main(argv: list[str]) -> int:
     Ts = app.controller.period_s
     print(f"lockstep, paper trajectory then {hold:g} s holding (first {SETTLE_S} s of a hold skipped)")
     print("| controller / configuration | rest std per drive (N m) | rest peak per drive (N m) | "
-          "ref-true xy RMS / max (um) | est-true xy RMS / max (um) | ref-true psi RMS (mrad) |")
-    print("|---|---|---|---|---|---|")
+          "ref-true xy RMS / max (um) | est-true xy RMS / max (um) | observer-true xy RMS / max (um) | "
+          "ref-true psi RMS (mrad) |")
+    print("|---|---|---|---|---|---|---|")
     if "--options" in argv:
         for label, cfg, lag in options(app):
             with p_velocity_lag(lag if lag is not None else ProportionalController.velocity_lag):
