@@ -30,6 +30,7 @@ from hypothesis import strategies as st
 from rtcontrol.config import load_config_dir
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.kinematics import Kinematics
+from rtcontrol.core.predictive import PredictiveController
 from rtcontrol.core.velocity_observer import VelocityObserver, observer_gains
 from rtcontrol.runtime.events import Command, State
 from rtcontrol.runtime.replay import read_log
@@ -189,8 +190,9 @@ def _linear_map(tick, x0):
     kin = tick.kin
     J = np.array(kin.jacobian(*x0))
 
-    if tick.predictive is not None:
-        p = tick.predictive
+    predictive = isinstance(tick.controller, PredictiveController)
+    if predictive:
+        p = tick.controller
         N = p.horizon
         R = np.tile(x0, (N, 1))
         Z = np.zeros((N, 3))
@@ -214,7 +216,7 @@ def _linear_map(tick, x0):
             cols.append((tau(*plus) - tau(*minus)) / (2 * h))
         out.append(np.array(cols).T)
     Tx, Tv, Tu = out
-    if tick.predictive is None:
+    if not predictive:
         Tu = np.zeros((4, 4))
     return Tx, Tv, Tu, J
 
