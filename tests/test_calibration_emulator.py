@@ -57,9 +57,11 @@ def _emulator_for(model: RobotParams, p_true: np.ndarray) -> dict:
 
 
 def _commissioning(app=APP):
-    """Thresholds raised for the excitation run of a robot not yet calibrated."""
+    """Thresholds raised for the excitation run of a robot not yet calibrated, and the velocity
+    from differenced counts (docs/calibration.md 6, step 2)."""
     s = dataclasses.replace(app.controller.safety, max_residual_counts=60.0, startup_residual_counts=60.0)
-    return dataclasses.replace(app, controller=dataclasses.replace(app.controller, safety=s))
+    ctl = dataclasses.replace(app.controller, safety=s, velocity_observer_hz=0.0, controller_observer_hz={})
+    return dataclasses.replace(app, controller=ctl)
 
 
 def _rms(e: np.ndarray) -> float:
