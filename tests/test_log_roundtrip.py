@@ -113,7 +113,7 @@ CHANNEL_FIELDS = {
     "/drives": ("cycle", "t_ns", "counts", "q1M", "q1M_dot", "tau_actual", "tau_cmd", "tau_raw",
                 "statusword", "controlword", "fresh", "drive_state"),
     "/estimate": ("cycle", "t_ns", "x_est", "xd_est", "residual", "residual_n", "dk_iterations",
-                  "dk_error", "q_used", "x_obs"),
+                  "dk_error", "q_used", "x_obs", "d_obs"),
     "/reference": ("cycle", "t_ns", "traj_t", "x_ref", "xd_ref", "xdd_ref", "traj_rate", "traj_phase",
                    "x_hold", "jog_request", "jog_x", "jog_v", "jog_target", "jog_left", "jog_limited"),
     "/control": ("cycle", "t_ns", "err", "wrench", "preload", "saturated", "scale", "wrench_prev"),
@@ -268,10 +268,12 @@ def test_size_cap_deletes_oldest_files(tmp_path: Path) -> None:
     rec = Recorder(cfg)
     rec.start()
     try:
-        for start in range(0, 2400, 100):
-            for i in range(start, start + 100):
+        # batches of 50: the writer rotates between batches, so a file holds ~50 random (hardly
+        # compressible) records, well below the cap whatever fields the record gains
+        for start in range(0, 2400, 50):
+            for i in range(start, start + 50):
                 rec.push(recs[i:i + 1].reshape(()))
-            wait_for(rec, lambda s, k=start + 100: s.written == k)
+            wait_for(rec, lambda s, k=start + 50: s.written == k)
     finally:
         stats = rec.stop()
         rec.close()

@@ -13,7 +13,7 @@ from rtcontrol.runtime.events import Reason, State
 
 RECORD_STRUCT = struct.Struct(
     '<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB4QH3d'
-    '3d3d3d3dIB3d'
+    '3d3d3d3d3dIB3d'
 )
 
 
@@ -30,8 +30,8 @@ class TickIO:
         'saturated', 'scale', 'compute_ns', 'x_true', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_used', 'initialised',
         'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
-        'x_obs', 'wrench_prev', 'jog_x', 'jog_v', 'jog_target', 'jog_left',
-        'jog_limited', 'jog_request', 'payload',
+        'x_obs', 'wrench_prev', 'd_obs', 'jog_x', 'jog_v', 'jog_target',
+        'jog_left', 'jog_limited', 'jog_request', 'payload',
     )
 
     cycle: int
@@ -90,6 +90,7 @@ class TickIO:
     verdict: int
     x_obs: list[float]
     wrench_prev: list[float]
+    d_obs: list[float]
     jog_x: list[float]
     jog_v: list[float]
     jog_target: list[float]
@@ -157,6 +158,7 @@ class TickIO:
         self.verdict = 0
         self.x_obs = [0.0] * 3
         self.wrench_prev = [0.0] * 3
+        self.d_obs = [0.0] * 3
         self.jog_x = [0.0] * 3
         self.jog_v = [0.0] * 3
         self.jog_target = [0.0] * 3
@@ -190,9 +192,9 @@ def pack_io(buf: Any, off: int, o: TickIO) -> None:
         o.q_used[1], o.q_used[2], o.q_used[3], o.initialised, o.resetting, o.startup_retry,
         o.quick, o.shutdown, o.miss_window[0], o.miss_window[1], o.miss_window[2], o.miss_window[3],
         o.verdict, o.x_obs[0], o.x_obs[1], o.x_obs[2], o.wrench_prev[0], o.wrench_prev[1],
-        o.wrench_prev[2], o.jog_x[0], o.jog_x[1], o.jog_x[2], o.jog_v[0], o.jog_v[1],
-        o.jog_v[2], o.jog_target[0], o.jog_target[1], o.jog_target[2], o.jog_left, o.jog_limited,
-        o.jog_request[0], o.jog_request[1], o.jog_request[2],
+        o.wrench_prev[2], o.d_obs[0], o.d_obs[1], o.d_obs[2], o.jog_x[0], o.jog_x[1],
+        o.jog_x[2], o.jog_v[0], o.jog_v[1], o.jog_v[2], o.jog_target[0], o.jog_target[1],
+        o.jog_target[2], o.jog_left, o.jog_limited, o.jog_request[0], o.jog_request[1], o.jog_request[2],
     )
 
 
@@ -255,12 +257,13 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.verdict = v[114]
     o.x_obs[:] = v[115:118]
     o.wrench_prev[:] = v[118:121]
-    o.jog_x[:] = v[121:124]
-    o.jog_v[:] = v[124:127]
-    o.jog_target[:] = v[127:130]
-    o.jog_left = v[130]
-    o.jog_limited = v[131]
-    o.jog_request[:] = v[132:135]
+    o.d_obs[:] = v[121:124]
+    o.jog_x[:] = v[124:127]
+    o.jog_v[:] = v[127:130]
+    o.jog_target[:] = v[130:133]
+    o.jog_left = v[133]
+    o.jog_limited = v[134]
+    o.jog_request[:] = v[135:138]
 
 
 class TickState:
@@ -271,9 +274,9 @@ class TickState:
         'x', 'xd', 'traj_t', 'wrench_last', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_prev', 'initialised',
         'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
-        'x_obs', 'wrench_prev', 'jog_x', 'jog_v', 'jog_target', 'jog_left',
-        'jog_limited', 'last_error', 'startup_reason', 'loaded', 'active', 'move',
-        'rate_slope',
+        'x_obs', 'wrench_prev', 'd_obs', 'jog_x', 'jog_v', 'jog_target',
+        'jog_left', 'jog_limited', 'last_error', 'startup_reason', 'loaded', 'active',
+        'move', 'rate_slope',
     )
 
     t_prev_ns: int | None
@@ -302,6 +305,7 @@ class TickState:
     verdict: int
     x_obs: list[float]
     wrench_prev: list[float]
+    d_obs: list[float]
     jog_x: list[float]
     jog_v: list[float]
     jog_target: list[float]
@@ -345,6 +349,7 @@ class TickState:
         self.verdict = 0
         self.x_obs = [math.nan] * 3
         self.wrench_prev = [0.0] * 3
+        self.d_obs = [0.0] * 3
         self.jog_x = [0.0] * 3
         self.jog_v = [0.0] * 3
         self.jog_target = [0.0] * 3
@@ -385,6 +390,7 @@ class TickState:
         self.verdict = int(io.verdict)
         self.x_obs = list(io.x_obs)
         self.wrench_prev = list(io.wrench_prev)
+        self.d_obs = list(io.d_obs)
         self.jog_x = list(io.jog_x)
         self.jog_v = list(io.jog_v)
         self.jog_target = list(io.jog_target)
@@ -418,6 +424,7 @@ class TickState:
         io.verdict = self.verdict
         io.x_obs[:] = self.x_obs
         io.wrench_prev[:] = self.wrench_prev
+        io.d_obs[:] = self.d_obs
         io.jog_x[:] = self.jog_x
         io.jog_v[:] = self.jog_v
         io.jog_target[:] = self.jog_target
