@@ -16,8 +16,12 @@ Life cycle of `rtcontrol run`:
 4. SIGTERM / SIGINT: STOPPING=1, staged safe stop (brake, hold, disable), log closed, exit 0. A
    second signal during the stop only logs. SIGHUP: rotate the log.
 
-The control socket's handler runs in the socket thread and only passes commands to the loop
-(`Loop.submit`), which accepts or refuses them at its next cycle.
+The control socket is served by a process of its own (rtcontrol/runtime/control_plane.py): it
+answers `status` and `help` from a snapshot this process publishes into shared memory, and
+forwards every other request, one at a time, to `handle_command` here, which passes commands to
+the loop (`Loop.submit`); the loop accepts or refuses them at its next cycle. CONTROL_PLANE =
+"thread" serves the socket from a thread of this process instead (the comparison in
+tools/benchmarks/bench_isolation.py).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from types import FrameType
 from typing import Any
 
 from rtcontrol.exitcodes import SHORT, ExitCode
+from rtcontrol.runtime.control_plane import ControlPlane
 from rtcontrol.runtime.control_socket import ControlServer, ControlSocketError
 from rtcontrol.runtime.notify import Notifier
 
@@ -53,6 +58,7 @@ EXIT_TEXT = SHORT
 
 OPERATOR_COMMANDS = ("enable", "start", "pause", "resume", "stop", "reset", "disable")
 STATUS_MAX_AGE_S = 0.05
+CONTROL_PLANE = "process"          # or "thread": the control socket served inside this process
 MAX_DEBUG_STALL_S = 60.0
 
 
@@ -100,7 +106,10 @@ class Daemon:
         self.notifier = notifier if notifier is not None else Notifier.from_environ()
         self.system: Any = None
         self.loop: Any = None
-        self.server: ControlServer | None = None
+        self.server: ControlServer | None = None       # CONTROL_PLANE = "thread"
+        self.control: ControlPlane | None = None       # CONTROL_PLANE = "process"
+        self._control_exited = threading.Event()
+        self._control_failed = False
         self.socket_path = options.socket_path or ""
         self.socket_mode = 0o660
         self._wake = threading.Event()
@@ -157,15 +166,71 @@ class Daemon:
     def _bind_socket(self) -> None:
         from rtcontrol.runtime import control_socket
 
-        # the rate is looked up here, not bound at import: tools/benchmarks/bench_isolation.py
-        # measures the daemon without it
-        self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode,
-                                    payload_handler=self.handle_payload, rate=control_socket.RATE)
+        # the rate and the mode are looked up here, not bound at import:
+        # tools/benchmarks/bench_isolation.py measures the daemon with other settings
         try:
-            self.server.bind()
+            if CONTROL_PLANE == "thread":
+                self.server = ControlServer(self.socket_path, self.handle_command, mode=self.socket_mode,
+                                            payload_handler=self.handle_payload,
+                                            rate=control_socket.RATE)
+                self.server.bind()
+            else:
+                self.control = ControlPlane(self.socket_path, self.socket_mode, self.handle_command,
+                                            self.handle_payload, self.published_replies,
+                                            rate=control_socket.RATE,
+                                            on_exit=self._on_control_exit)
+                self.control.bind()
         except ControlSocketError as exc:
             self.server = None
+            self.control = None
             raise StartupFailed(EXIT_CONFIG, f"control socket: {exc.strerror or exc}") from exc
+
+    def _start_control(self) -> None:
+        if self.server is not None:
+            self.server.start()
+        if self.control is not None:
+            try:
+                self.control.start()
+            except OSError as exc:
+                raise StartupFailed(EXIT_INTERNAL,
+                                    f"control socket: cannot start its process: {_one_line(exc)}") from exc
+
+    def _close_control(self) -> None:
+        if self.server is not None:
+            self.server.close()
+        if self.control is not None:
+            self.control.close()
+
+    def _on_control_exit(self) -> None:
+        """The control-plane process closed its link (it died): the main thread restarts it."""
+        self._control_exited.set()
+        self._wake.set()
+
+    def _check_control(self) -> bool:
+        """Restart a dead control-plane process; False when it keeps dying (the caller stops)."""
+        control = self.control
+        if control is None or self._stopping:
+            return True
+        if not self._control_exited.is_set() and control.alive():
+            return True
+        self._control_exited.clear()
+        if control.proc is not None:
+            try:
+                control.proc.wait(2.0)
+            except Exception:  # noqa: BLE001 - still there: restart() kills it
+                pass
+        code = control.proc.poll() if control.proc is not None else None
+        if control.restart():
+            log.error("control socket process ended (exit %s): restarted (%d so far)", code, control.restarts)
+            self._status_cache = None
+            return True
+        log.critical("control socket process ended (exit %s) and keeps ending: stopping the robot", code)
+        self._control_failed = True
+        return False
+
+    def published_replies(self) -> dict[str, str]:
+        """What the control-plane process answers without asking: argument-less status and help."""
+        return {"status": self._status_reply(fresh=True), "help": self.handle_command("help", "")}
 
     def _start_system(self) -> None:
         try:
@@ -221,6 +286,13 @@ class Daemon:
             "pings": self.watchdog_pings,
         }
         out["stopping"] = self._stopping
+        control = self.control
+        if control is not None:
+            proc = control.proc
+            out["control_plane"] = {"mode": "process", "pid": proc.pid if proc is not None else None,
+                                    "restarts": control.restarts}
+        elif self.server is not None:
+            out["control_plane"] = {"mode": "thread", "pid": os.getpid(), "restarts": 0}
         tick: Any = getattr(self.system, "tick", None) if self.system is not None else None
         why = str(getattr(tick, "startup_reason", "") or "") if tick is not None else ""
         if why and not tick.initialised:
@@ -239,12 +311,12 @@ class Daemon:
                                  "heartbeat_age_s": _round(recorder.heartbeat_age_s(), 3)}
         return out
 
-    def _status_reply(self) -> str:
+    def _status_reply(self, fresh: bool = False) -> str:
         """The status reply, rebuilt at most every STATUS_MAX_AGE_S: a flood of requests costs
         the socket thread a copy, not a walk over the loop's state each."""
         now = time.monotonic()
         cached = self._status_cache
-        if cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
+        if not fresh and cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
             return cached[1]
         text = "ok " + json.dumps(self.status(), separators=(",", ":"))
         self._status_cache = (now, text)
@@ -454,8 +526,7 @@ class Daemon:
         self._wait_first_cycles()
         if self._stop_requested.is_set():
             return self._shutdown()
-        assert self.server is not None
-        self.server.start()
+        self._start_control()
         self._watchdog_thread = threading.Thread(target=self._watchdog, name="watchdog", daemon=True)
         self._watchdog_thread.start()
         line = self.status_line()
@@ -473,6 +544,10 @@ class Daemon:
                 self._rotate()
             if self._stall_exit_requested.is_set():
                 return self._stall_exit()
+            if not self._check_control():
+                self._stop_signal = "control socket process failed"
+                self._shutdown()
+                return EXIT_INTERNAL
             thread = self.system.thread
             if thread is not None and not thread.is_alive():
                 return self._loop_died()
@@ -495,8 +570,7 @@ class Daemon:
         self._stopping = True
         log.info("%s: staged safe stop", self._stop_signal or "stop")
         self.notifier.stopping("stopping: staged safe stop")
-        if self.server is not None:
-            self.server.close()
+        self._close_control()
         try:
             problems = self.system.shutdown(Reason.SIGNAL)
         finally:
@@ -526,8 +600,7 @@ class Daemon:
 
         self._stopping = True
         self.notifier.stopping(why)
-        if self.server is not None:
-            self.server.close()
+        self._close_control()
         self._stop_watchdog()
         # System.shutdown gives the loop a short chance to stop in stages, then sends the disable
         # frames itself and closes the log. Run it in a helper thread: whatever stopped the loop
@@ -545,8 +618,7 @@ class Daemon:
 
     def _teardown_after_failure(self) -> None:
         self._stop_watchdog()
-        if self.server is not None:
-            self.server.close()
+        self._close_control()
         if self.system is not None:
             from rtcontrol.runtime.events import Reason
 

@@ -126,6 +126,62 @@ def format_reply(reply: object) -> bytes:
     return text.encode("utf-8", "replace") + b"\n"
 
 
+def bind_listener(path: str, mode: int = 0o660) -> tuple[socket.socket, tuple[int, int]]:
+    """Create a listening Unix socket at `path` (replacing a stale one) with `mode`
+    -> (socket, (st_dev, st_ino) of its file); raise ControlSocketError with a reason."""
+    if len(os.fsencode(path)) > _MAX_SUN_PATH:
+        raise ControlSocketError(errno.ENAMETOOLONG,
+                                 f"control socket path longer than {_MAX_SUN_PATH} bytes: {path}")
+    _remove_stale(path)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+    try:
+        # The file is created with the umask's mode; tighten before anyone can connect (listen).
+        sock.bind(path)
+        os.chmod(path, mode)
+        st = os.stat(path)
+        sock.listen(BACKLOG)
+        sock.setblocking(False)
+    except OSError as exc:
+        sock.close()
+        reason = exc.strerror or str(exc)
+        raise ControlSocketError(exc.errno or errno.EIO,
+                                 f"cannot create control socket {path}: {reason}") from exc
+    return sock, (st.st_dev, st.st_ino)
+
+
+def remove_socket_file(path: str, inode: tuple[int, int] | None) -> None:
+    """Unlink `path` if it is still the socket file with `inode` (not a successor's)."""
+    if inode is None:
+        return
+    try:
+        st = os.stat(path)
+        if (st.st_dev, st.st_ino) == inode:
+            os.unlink(path)
+    except OSError:
+        pass
+
+
+def _remove_stale(path: str) -> None:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ControlSocketError(errno.EEXIST, f"{path} exists and is not a socket")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+    probe.settimeout(1.0)
+    try:
+        probe.connect(path)
+    except (ConnectionRefusedError, FileNotFoundError):
+        os.unlink(path)  # left behind by a process that died
+        return
+    except OSError as exc:
+        raise ControlSocketError(exc.errno or errno.EIO, f"cannot probe {path}: {exc}") from exc
+    finally:
+        probe.close()
+    raise ControlSocketError(errno.EADDRINUSE, f"another process is listening on {path}")
+
+
 @dataclass(eq=False)
 class _Client:
     sock: socket.socket
@@ -154,7 +210,8 @@ class ControlServer:
                  max_clients: int = MAX_CLIENTS, idle_timeout_s: float = IDLE_TIMEOUT_S,
                  request_timeout_s: float = REQUEST_TIMEOUT_S, evict_after_s: float = EVICT_AFTER_S,
                  rate: float | None = RATE, burst: int = BURST,
-                 inline: frozenset[str] = INLINE_COMMANDS) -> None:
+                 inline: frozenset[str] = INLINE_COMMANDS,
+                 answer_inline: Callable[[str, str], str | None] | None = None) -> None:
         self.path = os.path.abspath(os.fspath(path))
         self.handler = handler
         self.payload_handler = payload_handler
@@ -168,6 +225,8 @@ class ControlServer:
         self.rate = rate if rate and rate > 0 else None
         self.burst = max(1, int(burst))
         self.inline = inline
+        # answer_inline(command, argument) -> a reply without waiting, or None: run it as usual
+        self.answer_inline = answer_inline
         self.requests = 0
         self.rejected = 0           # malformed, oversized or refused requests and connections
         self.evicted = 0
@@ -192,45 +251,14 @@ class ControlServer:
 
     def bind(self) -> None:
         """Create the socket file (replacing a stale one); raise ControlSocketError with a reason."""
-        if len(os.fsencode(self.path)) > _MAX_SUN_PATH:
-            raise ControlSocketError(errno.ENAMETOOLONG,
-                                     f"control socket path longer than {_MAX_SUN_PATH} bytes: {self.path}")
-        self._remove_stale()
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-        try:
-            # The file is created with the umask's mode; tighten before anyone can connect (listen).
-            sock.bind(self.path)
-            os.chmod(self.path, self.mode)
-            st = os.stat(self.path)
-            self._inode = (st.st_dev, st.st_ino)
-            sock.listen(BACKLOG)
-            sock.setblocking(False)
-        except OSError as exc:
-            sock.close()
-            reason = exc.strerror or str(exc)
-            raise ControlSocketError(exc.errno or errno.EIO,
-                                     f"cannot create control socket {self.path}: {reason}") from exc
-        self._listener = sock
+        self._listener, self._inode = bind_listener(self.path, self.mode)
 
-    def _remove_stale(self) -> None:
-        try:
-            st = os.lstat(self.path)
-        except FileNotFoundError:
-            return
-        if not stat.S_ISSOCK(st.st_mode):
-            raise ControlSocketError(errno.EEXIST, f"{self.path} exists and is not a socket")
-        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-        probe.settimeout(1.0)
-        try:
-            probe.connect(self.path)
-        except (ConnectionRefusedError, FileNotFoundError):
-            os.unlink(self.path)  # left behind by a process that died
-            return
-        except OSError as exc:
-            raise ControlSocketError(exc.errno or errno.EIO, f"cannot probe {self.path}: {exc}") from exc
-        finally:
-            probe.close()
-        raise ControlSocketError(errno.EADDRINUSE, f"another process is listening on {self.path}")
+    def adopt(self, listener: socket.socket) -> None:
+        """Serve a listening socket another process bound (and will remove): the control-plane
+        process gets the daemon's. The socket file is left alone at close()."""
+        listener.setblocking(False)
+        self._listener = listener
+        self._inode = None
 
     def start(self) -> None:
         """Bind (if not yet done) and serve in daemon threads 'control-socket' (all I/O) and
@@ -276,12 +304,7 @@ class ControlServer:
         if self._listener is not None:
             self._listener.close()
             self._listener = None
-            try:
-                st = os.stat(self.path)
-                if (st.st_dev, st.st_ino) == self._inode:
-                    os.unlink(self.path)
-            except OSError:
-                pass
+            remove_socket_file(self.path, self._inode)
 
     # -- the worker thread -------------------------------------------------------------------------
 
@@ -534,6 +557,12 @@ class ControlServer:
             self._reply(client, parsed)
             return
         command, argument = parsed
+        answer = self.answer_inline
+        if answer is not None:
+            quick = self._call(lambda: answer(command, argument))
+            if quick is not None:
+                self._reply(client, quick)
+                return
         self._run(client, command, lambda: self.handler(command, argument))
 
     def _run(self, client: _Client, command: str, call: Callable[[], object]) -> None:
