@@ -219,12 +219,13 @@ class RigRun:
     def capture(self) -> Capture:
         return parse_candump(self.capture_path.read_text(errors="replace"))
 
-    def start_emulator(self) -> None:
-        """`rtcontrol emulate` as its own process; ready when every node's heartbeat is on the bus."""
+    def start_emulator(self, *extra: str) -> None:
+        """`rtcontrol emulate` as its own process (`extra` arguments, e.g. --fault SPEC); ready
+        when every node's heartbeat is on the bus."""
         self.emulator = Proc("emulator", self.rtcontrol(
             "emulate", "--interface", "socketcan", "--channel", self.channel,
-            "--config", str(self.config / "emulator.toml"), "--robot", str(self.config / "robot.toml")),
-            self.workdir, self.env())
+            "--config", str(self.config / "emulator.toml"), "--robot", str(self.config / "robot.toml"),
+            *extra), self.workdir, self.env())
         self.procs.append(self.emulator)
 
         def heartbeats() -> bool:
