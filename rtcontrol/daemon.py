@@ -41,6 +41,7 @@ from typing import Any
 from rtcontrol.exitcodes import SHORT, ExitCode
 from rtcontrol.runtime.control_plane import ControlPlane
 from rtcontrol.runtime.control_socket import ControlServer, ControlSocketError
+from rtcontrol.runtime.gcpolicy import GcPolicy
 from rtcontrol.runtime.notify import Notifier
 
 log = logging.getLogger("rtcontrol.daemon")
@@ -59,6 +60,8 @@ EXIT_TEXT = SHORT
 OPERATOR_COMMANDS = ("enable", "start", "pause", "resume", "stop", "reset", "disable")
 STATUS_MAX_AGE_S = 0.05
 CONTROL_PLANE = "process"          # or "thread": the control socket served inside this process
+GC_AT_REST = True                  # full collections only with the drives disabled (gcpolicy.py)
+_QUIET_STATES = ("IDLE", "SAFE_STOPPED")
 MAX_DEBUG_STALL_S = 60.0
 
 
@@ -125,6 +128,7 @@ class Daemon:
         self.started_monotonic = time.monotonic()
         self._last_status = ""
         self._status_cache: tuple[float, str] | None = None
+        self.gc_policy = GcPolicy()
 
     # -- signals -----------------------------------------------------------------------------------
 
@@ -248,6 +252,8 @@ class Daemon:
             kind = "bus error" if code == EXIT_BUS else "drive error"
             raise StartupFailed(code, f"{kind}: {_one_line(exc)}") from exc
         self.loop = self.system.loop
+        if GC_AT_REST:
+            self.gc_policy.install()
         if self.system.recorder is not None:
             self.system.recorder.on_problem = self._log_problem
 
@@ -286,6 +292,7 @@ class Daemon:
             "pings": self.watchdog_pings,
         }
         out["stopping"] = self._stopping
+        out["gc"] = self.gc_policy.stats()
         control = self.control
         if control is not None:
             proc = control.proc
@@ -486,6 +493,18 @@ class Daemon:
             if now - last_status >= 1.0:
                 last_status = now
                 self._update_status()
+                if GC_AT_REST:
+                    self._collect_at_rest()
+
+    def _collect_at_rest(self) -> None:
+        from rtcontrol.runtime.events import State
+
+        try:
+            state = State(int(self.loop.io.state)).name
+        except (ValueError, AttributeError):
+            return
+        if self.gc_policy.maybe_collect(state in _QUIET_STATES and not self._stopping):
+            log.debug("full garbage collection at rest (%s)", state)
 
     def _update_status(self) -> None:
         try:
