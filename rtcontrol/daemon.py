@@ -42,6 +42,7 @@ from rtcontrol.exitcodes import SHORT, ExitCode
 from rtcontrol.runtime.control_plane import ControlPlane
 from rtcontrol.runtime.control_socket import ControlServer, ControlSocketError
 from rtcontrol.runtime.gcpolicy import GcPolicy
+from rtcontrol.runtime.helper_priority import helper_priority, raise_helpers
 from rtcontrol.runtime.notify import Notifier
 
 log = logging.getLogger("rtcontrol.daemon")
@@ -61,6 +62,7 @@ OPERATOR_COMMANDS = ("enable", "start", "pause", "resume", "stop", "reset", "dis
 STATUS_MAX_AGE_S = 0.05
 CONTROL_PLANE = "process"          # or "thread": the control socket served inside this process
 GC_AT_REST = True                  # full collections only with the drives disabled (gcpolicy.py)
+HELPERS_RT = True                  # other threads at SCHED_FIFO below the loop (helper_priority.py)
 _QUIET_STATES = ("IDLE", "SAFE_STOPPED")
 MAX_DEBUG_STALL_S = 60.0
 
@@ -129,6 +131,9 @@ class Daemon:
         self._last_status = ""
         self._status_cache: tuple[float, str] | None = None
         self.gc_policy = GcPolicy()
+        self.helper_priority = 0
+        self.helper_threads: set[int] = set()
+        self.helper_refused = ""
 
     # -- signals -----------------------------------------------------------------------------------
 
@@ -293,6 +298,8 @@ class Daemon:
         }
         out["stopping"] = self._stopping
         out["gc"] = self.gc_policy.stats()
+        out["helper_threads"] = {"priority": self.helper_priority, "raised": len(self.helper_threads),
+                                 "refused": self.helper_refused}
         control = self.control
         if control is not None:
             proc = control.proc
@@ -495,6 +502,25 @@ class Daemon:
                 self._update_status()
                 if GC_AT_REST:
                     self._collect_at_rest()
+                if HELPERS_RT:
+                    self._raise_helpers()
+
+    def _raise_helpers(self) -> None:
+        """Threads started since the last call (the checker's, a restarted link) are raised too."""
+        loop_prio = int(getattr(getattr(self.loop, "rt", None), "fifo_priority", 0) or 0)
+        granted = bool(getattr(self.loop.rt_report, "granted", {}).get("fifo"))
+        prio = helper_priority(loop_prio) if granted else 0
+        if not prio or self.helper_refused:
+            return
+        rep = raise_helpers(prio)
+        if rep.refused:
+            self.helper_refused = "; ".join(sorted(set(rep.refused.values())))
+            log.warning("helper threads stay SCHED_OTHER: %s", self.helper_refused)
+        if rep.raised:
+            if not self.helper_threads:
+                log.info("helper threads at SCHED_FIFO %d (the loop at %d)", prio, loop_prio)
+            self.helper_threads.update(rep.raised)
+            self.helper_priority = prio
 
     def _collect_at_rest(self) -> None:
         from rtcontrol.runtime.events import State
