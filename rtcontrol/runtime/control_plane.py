@@ -20,6 +20,7 @@ and the daemon stops the robot (docs/daemon.md).
 Messages on the link are JSON in multiprocessing.connection frames (4-byte length + bytes):
     request {"id": N, "command": C, "argument": A}  |  {"id": N, "command": C, "name": S, "text": T}
     reply   {"id": N, "reply": "ok ..." | "error ..."}
+    once    {"id": 0, "serving": true}    the child, when its server runs (the daemon then READY=1)
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ class ControlPlane:
         self._publisher: threading.Thread | None = None
         self._quit = threading.Event()
         self._publish_lock = threading.Lock()
+        self._serving = threading.Event()
         self.forwarded = 0
 
     def bind(self) -> None:
@@ -104,6 +106,11 @@ class ControlPlane:
         self._publisher = threading.Thread(target=self._publish_loop, name="status-publish", daemon=True)
         self._publisher.start()
         self._spawn()
+        # READY=1 follows this: wait until the child serves (clients would wait in the backlog,
+        # but readiness should mean answers)
+        if not self._serving.wait(START_TIMEOUT_S):
+            log.warning("control plane: its process did not report serving within %g s; "
+                        "clients wait in the backlog", START_TIMEOUT_S)
 
     # -- publication ---------------------------------------------------------------------------
 
@@ -222,6 +229,9 @@ class ControlPlane:
             except (ValueError, KeyError, TypeError):
                 log.error("control plane: malformed message on the link")
                 break
+            if msg.get("serving"):
+                self._serving.set()
+                continue
             reply = self._answer(msg)
             self.forwarded += 1
             self.publish()   # a status asked right after this reply shows its effect
@@ -334,6 +344,8 @@ def child_main(argv: list[str]) -> int:
                                                              "text": text}),
         rate=args.rate or None, inline=frozenset(), answer_inline=_published(snapshot))
     server.adopt(listener)
+    # before the worker thread exists: the link has one writer at a time
+    link.send_bytes(json.dumps({"id": 0, "serving": True}).encode())
     server.start()
     # The daemon holds the write end: EOF means it closed it (stop) or died.
     while True:
