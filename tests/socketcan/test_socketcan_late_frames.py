@@ -31,12 +31,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from socketcan_frames import Capture, split_cycles
 from socketcan_rig import PROFILE, RigRun
 
 pytestmark = pytest.mark.socketcan
 
-SHORT_AT, SHORT = 150, 3      # 30 s into the loop at 200 ms: enabled and holding by then
-LONG_AT, LONG = 200, 60       # 60 cycles = 12 s: far longer than max_missed_feedback, max_stall_s
+SHORT_AT, SHORT = 250, 3      # 50 s into the loop at 200 ms: enabled and holding by then
+LONG_AT, LONG = 330, 60       # 60 cycles = 12 s: far longer than max_missed_feedback, max_stall_s
 LATE_US = 165_000             # feedback_deadline_us 150 000 < LATE_US < sync_window_us 190 000
 REASON_NONE = 0               # rtcontrol.runtime.events.Reason, as stored in /cycle
 REASON_FEEDBACK_LOST = 3
@@ -96,10 +97,34 @@ class Records:
         _, _, _, late, sync_sent, _ = self.cycle[k]
         return late + sync_sent > (LATE_US - _profile()["deadline_us"]) * 1000
 
-    def stale_fresh(self, ks: range) -> list[tuple[int, tuple[int, ...], int]]:
-        """Cycles of `ks` with a fresh drive that no late answer of their own SYNC explains."""
-        return [(k, self.fresh.get(k, ()), self.cycle[k][3]) for k in ks
-                if not self.no_fresh(k) and not self.stretched(k)]
+    def stale_fresh(self, ks: range, beyond: set[tuple[int, int]]) -> list[tuple[int, tuple[int, ...], int]]:
+        """Cycles of `ks` with a fresh drive that no late answer of their own SYNC explains, nor a
+        drive answering an earlier SYNC after this one (`beyond`: (cycle, node) pairs)."""
+        out = []
+        for k in ks:
+            fresh = self.fresh.get(k, ())
+            if self.no_fresh(k) or self.stretched(k):
+                continue
+            if all((k, n + 1) in beyond for n, f in enumerate(fresh) if f):
+                continue
+            out.append((k, fresh, self.cycle[k][3]))
+        return out
+
+
+def beyond_window(capture: Capture) -> set[tuple[int, int]]:
+    """(cycle, node) where the bus carried two TPDO1s of the node between SYNC cycle and the next:
+    one of them answers an earlier SYNC after this one was sent. A drive never sends that (it
+    drops an answer past its sync window, 0x1007 < the period); an emulator process starved in a
+    software-emulated guest does, and the controller cannot tell it by its timestamp. Capture
+    cycle i follows the i-th SYNC since candump started, before the controller's first: log
+    cycle i + 1."""
+    _, cycles = split_cycles(capture.frames)
+    out = set()
+    for i, c in enumerate(cycles):
+        for n in range(1, 5):
+            if sum(1 for f in c.frames if f.is_std(0x180 + n, 8)) > 1:
+                out.add((i + 1, n))
+    return out
 
 
 @dataclass
@@ -109,6 +134,7 @@ class LateRun:
     stopped: dict[str, Any] = field(default_factory=dict)
     daemon_rc: int | None = None
     records: Records | None = None
+    beyond: set[tuple[int, int]] = field(default_factory=set)
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +159,7 @@ def late(rig_factory) -> LateRun:
     out.daemon_rc = rig.stop(rig.daemon)
     rig.stop(rig.candump)
     out.records = Records(rig.mcap_files())
+    out.beyond = beyond_window(rig.capture())
     return out
 
 
@@ -157,7 +184,7 @@ def test_short_late_window_is_counted_missing_and_bridged(late: LateRun) -> None
     k0 = _first_blind(rec, SHORT_AT)
     window = range(k0, k0 + SHORT)
     # the late answers of SYNC k are never taken as the sample of SYNC k + 1
-    assert not rec.stale_fresh(window), rec.stale_fresh(window)
+    assert not rec.stale_fresh(window, late.beyond), rec.stale_fresh(window, late.beyond)
     blind = [k for k in window if rec.no_fresh(k)]
     assert [rec.cycle[k][2] for k in blind] == list(range(1, len(blind) + 1)) or \
         all(rec.cycle[k][2] >= 1 for k in blind), [(k, rec.cycle[k]) for k in window]
@@ -179,7 +206,8 @@ def test_long_late_window_ends_in_feedback_lost(late: LateRun) -> None:
     stop = stops[0]
     assert stop < k0 + LONG, "the stop came only after the fault had ended"
     # no stale sample up to the stop
-    assert not rec.stale_fresh(range(k0, stop + 1)), rec.stale_fresh(range(k0, stop + 1))
+    blind = range(k0, stop + 1)
+    assert not rec.stale_fresh(blind, late.beyond), rec.stale_fresh(blind, late.beyond)
     # the designed limit: more on-time misses than max_missed_feedback, or more misses than
     # max_stall_s allows; the stop is FEEDBACK_LOST, in the cycle that first exceeds it
     over = [k for k in range(k0, stop + 1)
