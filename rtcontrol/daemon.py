@@ -189,10 +189,14 @@ class Daemon:
                                             rate=control_socket.RATE,
                                             on_exit=self._on_control_exit)
                 self.control.bind()
+                self.control.prepare()   # its process imports while the bus starts
         except ControlSocketError as exc:
             self.server = None
             self.control = None
             raise StartupFailed(EXIT_CONFIG, f"control socket: {exc.strerror or exc}") from exc
+        except OSError as exc:
+            raise StartupFailed(EXIT_INTERNAL,
+                                f"control socket: cannot start its process: {_one_line(exc)}") from exc
 
     def _start_control(self) -> None:
         if self.server is not None:
@@ -489,6 +493,8 @@ class Daemon:
                 if self._stalled.is_set():
                     log.warning("control loop cycles advance again")
                     self._stalled.clear()
+            elif self._stopping and not getattr(self.loop, "running", True):
+                pass   # the loop ended its staged stop: no cycles by design, not a stall
             else:
                 standing = now - last_advance
                 if standing >= 1.0 and not self._stalled.is_set():

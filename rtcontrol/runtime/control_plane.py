@@ -20,6 +20,8 @@ and the daemon stops the robot (docs/daemon.md).
 Messages on the link are JSON in multiprocessing.connection frames (4-byte length + bytes):
     request {"id": N, "command": C, "argument": A}  |  {"id": N, "command": C, "name": S, "text": T}
     reply   {"id": N, "reply": "ok ..." | "error ..."}
+    once    {"id": 0, "go": true}         the daemon, when its loop runs (the child starts early, to
+                                          import while the bus starts, and waits for this)
     once    {"id": 0, "serving": true}    the child, when its server runs (the daemon then READY=1)
 """
 
@@ -98,19 +100,36 @@ class ControlPlane:
         """Create the socket file now (a second daemon is refused before the bus is touched)."""
         self.listener, self._inode = control_socket.bind_listener(self.path, self.mode)
 
-    def start(self) -> None:
+    def prepare(self) -> None:
+        """Start the child now (bind first): it imports while the daemon starts the bus, and
+        serves only once start() says so."""
         if self.listener is None:
             self.bind()
-        self.snapshot = SharedSnapshot.create()
+        if self.snapshot is None:
+            self.snapshot = SharedSnapshot.create()
+        if self.proc is None:
+            self._spawn()
+
+    def start(self) -> None:
+        self.prepare()
         self.publish()
         self._publisher = threading.Thread(target=self._publish_loop, name="status-publish", daemon=True)
         self._publisher.start()
-        self._spawn()
+        self._go()
         # READY=1 follows this: wait until the child serves (clients would wait in the backlog,
         # but readiness should mean answers)
         if not self._serving.wait(START_TIMEOUT_S):
             log.warning("control plane: its process did not report serving within %g s; "
                         "clients wait in the backlog", START_TIMEOUT_S)
+
+    def _go(self) -> None:
+        link = self._link
+        if link is None:
+            return
+        try:
+            link.send_bytes(json.dumps({"id": 0, "go": True}).encode())
+        except OSError as exc:   # it died already: the daemon's supervision restarts it
+            log.error("control plane: cannot reach its process: %s", exc)
 
     # -- publication ---------------------------------------------------------------------------
 
@@ -174,7 +193,9 @@ class ControlPlane:
         self._restart_times.append(now)
         self._reap()
         self.restarts += 1
+        self._serving.clear()
         self._spawn()
+        self._go()
         return True
 
     def _reap(self) -> None:
@@ -344,6 +365,13 @@ def child_main(argv: list[str]) -> int:
                                                              "text": text}),
         rate=args.rate or None, inline=frozenset(), answer_inline=_published(snapshot))
     server.adopt(listener)
+    # imported and set up: wait for the daemon's go (its loop runs), then serve
+    try:
+        go = json.loads(link.recv_bytes(4096))
+    except (EOFError, OSError, ValueError):
+        return 0
+    if not go.get("go"):
+        return 0
     # before the worker thread exists: the link has one writer at a time
     link.send_bytes(json.dumps({"id": 0, "serving": True}).encode())
     server.start()
