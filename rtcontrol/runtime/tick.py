@@ -198,7 +198,7 @@ class _Cycle:
 
     __slots__ = ("dt", "all_fresh", "window_over", "q_used", "qdot", "dk_ok", "J1", "n_null",
                  "residual", "residual_n", "verdict", "ref_x", "ref_xd", "ref_xdd", "st", "tau",
-                 "wrench", "preload", "scale", "saturated", "request", "control_on")
+                 "wrench", "preload", "scale", "saturated", "request", "control_on", "x_ctl", "xd_ctl")
 
     def __init__(self) -> None:
         self.dt = 0.0
@@ -223,6 +223,8 @@ class _Cycle:
         self.saturated = False
         self.request = int(DriveRequest.DISABLE)
         self.control_on = False
+        self.x_ctl: list[float] = []      # pose and velocity the controller gets (the observer's)
+        self.xd_ctl: list[float] = []
 
 
 class _Preview:
@@ -290,11 +292,22 @@ class Tick:
         fc = cfg.velocity_filter_hz
         self.vel_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * self.Ts) if fc > 0.0 else 1.0
         self.observer: VelocityObserver | None = None
+        # observer on the rigid-body model (with its disturbance state): the controller gets the
+        # observer's velocity at the age its law expects and, where configured, its pose
+        self.obs_dynamics = False
+        self.obs_lag = 0.0
+        self.obs_pose = False
         if cfg.observer_hz > 0.0 and cfg.velocity_filter_hz == 0.0:
-            import numpy as np  # noqa: PLC0415
+            if cfg.observer_model == "dynamics":
+                self.observer = VelocityObserver(self.Ts, cfg.observer_hz, None, cfg.observer_disturbance_hz)
+                self.obs_dynamics = True
+                self.obs_lag = float(getattr(self.controller, "velocity_lag", 0.0)) * self.Ts
+                self.obs_pose = cfg.observer_on_pose
+            else:
+                import numpy as np  # noqa: PLC0415
 
-            minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
-            self.observer = VelocityObserver(self.Ts, cfg.observer_hz, minv)
+                minv = np.linalg.inv(self.dyn.mass_matrix(list(params.home))).tolist()
+                self.observer = VelocityObserver(self.Ts, cfg.observer_hz, minv)
         # everything carried from one cycle to the next (runtime.record.CARRIED, generated)
         self.s = TickState()
         self.events: list[tuple[int, int, int, int]] = []   # (level, code, node, value) this cycle
@@ -629,7 +642,9 @@ class Tick:
                 n = c.n_null = null_jt(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
-                if self.observer is not None:
+                if self.obs_dynamics:
+                    self._observe_dynamics(dt, c)
+                elif self.observer is not None:
                     self._observe(J1, dt)
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
@@ -723,7 +738,8 @@ class Tick:
             if J1 is not None:
                 pv = self.preview
                 pv.x, pv.xd, pv.xdd = c.ref_x, c.ref_xd, c.ref_xdd
-                out = self.controller.torques(s.x, s.xd, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
+                x_c, xd_c = (c.x_ctl, c.xd_ctl) if self.obs_dynamics else (s.x, s.xd)
+                out = self.controller.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
                                               self.limit)
                 tau, wrench = out.tau, out.wrench
                 c.preload, c.scale, c.saturated = out.preload, out.scale, out.saturated
@@ -863,6 +879,21 @@ class Tick:
         x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else s.x
         s.x_obs, s.xd = self.observer.step(x_obs, v, s.x, f, dt)  # type: ignore[union-attr]
 
+    def _observe_dynamics(self, dt: float, c: _Cycle) -> None:
+        """Observer step on the rigid-body model: the wrench commanded two cycles ago acted from the
+        last SYNC to this one; Mx, C Xd and the joint friction at the estimate and the observed
+        velocity. The controller's velocity is the observer's `obs_lag` back along the period's
+        acceleration, its pose the observer's where configured."""
+        s = self.s
+        x, v, d = s.x, s.xd, s.d_obs
+        x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else x
+        a = self.dyn.accel_from_wrench(self.dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False),
+                                       s.wrench_prev)
+        s.x_obs, s.xd, s.d_obs = self.observer.step_accel(x_obs, v, d, x, a, dt)  # type: ignore[union-attr]
+        lag, vn = self.obs_lag, s.xd
+        c.xd_ctl = [vn[0] - lag * (a[0] + d[0]), vn[1] - lag * (a[1] + d[1]), vn[2] - lag * (a[2] + d[2])]
+        c.x_ctl = s.x_obs if self.obs_pose else x
+
     def _hold_cycles(self) -> int:
         return round(self.cfg.safety.hold_before_disable_s / self.Ts)
 
@@ -876,6 +907,7 @@ class Tick:
             s.x = [float(v) for v in res.x]
             s.xd = [0.0, 0.0, 0.0]
             s.x_obs = list(s.x)
+            s.d_obs = [0.0, 0.0, 0.0]
             _restore_estimator(self.estimator, s.x, list(q))
             s.initialised = True
             s.x_hold = list(s.x)
