@@ -64,7 +64,7 @@ def test_preload_interval_closed_form():
     lo, hi = preload_interval(tau0, n, 5.0)
     # by hand: drive 1: (-6, 8), drive 2: (-6, 14) as n<0 -> (-14... ) computed below
     bounds = []
-    for t, ni in zip(tau0, n):
+    for t, ni in zip(tau0, n, strict=True):
         a, b = (-5 - t) / ni, (5 - t) / ni
         bounds.append((min(a, b), max(a, b)))
     assert lo == pytest.approx(max(b[0] for b in bounds))
