@@ -74,5 +74,7 @@ def test_rerun_of_a_log_of_the_earlier_observer_is_bit_identical():
     rep = replay.rerun(log, Tick.from_metadata)
     assert rep.identical, replay.format_rerun(rep)
     assert rep.cycles == 907 and rep.rebuilds
-    assert log.fields_missing == ["d_obs"]      # the new state, absent from the old log, not compared
+    # the state added since (the observer's, the jog's), absent from the old log, not compared
+    assert log.fields_missing == ["d_obs", "jog_x", "jog_v", "jog_target", "jog_left", "jog_limited",
+                                  "jog_request"]
     assert "d_obs" not in {d.field for d in rep.fields}
