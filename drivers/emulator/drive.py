@@ -343,7 +343,10 @@ class Drive:
     def _load_config(self, pdos: bool = True) -> None:
         """Re-read the cached configuration values (and the PDO layouts) from the object dictionary."""
         v = self._opt
-        self.sync_cob = v(0x1005, 0, 0x80) & 0x7FF
+        sync_cob = v(0x1005, 0, 0x80) & 0x7FF
+        if sync_cob != getattr(self, "sync_cob", None):
+            self.routes_changed = True       # the emulator routes SYNC by this COB-ID
+        self.sync_cob = sync_cob
         self.emcy_cob = v(0x1014, 0, 0x80 + self.node_id) & 0x7FF
         self.emcy_enabled = not v(0x1014, 0, 0) & 0x80000000
         self.period_us = v(0x1006, 0, 0)

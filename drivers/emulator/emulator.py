@@ -59,6 +59,7 @@ from rtcontrol.drivers.emulator.config import EmulatorConfig
 from rtcontrol.drivers.emulator.drive import Drive, DrivePhysics
 from rtcontrol.drivers.emulator.faults import FaultScript, FaultSpec
 from rtcontrol.drivers.emulator.mechanism import MechanismError
+from rtcontrol.drivers.frames import data_frame
 
 log = logging.getLogger(__name__)
 
@@ -178,6 +179,7 @@ class Emulator:
         self._pending: list[tuple[int, int, bytes]] = []
         self._pending_lock = threading.Lock()   # serve_due runs in the caller's thread
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        self._sync_cobs: frozenset[int] = frozenset(d.sync_cob for d in self.drives)
         self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
         self._truth: TruthWriter | None = None
@@ -313,8 +315,11 @@ class Emulator:
 
     def _set_pose(self, k: int) -> None:
         m = self.mechanism
-        X = tuple(_floats(m.X))
-        Xd = tuple(_floats(m.Xd))
+        pose_state = getattr(m, "pose_state", None)
+        if pose_state is not None:
+            X, Xd = pose_state()
+        else:
+            X, Xd = tuple(_floats(m.X)), tuple(_floats(m.Xd))
         self._pose = (X, Xd)
         self._history.append((k, X, Xd))
 
@@ -455,8 +460,7 @@ class Emulator:
             if ready:
                 self._pending = [p for p in self._pending if p[0] > t]
                 for due, cob, data in sorted(ready, key=lambda p: p[0]):
-                    self._stamp_t = due    # sent when the drive sends it, not when served
-                    self._send(cob, data)
+                    self._send_at(cob, data, due)   # sent when the drive sends it, not when served
 
     def serve_due(self, t_ns: int) -> None:
         """Lockstep: send the delayed frames due by t_ns (emulator clock) now, stamped with their
@@ -466,20 +470,29 @@ class Emulator:
             self._send_due(t_ns)
 
     def _send(self, cob: int, data: bytes) -> None:
+        """The drives' transmit callback: a frame the drive sends now, i.e. at the time of the
+        frame or timer being handled (only the handling thread writes `_stamp_t`)."""
+        self._send_at(cob, data, self._stamp_t)
+
+    def _send_at(self, cob: int, data: bytes, stamp_ns: int) -> None:
+        """Put a frame on the bus as sent by the drive at `stamp_ns` (emulator clock). The stamp
+        is an argument, not shared state: `serve_due` sends from the loop's thread while the
+        emulator's thread answers a SYNC."""
         if self.faults.silent:
             self.frames_suppressed += 1
             return
         bus = self._bus
         if bus is None:
             return
-        msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False)
         mode = self.tx_stamps
         if mode == "wall":
-            msg.timestamp = (self._stamp_t - self._wall_to_clock) * 1e-9
+            stamp = (stamp_ns - self._wall_to_clock) * 1e-9
         elif mode == "clock":
-            msg.timestamp = self._stamp_t * 1e-9
+            stamp = stamp_ns * 1e-9
+        else:
+            stamp = 0.0
         try:
-            bus.send(msg)
+            bus.send(data_frame(cob, data, stamp))
             self.frames_tx += 1
         except can.CanError:
             self.tx_errors += 1
@@ -490,6 +503,7 @@ class Emulator:
             for cob, handler in d.routes().items():
                 routes.setdefault(cob, []).append(handler)
         self._routes = routes
+        self._sync_cobs = frozenset(d.sync_cob for d in self.drives)
 
     def _dispatch(self, msg: can.Message, t: int) -> None:
         if msg.is_remote_frame and not msg.is_extended_id and 0x701 <= msg.arbitration_id <= 0x77F:
@@ -507,15 +521,18 @@ class Emulator:
                     if data[1] in (0, d.node_id):
                         d.on_nmt(data[0], t)
             return
-        if cob == self.drives[0].sync_cob or any(cob == d.sync_cob for d in self.drives[1:]):
+        drives = self.drives
+        for d in drives:
+            if d.routes_changed:
+                self._rebuild_routes()
+                break
+        if cob in self._sync_cobs:
             self._on_sync(cob, data, t)
             return
         if 0x701 <= cob <= 0x77F:
-            for d in self.drives:
+            for d in drives:
                 d.on_heartbeat(cob - 0x700, t)
             return
-        if any(d.routes_changed for d in self.drives):
-            self._rebuild_routes()
         handlers = self._routes.get(cob)
         if handlers:
             for h in handlers:
@@ -560,16 +577,18 @@ class Emulator:
             self.faults.apply(k, self.by_node, t)
         # Answer first: the state at this SYNC was integrated at the end of the previous one, so
         # the TPDOs leave at once and the physics runs while the controller computes.
-        q = _floats(mech.q)
-        qd = _floats(mech.qd)
-        send = self._send
+        joint_state = getattr(mech, "joint_state", None)
+        if joint_state is not None:
+            q, qd = joint_state()
+        else:
+            q, qd = _floats(mech.q), _floats(mech.qd)
+        send_at = self._send_at
         for i, d in enumerate(drives):
             d.sample(q[i], qd[i])
             if accepted[i]:
                 for due, out_cob, payload in d.sync_transmit(k, t):
                     if due <= t:
-                        self._stamp_t = t
-                        send(out_cob, payload)
+                        send_at(out_cob, payload, t)
                     else:
                         with self._pending_lock:
                             self._pending.append((due, out_cob, payload))
@@ -577,12 +596,13 @@ class Emulator:
             if accepted[i]:
                 d.sync_latch()
         self._set_pose(k)
+        tau = [d.tau_joint for d in drives]
         if self._truth is not None:
             X, Xd = self._pose
-            self._truth.write(k, self._physics_t, X, Xd, q, [d.tau_joint for d in drives])
+            self._truth.write(k, self._physics_t, X, Xd, q, tau)
         # Then the mechanism to the next SYNC under the torques just latched.
-        p0 = perf()
-        self._step_mechanism([d.tau_joint for d in drives], period_ns * 1e-9)
+        p0 = perf() if self.physics_cost_ns is not None else 0
+        self._step_mechanism(tau, period_ns * 1e-9)
         if self.physics_cost_ns is not None:
             self.physics_cost_ns.append(perf() - p0)
         if self.sync_cost_ns is not None:

@@ -81,6 +81,15 @@ class Mechanism:
         """Drive rates J1 Xd (4,), rad/s."""
         return np.array(self._terms.qd)
 
+    def joint_state(self) -> tuple[list[float], list[float]]:
+        """(q, qd) as new lists of floats: what the drives sample at every SYNC (no arrays)."""
+        t = self._terms
+        return list(t.q), list(t.qd)
+
+    def pose_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(X, Xd) as tuples of floats."""
+        return tuple(self._X), tuple(self._V)
+
     @property
     def tau_friction(self) -> np.ndarray:
         """Joint friction torque at the current state (4,), N m (zero with friction off)."""
