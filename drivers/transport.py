@@ -42,6 +42,7 @@ from rtcontrol.drivers import cia402 as c
 from rtcontrol.drivers.bus import drive_filters
 from rtcontrol.drivers.config import BusConfig
 from rtcontrol.drivers.emcy import COMM_TABLE, POLICY_TABLE, Policy, error_frame_stops
+from rtcontrol.drivers.frames import FrameMessage, frame
 from rtcontrol.runtime.io import DriveRequest, DriveState, Feedback
 
 _KIND_EMCY = 0
@@ -89,7 +90,7 @@ class NodeSetup:
 
 
 def _msg(cob: int, size: int) -> can.Message:
-    return can.Message(arbitration_id=cob, data=bytearray(size), is_extended_id=False, dlc=size)
+    return frame(cob, size)
 
 
 class CanTransport:
@@ -130,7 +131,7 @@ class CanTransport:
         self._zero_units = [s.scaling.zero_units for s in setups]
         self._tpdo2_short = [not s.tpdo2_error_code for s in setups]
         guarded = [s for s in setups if s.guard_time_ms]
-        self._guard_msgs = [can.Message(arbitration_id=c.COB_HEARTBEAT + s.node_id, is_remote_frame=True,
+        self._guard_msgs = [FrameMessage(arbitration_id=c.COB_HEARTBEAT + s.node_id, is_remote_frame=True,
                                         is_extended_id=False, dlc=1) for s in guarded]
         self._guard_period_ns = min((s.guard_time_ms for s in guarded), default=0) * 1_000_000
         self._last_guard = 0
