@@ -34,6 +34,9 @@ HOT_MODULES = (
     "rtcontrol.runtime.tickio",
     "rtcontrol.runtime.tick",
     "rtcontrol.drivers.emulator.mechanism",
+    "rtcontrol.drivers.emulator.drive",
+    "rtcontrol.drivers.emulator.emulator",
+    "rtcontrol.drivers.transport",
 )
 
 # The shared library mypyc builds for the group (rtcontrol/hot__mypyc.*.so).

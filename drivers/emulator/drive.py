@@ -58,15 +58,18 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
+from importlib import resources
 from pathlib import Path
 
 import canopen
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 from canopen.sdo import SdoAbortedError
 
+from rtcontrol.drivers.emulator.errors import EmulatorFault  # noqa: F401 - part of this module's API
 from rtcontrol.drivers.profile import DriveProfile
 
-EDS_PATH = Path(__file__).resolve().parent.parent / "eds" / "rtdrive.eds"
+# through the package, not __file__: a compiled (mypyc) module's __file__ is not its source's path
+EDS_PATH = Path(str(resources.files("rtcontrol.drivers") / "eds" / "rtdrive.eds"))
 
 TWO_PI = 2.0 * math.pi
 
@@ -165,10 +168,6 @@ def error_register_bits(code: int) -> int:
     elif code >> 8 == 0xFF:
         bits |= 0x80    # manufacturer specific
     return bits
-
-
-class EmulatorFault(RuntimeError):
-    """A drive was configured in a way the emulator cannot represent."""
 
 
 @dataclass(slots=True)

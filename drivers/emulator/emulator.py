@@ -169,7 +169,7 @@ class Emulator:
         self.by_node = {d.node_id: d for d in self.drives}
         self.mechanism: Any = None
         self._bus: can.BusABC | None = None
-        self._thread: threading.Thread | None = None
+        self._worker: threading.Thread | None = None
         self._stop = threading.Event()
         self._booted = threading.Event()
         self._cond = threading.Condition()
@@ -184,7 +184,7 @@ class Emulator:
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
         self._truth: TruthWriter | None = None
         self._physics_t = 0.0
-        self._inline = False
+        self._served_inline = False
         self._last_sync_t: int | None = None
         self._wall_to_clock = 0
         self._acc = 0
@@ -211,7 +211,7 @@ class Emulator:
         """Build the mechanism at X0 (default: emulator.toml start_pose, else robot.toml home), open
         the bus, power on the drives (boot-up messages) and start the thread. Returns once the
         boot-up messages are on the bus."""
-        if self._thread is not None:
+        if self._worker is not None:
             raise RuntimeError("emulator already started")
         if X0 is None:
             X0 = self.cfg.start_pose if self.cfg.start_pose is not None else self.model_params.home
@@ -229,8 +229,8 @@ class Emulator:
             self._bus.preserve_timestamps = True   # python-can virtual bus: keep the drive's stamp
         self._wall_to_clock = self._now() - time.time_ns()
         self._set_pose(0)
-        self._thread = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
-        self._thread.start()
+        self._worker = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
+        self._worker.start()
         if not self._booted.wait(timeout):
             self.stop()
             raise RuntimeError("emulator thread did not boot the drives in time")
@@ -242,8 +242,8 @@ class Emulator:
     def stop(self) -> None:
         """Stop the thread, shut the bus down and close the truth record."""
         self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout=5.0)
         if self._bus is not None:
             try:
                 self._bus.shutdown()
@@ -264,7 +264,7 @@ class Emulator:
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self._worker is not None and self._worker.is_alive()
 
     def add_faults(self, specs: Iterable[FaultSpec]) -> None:
         """Schedule more faults while running (cycles are SYNCs since start, as in the script):
@@ -376,11 +376,11 @@ class Emulator:
         thread. In one Python process two busy threads share one interpreter lock and hand it back
         and forth on every frame; served from the control loop's thread, the emulated drives answer
         a SYNC in their compute time instead (used by the in-process demo in real time)."""
-        if self._thread is None:
+        if self._worker is None:
             raise RuntimeError("emulator not started")
         self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._thread = None
+        self._worker.join(timeout=5.0)
+        self._worker = None
         if self.error is not None:
             raise RuntimeError(f"emulator failed: {self.error}") from self.error
         self._stop.clear()
@@ -389,24 +389,24 @@ class Emulator:
         # frames are handled when pumped, but as of when they were sent: python-can stamps them
         # with the wall clock at send; this maps that onto the emulator's clock
         self._wall_to_clock = self._now() - time.time_ns()
-        self._inline = True
+        self._served_inline = True
 
     def go_threaded(self) -> None:
         """Back to the emulator's own thread after `go_inline` (e.g. to answer the master's
         shut-down SDO once the control loop has stopped pumping)."""
-        if not self._inline or self._bus is None:
+        if not self._served_inline or self._bus is None:
             return
         self.pump()
-        self._inline = False
-        self._thread = threading.Thread(target=self._run, args=(False,), name="drive-emulator",
+        self._served_inline = False
+        self._worker = threading.Thread(target=self._run, args=(False,), name="drive-emulator",
                                         daemon=True)
-        self._thread.start()
+        self._worker.start()
 
     def pump(self, k: int | None = None, timeout: float = 1.0) -> bool:
         """Handle the frames queued on the emulator's bus and its timers, in the caller's thread;
         with k, go on receiving until the k-th SYNC is answered. False when it was not (timeout)."""
         bus = self._bus
-        if bus is None or not self._inline:
+        if bus is None or not self._served_inline:
             return False
         recv = bus.recv
         handle = self._handle_sent

@@ -121,11 +121,12 @@ def compare_outputs(logged: np.ndarray, rerun: np.ndarray) -> tuple[list[FieldDi
 
 
 def _store(res: Any, out: np.ndarray, dest: memoryview, off: int) -> None:
-    """Put the tick's result for one cycle at byte `off` of `dest`: a record it filled in place
-    (`out`, or one it returned) or a TickIO it returned (packed straight into place)."""
+    """Put the tick's result for one cycle at byte `off` of `dest`: nothing to do for the record
+    it filled in place (`out`, a view into `dest`); a record it returned is copied, a TickIO it
+    returned packed straight into place."""
     if res is None or res is out:
-        dest[off:off + RECORD_SIZE] = out.tobytes()
-    elif isinstance(res, (np.ndarray, np.void)):
+        return
+    if isinstance(res, (np.ndarray, np.void)):
         dest[off:off + RECORD_SIZE] = np.asarray(res, dtype=RECORD_DTYPE).tobytes()
     else:
         pack_io(dest, off, res)
@@ -146,7 +147,6 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     first_t: int | None = None
     last_t = 0
     seconds = 0.0
-    out = np.zeros((), RECORD_DTYPE)
     tick: RerunTick | None = None
     metadata: dict[str, dict[str, str]] = {}
     prev: np.ndarray | None = None
@@ -179,8 +179,10 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
                 if before is not None:
                     tick.restore(before)
                 rebuilds.append(c)
-            out[()] = r[i]
-            _store(tick.rerun_step(r[i], out), out, dest, i * RECORD_SIZE)
+            # 0-d views, not r[i] (a numpy.void): converting a void record back to an array, as
+            # reading its fields does, costs more than the compiled tick's whole step
+            out = out_all[i, ...]            # the output record in place: the inputs, as logged
+            _store(tick.rerun_step(r[i, ...], out), out, dest, i * RECORD_SIZE)
         seconds += time.perf_counter() - t0
         prev = r[m - 1].copy()
         cmp.add(r, out_all)
