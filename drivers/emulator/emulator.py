@@ -431,7 +431,11 @@ class Emulator:
     def _handle_sent(self, msg: can.Message) -> None:
         """Handle a frame (inline service) at the instant it was sent: the drives' timers run up
         to it first, as a drive on the bus would have seen them."""
-        t = int(msg.timestamp * 1e9) + self._wall_to_clock
+        self._handle_at(msg, int(msg.timestamp * 1e9) + self._wall_to_clock)
+
+    def _handle_at(self, msg: can.Message, t: int) -> None:
+        """Handle a frame as received at emulator time t, in the caller's thread (benchmarks of
+        the emulator's own work: `go_inline` first)."""
         self._poll(t)
         self._stamp_t = t
         self.frames_rx += 1

@@ -118,6 +118,48 @@ def run_loop(bus: can.BusABC, cycles: int, amplitude: int) -> tuple[list[int], l
     return response, lateness, missing, skipped
 
 
+def sync_direct(cycles: int = 3000, period_ns: int = 2_000_000) -> list[int]:
+    """The emulator's work for one period driven from this thread, no emulator thread and so no
+    interpreter-lock hand-over: the drives' timers, one SYNC (TPDOs sent, RPDOs latched, physics)
+    and four RPDO1, ns per period. The drives are configured and enabled as in `main`; the TPDOs
+    go to one other bus object on the channel (the virtual bus copies each frame once), drained
+    outside the timed part."""
+    params = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))
+    channel = f"bench-emulator-direct-{time.monotonic_ns()}"
+    emu = Emulator(params, EmulatorConfig.from_toml(ROOT / "configs/emulator.toml"),
+                   lambda: can.Bus(interface="virtual", channel=channel))
+    emu.start()
+    bus = can.Bus(interface="virtual", channel=channel)
+    out: list[int] = []
+    try:
+        configure(channel)
+        emu.go_inline()
+        emu.pump()
+        while bus.recv(0) is not None:
+            pass
+        t = time.monotonic_ns()
+        sync = can.Message(arbitration_id=0x080, data=b"\x01", is_extended_id=False)
+        perf = time.perf_counter_ns
+        for k in range(cycles):
+            t += period_ns
+            sync.data[0] = k % 16 + 1
+            cw = 0x06 if k < 3 else 0x07 if k < 6 else 0x0F
+            rpdos = [can.Message(arbitration_id=0x201 + i, is_extended_id=False,
+                                 data=struct.pack("<Hh", cw, int(20 * math.sin(0.01 * k + i))))
+                     for i in range(4)]
+            t0 = perf()
+            emu._handle_at(sync, t)
+            for m in rpdos:
+                emu._handle_at(m, t + period_ns // 4)
+            out.append(perf() - t0)
+            while bus.recv(0) is not None:
+                pass
+    finally:
+        emu.stop()
+        bus.shutdown()
+    return out[50:]
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="bench_emulator", description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=1500, help="2 ms periods to run (default 1500 = 3 s)")
@@ -185,6 +227,10 @@ def main(argv: list[str]) -> int:
     print(f"periods skipped by late wake-ups: {skipped}; load average during the run: {load}")
     print(f"missing TPDO1: {missing}; mechanism stops: {emu.mechanism_errors}; "
           f"final pose x={X[0] * 1e3:.3f} mm y={X[1] * 1e3:.3f} mm psi={X[2] * 1e3:.3f} mrad")
+    direct = sync_direct(1500)
+    print(f"\nemulator period driven directly (timers + SYNC + 4 RPDO1, one thread): median "
+          f"{pct(direct, 0.5):.1f} us, p99 {pct(direct, 0.99):.1f} us "
+          f"({100 * pct(direct, 0.5) / 1000:.1f} % of a 1 ms period)")
     return 0
 
 

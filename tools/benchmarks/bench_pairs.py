@@ -11,10 +11,13 @@ one per controller, made once with the pure modules; both processes feed the sam
 
 Parts (median / p99 in us unless said otherwise):
 - tick P, PD+FF, predictive: `Tick.step` on the logged inputs (the branch mix of a real run);
-- emulator SYNC: the in-process emulator's work for one SYNC (physics + four drives' PDOs),
-  driven directly, no bus;
+- emulator period, direct: the emulator's work for one period (the drives' timers, one SYNC with
+  its TPDOs, RPDO latch and physics, four RPDO1) driven from one thread, python-can's virtual bus
+  (bench_emulator.sync_direct); emulator SYNC, own thread: its SYNC processing during a scripted
+  lockstep run in its own thread, which includes waiting for the loop thread's interpreter lock;
 - transport: start_cycle + collect + send of one cycle on python-can's virtual bus (lockstep,
   the responder's time inside the barrier excluded) -- tools/benchmarks/bench_transport;
+- log push: the loop's record push into the log ring at 500 Hz, paced (bench_log);
 - re-run: `replay --rerun` throughput, x real time; summary: `replay` summary, x real time;
 - demo at 1 ms: `rtcontrol demo` in real time at period_s = 0.001 with the in-process emulator,
   per phase (SYNC, waiting for the feedback, estimate, control + safety, RPDO) from its log;
@@ -151,6 +154,8 @@ def main(argv: list[str]) -> int:
     for a in argv:
         if a.startswith("--latency-s="):
             latency_s = float(a.split("=", 1)[1])
+    load0 = Path("/proc/loadavg").read_text().split()[0] if Path("/proc/loadavg").exists() else "?"
+    print(f"load average at the start: {load0}")
     compiled = _compiled_root()
     if compiled is None:
         print("no compiled build (C compiler, Python headers and mypy needed): pure Python only")

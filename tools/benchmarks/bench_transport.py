@@ -2,6 +2,7 @@
 
     tools/bench transport            # 20 000 cycles
     tools/bench transport --quick    # 2 000 cycles
+    tools/bench transport --socketcan=vcan0   # also over a SocketCAN interface that is up
 
 1. codec per cycle: 4 x (TPDO1 decode + statusword + unwrap + SI scaling) and 4 x (torque scaling +
    RPDO1 pack), pure Python, no bus.
@@ -10,6 +11,8 @@
    subtracted), send (4 RPDO1); with the CAN filters installed (python-can filters the virtual
    bus in Python, SocketCAN in the kernel) and without. python-can's virtual bus deep-copies every
    frame it sends, which is most of `send`; SocketCAN packs the frame instead.
+3. with --socketcan=IF: the same on SocketCAN interface IF (vcan0 on the controller PC; the
+   responder is a second socket on it, the kernel filters installed).
 Measures only; never passes or fails on a timing.
 """
 
@@ -81,8 +84,8 @@ def bench_codec(cycles: int) -> list[int]:
 class _Responder:
     """Answers each SYNC with four TPDO1 from its own bus object; times itself."""
 
-    def __init__(self, channel: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
+    def __init__(self, channel: str, interface: str = "virtual") -> None:
+        self.bus = can.Bus(interface=interface, channel=channel)
         self.msgs = [can.Message(arbitration_id=0x180 + n, is_extended_id=False,
                                  data=c.TPDO1.pack(0x0250, 100 * n, 0)) for n in (1, 2, 3, 4)]
         self.spent = 0
@@ -96,14 +99,15 @@ class _Responder:
         self.spent = time.perf_counter_ns() - t0
 
 
-def bench_transport(cycles: int, filters: bool) -> dict[str, list[int]]:
+def bench_transport(cycles: int, filters: bool, socketcan: str | None = None) -> dict[str, list[int]]:
     with open(ROOT / "configs" / "bus.toml", "rb") as f:
         d = tomllib.load(f)
-    d["bus"]["channel"] = "bench-transport"
+    d["bus"]["interface"] = "socketcan" if socketcan else "virtual"
+    d["bus"]["channel"] = socketcan or "bench-transport"
     d["bus"]["hardware_filters"] = filters
     cfg = BusConfig.from_dict(d)
-    responder = _Responder(cfg.channel)
-    bus = can.Bus(interface="virtual", channel=cfg.channel)
+    responder = _Responder(cfg.channel, cfg.interface)
+    bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
     scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
     tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=responder.barrier)
     fb = Feedback()
@@ -148,6 +152,13 @@ def main(argv: list[str]) -> int:
         label = "filters" if filters else "no filters"
         for name in ("start_cycle", "collect", "send", "total"):
             print(_row(f"virtual bus, {label}: {name}", res[name]))
+    iface = next((a.split("=", 1)[1] for a in argv if a.startswith("--socketcan=")), None)
+    if iface:
+        res = bench_transport(cycles, True, socketcan=iface)
+        for name in ("start_cycle", "collect", "send", "total"):
+            print(_row(f"SocketCAN {iface}: {name}", res[name]))
+    else:
+        print("\n(SocketCAN: --socketcan=vcan0 with an interface that is up)")
     return 0
 
 

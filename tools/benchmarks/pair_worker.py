@@ -48,8 +48,29 @@ def tick_times(log_path: str, reps: int) -> list[int]:
     return out
 
 
+def _bench_module(name: str):  # type: ignore[no-untyped-def]
+    spec = importlib.util.spec_from_file_location(name, ROOT / f"tools/benchmarks/{name}.py")
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def emulator_direct(quick: bool) -> list[int]:
+    """The emulator's work per period (timers, SYNC, four RPDO1) driven from this thread."""
+    return _bench_module("bench_emulator").sync_direct(1000 if quick else 3000)
+
+
+def push_times(quick: bool) -> tuple[list[int], list[int]]:
+    """The loop's log push at 500 Hz, paced: record copy, and TickIO pack (bench_log)."""
+    with tempfile.TemporaryDirectory() as d:
+        r = _bench_module("bench_log").paced_run(Path(d), 4.0 if quick else 20.0)
+    return r["push"], r["push_io"]
+
+
 def emulator_sync(quick: bool) -> list[int]:
-    """The in-process emulator's SYNC processing (physics + four drives) during a scripted run."""
+    """The in-process emulator's SYNC processing (physics + four drives) during a scripted run,
+    in its own thread (includes waiting for the interpreter lock held by the loop's thread)."""
     from rtcontrol import scripted_run
 
     probe: dict[str, list[int]] = {}
@@ -63,12 +84,7 @@ def emulator_sync(quick: bool) -> list[int]:
 
 
 def transport(quick: bool) -> list[int]:
-    path = ROOT / "tools/benchmarks/bench_transport.py"
-    spec = importlib.util.spec_from_file_location("bench_transport", path)
-    assert spec and spec.loader
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.bench_transport(2000 if quick else 10000, True)["total"]
+    return _bench_module("bench_transport").bench_transport(2000 if quick else 10000, True)["total"]
 
 
 def rerun_and_summary(log_path: str) -> tuple[float, float]:
@@ -99,8 +115,12 @@ def main() -> int:
     names = {"p": "tick P", "pd_ff": "tick PD+FF", "predictive": "tick predictive"}
     for ctl, path in logs.items():
         res[names[ctl] + " (us)"] = _p(tick_times(path, reps))
-    res["emulator SYNC (us)"] = _p(emulator_sync(a.quick))
+    res["emulator period, direct (us)"] = _p(emulator_direct(a.quick))
+    res["emulator SYNC, own thread (us)"] = _p(emulator_sync(a.quick))
     res["transport per cycle (us)"] = _p(transport(a.quick))
+    push, push_io = push_times(a.quick)
+    res["log push, record (us)"] = _p(push)
+    res["log push_io, TickIO (us)"] = _p(push_io)
     rr, sm = rerun_and_summary(logs["p"])
     res["re-run, x real time"] = [rr, rr]
     res["summary, x real time"] = [sm, sm]
