@@ -23,20 +23,56 @@ def _p(values: list[int] | np.ndarray) -> list[float]:
     return [float(np.median(a)), float(np.percentile(a, 99))]
 
 
+def _tick_for_cycles(log):  # type: ignore[no-untyped-def]
+    """(tick to step record i with) for every record, as `replay --rerun` does it: the tick
+    rebuilt from the metadata, and again with each text (the trajectory loaded) at its cycle."""
+    from rtcontrol.runtime.tick import Tick
+
+    changes: dict[int, list[dict]] = {}
+    for t in log.texts:
+        changes.setdefault(int(t["cycle"]), []).append(t)
+    metadata = {k: dict(v) for k, v in log.metadata.items()}
+    tick = Tick.from_metadata(metadata)
+    r = log.records
+    for i in range(len(r)):
+        c = int(r["cycle"][i])
+        for t in changes.get(c, ()):
+            metadata[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
+                                        "cycle": str(c), "id": str(t.get("id", ""))}
+            tick = Tick.from_metadata(metadata)
+            if i:
+                tick.restore(r[i - 1])
+        yield tick
+
+
+def _check_outputs(log, outputs: np.ndarray) -> None:  # type: ignore[no-untyped-def]
+    """The measured steps must be the logged run's (else the timing is of another path)."""
+    from rtcontrol.runtime.record import OUTPUT_FIELDS
+
+    r = log.records
+    bad = [f for f in OUTPUT_FIELDS if f in (r.dtype.names or ()) and r[f].tobytes() != outputs[f].tobytes()]
+    assert not bad, f"the benchmark's steps differ from the logged run in {bad}"
+
+
 def tick_times(log_path: str, reps: int) -> list[int]:
-    """Tick.step on every logged cycle's inputs (the tick rebuilt from the log, as the re-run does)."""
-    from rtcontrol.runtime.record import record_to_io
+    """Tick.step on every logged cycle's inputs, the tick rebuilt from the log as the re-run does
+    (also at the cycle the trajectory was loaded); outputs checked against the log."""
+    from rtcontrol.runtime.record import RECORD_SIZE, pack_io, record_to_io
     from rtcontrol.runtime.replay import read_log
-    from rtcontrol.runtime.tick import Command, State, Tick
+    from rtcontrol.runtime.tick import Command, State
 
     log = read_log(Path(log_path))
+    r = log.records
     out: list[int] = []
     for _ in range(reps):
-        tick = Tick.from_metadata(log.metadata)
-        ios = [record_to_io(r) for r in log.records]
+        ios = [record_to_io(r[i, ...]) for i in range(len(r))]
+        ticks = _tick_for_cycles(log)
+        outputs = r.copy()
+        dest = memoryview(outputs.view(np.uint8).reshape(-1))
         gc.collect()
         gc.freeze()
-        for io in ios:
+        for i, io in enumerate(ios):
+            tick = next(ticks)
             if io.command == Command.LOAD:
                 io.payload = tick.rerun_trajectory
             elif io.command == Command.START and tick.loaded is not None and tick.state == State.HOLDING:
@@ -44,7 +80,9 @@ def tick_times(log_path: str, reps: int) -> list[int]:
             t0 = PERF()
             tick.step(io)
             out.append(PERF() - t0)
+            pack_io(dest, i * RECORD_SIZE, io)
         gc.unfreeze()
+        _check_outputs(log, outputs)
     return out
 
 
@@ -87,21 +125,51 @@ def transport(quick: bool) -> list[int]:
     return _bench_module("bench_transport").bench_transport(2000 if quick else 10000, True)["total"]
 
 
-def rerun_and_summary(log_path: str) -> tuple[float, float]:
-    """x real time of `replay --rerun` and of the summary (read + summarize) of one log."""
+def rerun_and_summary(log_path: str, reps: int) -> tuple[float, float, float]:
+    """x real time of `replay --rerun` and of the summary (read + summarize) of one log, the best
+    of `reps` runs each (throughput: the run least disturbed by the neighbours), and of the re-run
+    without its one-off work (the tick rebuilt and the trajectory planned at LOAD and START)."""
     from rtcontrol.runtime import replay
     from rtcontrol.runtime.tick import Tick
 
-    t0 = time.perf_counter()
-    log = replay.read_log(Path(log_path))
-    replay.summarize(log)
-    t_sum = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rep = replay.rerun(log, Tick.from_metadata)
-    t_rerun = time.perf_counter() - t0
-    assert rep.identical, replay.format_rerun(rep)
-    span = len(log.records) * float(Tick.from_metadata(log.metadata).Ts)
-    return span / t_rerun, span / t_sum
+    t_sum = t_rerun = t_steady = float("inf")
+    span = 0.0
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        log = replay.read_log(Path(log_path))
+        replay.summarize(log)
+        t_sum = min(t_sum, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        rep = replay.rerun(log, Tick.from_metadata)
+        t_rerun = min(t_rerun, time.perf_counter() - t0)
+        assert rep.identical, replay.format_rerun(rep)
+        span = len(log.records) * float(Tick.from_metadata(log.metadata).Ts)
+        t_steady = min(t_steady, _steady_rerun_s(log))
+    return span / t_rerun, span / t_sum, span / t_steady
+
+
+def _steady_rerun_s(log) -> float:  # type: ignore[no-untyped-def]
+    """The re-run's per-cycle work alone: every cycle's rerun_step (as rerun() calls it, on 0-d
+    record views) and the packing of its result, summed over the cycles that neither rebuild
+    the tick nor plan a move (LOAD, START)."""
+    from rtcontrol.runtime.record import RECORD_SIZE, pack_io
+    from rtcontrol.runtime.tick import Command
+
+    r = log.records
+    outputs = r.copy()
+    dest = memoryview(outputs.view(np.uint8).reshape(-1))
+    ticks = _tick_for_cycles(log)
+    total = 0
+    perf = PERF
+    for i in range(len(r)):
+        tick = next(ticks)
+        t0 = perf()
+        pack_io(dest, i * RECORD_SIZE, tick.rerun_step(r[i, ...], outputs[i, ...]))
+        dt = perf() - t0
+        if int(r["command"][i]) not in (Command.LOAD, Command.START):
+            total += dt
+    _check_outputs(log, outputs)
+    return total * 1e-9
 
 
 def main() -> int:
@@ -121,8 +189,9 @@ def main() -> int:
     push, push_io = push_times(a.quick)
     res["log push, record (us)"] = _p(push)
     res["log push_io, TickIO (us)"] = _p(push_io)
-    rr, sm = rerun_and_summary(logs["p"])
+    rr, sm, steady = rerun_and_summary(logs["p"], reps)
     res["re-run, x real time"] = [rr, rr]
+    res["re-run w/o LOAD+START, x real time"] = [steady, steady]
     res["summary, x real time"] = [sm, sm]
     print(json.dumps(res))
     return 0
