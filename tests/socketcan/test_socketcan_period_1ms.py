@@ -4,10 +4,11 @@ The VM profile scaled to 1 ms by `rtcontrol.scripted_run.write_period_config` (t
 as tests/test_period_1ms.py: feedback deadline, sync window, interpolation period, bridged
 cycles, late-wake threshold). Under software emulation neither process keeps a 1 ms period (a
 frame takes 1-100 ms there), so this checks behaviour that must hold at any speed, never timing:
-the drives are configured for 1 ms over SDO, the loop runs and the drives answer its SYNCs, an
-enable is either refused for want of fresh feedback or followed (then the drives are disabled
-again), nothing drives torque after the stop, both processes exit cleanly on SIGTERM and the log
-is complete and says 1 ms.
+the drives are configured for 1 ms over SDO, the loop runs and the drives answer its SYNCs, no
+RPDO1 enables a drive or carries torque (nothing was enabled), both processes exit cleanly on
+SIGTERM and the log is complete and says 1 ms. No trajectory is loaded or followed here: planning
+and checking one at 1 ms takes the emulated guest minutes (the motion at 1 ms is covered in
+lockstep by tests/test_period_1ms.py and in real time by `tools/bench pairs`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import json
 import shutil
 import struct
-import time
 import tomllib
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,7 +29,7 @@ from socketcan_frames import (
     decode_rpdo1,
     is_enable_operation,
 )
-from socketcan_rig import NODES, STATE_TIMEOUT_S, LogContents, RigRun
+from socketcan_rig import NODES, LogContents, RigRun
 
 from rtcontrol.scripted_run import write_period_config
 
@@ -41,24 +41,12 @@ PERIOD_US = 1000
 @dataclass
 class Run1ms:
     rig: RigRun
-    first_status: dict[str, Any] = field(default_factory=dict)
-    enable_replies: list[str] = field(default_factory=list)
-    after_enable: dict[str, Any] = field(default_factory=dict)
+    status: dict[str, Any] = field(default_factory=dict)
     daemon_rc: int | None = None
     emulator_rc: int | None = None
     sigterm_mark: int = 0
     capture: Capture | None = None
     log: LogContents | None = None
-
-
-def _settled(rig: RigRun, timeout: float) -> dict[str, Any]:
-    """The status once the loop has left ENABLING (enabled, refused back to IDLE, or stopped)."""
-    end = time.monotonic() + timeout
-    st = rig.status()
-    while st.get("state") == "ENABLING" and time.monotonic() < end:
-        time.sleep(0.5)
-        st = rig.status()
-    return st
 
 
 @pytest.fixture(scope="module")
@@ -71,18 +59,7 @@ def run(rig_factory) -> Run1ms:
     rig.start_candump()
     rig.start_emulator()
     rig.start_daemon()
-    out.first_status = rig.wait_cycles(20)
-    rig.load_ok(rig.config / "trajectories" / "out_and_back.toml")
-    for _ in range(3):
-        reply = rig.ctl("enable")
-        out.enable_replies.append(reply)
-        if reply.startswith("ok"):
-            break
-        rig.wait_cycles(5)
-    out.after_enable = _settled(rig, STATE_TIMEOUT_S)
-    if out.after_enable.get("state") == "HOLDING":
-        rig.ctl_ok("disable")
-    rig.wait_cycles(20)
+    out.status = rig.wait_cycles(40)
     out.sigterm_mark = rig.capture_mark()
     out.daemon_rc = rig.stop(rig.daemon)
     out.emulator_rc = rig.stop(rig.emulator)
@@ -121,19 +98,14 @@ def test_the_loop_runs_and_every_drive_answers_its_syncs(run: Run1ms) -> None:
         assert answers, f"node {n} never answered a SYNC"
 
 
-def test_enable_is_refused_or_followed_and_nothing_drives_after_the_stop(run: Run1ms) -> None:
-    for reply in run.enable_replies:
-        assert reply.startswith("ok") or "feedback" in reply, reply
-    assert run.after_enable.get("state") in ("IDLE", "HOLDING", "SAFE_STOPPED"), run.after_enable
-    if run.after_enable.get("state") == "SAFE_STOPPED":
-        # which supervision trips first depends on the machine's speed; one must have
-        assert run.after_enable.get("reason") not in (None, "", "NONE"), run.after_enable
+def test_nothing_enables_a_drive_or_drives_torque(run: Run1ms) -> None:
+    assert run.status.get("state") in ("IDLE", "SAFE_STOPPED"), run.status
     assert run.capture is not None
     for n in NODES:
         rpdo = [decode_rpdo1(f.data) for f in run.capture.frames if f.is_std(RPDO1_BASE + n, 4)]
         assert rpdo, f"node {n}: no RPDO1"
-        # the last RPDO1 of the run: no torque, no 'enable operation'
-        assert rpdo[-1].target_torque == 0 and not is_enable_operation(rpdo[-1].controlword), rpdo[-1]
+        assert all(r.target_torque == 0 and not is_enable_operation(r.controlword) for r in rpdo), \
+            f"node {n}: {[r for r in rpdo if r.target_torque or is_enable_operation(r.controlword)][:3]}"
 
 
 def test_both_processes_exit_cleanly_and_the_log_says_1ms(run: Run1ms) -> None:
