@@ -10,7 +10,8 @@ RTCONTROL_PURE=1. Inputs: scripted lockstep runs of the paper trajectory (rtcont
 one per controller, made once with the pure modules; both processes feed the same records.
 
 Parts (median / p99 in us unless said otherwise):
-- tick P, PD+FF, predictive: `Tick.step` on the logged inputs (the branch mix of a real run);
+- tick P, PD+FF, predictive: `Tick.step` on the logged inputs (the branch mix of a real run),
+  the tick rebuilt where the log loads the trajectory, as the re-run does; outputs checked;
 - emulator period, direct: the emulator's work for one period (the drives' timers, one SYNC with
   its TPDOs, RPDO latch and physics, four RPDO1) driven from one thread, python-can's virtual bus
   (bench_emulator.sync_direct); emulator SYNC, own thread: its SYNC processing during a scripted
@@ -18,7 +19,8 @@ Parts (median / p99 in us unless said otherwise):
 - transport: start_cycle + collect + send of one cycle on python-can's virtual bus (lockstep,
   the responder's time inside the barrier excluded) -- tools/benchmarks/bench_transport;
 - log push: the loop's record push into the log ring at 500 Hz, paced (bench_log);
-- re-run: `replay --rerun` throughput, x real time; summary: `replay` summary, x real time;
+- re-run: `replay --rerun` throughput, x real time (best of the runs), also without the LOAD and
+  START cycles (one-off planning); summary: `replay` summary, x real time;
 - demo at 1 ms: `rtcontrol demo` in real time at period_s = 0.001 with the in-process emulator,
   per phase (SYNC, waiting for the feedback, estimate, control + safety, RPDO) from its log;
 - latency at 1 ms: `rtcontrol check-latency --period-us 1000` with each build, then cyclictest
