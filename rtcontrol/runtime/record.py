@@ -76,6 +76,8 @@ CARRIED: tuple[Carried, ...] = (
     _C("x_obs", "list[float]", "[math.nan] * 3", "x_obs", "<f8", 3),
     # the wrench commanded the cycle before (acts until the next SYNC)
     _C("wrench_prev", "list[float]", "[0.0] * 3", "wrench_prev", "<f8", 3),
+    # velocity observer: its disturbance state, the acceleration the model misses (m/s^2, rad/s^2)
+    _C("d_obs", "list[float]", "[0.0] * 3", "d_obs", "<f8", 3),
     # -- not logged: message texts, and the trajectories (the log has the trajectory's text;
     # restore plans the move or the trajectory in effect again from traj_phase)
     _C("last_error", "str", '""'),        # what the last failing stage raised

@@ -13,7 +13,7 @@ from rtcontrol.runtime.events import Reason, State
 
 RECORD_STRUCT = struct.Struct(
     '<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB4QH3d'
-    '3d'
+    '3d3d'
 )
 
 
@@ -30,7 +30,7 @@ class TickIO:
         'saturated', 'scale', 'compute_ns', 'x_true', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_used', 'initialised',
         'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
-        'x_obs', 'wrench_prev', 'payload',
+        'x_obs', 'wrench_prev', 'd_obs', 'payload',
     )
 
     cycle: int
@@ -89,6 +89,7 @@ class TickIO:
     verdict: int
     x_obs: list[float]
     wrench_prev: list[float]
+    d_obs: list[float]
     # not in the record: what a LOAD (the trajectory) or a START (the checked move to the
     # start, or None) brings along with `command`; the log has the trajectory's text
     payload: Any
@@ -150,6 +151,7 @@ class TickIO:
         self.verdict = 0
         self.x_obs = [0.0] * 3
         self.wrench_prev = [0.0] * 3
+        self.d_obs = [0.0] * 3
         self.payload = None
 
 
@@ -177,7 +179,7 @@ def pack_io(buf: Any, off: int, o: TickIO) -> None:
         o.q_used[1], o.q_used[2], o.q_used[3], o.initialised, o.resetting, o.startup_retry,
         o.quick, o.shutdown, o.miss_window[0], o.miss_window[1], o.miss_window[2], o.miss_window[3],
         o.verdict, o.x_obs[0], o.x_obs[1], o.x_obs[2], o.wrench_prev[0], o.wrench_prev[1],
-        o.wrench_prev[2],
+        o.wrench_prev[2], o.d_obs[0], o.d_obs[1], o.d_obs[2],
     )
 
 
@@ -240,6 +242,7 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.verdict = v[114]
     o.x_obs[:] = v[115:118]
     o.wrench_prev[:] = v[118:121]
+    o.d_obs[:] = v[121:124]
 
 
 class TickState:
@@ -250,8 +253,8 @@ class TickState:
         'x', 'xd', 'traj_t', 'wrench_last', 'traj_rate', 'traj_phase',
         'x_hold', 'state_cycles', 'sat_cycles', 'missed_on_time', 'q_prev', 'initialised',
         'resetting', 'startup_retry', 'quick', 'shutdown', 'miss_window', 'verdict',
-        'x_obs', 'wrench_prev', 'last_error', 'startup_reason', 'loaded', 'active',
-        'move', 'rate_slope',
+        'x_obs', 'wrench_prev', 'd_obs', 'last_error', 'startup_reason', 'loaded',
+        'active', 'move', 'rate_slope',
     )
 
     t_prev_ns: int | None
@@ -280,6 +283,7 @@ class TickState:
     verdict: int
     x_obs: list[float]
     wrench_prev: list[float]
+    d_obs: list[float]
     last_error: str
     startup_reason: str
     loaded: Any
@@ -318,6 +322,7 @@ class TickState:
         self.verdict = 0
         self.x_obs = [math.nan] * 3
         self.wrench_prev = [0.0] * 3
+        self.d_obs = [0.0] * 3
         self.last_error = ""
         self.startup_reason = ""
         self.loaded = None
@@ -353,6 +358,7 @@ class TickState:
         self.verdict = int(io.verdict)
         self.x_obs = list(io.x_obs)
         self.wrench_prev = list(io.wrench_prev)
+        self.d_obs = list(io.d_obs)
 
     def store(self, io: TickIO) -> None:
         """Write the logged fields into this cycle's record."""
@@ -381,3 +387,4 @@ class TickState:
         io.verdict = self.verdict
         io.x_obs[:] = self.x_obs
         io.wrench_prev[:] = self.wrench_prev
+        io.d_obs[:] = self.d_obs
