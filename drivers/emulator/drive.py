@@ -58,15 +58,18 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
+from importlib import resources
 from pathlib import Path
 
 import canopen
 from canopen.objectdictionary import ObjectDictionary, ODVariable
 from canopen.sdo import SdoAbortedError
 
+from rtcontrol.drivers.emulator.errors import EmulatorFault  # noqa: F401 - part of this module's API
 from rtcontrol.drivers.profile import DriveProfile
 
-EDS_PATH = Path(__file__).resolve().parent.parent / "eds" / "rtdrive.eds"
+# through the package, not __file__: a compiled (mypyc) module's __file__ is not its source's path
+EDS_PATH = Path(str(resources.files("rtcontrol.drivers") / "eds" / "rtdrive.eds"))
 
 TWO_PI = 2.0 * math.pi
 
@@ -165,10 +168,6 @@ def error_register_bits(code: int) -> int:
     elif code >> 8 == 0xFF:
         bits |= 0x80    # manufacturer specific
     return bits
-
-
-class EmulatorFault(RuntimeError):
-    """A drive was configured in a way the emulator cannot represent."""
 
 
 @dataclass(slots=True)
@@ -343,7 +342,10 @@ class Drive:
     def _load_config(self, pdos: bool = True) -> None:
         """Re-read the cached configuration values (and the PDO layouts) from the object dictionary."""
         v = self._opt
-        self.sync_cob = v(0x1005, 0, 0x80) & 0x7FF
+        sync_cob = v(0x1005, 0, 0x80) & 0x7FF
+        if sync_cob != getattr(self, "sync_cob", None):
+            self.routes_changed = True       # the emulator routes SYNC by this COB-ID
+        self.sync_cob = sync_cob
         self.emcy_cob = v(0x1014, 0, 0x80 + self.node_id) & 0x7FF
         self.emcy_enabled = not v(0x1014, 0, 0) & 0x80000000
         self.period_us = v(0x1006, 0, 0)
