@@ -141,3 +141,32 @@ def test_rerun_across_builds_is_bit_identical(run_pair, compiled_dir, controller
         r = _rtcontrol(cdir, "rtcontrol", "replay", "--rerun", "--no-progress", str(log), cwd=tmp_path)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "bit-identical" in r.stdout
+
+
+_CHECK_IN_WORKER = """
+import pickle
+from rtcontrol.checker import TrajectoryChecker
+from rtcontrol.config import load_config_dir
+from rtcontrol.configdir import packaged_dir
+from rtcontrol.trajectory_file import load_trajectory
+
+if __name__ == "__main__":
+    cfg = load_config_dir(packaged_dir())
+    assert pickle.loads(pickle.dumps(cfg.robot)) == cfg.robot
+    checker = TrajectoryChecker(cfg.robot)
+    traj = load_trajectory(packaged_dir() / "trajectories" / "paper_spiral_arc.toml")
+    print(len(checker.check(traj)), "worker" if checker.fallback_reason == "" else checker.fallback_reason)
+    checker.close()
+"""
+
+
+@pytest.mark.parametrize("build", ("pure", "compiled"))
+def test_trajectory_check_runs_in_its_worker_process(compiled_dir, build, tmp_path):
+    # the robot's parameters cross a process boundary (pickle); compiled frozen dataclasses need
+    # their own __reduce__, without which the check silently fell back into the loop's process
+    script = tmp_path / "check_in_worker.py"
+    script.write_text(_CHECK_IN_WORKER)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
+                       env=_env(compiled_dir if build == "compiled" else None), timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.split() == ["0", "worker"], r.stdout + r.stderr

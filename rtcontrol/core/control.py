@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from rtcontrol.core.distribution import distribute
+from rtcontrol.core.picklable import reduce_fields
 
 Vec3 = Sequence[float]
 Ref3 = tuple[list[float], list[float], list[float]]
@@ -81,6 +82,9 @@ class PGains:
     stiffness: tuple[float, float, float]   # N/m, N/m, N m/rad
     damping: tuple[float, float, float]     # N s/m, N s/m, N m s/rad
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
+
 
 class ProportionalController:
     """The paper's proportional control with a velocity-damping term.
@@ -127,6 +131,9 @@ class PDGains:
     @property
     def kd(self) -> float:
         return 2.0 * self.damping_ratio * 2.0 * math.pi * self.natural_frequency_hz
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
 
 
 # inverse_dynamics(X, Xd, Xdd, Xd_friction) -> F: Mx(X) Xdd + C(X, Xd) Xd + J1^T tau_f(J1 Xd_friction)

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
+from rtcontrol.core.picklable import reduce_fields
 from rtcontrol.core.validate import ConfigError, Table
 
 Vec2 = tuple[float, float]
@@ -32,6 +33,9 @@ class Inertia:
     def proximal_inertia_axis(self) -> float:
         """I1A = I1c + m1 c1^2, about the drive axis."""
         return self.proximal_inertia_com + self.proximal_mass * self.proximal_com ** 2
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
 
 
 @dataclass(frozen=True)
@@ -58,12 +62,18 @@ class DriveData:
     def rad_per_count(self) -> float:
         return 2.0 * math.pi / self.counts_per_rev
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
+
 
 @dataclass(frozen=True)
 class Friction:
     viscous: float
     coulomb: float
     smoothing_velocity: float
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
 
 
 @dataclass(frozen=True)
@@ -81,6 +91,9 @@ class Limits:
     def in_workspace(self, x: float, y: float, psi: float) -> bool:
         return (self.x[0] <= x <= self.x[1] and self.y[0] <= y <= self.y[1]
                 and self.psi[0] <= psi <= self.psi[1])
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
 
 
 @dataclass(frozen=True)
@@ -194,6 +207,9 @@ class RobotParams:
                     raise ValueError(f"{name}: expected {size} values, got {len(value)}")
                 changes[name] = tuple(value)
         return replace(self, **changes)
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
 
 
 def _attachments(g: Table) -> tuple[Vec2, ...]:

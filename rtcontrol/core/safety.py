@@ -9,6 +9,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
+
+from rtcontrol.core.picklable import reduce_fields
 
 # Reason numbers (mirrors rtcontrol.runtime.events.Reason; a test keeps them in step)
 FEEDBACK_LOST = 3
@@ -40,6 +43,9 @@ class SafetyLimits:
     max_torque_rate: float
     max_saturation_cycles: int
     max_missed_feedback: int
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return reduce_fields(self)   # pickles compiled too (core.picklable)
 
 
 def leg_sin_from_jacobian(J1: Sequence[Sequence[float]], l1: Sequence[float]) -> float:
