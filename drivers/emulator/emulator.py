@@ -59,6 +59,7 @@ from rtcontrol.drivers.emulator.config import EmulatorConfig
 from rtcontrol.drivers.emulator.drive import Drive, DrivePhysics
 from rtcontrol.drivers.emulator.faults import FaultScript, FaultSpec
 from rtcontrol.drivers.emulator.mechanism import MechanismError
+from rtcontrol.drivers.frames import data_frame
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +169,7 @@ class Emulator:
         self.by_node = {d.node_id: d for d in self.drives}
         self.mechanism: Any = None
         self._bus: can.BusABC | None = None
-        self._thread: threading.Thread | None = None
+        self._worker: threading.Thread | None = None
         self._stop = threading.Event()
         self._booted = threading.Event()
         self._cond = threading.Condition()
@@ -178,11 +179,12 @@ class Emulator:
         self._pending: list[tuple[int, int, bytes]] = []
         self._pending_lock = threading.Lock()   # serve_due runs in the caller's thread
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        self._sync_cobs: frozenset[int] = frozenset(d.sync_cob for d in self.drives)
         self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
         self._truth: TruthWriter | None = None
         self._physics_t = 0.0
-        self._inline = False
+        self._served_inline = False
         self._last_sync_t: int | None = None
         self._wall_to_clock = 0
         self._acc = 0
@@ -209,7 +211,7 @@ class Emulator:
         """Build the mechanism at X0 (default: emulator.toml start_pose, else robot.toml home), open
         the bus, power on the drives (boot-up messages) and start the thread. Returns once the
         boot-up messages are on the bus."""
-        if self._thread is not None:
+        if self._worker is not None:
             raise RuntimeError("emulator already started")
         if X0 is None:
             X0 = self.cfg.start_pose if self.cfg.start_pose is not None else self.model_params.home
@@ -227,8 +229,8 @@ class Emulator:
             self._bus.preserve_timestamps = True   # python-can virtual bus: keep the drive's stamp
         self._wall_to_clock = self._now() - time.time_ns()
         self._set_pose(0)
-        self._thread = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
-        self._thread.start()
+        self._worker = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
+        self._worker.start()
         if not self._booted.wait(timeout):
             self.stop()
             raise RuntimeError("emulator thread did not boot the drives in time")
@@ -240,8 +242,8 @@ class Emulator:
     def stop(self) -> None:
         """Stop the thread, shut the bus down and close the truth record."""
         self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
+        if self._worker is not None and self._worker is not threading.current_thread():
+            self._worker.join(timeout=5.0)
         if self._bus is not None:
             try:
                 self._bus.shutdown()
@@ -262,7 +264,7 @@ class Emulator:
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self._worker is not None and self._worker.is_alive()
 
     def add_faults(self, specs: Iterable[FaultSpec]) -> None:
         """Schedule more faults while running (cycles are SYNCs since start, as in the script):
@@ -313,8 +315,11 @@ class Emulator:
 
     def _set_pose(self, k: int) -> None:
         m = self.mechanism
-        X = tuple(_floats(m.X))
-        Xd = tuple(_floats(m.Xd))
+        pose_state = getattr(m, "pose_state", None)
+        if pose_state is not None:
+            X, Xd = pose_state()
+        else:
+            X, Xd = tuple(_floats(m.X)), tuple(_floats(m.Xd))
         self._pose = (X, Xd)
         self._history.append((k, X, Xd))
 
@@ -371,11 +376,11 @@ class Emulator:
         thread. In one Python process two busy threads share one interpreter lock and hand it back
         and forth on every frame; served from the control loop's thread, the emulated drives answer
         a SYNC in their compute time instead (used by the in-process demo in real time)."""
-        if self._thread is None:
+        if self._worker is None:
             raise RuntimeError("emulator not started")
         self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._thread = None
+        self._worker.join(timeout=5.0)
+        self._worker = None
         if self.error is not None:
             raise RuntimeError(f"emulator failed: {self.error}") from self.error
         self._stop.clear()
@@ -384,24 +389,24 @@ class Emulator:
         # frames are handled when pumped, but as of when they were sent: python-can stamps them
         # with the wall clock at send; this maps that onto the emulator's clock
         self._wall_to_clock = self._now() - time.time_ns()
-        self._inline = True
+        self._served_inline = True
 
     def go_threaded(self) -> None:
         """Back to the emulator's own thread after `go_inline` (e.g. to answer the master's
         shut-down SDO once the control loop has stopped pumping)."""
-        if not self._inline or self._bus is None:
+        if not self._served_inline or self._bus is None:
             return
         self.pump()
-        self._inline = False
-        self._thread = threading.Thread(target=self._run, args=(False,), name="drive-emulator",
+        self._served_inline = False
+        self._worker = threading.Thread(target=self._run, args=(False,), name="drive-emulator",
                                         daemon=True)
-        self._thread.start()
+        self._worker.start()
 
     def pump(self, k: int | None = None, timeout: float = 1.0) -> bool:
         """Handle the frames queued on the emulator's bus and its timers, in the caller's thread;
         with k, go on receiving until the k-th SYNC is answered. False when it was not (timeout)."""
         bus = self._bus
-        if bus is None or not self._inline:
+        if bus is None or not self._served_inline:
             return False
         recv = bus.recv
         handle = self._handle_sent
@@ -426,7 +431,11 @@ class Emulator:
     def _handle_sent(self, msg: can.Message) -> None:
         """Handle a frame (inline service) at the instant it was sent: the drives' timers run up
         to it first, as a drive on the bus would have seen them."""
-        t = int(msg.timestamp * 1e9) + self._wall_to_clock
+        self._handle_at(msg, int(msg.timestamp * 1e9) + self._wall_to_clock)
+
+    def _handle_at(self, msg: can.Message, t: int) -> None:
+        """Handle a frame as received at emulator time t, in the caller's thread (benchmarks of
+        the emulator's own work: `go_inline` first)."""
         self._poll(t)
         self._stamp_t = t
         self.frames_rx += 1
@@ -455,8 +464,7 @@ class Emulator:
             if ready:
                 self._pending = [p for p in self._pending if p[0] > t]
                 for due, cob, data in sorted(ready, key=lambda p: p[0]):
-                    self._stamp_t = due    # sent when the drive sends it, not when served
-                    self._send(cob, data)
+                    self._send_at(cob, data, due)   # sent when the drive sends it, not when served
 
     def serve_due(self, t_ns: int) -> None:
         """Lockstep: send the delayed frames due by t_ns (emulator clock) now, stamped with their
@@ -466,20 +474,29 @@ class Emulator:
             self._send_due(t_ns)
 
     def _send(self, cob: int, data: bytes) -> None:
+        """The drives' transmit callback: a frame the drive sends now, i.e. at the time of the
+        frame or timer being handled (only the handling thread writes `_stamp_t`)."""
+        self._send_at(cob, data, self._stamp_t)
+
+    def _send_at(self, cob: int, data: bytes, stamp_ns: int) -> None:
+        """Put a frame on the bus as sent by the drive at `stamp_ns` (emulator clock). The stamp
+        is an argument, not shared state: `serve_due` sends from the loop's thread while the
+        emulator's thread answers a SYNC."""
         if self.faults.silent:
             self.frames_suppressed += 1
             return
         bus = self._bus
         if bus is None:
             return
-        msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False)
         mode = self.tx_stamps
         if mode == "wall":
-            msg.timestamp = (self._stamp_t - self._wall_to_clock) * 1e-9
+            stamp = (stamp_ns - self._wall_to_clock) * 1e-9
         elif mode == "clock":
-            msg.timestamp = self._stamp_t * 1e-9
+            stamp = stamp_ns * 1e-9
+        else:
+            stamp = 0.0
         try:
-            bus.send(msg)
+            bus.send(data_frame(cob, data, stamp))
             self.frames_tx += 1
         except can.CanError:
             self.tx_errors += 1
@@ -490,6 +507,7 @@ class Emulator:
             for cob, handler in d.routes().items():
                 routes.setdefault(cob, []).append(handler)
         self._routes = routes
+        self._sync_cobs = frozenset(d.sync_cob for d in self.drives)
 
     def _dispatch(self, msg: can.Message, t: int) -> None:
         if msg.is_remote_frame and not msg.is_extended_id and 0x701 <= msg.arbitration_id <= 0x77F:
@@ -507,15 +525,18 @@ class Emulator:
                     if data[1] in (0, d.node_id):
                         d.on_nmt(data[0], t)
             return
-        if cob == self.drives[0].sync_cob or any(cob == d.sync_cob for d in self.drives[1:]):
+        drives = self.drives
+        for d in drives:
+            if d.routes_changed:
+                self._rebuild_routes()
+                break
+        if cob in self._sync_cobs:
             self._on_sync(cob, data, t)
             return
         if 0x701 <= cob <= 0x77F:
-            for d in self.drives:
+            for d in drives:
                 d.on_heartbeat(cob - 0x700, t)
             return
-        if any(d.routes_changed for d in self.drives):
-            self._rebuild_routes()
         handlers = self._routes.get(cob)
         if handlers:
             for h in handlers:
@@ -560,16 +581,18 @@ class Emulator:
             self.faults.apply(k, self.by_node, t)
         # Answer first: the state at this SYNC was integrated at the end of the previous one, so
         # the TPDOs leave at once and the physics runs while the controller computes.
-        q = _floats(mech.q)
-        qd = _floats(mech.qd)
-        send = self._send
+        joint_state = getattr(mech, "joint_state", None)
+        if joint_state is not None:
+            q, qd = joint_state()
+        else:
+            q, qd = _floats(mech.q), _floats(mech.qd)
+        send_at = self._send_at
         for i, d in enumerate(drives):
             d.sample(q[i], qd[i])
             if accepted[i]:
                 for due, out_cob, payload in d.sync_transmit(k, t):
                     if due <= t:
-                        self._stamp_t = t
-                        send(out_cob, payload)
+                        send_at(out_cob, payload, t)
                     else:
                         with self._pending_lock:
                             self._pending.append((due, out_cob, payload))
@@ -577,12 +600,13 @@ class Emulator:
             if accepted[i]:
                 d.sync_latch()
         self._set_pose(k)
+        tau = [d.tau_joint for d in drives]
         if self._truth is not None:
             X, Xd = self._pose
-            self._truth.write(k, self._physics_t, X, Xd, q, [d.tau_joint for d in drives])
+            self._truth.write(k, self._physics_t, X, Xd, q, tau)
         # Then the mechanism to the next SYNC under the torques just latched.
-        p0 = perf()
-        self._step_mechanism([d.tau_joint for d in drives], period_ns * 1e-9)
+        p0 = perf() if self.physics_cost_ns is not None else 0
+        self._step_mechanism(tau, period_ns * 1e-9)
         if self.physics_cost_ns is not None:
             self.physics_cost_ns.append(perf() - p0)
         if self.sync_cost_ns is not None:
