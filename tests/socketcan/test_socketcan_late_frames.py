@@ -10,7 +10,10 @@ SYNC and must never become the next cycle's fresh sample. Checked from the MCAP 
   the late answer (the deadline counts from the SYNC actually sent: a loop that woke, or sent its
   SYNC, more than LATE_US - feedback_deadline late waits long enough for its own late answer,
   which is then rightly its fresh sample). Without the attribution every cycle after the first
-  of a window would be fresh, with the previous SYNC's sample;
+  of a window would be fresh, with the previous SYNC's sample. Also excused: a cycle whose SYNC
+  went out less than the drives' sync window after the previous SYNC (a late cycle followed by
+  one on time): an answer to the previous SYNC may then legally arrive after this one, and a
+  receive stamp cannot tell the two apart (a known limit of attribution by stamp, docs/safety.md);
 - short window (SHORT cycles < max_missed_feedback): its misses are counted (`missed` climbs),
   nothing stops (the loop bridges them), and feedback is fresh again afterwards;
 - long window (LONG cycles): once the misses in cycles the loop woke on time exceed
@@ -45,9 +48,14 @@ STATE_HOLDING = 2             # rtcontrol.runtime.events.State
 
 
 def _profile() -> dict[str, Any]:
+    from rtcontrol.runtime.controller_config import ControllerConfig
+
     cfg = tomllib.loads((PROFILE / "controller.toml").read_text())
     bus = tomllib.loads((PROFILE / "bus.toml").read_text())
+    safety = ControllerConfig.from_dict(cfg).safety   # with the defaults the profile leaves out
     return {"max_missed": int(cfg["safety"]["max_missed_feedback"]),
+            "miss_window": int(safety.miss_window_cycles),
+            "max_window_misses": int(safety.max_misses_in_window),
             "stall_cycles": round(cfg["safety"]["max_stall_s"] / cfg["loop"]["period_s"]),
             "deadline_us": int(bus["timing"]["feedback_deadline_us"]),
             "late_wake_ns": int(round(float(cfg["safety"]["late_wake_s"]) * 1e9)),
@@ -65,6 +73,7 @@ class Records:
         # cycle -> state, reason, missed, lateness, SYNC sent (ns from wake), missed on time
         self.cycle: dict[int, tuple[int, int, int, int, int, int]] = {}
         self.fresh: dict[int, tuple[int, ...]] = {}
+        self.sync_ns: dict[int, int] = {}    # cycle -> wall clock of its SYNC's send
         self.events: list[str] = []
         for path in paths:
             with path.open("rb") as f:
@@ -77,6 +86,8 @@ class Records:
                                 int(decoded.state), int(decoded.reason), int(decoded.missed),
                                 int(decoded.lateness_ns), int(decoded.phase_ns[0]),
                                 int(decoded.missed_on_time))
+                            self.sync_ns[int(decoded.cycle)] = (int(decoded.wall_ns)
+                                                                + int(decoded.phase_ns[0]))
                         else:
                             self.fresh[int(decoded.cycle)] = tuple(int(v) for v in decoded.fresh)
                 except Exception:   # a file cut short: what was read counts
@@ -97,13 +108,26 @@ class Records:
         _, _, _, late, sync_sent, _ = self.cycle[k]
         return late + sync_sent > (LATE_US - _profile()["deadline_us"]) * 1000
 
+    def window_misses(self, k: int, window: int, late_wake_ns: int) -> int:
+        """The most on-time misses of one drive in the `window` cycles up to k (a cycle is on
+        time when the loop woke at most late_wake_ns late)."""
+        ks = [j for j in range(k - window + 1, k + 1)
+              if j in self.fresh and j in self.cycle and self.cycle[j][3] <= late_wake_ns]
+        return max(sum(1 for j in ks if not self.fresh[j][n]) for n in range(4))
+
+    def compressed(self, k: int) -> bool:
+        """SYNC k went out less than the drives' sync window after SYNC k - 1: an answer to
+        SYNC k - 1 may legally arrive after SYNC k, so a stamp cannot attribute cycle k's frames."""
+        prev, now = self.sync_ns.get(k - 1), self.sync_ns.get(k)
+        return prev is not None and now is not None and now - prev < _profile()["window_us"] * 1000
+
     def stale_fresh(self, ks: range, beyond: set[tuple[int, int]]) -> list[tuple[int, tuple[int, ...], int]]:
         """Cycles of `ks` with a fresh drive that no late answer of their own SYNC explains, nor a
         drive answering an earlier SYNC after this one (`beyond`: (cycle, node) pairs)."""
         out = []
         for k in ks:
             fresh = self.fresh.get(k, ())
-            if self.no_fresh(k) or self.stretched(k):
+            if self.no_fresh(k) or self.stretched(k) or self.compressed(k):
                 continue
             if all((k, n + 1) in beyond for n, f in enumerate(fresh) if f):
                 continue
@@ -208,14 +232,17 @@ def test_long_late_window_ends_in_feedback_lost(late: LateRun) -> None:
     # no stale sample up to the stop
     blind = range(k0, stop + 1)
     assert not rec.stale_fresh(blind, late.beyond), rec.stale_fresh(blind, late.beyond)
-    # the designed limit: more on-time misses than max_missed_feedback, or more misses than
-    # max_stall_s allows; the stop is FEEDBACK_LOST, in the cycle that first exceeds it
+    # the designed limit: more on-time misses than max_missed_feedback, more misses than
+    # max_stall_s allows, or, per drive, more on-time misses than max_misses_in_window in the last
+    # miss_window_cycles (counted here from the fresh flags and the wake lateness); the stop is
+    # FEEDBACK_LOST, in the cycle that first exceeds one of them
     over = [k for k in range(k0, stop + 1)
-            if rec.cycle[k][5] > p["max_missed"] or rec.cycle[k][2] > p["stall_cycles"]]
+            if rec.cycle[k][5] > p["max_missed"] or rec.cycle[k][2] > p["stall_cycles"]
+            or rec.window_misses(k, p["miss_window"], p["late_wake_ns"]) > p["max_window_misses"]]
     assert over and over[0] == stop, [(k, rec.cycle[k]) for k in range(k0, stop + 1)]
     assert rec.cycle[stop][1] == REASON_FEEDBACK_LOST, rec.cycle[stop]
     assert late.stopped["reason"] == "FEEDBACK_LOST", late.stopped
-    # bridged up to the limit first: at least max_missed_feedback misses before the stop
-    assert rec.cycle[stop][2] > p["max_missed"]
+    # bridged up to the limit first: no stop within the window's first max_missed_feedback cycles
+    assert stop >= k0 + p["max_missed"], (stop, k0)
     assert any("feedback lost" in t for t in rec.events), rec.events[-10:]
     assert late.daemon_rc == 0, f"daemon exit {late.daemon_rc}\n{late.rig.describe()}"
