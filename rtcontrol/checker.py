@@ -1,13 +1,18 @@
-"""Trajectory checks in a worker process.
+"""Trajectory planning and checks in a worker process.
 
-Checking a trajectory (workspace, singularity margins, torque feasibility, arm collisions) is
-~0.5 s of pure Python. Run on a thread of the controller process it holds the GIL against the
-2 ms loop, which then wakes late at every GIL hand-over: a `load` while the robot holds its pose
-cost hundreds of overruns. A worker process has its own interpreter, so the loop never waits for
-it; only pickling the trajectory (a few ms) happens here.
+Whatever a command needs planned (a loaded trajectory's text, a `move`, the move to a trajectory's
+start) is parsed, planned, checked (workspace, singularity margins, torque feasibility, arm
+collisions) and tabulated for the loop (`RefTable`) here, in a worker process with its own
+interpreter: the controller process does none of it. Run there, on a thread beside the 2 ms loop,
+it held the interpreter lock against the loop: the checks (~0.5 s of pure Python) at every lock
+hand-over, and single long C calls for milliseconds each (pickling the trajectory, tabulating it).
+What comes back is a ready trajectory of a few flat buffers (numpy arrays, `array('d')`), which
+the controller unpickles with a handful of copies, never an object per sample.
 
 The worker runs at normal priority (SCHED_OTHER, nice 10) and dies with its parent (Linux
-PR_SET_PDEATHSIG), so a killed controller leaves nothing behind.
+PR_SET_PDEATHSIG), so a killed controller leaves nothing behind. A worker that dies is replaced
+by a new one (the request that was running gets one retry); only when no worker can be started at
+all does the work run on the calling thread (`fallback_reason` says why).
 """
 
 from __future__ import annotations
@@ -20,9 +25,11 @@ import sys
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from typing import Any
 
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.core.validate import ConfigError
 
 PR_SET_PDEATHSIG = 1   # include/uapi/linux/prctl.h
 
@@ -35,6 +42,90 @@ def check(params: RobotParams, traj: Any) -> list[Any]:
 
     kin = Kinematics(params)
     return check_trajectory(traj, kin, Dynamics(params, kin), params)
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """What to plan: `kind` "text" (a trajectory file's TOML text, `label` names it), "move" (the
+    TOML of a `ctl move`, made by `runtime.manual.move_toml`) or "start" (the move from `hold` to
+    `goal` at `move_speed` / `move_rate`, before a trajectory starts)."""
+
+    kind: str
+    Ts: float
+    text: str = ""
+    label: str = ""
+    hold: tuple[float, ...] = ()
+    goal: tuple[float, ...] = ()
+    move_speed: float = 0.0
+    move_rate: float = 0.0
+
+
+@dataclass(frozen=True)
+class Planned:
+    """A plan's outcome: the checked trajectory with its RefTable built, or why not (`error`: the
+    one-line ConfigError text with its key and source; `failure`: any other exception, as
+    "TypeName: text"). `pid` is the process that planned it."""
+
+    traj: Any = None
+    error: tuple[str, str, str] | None = None
+    failure: str = ""
+    pid: int = 0
+
+
+class PlanningFailed(Exception):
+    """Planning raised something other than a ConfigError (hostile or odd input), or no worker
+    could run it; the text is one line."""
+
+
+def config_error(text: str, key: str, source: str) -> ConfigError:
+    """A ConfigError whose str() is `text` (the worker's own, as it was raised there)."""
+    exc = ConfigError.__new__(ConfigError)
+    ValueError.__init__(exc, text)
+    exc.key, exc.source = key, source
+    return exc
+
+
+def _plan(params: RobotParams, req: PlanRequest) -> Any:
+    import tomllib  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    from rtcontrol.core.trajectory import plan_point_to_point, trajectory_from_dict  # noqa: PLC0415
+    from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+    from rtcontrol.runtime.tick import ref_table  # noqa: PLC0415
+
+    if req.kind == "text":
+        label = req.label or "<trajectory text>"
+        try:
+            data = tomllib.loads(req.text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError("<syntax>", f"invalid TOML: {exc}", label) from None
+        traj = trajectory_from_dict(data, label, req.Ts)
+        what, name, source = "trajectory", traj.name or Path(label).name, label
+    elif req.kind == "move":
+        traj = trajectory_from_dict(tomllib.loads(req.text), "move", req.Ts)
+        what, name, source = "move", traj.name or "move", ""
+    elif req.kind == "start":
+        traj = plan_point_to_point(list(req.hold), list(req.goal), req.Ts, req.move_speed, req.move_rate)
+        what, name, source = "move to start", "move to the start pose", ""
+    else:
+        raise ValueError(f"unknown plan kind {req.kind!r}")
+    violations = check(params, traj)
+    if violations:
+        raise ConfigError(what, format_violations(violations, name), source)
+    ref_table(traj)   # the loop's table, built here: the controller only unpickles its buffers
+    return traj
+
+
+def plan(params: RobotParams, req: PlanRequest) -> Planned:
+    """Parse, plan, check and tabulate `req` (in the worker process); never raises."""
+    try:
+        return Planned(traj=_plan(params, req), pid=os.getpid())
+    except ConfigError as exc:
+        return Planned(error=(str(exc), exc.key, exc.source), pid=os.getpid())
+    except Exception as exc:  # noqa: BLE001 - hostile input: one line, not a traceback
+        text = " ".join(str(exc).split())
+        return Planned(failure=f"{type(exc).__name__}: {text}" if text else type(exc).__name__,
+                       pid=os.getpid())
 
 
 def _worker_init() -> None:
@@ -54,24 +145,32 @@ def _worker_init() -> None:
 
 
 def _warm() -> int:
-    """Imports the checker needs, done once when the worker starts."""
+    """Imports the worker needs, done once when it starts."""
+    import rtcontrol.core.trajectory  # noqa: F401, PLC0415
     import rtcontrol.core.trajectory_check  # noqa: F401, PLC0415
+    import rtcontrol.runtime.tick  # noqa: F401, PLC0415
 
     return os.getpid()
 
 
-class TrajectoryChecker:
-    """`check(traj)` in a worker process (in_process=False) or on the calling thread.
+_BROKEN = (BrokenProcessPool, RuntimeError, OSError, EOFError)
 
-    The worker is started on first use or by `warm_up()`; should it be impossible to start or
-    die, the check runs on the calling thread instead and `fallback_reason` says why (the result
-    is the same, only the loop's timing suffers).
+
+class TrajectoryChecker:
+    """`plan(request)` and `check(traj)` in a worker process (in_process=False) or on the calling
+    thread (in_process=True: lockstep runs, where there is no timing to keep).
+
+    The worker is started on first use or by `warm_up()`. One that dies is replaced on the next
+    request (`restarts` counts them); should none be startable, the work runs on the calling
+    thread and `fallback_reason` says why (the result is the same, only the loop's timing
+    suffers).
     """
 
     def __init__(self, params: RobotParams, in_process: bool = False) -> None:
         self.params = params
         self.in_process = in_process
         self.fallback_reason = ""
+        self.restarts = 0
         self._pool: ProcessPoolExecutor | None = None
         self._lock = threading.Lock()
         self._warm: Future[int] | None = None
@@ -93,12 +192,12 @@ class TrajectoryChecker:
         print(f"rtcontrol: trajectory checks run in the controller process: {why}", file=sys.stderr)
 
     def warm_up(self) -> None:
-        """Start the worker now (in the background), so the first check does not wait for it."""
+        """Start the worker now (in the background), so the first request does not wait for it."""
         pool = self._get_pool()
         if pool is not None and self._warm is None:
             try:
                 self._warm = pool.submit(_warm)
-            except (BrokenProcessPool, RuntimeError, OSError) as exc:
+            except _BROKEN as exc:
                 self._fall_back(f"checker process unusable: {exc}")
 
     @property
@@ -108,15 +207,43 @@ class TrajectoryChecker:
             return None
         return w.result()
 
-    def check(self, traj: Any) -> list[Any]:
-        pool = self._get_pool()
+    def _restart(self) -> None:
+        """Drop a broken pool; the next request starts a new worker (and warms it)."""
+        with self._lock:
+            pool, self._pool, self._warm = self._pool, None, None
         if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+        self.restarts += 1
+        self.warm_up()
+
+    def _run(self, fn: Any, arg: Any) -> Any:
+        """fn(params, arg) in the worker; a dead worker is replaced and the call tried once more.
+        Returns (True, result) or (False, why) when even the new worker failed."""
+        why = ""
+        for _attempt in range(2):
+            pool = self._get_pool()
+            if pool is None:      # no worker can be started: the calling thread (see fallback_reason)
+                return True, fn(self.params, arg)
             try:
-                return pool.submit(check, self.params, traj).result()
-            except (BrokenProcessPool, RuntimeError, OSError) as exc:
-                self._fall_back(f"checker process failed: {exc!r}")
-                self.close()
-        return check(self.params, traj)
+                return True, pool.submit(fn, self.params, arg).result()
+            except _BROKEN as exc:
+                why = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+                self._restart()
+        return False, why
+
+    def plan(self, req: PlanRequest) -> Planned:
+        """Plan, check and tabulate `req` off this process (see `plan`); never raises."""
+        ok, out = self._run(plan, req)
+        if not ok:
+            return Planned(failure=f"the planning process failed twice ({out})")
+        return out
+
+    def check(self, traj: Any) -> list[Any]:
+        ok, out = self._run(check, traj)
+        if not ok:   # the trajectory itself kills workers: no verdict from a worker, decide here
+            self._fall_back(f"checker process failed: {out}")
+            return check(self.params, traj)
+        return out
 
     def close(self) -> None:
         with self._lock:

@@ -388,11 +388,12 @@ class Daemon:
                 return f"error {command} refused: no log writer runs ({recorder.stats().problem or 'down'})"
             if command == "start":
                 # the move to the trajectory's start is planned and checked here, not in the loop
+                from rtcontrol.checker import PlanningFailed
                 from rtcontrol.core.validate import ConfigError
 
                 try:
                     return self._submit("START", self.system.start_arg())
-                except ConfigError as exc:
+                except (ConfigError, PlanningFailed) as exc:
                     return f"error {_one_line(exc)}"
             return self._submit(command.upper(), None)
         if command == "load":
@@ -425,14 +426,18 @@ class Daemon:
             return "error not started yet"
         if self._stopping:
             return "error shutting down"
+        from rtcontrol.checker import PlanningFailed
         from rtcontrol.core.validate import ConfigError
 
         if not text.strip():
             return f"error {name or 'trajectory'}: empty text"
         try:
+            # parsed, planned, checked and tabulated in the worker process, not beside the loop
             trajectory = self.system.load_trajectory_text(text, name)
         except ConfigError as exc:
             return f"error {_one_line(exc)}"
+        except PlanningFailed as exc:
+            return f"error {name or 'trajectory'}: cannot plan it: {_one_line(exc)}"
         except Exception as exc:  # hostile or odd input must give a line, not a traceback
             log.debug("load-text %s", name, exc_info=True)
             return f"error {name or 'trajectory'}: cannot plan it: {type(exc).__name__}: {_one_line(exc)}"
@@ -441,6 +446,7 @@ class Daemon:
     def _move(self, argument: str) -> str:
         """`move X Y PSI`: a checked straight move from the held pose (it becomes the loaded
         trajectory); refused outside HOLDING."""
+        from rtcontrol.checker import PlanningFailed
         from rtcontrol.core.validate import ConfigError
         from rtcontrol.runtime.events import State
         from rtcontrol.runtime.manual import parse_target
@@ -456,6 +462,8 @@ class Daemon:
             trajectory = self.system.move_to(target)
         except ConfigError as exc:
             return f"error {_one_line(exc)}"
+        except PlanningFailed as exc:
+            return f"error move: cannot plan it: {_one_line(exc)}"
         loaded = self._submit("LOAD", trajectory)
         if loaded.startswith("error"):
             return loaded

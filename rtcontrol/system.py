@@ -10,6 +10,10 @@
     ...
     system.shutdown()              # staged safe stop, drives off, log closed
 
+Planning, checking and tabulating a trajectory (a load, a move, the move to a start) run in the
+worker process of `checker`: this process, which runs the loop thread, only unpickles the result
+(a few flat buffers) and logs the text.
+
 With `emulator=True` four emulated drives run in this process on python-can's virtual bus (tests,
 demo); `lockstep=True` additionally replaces the deadline wait by a barrier on the emulator and
 the monotonic clock by a fake one, so runs do not depend on the machine's timing (design.md 9).
@@ -25,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from rtcontrol import __version__
-from rtcontrol.checker import TrajectoryChecker
+from rtcontrol.checker import PlanningFailed, PlanRequest, TrajectoryChecker, config_error
 from rtcontrol.config import AppConfig, load_config_dir
 from rtcontrol.core.validate import ConfigError
 from rtcontrol.drivers.bus import open_bus
@@ -33,7 +37,7 @@ from rtcontrol.drivers.master import DriveMaster
 from rtcontrol.runtime.events import Command, Reason
 from rtcontrol.runtime.log_schema import jsonable
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
-from rtcontrol.runtime.tick import Tick, ref_table
+from rtcontrol.runtime.tick import Tick
 
 
 class LockstepClock(FakeClock):
@@ -120,6 +124,7 @@ class System:
         # checks of loaded trajectories: in a worker process while the loop runs in real time
         # (they would hold the interpreter lock against it), inline in lockstep (no timing to keep)
         self.checker = TrajectoryChecker(app.robot, in_process=lockstep)
+        self.last_planner_pid = 0   # the process that planned the last trajectory handed over
         self._shutdown_lock = threading.Lock()
         self._shut = False
         self.shutdown_problems: list[str] = []
@@ -249,48 +254,39 @@ class System:
             raise ConfigError("--live", str(exc).removeprefix("live: ")) from None
 
     def load_trajectory(self, path: str | Path) -> tuple[Any, int]:
-        """Read, plan and check a trajectory file (off the loop thread, the check in the worker
-        process of `checker`); the result is what `loop.submit(Command.LOAD, ...)` takes.
-        Raises ConfigError naming the problem."""
+        """Read a trajectory file and plan, check and tabulate it in the worker process of
+        `checker`; the result is what `loop.submit(Command.LOAD, ...)` takes. Raises ConfigError
+        naming the problem (PlanningFailed for any other failure of the planning)."""
         from rtcontrol.trajectory_file import read_trajectory_toml  # noqa: PLC0415
 
-        data, text = read_trajectory_toml(path)
-        return self._plan_checked(data, text, str(path))
+        _, text = read_trajectory_toml(path)
+        return self._plan_logged(PlanRequest("text", self.controller_config.period_s, text, str(path)))
 
     def load_trajectory_text(self, text: str, name: str = "") -> tuple[Any, int]:
         """As `load_trajectory`, from the text of a file a client read (the daemon never opens an
-        operator's path); `name` only labels messages."""
-        import tomllib  # noqa: PLC0415
+        operator's path); `name` only labels messages. The TOML is parsed in the worker too."""
+        return self._plan_logged(PlanRequest("text", self.controller_config.period_s, text, name))
 
-        label = name or "<trajectory text>"
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("<syntax>", f"invalid TOML: {exc}", label) from None
-        return self._plan_checked(data, text, label)
+    def _planned(self, req: PlanRequest) -> Any:
+        """The worker's checked, tabulated trajectory for `req`, or its one-line error raised."""
+        out = self.checker.plan(req)
+        if out.error is not None:
+            raise config_error(*out.error)
+        if out.failure:
+            raise PlanningFailed(out.failure)
+        self.last_planner_pid = out.pid
+        return out.traj
 
-    def _plan_checked(self, data: dict[str, Any], text: str, label: str) -> tuple[Any, int]:
-        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
-
-        traj = trajectory_from_dict(data, label, self.controller_config.period_s)
-        violations = self.checker.check(traj)
-        if violations:
-            raise ConfigError("trajectory", format_violations(violations, traj.name or Path(label).name),
-                              label)
-        ref_table(traj)
-        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
+    def _plan_logged(self, req: PlanRequest) -> tuple[Any, int]:
+        traj = self._planned(req)
+        text_id = self.recorder.attach_text("trajectory", req.text) if self.recorder is not None else 0
         return traj, text_id
 
     def move_to(self, target: Any) -> tuple[Any, int]:
         """`ctl move`: the straight move from the held pose to `target` (x, y, psi) at the
         configured move speeds, as a trajectory: planned and checked like a loaded one (workspace,
-        reach, singularities, torques, collisions), its text logged. What `loop.submit(Command.LOAD,
-        ...)` takes. Raises ConfigError with the reason."""
-        import tomllib  # noqa: PLC0415
-
-        from rtcontrol.core.trajectory import trajectory_from_dict  # noqa: PLC0415
-        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
+        reach, singularities, torques, collisions) in the worker process, its text logged. What
+        `loop.submit(Command.LOAD, ...)` takes. Raises ConfigError with the reason."""
         from rtcontrol.runtime.manual import move_toml  # noqa: PLC0415
 
         if self.loop is None:
@@ -303,24 +299,16 @@ class System:
             raise ConfigError("move", "the robot already holds that pose")
         ctl = self.controller_config
         text = move_toml(hold, goal, ctl.move_speed, ctl.move_rate)
-        traj = trajectory_from_dict(tomllib.loads(text), "move", ctl.period_s)
-        violations = self.checker.check(traj)
-        if violations:
-            raise ConfigError("move", format_violations(violations, traj.name or "move"))
-        ref_table(traj)
-        text_id = self.recorder.attach_text("trajectory", text) if self.recorder is not None else 0
-        return traj, text_id
+        return self._plan_logged(PlanRequest("move", ctl.period_s, text))
 
     def start_arg(self) -> Any:
         """What `loop.submit(Command.START, ...)` takes: the move from the held pose to the loaded
-        trajectory's start, planned and checked here (off the loop thread), or None when the
-        robot already holds the start pose. Raises ConfigError when the move is not feasible."""
-        from rtcontrol.core.trajectory_check import format_violations  # noqa: PLC0415
-
+        trajectory's start, planned and checked in the worker process, or None when the robot
+        already holds the start pose. Raises ConfigError when the move is not feasible."""
         tick, loop = self.tick, self.loop
         if tick is None or loop is None or tick.s.loaded is None:
             return None
-        hold = list(loop.io.x_hold)
+        hold = [float(v) for v in loop.io.x_hold]
         start = [float(v) for v in tick.s.loaded.start]
         s = self.controller_config.safety
         if not all(math.isfinite(v) for v in hold):
@@ -328,12 +316,9 @@ class System:
         if (math.hypot(start[0] - hold[0], start[1] - hold[1]) <= s.start_tolerance
                 and abs(start[2] - hold[2]) <= s.start_tolerance_psi):
             return None
-        move = tick.plan_move(hold, start)
-        violations = self.checker.check(move)
-        if violations:
-            raise ConfigError("move to start", format_violations(violations, "move to the start pose"))
-        ref_table(move)
-        return move
+        ctl = self.controller_config
+        return self._planned(PlanRequest("start", tick.Ts, hold=tuple(hold), goal=tuple(start),
+                                         move_speed=ctl.move_speed, move_rate=ctl.move_rate))
 
     def wait_finished(self, timeout: float | None = None) -> bool:
         if self.thread is None:

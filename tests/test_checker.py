@@ -1,5 +1,5 @@
 """Trajectory checks in a worker process: same verdict as on the calling thread, a real separate
-process that dies with its parent, and a fallback when the worker is gone."""
+process that dies with its parent, and a new worker when the worker is gone."""
 
 from __future__ import annotations
 
@@ -74,15 +74,18 @@ def test_worker_gives_the_same_verdict_as_the_calling_thread(params):
     assert wait_for(lambda: not alive(pid))
 
 
-def test_a_killed_worker_falls_back_to_the_calling_thread(params):
+def test_a_killed_worker_is_replaced_not_run_on_the_calling_thread(params):
     checker = TrajectoryChecker(params)
     try:
         checker.warm_up()
         assert wait_for(lambda: checker.worker_pid is not None)
-        os.kill(checker.worker_pid, signal.SIGKILL)
+        first = checker.worker_pid
+        os.kill(first, signal.SIGKILL)
         got = checker.check(outside_workspace())
         assert any(v.kind == "workspace" for v in got)
-        assert checker.in_process and "checker process" in checker.fallback_reason
+        assert not checker.in_process and checker.fallback_reason == "" and checker.restarts == 1
+        assert wait_for(lambda: checker.worker_pid is not None)
+        assert checker.worker_pid not in (first, os.getpid()) and alive(checker.worker_pid)
     finally:
         checker.close()
 

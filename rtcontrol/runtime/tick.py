@@ -88,18 +88,25 @@ CALIBRATE_HINT = "see `rtcontrol calibrate`, docs/calibration.md"
 
 
 class RefTable:
-    """A trajectory's samples at Ts as plain lists, evaluated in O(1) per cycle.
+    """A trajectory's samples at Ts in flat buffers, evaluated in O(1) per cycle.
 
     On the sampling grid it returns the planner's samples of the time law exactly; between grid
     points (only while the time scaling brakes or resumes) positions are cubic Hermite from the
     sampled positions and velocities, velocities and accelerations linear. The time law itself
     (`Trajectory.sample`) is exact everywhere but costs about a millisecond per call for a spiral,
     too much for the 2 ms tick.
+
+    X, Xd, Xdd are flat `array('d')` (x, y, psi of sample k at 3k..3k+2), not a list per sample:
+    the table is built in the planning worker process and crosses to the controller as a few
+    buffers (pickling a list per sample held the interpreter lock for 6-28 ms in one C call), and
+    replacing it in the loop thread frees a few buffers, not an object per sample.
     """
 
     __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "aX", "aXd", "aXdd", "duration", "start", "end")
 
     def __init__(self, traj: Any) -> None:
+        from array import array  # noqa: PLC0415
+
         import numpy as np  # noqa: PLC0415
 
         self.Ts = float(traj.Ts)
@@ -108,17 +115,18 @@ class RefTable:
         self.aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
         self.aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
         self.aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
-        self.X = traj.X.tolist()
-        self.Xd = traj.Xd.tolist()
-        self.Xdd = traj.Xdd.tolist()
-        self.n = len(self.X)
+        self.X = array("d", np.ascontiguousarray(traj.X, dtype=np.float64).tobytes())
+        self.Xd = array("d", np.ascontiguousarray(traj.Xd, dtype=np.float64).tobytes())
+        self.Xdd = array("d", np.ascontiguousarray(traj.Xdd, dtype=np.float64).tobytes())
+        self.n = len(self.X) // 3
         self.duration = float(traj.duration)
         self.start = [float(v) for v in traj.start]
         self.end = [float(v) for v in traj.end]
 
     def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        X, Xd, Xdd = self.X, self.Xd, self.Xdd
         if t <= 0.0:
-            return list(self.X[0]), list(self.Xd[0]), list(self.Xdd[0])
+            return [X[0], X[1], X[2]], [Xd[0], Xd[1], Xd[2]], [Xdd[0], Xdd[1], Xdd[2]]
         if t >= self.duration:
             return list(self.end), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         u = t / self.Ts
@@ -127,18 +135,18 @@ class RefTable:
         if f > 1.0 - 1e-9:
             k, f = k + 1, 0.0
         if f < 1e-9 or k + 1 >= self.n:
-            k = min(k, self.n - 1)
-            return list(self.X[k]), list(self.Xd[k]), list(self.Xdd[k])
-        X0, X1 = self.X[k], self.X[k + 1]
-        V0, V1 = self.Xd[k], self.Xd[k + 1]
-        A0, A1 = self.Xdd[k], self.Xdd[k + 1]
+            i = 3 * min(k, self.n - 1)
+            return ([X[i], X[i + 1], X[i + 2]], [Xd[i], Xd[i + 1], Xd[i + 2]],
+                    [Xdd[i], Xdd[i + 1], Xdd[i + 2]])
+        i = 3 * k
         h = self.Ts
         f2, f3 = f * f, f * f * f
         h00, h10, h01, h11 = 2 * f3 - 3 * f2 + 1, f3 - 2 * f2 + f, -2 * f3 + 3 * f2, f3 - f2
-        X = [h00 * X0[j] + h10 * h * V0[j] + h01 * X1[j] + h11 * h * V1[j] for j in range(3)]
-        V = [V0[j] + f * (V1[j] - V0[j]) for j in range(3)]
-        A = [A0[j] + f * (A1[j] - A0[j]) for j in range(3)]
-        return X, V, A
+        Xo = [h00 * X[i + j] + h10 * h * Xd[i + j] + h01 * X[i + 3 + j] + h11 * h * Xd[i + 3 + j]
+              for j in range(3)]
+        V = [Xd[i + j] + f * (Xd[i + 3 + j] - Xd[i + j]) for j in range(3)]
+        A = [Xdd[i + j] + f * (Xdd[i + 3 + j] - Xdd[i + j]) for j in range(3)]
+        return Xo, V, A
 
 
     def window(self, t: float, n: int) -> tuple[Any, Any, Any] | None:
