@@ -63,6 +63,7 @@ STATUS_MAX_AGE_S = 0.05
 CONTROL_PLANE = "process"          # or "thread": the control socket served inside this process
 GC_AT_REST = True                  # full collections only with the drives disabled (gcpolicy.py)
 HELPERS_RT = True                  # other threads at SCHED_FIFO below the loop (helper_priority.py)
+KEEP_HEAP = True                   # with mlockall: the C heap kept, never unmapped (mempolicy.py)
 _QUIET_STATES = ("IDLE", "SAFE_STOPPED")
 MAX_DEBUG_STALL_S = 60.0
 
@@ -134,6 +135,7 @@ class Daemon:
         self.helper_priority = 0
         self.helper_threads: set[int] = set()
         self.helper_refused = ""
+        self.malloc = "not requested"
 
     # -- signals -----------------------------------------------------------------------------------
 
@@ -246,6 +248,10 @@ class Daemon:
         return {"status": self._status_reply(fresh=True), "help": self.handle_command("help", "")}
 
     def _start_system(self) -> None:
+        if KEEP_HEAP and self.system.app.service.realtime.lock_memory:
+            from rtcontrol.runtime.mempolicy import keep_heap
+
+            self.malloc = keep_heap()
         try:
             self.system.start()
         except StartupFailed:
@@ -302,6 +308,7 @@ class Daemon:
         }
         out["stopping"] = self._stopping
         out["gc"] = self.gc_policy.stats()
+        out["malloc"] = self.malloc
         out["helper_threads"] = {"priority": self.helper_priority, "raised": len(self.helper_threads),
                                  "refused": self.helper_refused}
         control = self.control
@@ -311,6 +318,12 @@ class Daemon:
                                     "restarts": control.restarts}
         elif self.server is not None:
             out["control_plane"] = {"mode": "thread", "pid": os.getpid(), "restarts": 0}
+        checker = getattr(self.system, "checker", None) if self.system is not None else None
+        if checker is not None:
+            # where loads, moves and starts are planned: a process of its own, never this one
+            out["planner"] = {"pid": checker.worker_pid, "restarts": checker.restarts,
+                              "in_process": checker.in_process, "fallback": checker.fallback_reason,
+                              "last_pid": self.system.last_planner_pid or None}
         tick: Any = getattr(self.system, "tick", None) if self.system is not None else None
         why = str(getattr(tick, "startup_reason", "") or "") if tick is not None else ""
         if why and not tick.s.initialised:

@@ -291,6 +291,8 @@ def test_load_then_enable_by_command(daemon):
     reply = load_request(daemon.socket_path, TRAJECTORIES / "line_arc.toml", timeout=WAIT)
     assert reply.startswith("ok trajectory loaded"), reply
     assert daemon.status()["loaded"] is True
+    planner = daemon.status()["planner"]   # planned in the worker process, not the daemon's
+    assert planner["last_pid"] not in (None, daemon.proc.pid) and not planner["in_process"]
     start = len(daemon.notify.messages)
     assert daemon.ctl("enable") == "ok enabling"
     st = daemon.wait_status(lambda st: st["state"] == "HOLDING")
