@@ -135,8 +135,11 @@ def run_daemon(work: Path, tree: Path, phase_s: float) -> dict:
         over = float(int(sel["overruns"][-1]) - int(sel["overruns"][0])) / n * 1e4
         skip = float(int(sel["skipped"][-1]) - int(sel["skipped"][0])) / n * 1e4
         reply_ms = float(np.median(replies) * 1e3) if replies else float("nan")
+        over_n = int(sel["overruns"][-1]) - int(sel["overruns"][0])
+        per_load = f"{over_n / len(replies):.2f}" if replies else ""
         rows.append((name, n, float(np.percentile(late, 50)), float(np.percentile(late, 99)),
-                     float(late.max()), int((late > 1000).sum()), over, skip, rate, reply_ms, errors))
+                     float(late.max()), int((late > 1000).sum()), over, skip, rate, reply_ms, errors,
+                     per_load))
     return {"rows": rows, "rt": rt, "load": (load0, os.getloadavg()),
             "state": f"{final.get('state')} ({final.get('reason')})", "gc": final.get("gc", {})}
 
@@ -151,12 +154,12 @@ def print_table(title: str, result: dict) -> None:
         print(f"gc: collections {gc.get('collections')}, longest pause per generation "
               f"{gc.get('max_pause_ms')} ms in {gc.get('max_pause_thread')}")
     print(f"{'phase':<12} {'cycles':>7} {'late p50':>9} {'p99':>8} {'max':>9} {'>1 ms':>6} "
-          f"{'overruns':>9} {'skipped':>8} {'loads/s':>8} {'reply':>7} {'errors':>6}")
+          f"{'overruns':>9} {'skipped':>8} {'loads/s':>8} {'reply':>7} {'errors':>6} {'overruns':>9}")
     print(f"{'':<12} {'':>7} {'[us]':>9} {'[us]':>8} {'[us]':>9} {'':>6} {'/10^4':>9} {'/10^4':>8} "
-          f"{'':>8} {'[ms]':>7} {'':>6}")
-    for name, n, p50, p99, mx, over1, over, skip, rate, reply, errors in result["rows"]:
+          f"{'':>8} {'[ms]':>7} {'':>6} {'per load':>9}")
+    for name, n, p50, p99, mx, over1, over, skip, rate, reply, errors, per_load in result["rows"]:
         print(f"{name:<12} {n:>7} {p50:>9.1f} {p99:>8.1f} {mx:>9.1f} {over1:>6} {over:>9.2f} "
-              f"{skip:>8.2f} {rate:>8.1f} {reply:>7.1f} {errors:>6}")
+              f"{skip:>8.2f} {rate:>8.2f} {reply:>7.0f} {errors:>6} {per_load:>9}")
     print(flush=True)
 
 
