@@ -4,8 +4,9 @@ A collection holds the interpreter lock from start to end, whichever thread trig
 thread cannot run meanwhile. Collections of the young generations take microseconds; a full one
 walks every object not frozen at start-up (gc.freeze in the loop's real-time set-up) and took
 25-60 ms on the development VM, which is more than max_stall_s at 2 ms. Planning a loaded
-trajectory allocates enough to trigger one: the soak's EMCY stops (the emulated drives' RPDO
-timeout after a 52-61 ms hole) came from there.
+trajectory in this process allocated enough to trigger one: the soak's EMCY stops (the emulated
+drives' RPDO timeout after a 52-61 ms hole) came from there. Planning now runs in the checker's
+worker process (rtcontrol/checker.py); the policy stays for whatever else allocates.
 
 So, while the process runs:
 - the young generations are collected automatically as usual (short pauses, most garbage);
