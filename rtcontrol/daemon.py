@@ -400,7 +400,7 @@ class Daemon:
             if command in ("enable", "start") and recorder is not None and not recorder.healthy:
                 return f"error {command} refused: no log writer runs ({recorder.stats().problem or 'down'})"
             if command == "start":
-                # the move to the trajectory's start is planned and checked here, not in the loop
+                # the move to the trajectory's start: planned and checked in the worker, not in the loop
                 from rtcontrol.checker import PlanningFailed
                 from rtcontrol.core.validate import ConfigError
 
