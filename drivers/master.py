@@ -406,9 +406,11 @@ class DriveMaster:
                                     "nm_per_permille": scaling.nm_per_permille,
                                     "zero_units": scaling.zero_units}
         self.report.supervision[nid] = list(plan.supervision)
+        window = next((s.value for s in self._done if s.index == 0x1007 and s.sub == 0), 0)
         return NodeSetup(node_id=nid, scaling=scaling, rpdo_timer="rpdo_timer" in plan.supervision,
                          comm_writes=tuple(node.comm_writes), guard_time_ms=plan.guard_time_ms,
-                         tpdo2_error_code=plan.tpdo2_error_code)
+                         tpdo2_error_code=plan.tpdo2_error_code,
+                         sync_window_us=window)   # 0: none written, the drive has no window
 
     def _run_step(self, plan: NodePlan, node: _Node, step: Step) -> None:
         """One step, each SDO abort code on its own terms: object absent -> skip if optional;

@@ -16,6 +16,18 @@ is fresh (`late_frames`, `unattributed_frames`). Frames that arrive after the fe
 are drained before the next SYNC and are late by order. Interfaces with stamps in another time
 base (hardware clocks) fall back to the order of reception (`frame_clock=None`).
 
+Per drive the transport also keeps the last SYNC it attributed an answer to (`answered`): a drive
+in synchronous mode (TPDO1 transmission type 1) sends one TPDO1 per SYNC, in order, and none
+later than its sync window 0x1007 after that SYNC. A frame answers the earliest SYNC after the
+drive's last answer whose window is still open at the frame's stamp. So after a SYNC interval
+shorter than the window, a drive that had not answered the previous SYNC may still send that
+answer after the new SYNC: its next frame, if stamped inside the previous SYNC's window, is taken
+as that answer, not fresh (`ambiguous_frames`), and the frame after it is fresh. A second TPDO1 of
+a drive for one SYNC (a drive breaking its window) withdraws the drive's fresh sample of the
+cycle, also counted there. Without host stamps the frame's stamp is bounded below by the SYNC it
+was read after, which gives the same rule by order. Drives without a window (0x1007 absent) are
+taken to answer within one period.
+
 Anything that is not one of the configured nodes' EMCY / TPDO1 / TPDO2 / heartbeat / SDO
 response (other IDs, extended IDs, remote frames, wrong lengths) is ignored and counted in
 `foreign_frames`. With the CAN filters installed (bus.toml hardware_filters), SocketCAN drops other
@@ -71,6 +83,9 @@ _TPDO2_SHORT = struct.Struct("<ib")   # 0x606C velocity actual, 0x6061 mode disp
 HOST_STAMPED_INTERFACES = frozenset({"socketcan", "virtual"})
 STAMP_TOLERANCE_S = 1e-6
 UNATTRIBUTED_AFTER_S = 1.0
+# SYNC send stamps kept for attribution (a power of two): a frame is judged against the windows of
+# at most this many SYNCs back (a drive further behind answers the newest whose window is open).
+SYNC_HISTORY = 8
 # Before the first SYNC the whole start-up backlog is read (heartbeats queued since the master
 # stopped reading: their number grows with the start-up's duration, i.e. with machine load).
 STARTUP_BACKLOG_LIMIT = 1_000_000
@@ -87,10 +102,19 @@ class NodeSetup:
     comm_writes: tuple[tuple[int, int, bytes], ...] = ()
     guard_time_ms: int = 0          # node guarding: a remote frame to 0x700 + id this often
     tpdo2_error_code: bool = True   # False: TPDO2 is 0x606C + 0x6061 (0x603F not mappable)
+    # 0x1007 as configured on the drive, us; -1: bus.toml's sync_window_us; 0: the drive has none
+    sync_window_us: int = -1
 
 
 def _msg(cob: int, size: int) -> can.Message:
     return frame(cob, size)
+
+
+def _window_us(setup: NodeSetup, cfg: BusConfig) -> int:
+    """The span after a SYNC in which drive `setup` may still answer it: its sync window, or one
+    period where it has none."""
+    w = cfg.sync_window_us if setup.sync_window_us < 0 else setup.sync_window_us
+    return w if 0 < w <= cfg.period_us else cfg.period_us
 
 
 class CanTransport:
@@ -125,6 +149,12 @@ class CanTransport:
         self._sync_stamp = 0.0
         # a stamp this far after its SYNC is another time base (or a clock step), not an answer
         self._stamp_span = UNATTRIBUTED_AFTER_S
+        # attribution: SYNC k's stamp at [k & mask] (frame clock, or the host's monotonic clock
+        # without one); per drive the SYNC its last frame answered and its window (s)
+        self._sync_times = [0.0] * SYNC_HISTORY
+        self._sync_mask = SYNC_HISTORY - 1
+        self.answered = [0] * 4
+        self._window_s = [_window_us(s, cfg) * 1e-6 for s in setups]
 
         # CiA 301: a SYNC carries a counter byte only when 0x1019 > 0 on the drives
         self._sync_msg = _msg(c.COB_SYNC, 1 if cfg.sync_counter_overflow else 0)
@@ -206,6 +236,7 @@ class CanTransport:
         self.foreign_frames = 0
         self.late_frames = 0              # TPDO1 of an earlier SYNC
         self.unattributed_frames = 0      # TPDO1 stamped too far after this SYNC (clock base, jump)
+        self.ambiguous_frames = 0         # TPDO1 that may answer an earlier SYNC (see above)
         self.tx_errors = 0
         self.last_tx_error = ""
         # controlword sequencing
@@ -251,8 +282,12 @@ class CanTransport:
         if self._frame_clock is not None:
             # before the send: an answer is stamped after it (vcan: in the send itself)
             self._sync_stamp = self._frame_clock() - STAMP_TOLERANCE_S
+        else:
+            # by order: a frame read after this SYNC was sent is stamped after it
+            self._sync_stamp = self._monotonic_ns() * 1e-9
         self._tx(self._sync_msg)
         self.syncs_sent += 1
+        self._sync_times[self.syncs_sent & self._sync_mask] = self._sync_stamp
         if t_ns - self._last_hb_sent >= self._hb_period_ns:
             self._last_hb_sent = t_ns
             self._tx(self._hb_msg)
@@ -397,17 +432,31 @@ class CanTransport:
             if msg.dlc != 8:
                 self.foreign_frames += 1
                 return
+            if self._frame_clock is not None:
+                stamp = msg.timestamp
+                age = stamp - self._sync_stamp
+            else:
+                stamp = self._sync_stamp
+                age = 0.0
             if not self._in_cycle:
                 self.late_frames += 1
+                if age < self._stamp_span:
+                    self._attribute(i, stamp)     # an answer after all: the next one is fresh
                 return
-            if self._frame_clock is not None:
-                age = msg.timestamp - self._sync_stamp
-                if age < 0.0:
-                    self.late_frames += 1
-                    return
-                if age >= self._stamp_span:
-                    self.unattributed_frames += 1
-                    return
+            if age >= self._stamp_span:
+                self.unattributed_frames += 1
+                return
+            k = self._attribute(i, stamp)
+            if age < 0.0:
+                self.late_frames += 1
+                return
+            if k != self.syncs_sent:
+                self.ambiguous_frames += 1
+                if k == 0 and self.fresh[i]:
+                    # a second answer to one SYNC: which of the two is this SYNC's is unknown
+                    self.fresh[i] = False
+                    self._n_fresh -= 1
+                return
             sw, pos, tq = self._tpdo1_unpack(data)
             self.statusword[i] = sw
             self.state[i] = self._drive_state(sw)
@@ -479,6 +528,30 @@ class CanTransport:
             self.mode_display[i] = mode
         else:
             self._sdo_response(i, data)
+
+    def _attribute(self, i: int, stamp: float) -> int:
+        """The SYNC a TPDO1 of drive i stamped `stamp` answers, 0 for none (an answer to a SYNC
+        the drive already answered), and the drive's last answer moved to it. One answer per SYNC,
+        in order, none past the SYNC's window: the candidates are the SYNCs after the last answer
+        sent before the stamp whose window is still open at it; the earliest is taken, so a later
+        frame is never taken for an earlier SYNC's answer."""
+        a = self.answered[i]
+        m = self.syncs_sent
+        low = m - SYNC_HISTORY
+        if a < low:
+            a = low
+        times = self._sync_times
+        mask = self._sync_mask
+        while m > a and stamp < times[m & mask]:
+            m -= 1
+        if m <= a:
+            return 0
+        w = self._window_s[i]
+        j = m
+        while j - 1 > a and stamp < times[(j - 1) & mask] + w:
+            j -= 1
+        self.answered[i] = j
+        return j
 
     def _error_frame(self, msg: can.Message) -> None:
         self.error_frames += 1

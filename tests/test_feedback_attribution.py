@@ -210,3 +210,158 @@ def test_late_answers_are_missing_not_fresh_on_the_paper_trajectory(tmp_path):
     assert recs["reason"][stop] == Reason.FEEDBACK_LOST and stop == i + m
     assert recs["missed"][stop] == m + 1
     assert recs["state"][-1] == State.SAFE_STOPPED
+
+
+# -- a SYNC sooner than the sync window after the previous one ---------------------------------
+
+WINDOW_S = 1800e-6            # configs/bus.toml sync_window_us, asserted below
+DEADLINE_S = 1000e-6          # configs/bus.toml feedback_deadline_us
+
+
+def test_bus_config_is_what_the_window_tests_assume():
+    cfg = _bus_config("x")
+    assert cfg.sync_window_us * 1e-6 == WINDOW_S and cfg.feedback_deadline_us * 1e-6 == DEADLINE_S
+    assert cfg.period_us == TS_NS // 1000
+
+
+def test_late_answer_after_a_shortened_sync_interval_is_not_fresh(stamped):
+    """The VM case at 2 ms: SYNC 2 goes out 1.2 ms late, SYNC 3 only 0.8 ms after it (less than
+    the 1.8 ms window). Node 3 answers SYNC 2 1.5 ms after it: inside its window, after SYNC 3,
+    so stamped after SYNC 3. That frame must not be cycle 3's sample; node 3's answer to SYNC 3
+    (behind it in the drive's queue) is. Node 4 answers SYNC 2 the same way and then drops its
+    answer to SYNC 3: nothing fresh in cycle 3, and in cycle 4 (a normal interval) its answer
+    is fresh again."""
+    drives, tr = stamped
+    fb = Feedback()
+    _cycle(drives, tr, 1, fb)
+    assert fb.fresh == [True] * 4
+    drives.now += 1.2e-3                               # cycle 2 wakes 1.2 ms late
+    drives.answers[2] = [(1, 50e-6, 2000), (2, 50e-6, 2000)]   # 3 and 4 answer after SYNC 3
+    tr.start_cycle(2, 2 * TS_NS)
+    tr.collect(2 * TS_NS + 1_000_000, fb)
+    assert fb.fresh == [True, True, False, False]
+    drives.now += 0.8e-3                               # SYNC 3: 0.8 ms after SYNC 2
+    drives.answers[3] = [(1, 50e-6, 3000), (2, 50e-6, 3000),
+                         (3, 0.7e-3, 2000), (3, 0.75e-3, 3000),   # late answer to 2, then 3's
+                         (4, 0.7e-3, 2000)]                       # late answer to 2, 3's dropped
+    tr.start_cycle(3, 3 * TS_NS)
+    tr.collect(3 * TS_NS + 1_000_000, fb)
+    assert fb.fresh == [True, True, True, False]
+    assert fb.counts[:3] == [3000, 3000, 3000]
+    assert tr.ambiguous_frames == 2 and tr.late_frames == 0
+    drives.now += TS_NS * 1e-9
+    _cycle(drives, tr, 4, fb)
+    assert fb.fresh == [True] * 4 and fb.counts == [4000] * 4
+
+
+def test_a_second_answer_to_one_sync_withdraws_the_fresh_sample(stamped):
+    """A drive that sends two TPDO1s after one SYNC (a frame held in its queue past its window):
+    which one answers this SYNC is unknown, so the drive is not fresh in that cycle."""
+    drives, tr = stamped
+    fb = Feedback()
+    _cycle(drives, tr, 1, fb)
+    drives.answers[2] = [(1, 50e-6, 2000), (2, 50e-6, 1000), (2, 60e-6, 2000), (3, 50e-6, 2000),
+                         (4, 50e-6, 2000)]
+    _cycle(drives, tr, 2, fb)
+    assert fb.fresh == [True, False, True, True] and tr.ambiguous_frames == 1
+    _cycle(drives, tr, 3, fb)
+    assert fb.fresh == [True] * 4 and fb.counts == [3000] * 4
+
+
+class ScheduledDrives:
+    """Test-side drives following a CiA 402 drive's rules for synchronous TPDOs: one TPDO1 per
+    SYNC, in order through one transmit queue, not sent when it would leave later than the sync
+    window after its SYNC. SYNC times, answer delays and drops are given per cycle. The bus
+    delivers each frame when the controller would read it: before SYNC k if stamped before it,
+    in cycle k if stamped before SYNC k + 1 and the feedback deadline of k."""
+
+    def __init__(self, channel: str, sync_t: list[float], delays: list[list[float | None]],
+                 window: float) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        self.sync_t = sync_t
+        self.queue: list[tuple[float, int, int]] = []      # (stamp, node, SYNC answered)
+        busy = [0.0] * 4
+        for k in range(1, len(sync_t)):
+            for i in range(4):
+                d = delays[k][i]
+                if d is None:
+                    continue
+                t_send = max(sync_t[k] + d, busy[i])
+                if t_send - sync_t[k] > window:
+                    continue                              # past the window: not sent
+                busy[i] = t_send
+                self.queue.append((t_send, i + 1, k))
+        self.queue.sort()
+        self.now = sync_t[1]
+
+    def send_until(self, t: float) -> None:
+        while self.queue and self.queue[0][0] < t:
+            stamp, node, k = self.queue.pop(0)
+            msg = can.Message(arbitration_id=0x180 + node,
+                              data=struct.pack("<Hih", 0x1237, 1000 * k + node, 0), is_extended_id=False)
+            msg.timestamp = stamp
+            self.bus.send(msg)
+
+    def barrier(self, k: int) -> None:
+        while self.bus.recv(0) is not None:               # the transport's SYNC and RPDOs
+            pass
+        end = self.sync_t[k] + DEADLINE_S
+        if k + 1 < len(self.sync_t):
+            end = min(end, self.sync_t[k + 1])
+        self.send_until(end)
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_interval = st.one_of(st.floats(0.3e-3, 4e-3), st.just(2e-3))
+_delay = st.one_of(st.none(), st.floats(0.0, 2.2e-3), st.floats(0.0, 0.2e-3))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(intervals=st.lists(_interval, min_size=3, max_size=14),
+       delays=st.lists(st.lists(_delay, min_size=4, max_size=4), min_size=15, max_size=15),
+       by_stamp=st.booleans())
+def test_fresh_samples_answer_their_own_sync_for_any_spacing_and_delay(intervals, delays, by_stamp):
+    """Any SYNC spacing (late cycles, compressed intervals) and any answer delays inside and
+    outside the window, drops included: every sample marked fresh is the drive's answer to that
+    cycle's SYNC; and a drive whose SYNC came at least a window after the previous one and whose
+    answer arrived by the deadline is fresh (the bookkeeping never stays out of step). By
+    stamp, and by order (frame_clock=None, the SYNC's send time as the frames' lower bound)."""
+    sync_t = [0.0, 100.0]
+    for dt in intervals:
+        sync_t.append(sync_t[-1] + dt)
+    delays = [[None] * 4] + delays
+    ch = f"attr-model-{next(_channels)}"
+    drives = ScheduledDrives(ch, sync_t, delays, WINDOW_S)
+    bus = can.Bus(interface="virtual", channel=ch)
+    d = tomllib.loads((ROOT / "configs/bus.toml").read_text())
+    d["bus"]["channel"] = ch
+    d["timing"]["lockstep_grace_ms"] = 0
+    cfg = BusConfig.from_dict(d)
+    scaling = DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
+    clock = [sync_t[1]]
+    tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=drives.barrier,
+                      frame_clock=(lambda: clock[0]) if by_stamp else None)
+    if not by_stamp:
+        tr._monotonic_ns = lambda: round(clock[0] * 1e9)  # the host clock at the SYNC's send
+    sent = {(k, node): stamp for stamp, node, k in drives.queue}
+    fb = Feedback()
+    try:
+        for k in range(1, len(sync_t)):
+            clock[0] = sync_t[k]
+            drives.send_until(sync_t[k])                 # what arrived before this SYNC
+            tr.start_cycle(k, k * TS_NS)
+            tr.collect(0, fb)
+            for i in range(4):
+                node = i + 1
+                if fb.fresh[i]:
+                    assert fb.counts[i] == 1000 * k + node, (k, node, fb.counts[i])
+                stamp = sent.get((k, node))
+                in_time = stamp is not None and stamp < sync_t[k] + DEADLINE_S and (
+                    k + 1 >= len(sync_t) or stamp < sync_t[k + 1])
+                if k > 1 and sync_t[k] - sync_t[k - 1] >= WINDOW_S and in_time:
+                    assert fb.fresh[i], (k, node, sync_t[k] - sync_t[k - 1], stamp - sync_t[k])
+    finally:
+        bus.shutdown()
+        drives.bus.shutdown()

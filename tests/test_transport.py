@@ -55,8 +55,11 @@ class Drives:
     """Four test drives behind their own bus object."""
 
     def __init__(self, channel: str, ids=(1, 2, 3, 4), interface: str = "virtual",
-                 wait_s: float = 0.0) -> None:
-        self.bus = can.Bus(interface=interface, channel=channel)
+                 wait_s: float = 0.0, clock=None) -> None:
+        # clock: the frames' stamps (s) on the virtual bus, the loop's fake time; None: the bus's
+        self.clock = clock
+        self.bus = can.Bus(interface=interface, channel=channel,
+                           **({"preserve_timestamps": True} if clock is not None else {}))
         self.wait_s = wait_s                        # > 0 on SocketCAN: wait for SYNC k to arrive
         self.ids = ids
         self.state = {n: SOD for n in ids}
@@ -75,6 +78,8 @@ class Drives:
         self.k = 0
 
     def frame(self, cob: int, data: bytes, **kw) -> None:
+        if self.clock is not None:
+            kw.setdefault("timestamp", self.clock() + 50e-6)   # sent 50 us after the SYNC
         self.bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=kw.pop("ext", False), **kw))
 
     def tpdo1(self, n: int) -> bytes:
@@ -141,18 +146,25 @@ class Rig:
 
         ch = channel or f"transport-{next(_channel)}"
         self.cfg = bus_config(ch, **cfg)
-        self.drives = Drives(ch, interface=self.cfg.interface,
-                             wait_s=0.0 if self.cfg.interface == "virtual" else 10.0)
+        self.t_ns = 0
+        virtual = self.cfg.interface == "virtual"
+        # on the virtual bus the drives stamp their frames on the loop's fake clock, SYNCs one
+        # period apart; over SocketCAN the kernel stamps them (SYNCs as fast as the test runs)
+        self.frame_clock = (lambda: self.t_ns * 1e-9) if virtual else "auto"
+        self.drives = Drives(ch, interface=self.cfg.interface, wait_s=0.0 if virtual else 10.0,
+                             clock=self.frame_clock if virtual else None)
         self.drives.heartbeat_every = heartbeat_every
         self.bus, self.info = open_bus(self.cfg)
         setups = [NodeSetup(n, SCALING, comm_writes=COMM) for n in (1, 2, 3, 4)]
-        self.tr = CanTransport(self.bus, self.cfg, setups, barrier=self.drives.barrier)
+        self.tr = CanTransport(self.bus, self.cfg, setups, barrier=self.drives.barrier,
+                               frame_clock=self.frame_clock)
         self.fb = Feedback()
         self.k = 0
 
     def cycle(self, request=DriveRequest.DISABLE, tau=(0.0, 0.0, 0.0, 0.0)) -> Feedback:
         self.k += 1
         t = self.k * TS_NS
+        self.t_ns = t
         self.tr.start_cycle(self.k, t)
         self.tr.collect(t + 1_000_000, self.fb)
         self.tr.send(list(tau), request, self.fb)
@@ -506,14 +518,18 @@ class EmulatorRig:
         self.cfg = bus_config(ch)
         self.clock = SteppedClock()
         specs = [FaultSpec(**f) for f in faults]
+        # the emulator stamps its frames on the stepped clock and the transport attributes them on
+        # it: SYNCs one period apart, as in the loop (on the wall clock they would follow each
+        # other by far less than the sync window)
         self.emu = Emulator.from_config(self.robot, EmulatorConfig(channel=ch, **emu_cfg),
-                                        clock=self.clock, faults=specs)
+                                        clock=self.clock, faults=specs, tx_stamps="clock")
         self.emu.start()
         self.bus = can.Bus(interface="virtual", channel=ch)
         self.master = DriveMaster(self.bus, self.cfg, self.robot)
         self.report = self.master.startup()
         self.t = self.clock.freeze()
-        self.tr = self.master.transport(barrier=self.barrier)
+        clock = self.clock
+        self.tr = self.master.transport(barrier=self.barrier, frame_clock=lambda: clock() * 1e-9)
         self.fb = Feedback()
         self.k = 0
 

@@ -20,7 +20,7 @@ def _retransport(rig: Rig, **setup) -> None:
     rig.cfg = cfg
     setups = [NodeSetup(n, setup.get("scaling", SCALING), guard_time_ms=setup.get("guard", 0),
                         tpdo2_error_code=setup.get("error_code", True)) for n in (1, 2, 3, 4)]
-    rig.tr = CanTransport(rig.bus, cfg, setups, barrier=rig.drives.barrier)
+    rig.tr = CanTransport(rig.bus, cfg, setups, barrier=rig.drives.barrier, frame_clock=rig.frame_clock)
 
 
 @pytest.fixture

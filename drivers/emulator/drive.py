@@ -28,7 +28,8 @@ Behaviour worth knowing (CiA 301 / CiA 402 where they leave a choice):
   values < 0) fault, 2 disable voltage, 3 quick stop.
 - SYNC with the wrong length for 0x1019 (no counter byte expected / counter expected): ignored,
   EMCY 0x8240. Synchronous RPDOs that arrive later than 0x1007 after the last SYNC are dropped;
-  synchronous TPDOs that would leave later than 0x1007 after their SYNC are not sent.
+  synchronous TPDOs that would leave later than 0x1007 after their SYNC are not sent; a late one
+  inside the window is sent, also after the next SYNC, and that SYNC's TPDOs queue behind it.
 - TPDO transmission types 1..240 (every n-th SYNC counted from NMT start or from enabling the
   PDO); RPDO types 0..240 (latched at the next SYNC) and 254/255 (applied on reception).
 - EMCY: u16 code LE, u8 error register 0x1001, byte 3 = 0, bytes 4..7 = u32 info LE (for a reset
@@ -333,6 +334,7 @@ class Drive:
         self.tpdos: list[_Pdo] = []
         self._hb_next: int | None = None
         self._last_sync_ns: int | None = None
+        self._tx_queued_ns = 0             # the last late synchronous TPDO leaves then (FIFO)
         self._sync_len_error = False
         self._guard_last: int | None = None
         self._guard_lost = False
@@ -960,7 +962,9 @@ class Drive:
         frames back; the emulator sends the rest at their time."""
         out: list[tuple[int, int, bytes]] = []
         f = self.faults
-        t_send = t_sync_ns + f.late_ns
+        # one transmit queue, in order: an answer to this SYNC leaves after a late answer to the
+        # previous one that is still queued (then judged against this SYNC's window, like it)
+        t_send = max(t_sync_ns + f.late_ns, self._tx_queued_ns)
         window_ns = self.window_us * 1000
         for p in self.tpdos:
             if not p.valid:
@@ -979,10 +983,12 @@ class Drive:
             if delay:
                 p.held.append((sync_index + delay, data))
                 continue
-            if window_ns and f.late_ns > window_ns:
+            if window_ns and t_send - t_sync_ns > window_ns:
                 self.tpdo_window_drops += 1
                 continue
             out.append((t_send, p.cob, data))
+            if t_send > t_sync_ns:
+                self._tx_queued_ns = t_send
         return out
 
     def sync_latch(self) -> None:
