@@ -262,7 +262,8 @@ class Loop:
             "frames": {"foreign_frames": self.fb.foreign_frames, "error_frames": self.fb.error_frames,
                        "emcy_count": self.fb.emcy_count, "tx_errors": self.fb.tx_errors,
                        "late_frames": getattr(self.transport, "late_frames", None),
-                       "unattributed_frames": getattr(self.transport, "unattributed_frames", None)},
+                       "unattributed_frames": getattr(self.transport, "unattributed_frames", None),
+                       "ambiguous_frames": getattr(self.transport, "ambiguous_frames", None)},
         }
 
     # -- the loop thread ----------------------------------------------------------------------

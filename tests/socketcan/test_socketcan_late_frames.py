@@ -10,10 +10,11 @@ SYNC and must never become the next cycle's fresh sample. Checked from the MCAP 
   the late answer (the deadline counts from the SYNC actually sent: a loop that woke, or sent its
   SYNC, more than LATE_US - feedback_deadline late waits long enough for its own late answer,
   which is then rightly its fresh sample). Without the attribution every cycle after the first
-  of a window would be fresh, with the previous SYNC's sample. Also excused: a cycle whose SYNC
+  of a window would be fresh, with the previous SYNC's sample. That includes a cycle whose SYNC
   went out less than the drives' sync window after the previous SYNC (a late cycle followed by
-  one on time): an answer to the previous SYNC may then legally arrive after this one, and a
-  receive stamp cannot tell the two apart (a known limit of attribution by stamp, docs/safety.md);
+  one on time): an answer to the previous SYNC may then legally arrive after this one, and the
+  transport, which tracks per drive the SYNC its last frame answered, does not take it as fresh
+  (docs/safety.md);
 - short window (SHORT cycles < max_missed_feedback): its misses are counted (`missed` climbs),
   nothing stops (the loop bridges them), and feedback is fresh again afterwards;
 - long window (LONG cycles): once the misses in cycles the loop woke on time exceed
@@ -115,24 +116,25 @@ class Records:
               if j in self.fresh and j in self.cycle and self.cycle[j][3] <= late_wake_ns]
         return max(sum(1 for j in ks if not self.fresh[j][n]) for n in range(4))
 
-    def compressed(self, k: int) -> bool:
-        """SYNC k went out less than the drives' sync window after SYNC k - 1: an answer to
-        SYNC k - 1 may legally arrive after SYNC k, so a stamp cannot attribute cycle k's frames."""
-        prev, now = self.sync_ns.get(k - 1), self.sync_ns.get(k)
-        return prev is not None and now is not None and now - prev < _profile()["window_us"] * 1000
-
-    def stale_fresh(self, ks: range, beyond: set[tuple[int, int]]) -> list[tuple[int, tuple[int, ...], int]]:
+    def stale_fresh(self, ks: range,
+                    beyond: set[tuple[int, int]]) -> list[tuple[int, tuple[int, ...], int, int | None]]:
         """Cycles of `ks` with a fresh drive that no late answer of their own SYNC explains, nor a
-        drive answering an earlier SYNC after this one (`beyond`: (cycle, node) pairs)."""
+        drive answering an earlier SYNC past its window after this one (`beyond`: (cycle, node)
+        pairs); with the wake lateness and the interval to the previous SYNC."""
         out = []
         for k in ks:
             fresh = self.fresh.get(k, ())
-            if self.no_fresh(k) or self.stretched(k) or self.compressed(k):
+            if self.no_fresh(k) or self.stretched(k):
                 continue
             if all((k, n + 1) in beyond for n, f in enumerate(fresh) if f):
                 continue
-            out.append((k, fresh, self.cycle[k][3]))
+            out.append((k, fresh, self.cycle[k][3], self.interval_ns(k)))
         return out
+
+    def interval_ns(self, k: int) -> int | None:
+        """SYNC k's send time after SYNC k - 1's (shorter than the sync window after a late cycle)."""
+        prev, now = self.sync_ns.get(k - 1), self.sync_ns.get(k)
+        return None if prev is None or now is None else now - prev
 
 
 def beyond_window(capture: Capture) -> set[tuple[int, int]]:
@@ -198,7 +200,7 @@ def _first_blind(rec: Records, at: int) -> int:
 
 def test_late_frames_were_on_the_bus_and_counted(late: LateRun) -> None:
     frames = late.stopped.get("frames", {})
-    seen = int(frames.get("late_frames") or 0) + int(frames.get("unattributed_frames") or 0)
+    seen = sum(int(frames.get(k) or 0) for k in ("late_frames", "unattributed_frames", "ambiguous_frames"))
     assert seen > 0, f"no late frame reached the controller: {frames}\n{late.rig.describe()}"
 
 
