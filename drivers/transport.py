@@ -446,7 +446,11 @@ class CanTransport:
             if age >= self._stamp_span:
                 self.unattributed_frames += 1
                 return
-            k = self._attribute(i, stamp)
+            k = self.syncs_sent
+            if self.answered[i] == k - 1 and age >= 0.0:
+                self.answered[i] = k          # the common case: it answered the previous SYNC
+            else:
+                k = self._attribute(i, stamp)
             if age < 0.0:
                 self.late_frames += 1
                 return
