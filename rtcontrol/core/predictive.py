@@ -173,6 +173,16 @@ class PredictiveController:
                     W[j, a + 1] = f
                     break
         self._interp = W
+        # the same interpolation as (segment, fraction) per sample, for the scalar loops
+        self._seg: list[int] = []
+        self._frac: list[float] = []
+        for j in range(N):
+            for a in range(len(nodes) - 1):
+                lo, hi = nodes[a], nodes[a + 1]
+                if lo <= j <= hi:
+                    self._seg.append(a)
+                    self._frac.append((j - lo) / (hi - lo))
+                    break
         # which block each decision interval belongs to (intervals 0..N-2 after the known one)
         nI = N - 1
         block_of = np.repeat(np.arange(nb), self.blocks)
@@ -208,16 +218,26 @@ class PredictiveController:
         self._g1_v = Lam1.sum(axis=0)
         self._g1_w = Lam1.T @ L1
         self._Lam1, self._Lam2 = Lam1, Lam2
-        self._A1k = self._A1[:, None, :, None]
-        self._A2k = self._A2[:, None, :, None]
         self._wl = self.preload_weight * self._block_len
-        self._Dwk = np.diag(self._wl)[:, None, :, None]
         # [Lam2^T c_p; Lam1^T c_v] = Pc [e_p0; e_v0] - Wc w
         self._Pc = np.vstack([np.column_stack([self._g2_p, self._g2_v]),
                               np.column_stack([np.zeros(nb), self._g1_v])])
         self._Wc = np.vstack([self._g2_w, self._g1_w])
+        trap = np.zeros((nI, N))                                   # w per sample -> per interval
+        trap[np.arange(nI), np.arange(nI)] = 0.5
+        trap[np.arange(nI), np.arange(1, N)] = 0.5
+        self._WcT = self._Wc @ trap
         self._lo = -self.torque_limit
         self._hi = self.torque_limit
+        # the Hessian's block patterns, (a, b) x (tracking of positions, of velocities, preload)
+        self._Kpat = np.column_stack([self._A2.reshape(-1), self._A1.reshape(-1),
+                                      np.diag(self._wl).reshape(-1)])
+        # plain-float copies for the scalar loops
+        self._Pc_l: list[list[float]] = self._Pc.tolist()
+        self._qp_l: list[float] = self._qp.tolist()
+        self._qv_l: list[float] = self._qv.tolist()
+        self._wl_l: list[float] = self._wl.tolist()
+        self._r_du0_l: list[float] = self._r_du0.tolist()
 
     def reset(self, X: Sequence[float] | None = None, Xd: Sequence[float] | None = None,
               tau_prev: Sequence[float] | None = None) -> None:
@@ -235,7 +255,7 @@ class PredictiveController:
         self.iterations = 0
         self.converged = True
         self.plan = np.zeros((len(self.blocks), 4))
-        self._last: tuple[np.ndarray, ...] | None = None
+        self._last: tuple[list[float], list[float], list[float], list[float], list[float]] | None = None
 
     @property
     def predicted_error(self) -> np.ndarray:
@@ -244,8 +264,14 @@ class PredictiveController:
         pe = np.zeros((N, 6))
         if self._last is None:
             return pe
-        U, G, ep, ev, wi = self._last
-        Ub = U.reshape(len(self.blocks), 4) @ G.T                   # block accelerations (nb, 3)
+        Ul, Gl, epl, evl, wl = self._last
+        nb = len(self.blocks)
+        U = np.array(Ul).reshape(nb, 4)
+        G = np.array(Gl).reshape(3, 4)
+        ep, ev = np.array(epl), np.array(evl)
+        w = np.array(wl).reshape(N, 3)
+        wi = 0.5 * (w[:-1] + w[1:])
+        Ub = U @ G.T                                                 # block accelerations (nb, 3)
         pe[0, 0:3] = ep
         pe[0, 3:6] = ev
         pe[1:, 0:3] = ep + self._jTs[:, None] * ev + self._Lam2 @ Ub - self._L2 @ wi
@@ -253,17 +279,16 @@ class PredictiveController:
         return pe
 
     # -- the model along the reference -------------------------------------------------------
-    def _reference_model(self, RX: np.ndarray, RV: np.ndarray) -> np.ndarray:
-        """Model terms at the nodes, interpolated to every sample: (N, 40) rows of
-        [Mx^-1 (9), Mx^-1 J1^T (12), J1 (12), C Xd (3), n (4)]."""
+    def _node_rows(self, RX: list[list[float]], RV: list[list[float]]) -> list[list[float]]:
+        """The full model at the linearisation nodes: rows of
+        [Mx^-1 (9), Mx^-1 J1^T (12), J1 (12), C Xd (3), n (4)] (40 floats each)."""
         dyn = self.dyn
-        rows = []
+        rows: list[list[float]] = []
         for j in self.nodes:
             x = RX[j]
             v = RV[j]
             try:
-                tm = dyn.evaluate(float(x[0]), float(x[1]), float(x[2]),
-                                  float(v[0]), float(v[1]), float(v[2]), need_q=False)
+                tm = dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False)
                 Mi = inv3(tm.M)
                 n = null_jt(tm.J1)
             except Unreachable as exc:
@@ -275,7 +300,60 @@ class PredictiveController:
             G = [Mi[r][0] * J[i][0] + Mi[r][1] * J[i][1] + Mi[r][2] * J[i][2]
                  for r in range(3) for i in range(4)]
             rows.append(Mi[0] + Mi[1] + Mi[2] + G + J[0] + J[1] + J[2] + J[3] + tm.h + n)
-        return self._interp @ np.array(rows)
+        return rows
+
+    def _reference_model(self, RX: Any, RV: Any) -> np.ndarray:
+        """The node rows interpolated to every sample (N, 40) (for inspection and tests)."""
+        rows = self._node_rows(np.asarray(RX, dtype=float).tolist(), np.asarray(RV, dtype=float).tolist())
+        out = []
+        for j in range(self.horizon):
+            r0 = rows[self._seg[j]]
+            r1 = rows[self._seg[j] + 1]
+            c1 = self._frac[j]
+            c0 = 1.0 - c1
+            out.append([c0 * r0[k] + c1 * r1[k] for k in range(40)])
+        return np.array(out)
+
+    def _drift(self, rows: list[list[float]], RV: list[list[float]], RA: list[list[float]]) -> list[float]:
+        """Drift plus reference acceleration w (3 per sample, flat (3 N)) along the horizon: the
+        node rows interpolated linearly, friction (tanh) at every sample's reference joint speed."""
+        N = self.horizon
+        seg = self._seg
+        frac = self._frac
+        fric = self.friction
+        bv = self.dyn.b_v
+        tc = self.dyn.tau_c
+        inv_vs = 1.0 / self.dyn.v_s
+        w = [0.0] * (3 * N)
+        for j in range(N):
+            r0 = rows[seg[j]]
+            r1 = rows[seg[j] + 1]
+            c1 = frac[j]
+            c0 = 1.0 - c1
+            F0 = c0 * r0[33] + c1 * r1[33]
+            F1 = c0 * r0[34] + c1 * r1[34]
+            F2 = c0 * r0[35] + c1 * r1[35]
+            if fric:
+                v = RV[j]
+                vx = v[0]
+                vy = v[1]
+                vp = v[2]
+                for i in range(4):
+                    k = 21 + 3 * i
+                    ja = c0 * r0[k] + c1 * r1[k]
+                    jb = c0 * r0[k + 1] + c1 * r1[k + 1]
+                    jc = c0 * r0[k + 2] + c1 * r1[k + 2]
+                    qd = ja * vx + jb * vy + jc * vp
+                    tf = bv * qd + tc * _tanh(qd * inv_vs)
+                    F0 += ja * tf
+                    F1 += jb * tf
+                    F2 += jc * tf
+            a = RA[j]
+            for r in range(3):
+                k = 3 * r
+                w[3 * j + r] = ((c0 * r0[k] + c1 * r1[k]) * F0 + (c0 * r0[k + 1] + c1 * r1[k + 1]) * F1
+                                + (c0 * r0[k + 2] + c1 * r1[k + 2]) * F2 + a[r])
+        return w
 
     # -- one cycle -----------------------------------------------------------------------------
     def update(self, X_est: Sequence[float], Xd_est: Sequence[float], tau_prev: Sequence[float],
@@ -293,28 +371,24 @@ class PredictiveController:
         if not math.isfinite(lam):
             raise PredictiveError(f"preload_target: expected a finite number, got {preload_target!r}")
 
-        model = self._reference_model(RX, RV)
-        Minv = model[:, 0:9].reshape(N, 3, 3)
-        J = model[:, 21:33].reshape(N, 4, 3)
-        F_drift = model[:, 33:36]
-        if self.friction:
-            f = self.dyn
-            qd = np.einsum("nij,nj->ni", J, RV)
-            tf = f.b_v * qd + f.tau_c * np.tanh(qd * (1.0 / f.v_s))
-            F_drift = F_drift + np.einsum("nji,nj->ni", J, tf)
-        # drift acceleration plus the reference's, per sample, then per interval (trapezoid)
-        w = np.einsum("nij,nj->ni", Minv, F_drift) + RA
-        wi = 0.5 * (w[:-1] + w[1:])
-        mid = 0.5 * (model[0] + model[1])                           # the first decision interval
-        G = mid[9:21].reshape(3, 4)
-        n = mid[36:40]
-        n = n * (1.0 / math.sqrt(float(n @ n)))
+        rows = self._node_rows(RX, RV)
+        w = self._drift(rows, RV, RA)
+        # Lam^T applied to the drift, per interval averaged (trapezoid): one product with the
+        # precomputed (2 nb, N) matrix Wc T (T: the trapezoid); rows = blocks (positions, velocities)
+        Cw: list[list[float]] = (self._WcT @ np.array(w).reshape(N, 3)).tolist()
+        # the first decision interval: mean of samples 0 and 1 (sample 0 is node 0 itself)
+        r0 = rows[0]
+        r1 = rows[self._seg[1] + 1]
+        c1 = self._frac[1]
+        c0 = 1.0 - c1
+        G = [0.5 * (r0[k] + (c0 * r0[k] + c1 * r1[k])) for k in range(9, 21)]
+        n = [0.5 * (r0[k] + (c0 * r0[k] + c1 * r1[k])) for k in range(36, 40)]
+        s = 1.0 / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
+        n = [n[0] * s, n[1] * s, n[2] * s, n[3] * s]
 
         # error at t_k against the reference extrapolated back one period, then the first period
-        # with the torque already sent -> error at sample 0 (t_{k+1}); scalar: 3-vectors
-        rx, rv, ra = RX[0].tolist(), RV[0].tolist(), RA[0].tolist()
-        G0 = model[0, 9:21].tolist()                                # acceleration per torque at t_{k+1}
-        w0 = w[0].tolist()
+        # with the torque already sent -> error at sample 0 (t_{k+1})
+        rx, rv, ra = RX[0], RV[0], RA[0]
         h2 = 0.5 * Ts * Ts
         lag = self.velocity_lag * Ts
         ep, ev = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
@@ -323,35 +397,67 @@ class PredictiveController:
             if i == 2:
                 e_x = _wrap(e_x)
             e_v = v0[i] + lag * ra[i] - (rv[i] - ra[i] * Ts)
-            a = (G0[4 * i] * u_prev[0] + G0[4 * i + 1] * u_prev[1] + G0[4 * i + 2] * u_prev[2]
-                 + G0[4 * i + 3] * u_prev[3] - w0[i])
+            k = 9 + 4 * i                                               # G at t_{k+1}: node 0
+            a = (r0[k] * u_prev[0] + r0[k + 1] * u_prev[1] + r0[k + 2] * u_prev[2]
+                 + r0[k + 3] * u_prev[3] - w[i])
             ep[i] = e_x + Ts * e_v + h2 * a
             ev[i] = e_v + Ts * a
 
-        # normal equations; with the input matrix G held over the horizon the Hessian is a sum
-        # of Kronecker products (constant block pattern x 4x4), the drift stays sample by sample
-        nu = self.nu
-        Bp = (G.T * self._qp) @ G
-        Bv = (G.T * self._qv) @ G
-        H = (self._A2k * Bp[None, :, None, :] + self._A1k * Bv[None, :, None, :]
-             + self._Dwk * np.outer(n, n)[None, :, None, :]).reshape(nu, nu) + self._H_fixed
-        # Lam^T c for positions (first nb rows) and velocities (last nb rows)
-        C = self._Pc @ np.array([ep, ev]) - self._Wc @ wi
+        # gradient: Lam^T c for positions (rows 0..nb-1) and velocities (nb..2nb-1), then G^T
         nb = len(self.blocks)
-        g = ((C[:nb] * self._qp + C[nb:] * self._qv) @ G - np.outer(self._wl * lam, n)).reshape(nu)
-        g[0:4] -= self._r_du0 * np.array(u_prev)
-        U, iters, converged = _box_qp(H, g, self._lo, self._hi, self.max_iterations)
-
+        Pc = self._Pc_l
+        qp = self._qp_l
+        qv = self._qv_l
+        wl = self._wl_l
+        rdu = self._r_du0_l
+        g = [0.0] * (4 * nb)
+        for b in range(nb):
+            pp = Pc[b]
+            pv = Pc[nb + b]
+            cp = Cw[b]
+            cv = Cw[nb + b]
+            y = [0.0, 0.0, 0.0]
+            for k in range(3):
+                y[k] = ((pp[0] * ep[k] + pp[1] * ev[k] - cp[k]) * qp[k]
+                        + (pv[0] * ep[k] + pv[1] * ev[k] - cv[k]) * qv[k])
+            wlam = wl[b] * lam
+            for i in range(4):
+                g[4 * b + i] = y[0] * G[i] + y[1] * G[4 + i] + y[2] * G[8 + i] - wlam * n[i]
+        for i in range(4):
+            g[i] -= rdu[i] * u_prev[i]
+        # Hessian: Kronecker products of the constant block patterns with three 4x4 matrices
+        m = [0.0] * 48
+        for i in range(4):
+            for j in range(4):
+                gi0, gi1, gi2 = G[i], G[4 + i], G[8 + i]
+                gj0, gj1, gj2 = G[j], G[4 + j], G[8 + j]
+                m[4 * i + j] = gi0 * qp[0] * gj0 + gi1 * qp[1] * gj1 + gi2 * qp[2] * gj2
+                m[16 + 4 * i + j] = gi0 * qv[0] * gj0 + gi1 * qv[1] * gj1 + gi2 * qv[2] * gj2
+                m[32 + 4 * i + j] = n[i] * n[j]
+        nu = self.nu
+        H = (self._Kpat @ np.array(m).reshape(3, 16)).reshape(nb, nb, 4, 4).transpose(0, 2, 1, 3) \
+            .reshape(nu, nu) + self._H_fixed
+        garr = np.array(g)
+        U = _spd_solve(H, -garr)
+        Ul = U.tolist()
+        iters = 0
+        converged = True
+        if min(Ul) < self._lo or max(Ul) > self._hi:
+            U, iters, converged = _active_set(H, garr, U, self._lo, self._hi, self.max_iterations)
+            Ul = U.tolist()
         tau = U[0:4].copy()
+        t0, t1, t2, t3 = Ul[0], Ul[1], Ul[2], Ul[3]
         # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
-        self.wrench = tau @ J[0]
-        n0 = model[0, 36:40]
-        self.preload = float(n0 @ tau) / math.sqrt(float(n0 @ n0))
-        self.saturated = float(np.abs(tau).max()) >= self.torque_limit * (1.0 - 1e-9)
+        self.wrench = np.array([t0 * r0[21 + k] + t1 * r0[24 + k] + t2 * r0[27 + k] + t3 * r0[30 + k]
+                                for k in range(3)])
+        n0 = r0[36:40]
+        self.preload = ((n0[0] * t0 + n0[1] * t1 + n0[2] * t2 + n0[3] * t3)
+                        / math.sqrt(n0[0] * n0[0] + n0[1] * n0[1] + n0[2] * n0[2] + n0[3] * n0[3]))
+        self.saturated = max(abs(t0), abs(t1), abs(t2), abs(t3)) >= self.torque_limit * (1.0 - 1e-9)
         self.iterations = iters
         self.converged = converged
-        self.plan = U.reshape(len(self.blocks), 4)
-        self._last = (U, G, np.array(ep), np.array(ev), wi)
+        self.plan = U.reshape(nb, 4)
+        self._last = (Ul, G, ep, ev, w)
         return tau
 
     def torques(self, x: Sequence[float], xd: Sequence[float], J1: list[list[float]],
@@ -379,6 +485,12 @@ def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,
     U = _spd_solve(H, -g)
     if float(U.min()) >= lo and float(U.max()) <= hi:
         return U, 0, True
+    return _active_set(H, g, U, lo, hi, max_iter)
+
+
+def _active_set(H: np.ndarray, g: np.ndarray, U: np.ndarray, lo: float, hi: float,
+                max_iter: int) -> tuple[np.ndarray, int, bool]:
+    """The iterations of `_box_qp` from its unconstrained minimiser U (outside the box)."""
     n = len(g)
     at_hi = U >= hi
     at_lo = U <= lo
@@ -440,15 +552,30 @@ def _vec(v: Any, n: int, name: str) -> list[float]:
         out = [float(e) for e in v]
     except (TypeError, ValueError):
         raise PredictiveError(f"{name}: expected {n} numbers, got {v!r}") from None
-    if len(out) != n or not all(math.isfinite(e) for e in out):
+    if len(out) != n:
         raise PredictiveError(f"{name}: expected {n} finite numbers, got {v!r}")
+    for e in out:
+        if not e - e == 0.0:                 # NaN or inf (math.isfinite is a Python call when compiled)
+            raise PredictiveError(f"{name}: expected {n} finite numbers, got {v!r}")
     return out
 
 
-def _ref(a: Any, N: int, name: str) -> np.ndarray:
+def _ref(a: Any, N: int, name: str) -> list[list[float]]:
+    """An (N, 3) reference window as row lists of finite floats."""
     arr = np.asarray(a, dtype=float)
     if arr.shape != (N, 3):
         raise PredictiveError(f"{name}: expected shape ({N}, 3) (the horizon), got {arr.shape}")
-    if not math.isfinite(float(arr.sum())):     # a NaN or inf anywhere makes the sum non-finite
-        raise PredictiveError(f"{name}: non-finite reference values")
-    return arr
+    rows: list[list[float]] = arr.tolist()
+    for r in rows:
+        if not (r[0] - r[0] == 0.0 and r[1] - r[1] == 0.0 and r[2] - r[2] == 0.0):   # NaN, inf
+            raise PredictiveError(f"{name}: non-finite reference values")
+    return rows
+
+
+def _tanh(x: float) -> float:
+    """tanh from exp (a native operation when compiled; math.tanh is a Python call there), within
+    4e-16 of math.tanh in absolute terms: exp is within an ulp, 1 - t is exact for t in [1/2, 1]
+    (Sterbenz), the division rounds once."""
+    t = math.exp(-2.0 * abs(x))
+    r = (1.0 - t) / (1.0 + t)
+    return r if x >= 0.0 else -r
