@@ -249,12 +249,12 @@ class PredictiveController:
             _vec(Xd, 3, "Xd")
         if tau_prev is not None:
             _vec(tau_prev, 4, "tau_prev")
-        self.wrench = np.zeros(3)
+        self._wrench: list[float] = [0.0, 0.0, 0.0]
         self.preload = 0.0
         self.saturated = False
         self.iterations = 0
         self.converged = True
-        self.plan = np.zeros((len(self.blocks), 4))
+        self._U: list[float] = [0.0] * (4 * len(self.blocks))
         self._last: tuple[list[float], list[float], list[float], list[float], list[float]] | None = None
 
     @property
@@ -359,6 +359,21 @@ class PredictiveController:
     def update(self, X_est: Sequence[float], Xd_est: Sequence[float], tau_prev: Sequence[float],
                ref_X: Any, ref_Xd: Any, ref_Xdd: Any, preload_target: float = 0.0) -> np.ndarray:
         """Joint torques (4,) for the next SYNC; see the module docstring for the timing."""
+        return np.array(self._solve(X_est, Xd_est, tau_prev, ref_X, ref_Xd, ref_Xdd, preload_target))
+
+    @property
+    def wrench(self) -> np.ndarray:
+        """J1^T tau (3,) at sample 0 for the last torques."""
+        return np.array(self._wrench)
+
+    @property
+    def plan(self) -> np.ndarray:
+        """(blocks, 4) planned torques of the last cycle (row 0 is the torque returned)."""
+        return np.array(self._U).reshape(len(self.blocks), 4)
+
+    def _solve(self, X_est: Sequence[float], Xd_est: Sequence[float], tau_prev: Sequence[float],
+               ref_X: Any, ref_Xd: Any, ref_Xdd: Any, preload_target: float) -> list[float]:
+        """`update` in plain floats (the tick's path: no numpy on the way in or out)."""
         N = self.horizon
         Ts = self.Ts
         x0 = _vec(X_est, 3, "X_est")
@@ -416,13 +431,15 @@ class PredictiveController:
             pv = Pc[nb + b]
             cp = Cw[b]
             cv = Cw[nb + b]
-            y = [0.0, 0.0, 0.0]
-            for k in range(3):
-                y[k] = ((pp[0] * ep[k] + pp[1] * ev[k] - cp[k]) * qp[k]
-                        + (pv[0] * ep[k] + pv[1] * ev[k] - cv[k]) * qv[k])
+            y0 = ((pp[0] * ep[0] + pp[1] * ev[0] - cp[0]) * qp[0]
+                  + (pv[0] * ep[0] + pv[1] * ev[0] - cv[0]) * qv[0])
+            y1 = ((pp[0] * ep[1] + pp[1] * ev[1] - cp[1]) * qp[1]
+                  + (pv[0] * ep[1] + pv[1] * ev[1] - cv[1]) * qv[1])
+            y2 = ((pp[0] * ep[2] + pp[1] * ev[2] - cp[2]) * qp[2]
+                  + (pv[0] * ep[2] + pv[1] * ev[2] - cv[2]) * qv[2])
             wlam = wl[b] * lam
             for i in range(4):
-                g[4 * b + i] = y[0] * G[i] + y[1] * G[4 + i] + y[2] * G[8 + i] - wlam * n[i]
+                g[4 * b + i] = y0 * G[i] + y1 * G[4 + i] + y2 * G[8 + i] - wlam * n[i]
         for i in range(4):
             g[i] -= rdu[i] * u_prev[i]
         # Hessian: Kronecker products of the constant block patterns with three 4x4 matrices
@@ -439,26 +456,25 @@ class PredictiveController:
             .reshape(nu, nu) + self._H_fixed
         garr = np.array(g)
         U = _spd_solve(H, -garr)
-        Ul = U.tolist()
+        Ul: list[float] = U.tolist()
         iters = 0
         converged = True
         if min(Ul) < self._lo or max(Ul) > self._hi:
             U, iters, converged = _active_set(H, garr, U, self._lo, self._hi, self.max_iterations)
             Ul = U.tolist()
-        tau = U[0:4].copy()
         t0, t1, t2, t3 = Ul[0], Ul[1], Ul[2], Ul[3]
         # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
-        self.wrench = np.array([t0 * r0[21 + k] + t1 * r0[24 + k] + t2 * r0[27 + k] + t3 * r0[30 + k]
-                                for k in range(3)])
+        self._wrench = [t0 * r0[21 + k] + t1 * r0[24 + k] + t2 * r0[27 + k] + t3 * r0[30 + k]
+                        for k in range(3)]
         n0 = r0[36:40]
         self.preload = ((n0[0] * t0 + n0[1] * t1 + n0[2] * t2 + n0[3] * t3)
                         / math.sqrt(n0[0] * n0[0] + n0[1] * n0[1] + n0[2] * n0[2] + n0[3] * n0[3]))
         self.saturated = max(abs(t0), abs(t1), abs(t2), abs(t3)) >= self.torque_limit * (1.0 - 1e-9)
         self.iterations = iters
         self.converged = converged
-        self.plan = U.reshape(nb, 4)
+        self._U = Ul
         self._last = (Ul, G, ep, ev, w)
-        return tau
+        return [t0, t1, t2, t3]
 
     def torques(self, x: Sequence[float], xd: Sequence[float], J1: list[list[float]],
                 n_null: list[float] | None, tau_prev: Sequence[float], ref: Reference, preload: float,
@@ -466,9 +482,8 @@ class PredictiveController:
         """The core.control.Controller protocol: `update` over the reference window ahead (the
         distribution is part of the problem; its own torque limit is at most `limit`)."""
         RX, RXd, RXdd = ref.window(self.horizon)
-        tau = [float(v) for v in self.update(x, xd, tau_prev, RX, RXd, RXdd, preload)]
-        return ControlOutput(tau, [float(v) for v in self.wrench], float(self.preload), 1.0,
-                             bool(self.saturated))
+        tau = self._solve(x, xd, tau_prev, RX, RXd, RXdd, preload)
+        return ControlOutput(tau, list(self._wrench), self.preload, 1.0, self.saturated)
 
 
 def _box_qp(H: np.ndarray, g: np.ndarray, lo: float, hi: float,
