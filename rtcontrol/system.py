@@ -137,6 +137,7 @@ class System:
             "rtcontrol": {"version": __version__, "config_hash": app.hash,
                           "config_dir": str(app.directory.resolve()),
                           "controller": self.controller_config.controller,
+                          "predictive_algorithm": _predictive_algorithm(),
                           "estimator": self.controller_config.estimator,
                           "emulator_in_process": str(self.emulator_in_process).lower(),
                           "lockstep": str(self.lockstep).lower(),
@@ -394,6 +395,13 @@ class System:
             self.checker.close()
         except Exception as exc:
             problems.append(f"trajectory checker: {exc}")
+
+
+def _predictive_algorithm() -> str:
+    """The predictive controller's algorithm version (a re-run of a log from another one differs)."""
+    from rtcontrol.core.predictive import ALGORITHM  # noqa: PLC0415  (numpy/scipy only when asked)
+
+    return str(ALGORITHM)
 
 
 def _build_metadata() -> dict[str, str]:

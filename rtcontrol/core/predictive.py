@@ -72,9 +72,16 @@ from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import inv3, null_jt
 from rtcontrol.core.validate import ConfigError, Table
 
-__all__ = ["PredictiveController", "PredictiveError", "default_blocks"]
+__all__ = ["ALGORITHM", "PredictiveController", "PredictiveError", "default_blocks"]
 
 CONFIG_KEY = "controller.predictive"
+
+# Version of the computation's floating-point operations, recorded in the log's metadata
+# (rtcontrol/predictive_algorithm): a log written by another version re-runs with differences in
+# the last bits of the torques, and the re-run says why. 1: per-sample numpy arrays (logs without
+# the key); 2: scalar loops along the horizon, tanh from exp (same problem, same solution to
+# ~1e-14 relative, see tests/test_predictive_qp.py).
+ALGORITHM = 2
 
 
 class PredictiveError(ValueError):

@@ -197,6 +197,9 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
         notes.append(f"log lacks tick inputs {needed}; differences are expected")
     if gaps:
         notes.append(f"{gaps} gap(s) in the cycle sequence; the tick ran on without the missing cycles")
+    note = algorithm_note(metadata)
+    if note:
+        notes.append(note)
     # outputs added to the record after the log was written: nothing logged to compare with
     unlogged = [f for f in log.fields_missing if f in OUTPUT_FIELDS]
     if unlogged:
@@ -205,6 +208,21 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     log_s = ((last_t - first_t) / 1e9 + period.period(log.metadata)) if n and first_t is not None else 0.0
     return RerunReport(cycles=n, identical=first is None, fields=diffs, first_cycle=first,
                        seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes)
+
+
+def algorithm_note(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
+    """Why the torques of a predictive log cannot re-run bit-identical on this build: the log was
+    written by another version of the controller's computation (None if the same or not predictive)."""
+    rt = metadata.get("rtcontrol", {})
+    if rt.get("controller") != "predictive":
+        return None
+    from rtcontrol.core.predictive import ALGORITHM  # noqa: PLC0415
+
+    logged = rt.get("predictive_algorithm", "1")      # logs from before the key are version 1
+    if logged == str(ALGORITHM):
+        return None
+    return (f"log written by predictive controller algorithm {logged}, this build runs {ALGORITHM}: "
+            "the controller's outputs (and what follows from them) differ in the last bits")
 
 
 def format_rerun(rep: RerunReport) -> str:
