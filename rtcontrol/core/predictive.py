@@ -51,9 +51,23 @@ Constraints and solver
     constraints; a primal-dual active set (semismooth Newton) was tried first and can cycle on
     dense Hessians.
 
+Cost per cycle (what the compiled build spends its time on)
+    The per-sample work (the node rows interpolated, the friction tanh, Mx^-1 F) and everything
+    of size 3 or 4 are scalar loops over plain floats, which mypyc compiles to C; tanh is formed
+    from exp (a native operation there). numpy is kept where an array is large enough to pay for
+    the call: the drift's projection onto the blocks (one (2 nb, N) x (N, 3) product), the
+    Hessian (one (nb^2, 3) x (3, 16) product of the block patterns with the 4x4 matrices
+    G^T W_p^2 G, G^T W_v^2 G, n n^T, rearranged, plus the constant torque-change part) and the
+    Cholesky solve (LAPACK). An exact solve in a few 4x4 operations does not exist here: the
+    tracking, torque-change and preload patterns are not simultaneously diagonalisable, so the
+    24x24 system is solved as such (~5 us, most of it the call).
+
 Determinism
     `update` is a pure function of its arguments: no warm start, no state from earlier cycles
-    (`reset` only clears the read-outs). A log replays bit for bit on the same numpy/BLAS.
+    (`reset` only clears the read-outs). A log replays bit for bit on the same numpy/BLAS; the
+    compiled and the pure build perform the same IEEE operations. `ALGORITHM` numbers the
+    operations' order: a log records it, and a re-run of a log of another version says why its
+    torques differ in the last bits.
 """
 
 from __future__ import annotations
@@ -390,7 +404,7 @@ class PredictiveController:
         RV = _ref(ref_Xd, N, "ref_Xd")
         RA = _ref(ref_Xdd, N, "ref_Xdd")
         lam = float(preload_target)
-        if not math.isfinite(lam):
+        if not lam - lam == 0.0:                                        # NaN or inf
             raise PredictiveError(f"preload_target: expected a finite number, got {preload_target!r}")
 
         rows = self._node_rows(RX, RV)
