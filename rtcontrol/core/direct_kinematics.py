@@ -464,7 +464,6 @@ class Estimator:
         if min_sigma is None:
             min_sigma = 0.5 * kin.params.limits.min_jacobian_sigma
         self.min_sigma = float(min_sigma)
-        self._ikj = kin.ik_jacobian
         self._A = kin.A
         self._b = kin.b
         self._reach = [(abs(kin.l1[i] - kin.l2[i]), kin.l1[i] + kin.l2[i]) for i in range(4)]
@@ -487,7 +486,7 @@ class Estimator:
         if len(x) != 3 or not all(math.isfinite(v) for v in x):
             raise ValueError(f"x0 must be 3 finite numbers (x, y, psi), got {list(x0)!r}")
         try:
-            _, J = self._ikj(x[0], x[1], x[2])
+            _, J = self.kin.ik_jacobian(x[0], x[1], x[2])
         except Unreachable as exc:
             raise DKFault("unreachable", f"initial pose {x}: {exc}") from None
         except ZeroDivisionError:
@@ -522,7 +521,7 @@ class Estimator:
     def _linearise(self, x: float, y: float, psi: float,
                    q_ref: Sequence[float]) -> tuple[list[float], list[list[float]], list[list[float]]]:
         try:
-            q, J = self._ikj(x, y, psi, q_ref)
+            q, J = self.kin.ik_jacobian(x, y, psi, q_ref)   # a native call when compiled
         except Unreachable as exc:
             if not math.isfinite(exc.rho):
                 raise DKFault("nonfinite", f"non-finite estimate ({x}, {y}, {psi})") from None
@@ -648,7 +647,8 @@ class FeedbackConsistent(_FeedbackEstimator):
         x = [x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts]
         # The next step needs q1(x_k), J1(x_k) (unwrapped towards q1M(t_k)): compute them now, so
         # a caller gets the residual and J1 at the current estimate for free (`at_estimate`).
-        nq, nJ, nM = self._linearise(x[0], x[1], x[2], qm) if all(map(math.isfinite, x)) else (q, J, M)
+        finite = math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
+        nq, nJ, nM = self._linearise(x[0], x[1], x[2], qm) if finite else (q, J, M)
         out = self._commit(x, xd, e, J, M, qm, 1)
         self._lin = (self.x, nq, nJ, nM)
         return out

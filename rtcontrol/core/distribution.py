@@ -9,6 +9,7 @@ saturation is flagged: the direction of the wrench is kept, which a per-drive cl
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -28,8 +29,11 @@ class Distribution:
 
 def preload_interval(tau0: Sequence[float], n: Sequence[float], limit: float) -> tuple[float, float]:
     """Interval of lambda with |tau0_i + n_i lambda| <= limit for all i (lo > hi when empty)."""
-    lo, hi = -float("inf"), float("inf")
-    for t, ni in zip(tau0, n, strict=True):
+    if len(tau0) != len(n):
+        raise ValueError(f"{len(tau0)} torques against a null vector of {len(n)}")
+    lo, hi = -math.inf, math.inf
+    for i in range(len(tau0)):   # indexed, not zip: a native loop when compiled
+        t, ni = tau0[i], n[i]
         if abs(ni) < _EPS:
             if abs(t) > limit:
                 return 1.0, -1.0

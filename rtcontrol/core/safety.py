@@ -50,10 +50,13 @@ class SafetyLimits:
 
 def leg_sin_from_jacobian(J1: Sequence[Sequence[float]], l1: Sequence[float]) -> float:
     """min |sin(beta_i - q_i)| recovered from J1: row_i = [u_i, r_i x u_i] / (l1 s_i), |u_i| = 1."""
-    m = float("inf")
-    for row, li in zip(J1, l1, strict=True):
+    if len(J1) != len(l1):
+        raise ValueError(f"J1 has {len(J1)} rows for {len(l1)} legs")
+    m = math.inf
+    for i in range(len(J1)):   # indexed, not zip: a native loop when compiled
+        row = J1[i]
         g = math.hypot(row[0], row[1])
-        m = min(m, 1.0 / (li * g) if g > 0.0 else 0.0)
+        m = min(m, 1.0 / (l1[i] * g) if g > 0.0 else 0.0)
     return m
 
 
@@ -93,7 +96,10 @@ def check_residual(lim: SafetyLimits, residual_counts: float) -> int:
 
 
 def check_torque_rate(lim: SafetyLimits, tau: Sequence[float], tau_prev: Sequence[float], dt: float) -> int:
-    for a, b in zip(tau, tau_prev, strict=True):
-        if abs(a - b) > lim.max_torque_rate * dt:
+    if len(tau) != len(tau_prev):
+        raise ValueError(f"{len(tau)} torques against {len(tau_prev)} previous ones")
+    step = lim.max_torque_rate * dt
+    for i in range(len(tau)):   # indexed, not zip: a native loop when compiled
+        if abs(tau[i] - tau_prev[i]) > step:
             return TORQUE_RATE
     return 0

@@ -28,11 +28,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from enum import IntEnum
-from typing import Any
+from typing import Any, Final
 
 from rtcontrol.core import jog as core_jog
 from rtcontrol.core import safety
 from rtcontrol.core.control import ComputedTorqueController, Controller, ProportionalController
+from rtcontrol.core.direct_kinematics import Estimator, FeedbackConsistent
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
@@ -42,7 +43,7 @@ from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
 from rtcontrol.runtime.io import DriveRequest, DriveState
 from rtcontrol.runtime.jog import JOG_PHASE, TickJog
-from rtcontrol.runtime.tickio import TickIO, TickState
+from rtcontrol.runtime.tickio import TickIO, TickState, pack_outputs, unpack_inputs
 
 
 class Stage(IntEnum):
@@ -71,6 +72,18 @@ _POWERED = frozenset(int(s) for s in (State.ENABLING, State.HOLDING, State.MOVIN
                                       State.STOPPING, State.DISABLING))
 _MOTION = frozenset(int(s) for s in (State.MOVING, State.PAUSED, State.STOPPING))
 _HOLD_MOVE_PAUSE = frozenset(int(s) for s in (State.HOLDING, State.MOVING, State.PAUSED))
+# the states as plain ints for the per-cycle comparisons (an IntEnum member is a class attribute
+# lookup on every use; `Final` ints are constants in the compiled build)
+_IDLE: Final = int(State.IDLE)
+_ENABLING: Final = int(State.ENABLING)
+_HOLDING: Final = int(State.HOLDING)
+_MOVING: Final = int(State.MOVING)
+_PAUSED: Final = int(State.PAUSED)
+_STOPPING: Final = int(State.STOPPING)
+_DISABLING: Final = int(State.DISABLING)
+_SAFE_STOPPED: Final = int(State.SAFE_STOPPED)
+_R_NONE: Final = Reason.NONE
+_ST_IDLE: Final = State.IDLE
 _FAULT = int(DriveState.FAULT)
 _FAULT_REACTION = int(DriveState.FAULT_REACTION_ACTIVE)
 _OP_ENABLED = int(DriveState.OPERATION_ENABLED)
@@ -79,6 +92,9 @@ _F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
     int(Flag.BUS_OFF), int(Flag.EMCY), int(Flag.HEARTBEAT), int(Flag.TX_ERRORS), int(Flag.STALL),
     int(Flag.ENABLE_FAILED))
 _NAN3 = (math.nan, math.nan, math.nan)
+_DISABLE = int(DriveRequest.DISABLE)
+# placeholder of the _Cycle lists every cycle replaces before anything reads them (never written)
+_EMPTY: list[float] = []
 ENABLE_TIMEOUT_S = 2.0
 DISABLE_TIMEOUT_S = 1.0
 RESET_MIN_CYCLES = 5          # fault reset (bit 7) is held at least this long ...
@@ -108,9 +124,10 @@ class RefTable:
         self.aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
         self.aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
         self.aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
-        self.X = traj.X.tolist()
-        self.Xd = traj.Xd.tolist()
-        self.Xdd = traj.Xdd.tolist()
+        # typed lists of floats: the compiled build indexes them natively
+        self.X: list[list[float]] = traj.X.tolist()
+        self.Xd: list[list[float]] = traj.Xd.tolist()
+        self.Xdd: list[list[float]] = traj.Xdd.tolist()
         self.n = len(self.X)
         self.duration = float(traj.duration)
         self.start = [float(v) for v in traj.start]
@@ -199,13 +216,19 @@ _TRANSITIONS: dict[int, tuple[State, str]] = {
 
 class _Cycle:
     """What one cycle's stages hand on to the next ones; nothing of it outlives the cycle (the
-    state carried to the next cycle is the Tick's, and the record's)."""
+    state carried to the next cycle is the Tick's, and the record's). One per Tick, cleared at
+    the start of every cycle (no per-cycle allocation of the object itself)."""
 
     __slots__ = ("dt", "all_fresh", "window_over", "q_used", "qdot", "dk_ok", "J1", "n_null",
                  "residual", "residual_n", "verdict", "ref_x", "ref_xd", "ref_xdd", "st", "tau",
                  "wrench", "preload", "scale", "saturated", "request", "control_on", "x_ctl", "xd_ctl")
 
     def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        # every list is a new one: tau and wrench go on into the carried state, the others into
+        # the record, and no stage may see what an earlier cycle left in them
         self.dt = 0.0
         self.all_fresh = False
         self.window_over = False
@@ -217,19 +240,19 @@ class _Cycle:
         self.residual = [0.0, 0.0, 0.0, 0.0]
         self.residual_n = 0.0
         self.verdict = 0
-        self.ref_x: list[float] = []
-        self.ref_xd: list[float] = []
-        self.ref_xdd: list[float] = []
-        self.st = State.IDLE
+        self.ref_x: list[float] = _EMPTY
+        self.ref_xd: list[float] = _EMPTY
+        self.ref_xdd: list[float] = _EMPTY
+        self.st = _ST_IDLE
         self.tau = [0.0, 0.0, 0.0, 0.0]
         self.wrench = [0.0, 0.0, 0.0]
         self.preload = 0.0
         self.scale = 1.0
         self.saturated = False
-        self.request = int(DriveRequest.DISABLE)
+        self.request = _DISABLE
         self.control_on = False
-        self.x_ctl: list[float] = []      # pose and velocity the controller gets (the observer's)
-        self.xd_ctl: list[float] = []
+        self.x_ctl: list[float] = _EMPTY      # pose and velocity the controller gets (the observer's)
+        self.xd_ctl: list[float] = _EMPTY
 
 
 class _Preview:
@@ -264,10 +287,11 @@ class Tick:
         self.dyn = Dynamics(params, self.kin)
         self.limit = params.drive.torque_limit
         self.rad_per_count = params.drive.rad_per_count
-        self.estimator = make_estimator(cfg.estimator, self.kin, cfg.estimator_gain, self.Ts,
+        self.estimator: Estimator = make_estimator(cfg.estimator, self.kin, cfg.estimator_gain, self.Ts,
                                         list(params.home))
-        # q1(x), J1(x) at the current estimate when the estimator computes them anyway
-        self._at_estimate = getattr(self.estimator, "at_estimate", None)
+        # q1(x), J1(x) at the current estimate when the estimator computes them anyway (typed, so
+        # the compiled build calls it natively)
+        self._consistent = self.estimator if isinstance(self.estimator, FeedbackConsistent) else None
         s = cfg.safety
         lim = params.limits
         self.safety = safety.SafetyLimits(
@@ -290,6 +314,7 @@ class Tick:
 
             self.controller = PredictiveController(params, self.dyn, self.kin, self.Ts, cfg.predictive)
         self.preview = _Preview(self)     # the reference as the controller sees it
+        self._p_controller = self.controller if isinstance(self.controller, ProportionalController) else None
         self.late_wake_ns = round(s.late_wake_s * 1e9)
         self.max_stall_cycles = max(self.safety.max_missed_feedback, round(s.max_stall_s / self.Ts))
         self.window_mask = (1 << s.miss_window_cycles) - 1
@@ -326,6 +351,7 @@ class Tick:
             (Stage.CONTROL, self._control), (Stage.LIMITS, self._limits), (Stage.OUTPUT, self._output))
         self.stage_clock: Callable[[], int] | None = None
         self.stage_end_ns = [0] * len(self.pipeline)
+        self._cycle = _Cycle()
 
     # -- state --------------------------------------------------------------------------------
     def restore(self, rec: Any) -> None:
@@ -417,7 +443,7 @@ class Tick:
         return self.dyn.inverse_friction_at(x, xd, xdd, xd_friction)[0]
 
     # -- commands -----------------------------------------------------------------------------
-    def _command(self, cmd: int, io: Any) -> None:
+    def _command(self, cmd: int, io: TickIO) -> None:
         ok, msg = self._apply_command(Command(cmd), io)
         self.reply = (ok, msg)
         if ok and cmd == Command.JOG and self.jog.repeat:
@@ -425,7 +451,7 @@ class Tick:
         self._event(Level.INFO if ok else Level.WARNING,
                     EventCode.COMMAND_ACCEPTED if ok else EventCode.COMMAND_REFUSED, 0, int(cmd))
 
-    def _apply_command(self, cmd: Command, io: Any) -> tuple[bool, str]:
+    def _apply_command(self, cmd: Command, io: TickIO) -> tuple[bool, str]:
         """The operator's transition table: a command is refused outside the states `_ACCEPTED`
         lists for it; a plain mode change is `_TRANSITIONS`; the rest run their checks first."""
         s = self.s
@@ -472,7 +498,7 @@ class Tick:
         ref_table(traj)
         return True, f"trajectory loaded ({traj.duration:.3f} s)"
 
-    def _enable(self, io: Any) -> tuple[bool, str]:
+    def _enable(self, io: TickIO) -> tuple[bool, str]:
         s = self.s
         if s.resetting:
             return False, "fault reset in progress"
@@ -542,23 +568,58 @@ class Tick:
     _residual_n = 0.0
     _dk_ok_now = True
     rerun_trajectory: Any = None   # the logged trajectory text, planned again (replay)
+    _rerun_io: TickIO | None = None  # rerun_at's TickIO
 
     # -- the cycle ----------------------------------------------------------------------------
-    def step(self, io: Any) -> None:
+    def step(self, io: TickIO) -> None:
         """One cycle: the stages of `pipeline` in order over this cycle's `_Cycle`. With
         `stage_clock` set, `stage_end_ns[i]` is its reading after stage i + 1 (the loop times the
         estimate apart from control and safety). Whatever a stage raises ends in an orderly quick
-        stop (zero torque, reason STAGE_ERROR, logged), never in an exception out of the loop."""
+        stop (zero torque, reason STAGE_ERROR, logged), never in an exception out of the loop.
+        The stages are called one by one (not through `pipeline`'s callables): a direct call is a
+        native call in the compiled build, a call through a stored callable is not."""
         self.events.clear()
-        c = _Cycle()
+        c = self._cycle
+        c.clear()
         clock = self.stage_clock
         ends = self.stage_end_ns
         try:
-            for stage, run in self.pipeline:
-                self._stage = stage
-                run(io, c)
-                if clock is not None:
-                    ends[stage - 1] = clock()
+            self._stage = Stage.FEEDBACK
+            self._feedback(io, c)
+            if clock is not None:
+                ends[0] = clock()
+            self._stage = Stage.ESTIMATE
+            self._estimate(io, c)
+            if clock is not None:
+                ends[1] = clock()
+            self._stage = Stage.SUPERVISION
+            self._supervise(io, c)
+            if clock is not None:
+                ends[2] = clock()
+            self._stage = Stage.COMMAND
+            self._commands(io, c)
+            if clock is not None:
+                ends[3] = clock()
+            self._stage = Stage.VERDICTS
+            self._verdicts(io, c)
+            if clock is not None:
+                ends[4] = clock()
+            self._stage = Stage.REFERENCE
+            self._reference_stage(io, c)
+            if clock is not None:
+                ends[5] = clock()
+            self._stage = Stage.CONTROL
+            self._control(io, c)
+            if clock is not None:
+                ends[6] = clock()
+            self._stage = Stage.LIMITS
+            self._limits(io, c)
+            if clock is not None:
+                ends[7] = clock()
+            self._stage = Stage.OUTPUT
+            self._output(io, c)
+            if clock is not None:
+                ends[8] = clock()
         except Exception as exc:  # noqa: BLE001 - any failure of a stage is a safe stop
             self._stage_failed(io, exc)
             if clock is not None:
@@ -566,7 +627,7 @@ class Tick:
                 for i in range(int(self._stage) - 1, len(ends)):
                     ends[i] = t
 
-    def _feedback(self, io: Any, c: _Cycle) -> None:
+    def _feedback(self, io: TickIO, c: _Cycle) -> None:
         """Measured drive angles where fresh, predicted from the last velocity where missing. A
         miss in a cycle the loop woke late may be the process's own stall (design.md 4): it is
         bridged like any miss but counts towards the stall limit, not the lost-frame limit. Per
@@ -610,7 +671,7 @@ class Tick:
                 node = next(i for i in range(4) if not fresh[i]) + 1
                 self._event(Level.WARNING, EventCode.MISSED_FEEDBACK, node, s.missed)
 
-    def _estimate(self, io: Any, c: _Cycle) -> None:
+    def _estimate(self, io: TickIO, c: _Cycle) -> None:
         """Pose and velocity from the drive angles; q1(x), J1(x), the residuals at the estimate."""
         s = self.s
         Ts, dt, q_used = self.Ts, c.dt, c.q_used
@@ -651,7 +712,8 @@ class Tick:
         if s.initialised and dk_ok:
             x = s.x
             try:
-                lin = self._at_estimate() if self._at_estimate is not None else None
+                fc = self._consistent
+                lin = fc.at_estimate() if fc is not None and fc is self.estimator else None
                 q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
                 c.J1 = J1
                 residual = [q_used[i] - q_model[i] for i in range(4)]
@@ -673,12 +735,12 @@ class Tick:
         c.residual_n = residual_n
         self._residual_n = residual_n
 
-    def _supervise(self, io: Any, c: _Cycle) -> None:
+    def _supervise(self, io: TickIO, c: _Cycle) -> None:
         """Supervision inputs -> faults (checked before commands so a fault wins)."""
         s = self.s
         flags = int(io.fault_flags)
         ds = io.drive_state
-        reason = Reason.NONE
+        reason: Reason = _R_NONE
         if flags:
             if flags & _F_BUS_OFF:
                 reason = Reason.BUS_OFF
@@ -690,9 +752,9 @@ class Tick:
                 reason = Reason.TX_ERRORS
             elif flags & _F_STALL:
                 reason = Reason.STALL
-            elif flags & _F_ENABLE and s.state == State.ENABLING:
+            elif flags & _F_ENABLE and s.state == _ENABLING:
                 reason = Reason.ENABLE_TIMEOUT
-        if reason == Reason.NONE:
+        if reason == _R_NONE:
             if _FAULT in ds or _FAULT_REACTION in ds:
                 reason = Reason.DRIVE_FAULT
             elif (s.missed_on_time > self.safety.max_missed_feedback
@@ -700,16 +762,16 @@ class Tick:
                 reason = Reason.FEEDBACK_LOST
             elif s.initialised and not c.dk_ok:
                 reason = Reason.DK_FAILURE
-        if reason != Reason.NONE and (s.state != State.IDLE or reason == Reason.DRIVE_FAULT):
+        if reason != _R_NONE and (s.state != _IDLE or reason == Reason.DRIVE_FAULT):
             # during a fault reset the drives are still leaving FAULT: only that is expected
-            if not (reason == Reason.DRIVE_FAULT and s.resetting) and s.state != State.SAFE_STOPPED:
+            if not (reason == Reason.DRIVE_FAULT and s.resetting) and s.state != _SAFE_STOPPED:
                 self._safe_stop(reason)
 
-    def _commands(self, io: Any, c: _Cycle) -> None:
+    def _commands(self, io: TickIO, c: _Cycle) -> None:
         if io.command:
             self._command(io.command, io)
 
-    def _verdicts(self, io: Any, c: _Cycle) -> None:
+    def _verdicts(self, io: TickIO, c: _Cycle) -> None:
         """Checks of the estimate run in every state; they act wherever the drives may be powered,
         also during a staged stop (a quick-stop reason then escalates it: _verdict)."""
         s = self.s
@@ -729,16 +791,16 @@ class Tick:
                     self._verdict(r)
             ds = io.drive_state
             enabled = s.state in _ENABLED_STATES or (
-                s.state == State.DISABLING and not s.quick and s.state_cycles < self._hold_cycles())
+                s.state == _DISABLING and not s.quick and s.state_cycles < self._hold_cycles())
             if enabled and (ds[0] != _OP_ENABLED or ds[1] != _OP_ENABLED or ds[2] != _OP_ENABLED
                             or ds[3] != _OP_ENABLED):
                 self._safe_stop(Reason.DRIVE_DISABLED)
 
-    def _reference_stage(self, io: Any, c: _Cycle) -> None:
+    def _reference_stage(self, io: TickIO, c: _Cycle) -> None:
         """The reference of this cycle and the progression of the motion states."""
         c.ref_x, c.ref_xd, c.ref_xdd = self._reference(io)
 
-    def _control(self, io: Any, c: _Cycle) -> None:
+    def _control(self, io: TickIO, c: _Cycle) -> None:
         """Torques from the controller (core.control.Controller, one call whatever the law), the drive
         request."""
         s = self.s
@@ -746,9 +808,9 @@ class Tick:
         request = DriveRequest.DISABLE
         st = s.state
         c.st = st
-        control_on = st in _ENABLED_STATES or (st == State.DISABLING and not s.quick
+        control_on = st in _ENABLED_STATES or (st == _DISABLING and not s.quick
                                                and s.state_cycles < self._hold_cycles())
-        if st == State.ENABLING:
+        if st == _ENABLING:
             request = DriveRequest.ENABLE
         elif control_on:
             request = DriveRequest.ENABLE
@@ -756,8 +818,12 @@ class Tick:
                 pv = self.preview
                 pv.x, pv.xd, pv.xdd = c.ref_x, c.ref_xd, c.ref_xdd
                 x_c, xd_c = (c.x_ctl, c.xd_ctl) if self.obs_dynamics else (s.x, s.xd)
-                out = self.controller.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
-                                              self.limit)
+                p_ctl = self._p_controller
+                if p_ctl is not None and p_ctl is self.controller:   # the same call, typed (native)
+                    out = p_ctl.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload, self.limit)
+                else:
+                    out = self.controller.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
+                                                  self.limit)
                 tau, wrench = out.tau, out.wrench
                 c.preload, c.scale, c.saturated = out.preload, out.scale, out.saturated
                 t_sum = tau[0] + tau[1] + tau[2] + tau[3]
@@ -772,20 +838,20 @@ class Tick:
                 c.wrench = wrench
             else:
                 request = DriveRequest.QUICK_STOP
-        elif st == State.DISABLING:
+        elif st == _DISABLING:
             request = DriveRequest.QUICK_STOP if s.quick else DriveRequest.DISABLE
-        elif st == State.IDLE and s.resetting:
+        elif st == _IDLE and s.resetting:
             ds = io.drive_state
             request = DriveRequest.FAULT_RESET
             s.resetting -= 1
             if s.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
                 s.resetting = 0
-        elif st == State.SAFE_STOPPED:
+        elif st == _SAFE_STOPPED:
             request = DriveRequest.DISABLE
         c.request = request
         c.control_on = control_on
 
-    def _limits(self, io: Any, c: _Cycle) -> None:
+    def _limits(self, io: TickIO, c: _Cycle) -> None:
         """Limits on the output (torque rate, saturation, following error), then the end of a
         disable once the drives confirm it."""
         s = self.s
@@ -802,7 +868,7 @@ class Tick:
                 r = safety.TORQUE_RATE
             elif s.sat_cycles > self.safety.max_saturation_cycles:
                 r = safety.SATURATION
-            elif c.st in (State.MOVING, State.HOLDING, State.PAUSED):
+            elif c.st in _HOLD_MOVE_PAUSE:
                 ref_x = c.ref_x
                 err = [ref_x[j] - s.x[j] for j in range(3)]
                 r = safety.check_following(self.safety, err)
@@ -814,12 +880,12 @@ class Tick:
         # drives confirmed off -> final state
         self._progress_disable(io)
 
-    def _output(self, io: Any, c: _Cycle) -> None:
+    def _output(self, io: TickIO, c: _Cycle) -> None:
         self.s.verdict = c.verdict
         self._write(io, c.request, c.tau, c.residual, c.residual_n, c.ref_x, c.ref_xd, c.ref_xdd,
                     c.wrench, c.preload, c.saturated, c.scale)
 
-    def _write(self, io: Any, request: int, tau: list[float], residual: list[float], residual_n: float,
+    def _write(self, io: TickIO, request: int, tau: list[float], residual: list[float], residual_n: float,
                ref_x: list[float], ref_xd: list[float], ref_xdd: list[float], wrench: list[float],
                preload: float, saturated: bool, scale: float) -> None:
         """The end of a cycle: the carried state takes this cycle's torques and wrench and goes into
@@ -836,8 +902,9 @@ class Tick:
         io.request = int(request)
         io.residual[:] = residual
         io.residual_n = residual_n
-        io.dk_iterations = int(getattr(self.estimator, "iterations", 0))
-        io.dk_error = float(getattr(self.estimator, "error_norm", 0.0))
+        est = self.estimator
+        io.dk_iterations = est.iterations
+        io.dk_error = est.error_norm
         io.x_ref[:] = ref_x
         io.xd_ref[:] = ref_xd
         io.xdd_ref[:] = ref_xdd
@@ -851,12 +918,12 @@ class Tick:
         """A failed check: the safe stop for it, or, with a stop already under way, its escalation
         to a quick stop (feedback no longer trusted) or at least an event when it first fails."""
         s = self.s
-        if s.reason == Reason.NONE or (r in QUICK_STOP_REASONS and not s.quick):
+        if s.reason == _R_NONE or (r in QUICK_STOP_REASONS and not s.quick):
             self._safe_stop(Reason(r))
         elif r != s.verdict:
             self._event(Level.WARNING, EventCode.VERDICT, 0, r)
 
-    def _stage_failed(self, io: Any, exc: Exception) -> None:
+    def _stage_failed(self, io: TickIO, exc: Exception) -> None:
         """A stage raised: zero torque, quick stop with reason STAGE_ERROR (logged once per run of
         failing cycles), outputs written from the state as it is."""
         s = self.s
@@ -866,11 +933,11 @@ class Tick:
             self._event(Level.ERROR, EventCode.STAGE_ERROR, 0, stage)
         s.verdict = int(Reason.STAGE_ERROR)
         st = s.state
-        if st != State.SAFE_STOPPED and (st != State.IDLE or s.reason == Reason.NONE):
-            if s.reason == Reason.NONE or not s.quick:
+        if st != _SAFE_STOPPED and (st != _IDLE or s.reason == _R_NONE):
+            if s.reason == _R_NONE or not s.quick:
                 self._safe_stop(Reason.STAGE_ERROR)
         request = DriveRequest.DISABLE
-        if s.state == State.DISABLING:
+        if s.state == _DISABLING:
             request = DriveRequest.QUICK_STOP
             s.quick = True
         try:
@@ -941,7 +1008,7 @@ class Tick:
         traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
         win = None
         if (traj is not None and s.traj_rate == 1.0
-                and s.state in (State.MOVING, State.PAUSED, State.STOPPING)):
+                and s.state in _MOTION):
             win = traj.window(s.traj_t, N)
         if win is None:  # holding, or the time scaling is braking / resuming
             refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
@@ -954,22 +1021,22 @@ class Tick:
         s = self.s
         if s.traj_phase == JOG_PHASE and s.state in _MOTION:
             return core_jog.ahead(s, lead)
-        traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
-        if traj is None or s.state not in (State.MOVING, State.PAUSED, State.STOPPING):
+        traj: RefTable | None = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
+        if traj is None or s.state not in _MOTION:
             return list(s.x_hold), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         r = s.traj_rate
         X, Xd, Xdd = traj.sample(min(s.traj_t + r * lead, traj.duration))
         return ([float(v) for v in X], [r * float(v) for v in Xd], [r * r * float(v) for v in Xdd])
 
-    def _reference(self, io: Any) -> tuple[list[float], list[float], list[float]]:
+    def _reference(self, io: TickIO) -> tuple[list[float], list[float], list[float]]:
         s = self.s
         st = s.state
         zero = [0.0, 0.0, 0.0]
         if s.traj_phase == JOG_PHASE and st in _MOTION:
             return self._jog_reference(st)
-        traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
-        if st in (State.MOVING, State.PAUSED, State.STOPPING) and traj is not None:
-            target = 1.0 if st == State.MOVING else 0.0
+        traj: RefTable | None = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
+        if st in _MOTION and traj is not None:
+            target = 1.0 if st == _MOVING else 0.0
             step = s.rate_slope * self.Ts
             r_old = s.traj_rate
             r = min(target, r_old + step) if target > r_old else max(target, r_old - step)
@@ -977,9 +1044,10 @@ class Tick:
             s.traj_rate = r
             s.traj_t = min(s.traj_t + r * self.Ts, traj.duration)
             X, Xd, Xdd = traj.sample(s.traj_t)
-            ref_x = [float(v) for v in X]
-            ref_xd = [r * float(v) for v in Xd]
-            ref_xdd = [r * r * float(Xdd[j]) + rdot * float(Xd[j]) for j in range(3)]
+            ref_x = X      # a new list of floats (RefTable.sample)
+            ref_xd = [r * Xd[0], r * Xd[1], r * Xd[2]]
+            ref_xdd = [r * r * Xdd[0] + rdot * Xd[0], r * r * Xdd[1] + rdot * Xd[1],
+                       r * r * Xdd[2] + rdot * Xd[2]]
             if s.traj_t >= traj.duration:
                 if s.traj_phase == 1:
                     s.traj_phase = 2
@@ -989,14 +1057,14 @@ class Tick:
                     self._event(Level.INFO, EventCode.TRAJECTORY_STARTED, 0, 2)
                 else:
                     self._finish_motion(ref_x, done=True)
-            elif st == State.STOPPING and r == 0.0:
+            elif st == _STOPPING and r == 0.0:
                 self._finish_motion(ref_x, done=False)
-            elif st == State.PAUSED and r == 0.0:
+            elif st == _PAUSED and r == 0.0:
                 ref_xd, ref_xdd = list(zero), list(zero)
             return ref_x, ref_xd, ref_xdd
-        if st == State.STOPPING:  # nothing to brake along: hold where we are
+        if st == _STOPPING:  # nothing to brake along: hold where we are
             self._finish_motion(list(s.x_hold) if self._hold_valid() else list(s.x), done=False)
-        if st == State.ENABLING:
+        if st == _ENABLING:
             s.x_hold = list(s.x)
             if all(d == DriveState.OPERATION_ENABLED for d in io.drive_state):
                 self._enter(State.HOLDING)
@@ -1009,8 +1077,8 @@ class Tick:
 
     def _jog_reference(self, st: State) -> tuple[list[float], list[float], list[float]]:
         """The jog's reference; at rest with its request lapsed (or stopped) it ends, holding."""
-        ref = self.jog.step(self.s, stopping=st != State.MOVING)
-        if st != State.PAUSED and core_jog.at_rest(self.s):
+        ref = self.jog.step(self.s, stopping=st != _MOVING)
+        if st != _PAUSED and core_jog.at_rest(self.s):
             self.jog.done()
             self._finish_motion(ref[0], done=False)
         return ref
@@ -1027,14 +1095,14 @@ class Tick:
         s.move = None
         if done:
             self._event(Level.INFO, EventCode.TRAJECTORY_DONE)
-        if s.state == State.STOPPING and s.reason != Reason.NONE:
+        if s.state == _STOPPING and s.reason != _R_NONE:
             self._enter(State.DISABLING)
         else:
             self._enter(State.HOLDING)
 
-    def _progress_disable(self, io: Any) -> None:
+    def _progress_disable(self, io: TickIO) -> None:
         s = self.s
-        if s.state != State.DISABLING:
+        if s.state != _DISABLING:
             return
         quick = s.quick
         if not quick and s.state_cycles < self._hold_cycles():
@@ -1043,7 +1111,7 @@ class Tick:
                   for d in io.drive_state)
         timeout = s.state_cycles * self.Ts > DISABLE_TIMEOUT_S + self.cfg.safety.hold_before_disable_s
         if (off and s.state_cycles > 0) or timeout:
-            if s.reason == Reason.NONE:
+            if s.reason == _R_NONE:
                 self._enter(State.IDLE)
                 self._event(Level.INFO, EventCode.DISABLED)
             else:
@@ -1071,16 +1139,33 @@ class Tick:
             tick.s.loaded = traj
         return tick
 
+    def rerun_at(self, buf: Any, off: int) -> None:
+        """`rerun_step` in place for the record at byte `off` of `buf` (RECORD_DTYPE records, the
+        logged ones): its inputs go into the tick, the outputs the tick computes overwrite the
+        logged ones there (the other fields stay as logged). One TickIO serves every cycle: the
+        tick reads only inputs and writes every output, as in the live loop."""
+        io = self._rerun_io
+        if io is None:
+            io = self._rerun_io = TickIO()
+        unpack_inputs(buf, off, io)
+        self._rerun_payload(io)
+        self.step(io)
+        pack_outputs(buf, off, io)
+
+    def _rerun_payload(self, io: TickIO) -> None:
+        s = self.s
+        io.payload = None
+        if io.command == Command.LOAD:
+            io.payload = self.rerun_trajectory
+        elif io.command == Command.START and s.loaded is not None and s.state == _HOLDING:
+            # the move to the start is planned from the held pose, as the live system did
+            io.payload = self.plan_move(s.x_hold, s.loaded.start)
+
     def rerun_step(self, rec_in: Any, rec_out: Any | None = None) -> Any:
         """Feed a logged record's inputs through the tick; returns a TickIO with the outputs."""
         from rtcontrol.runtime.record import TickIO, record_to_io  # noqa: PLC0415
 
-        s = self.s
         io = record_to_io(rec_in, TickIO())
-        if io.command == Command.LOAD:
-            io.payload = self.rerun_trajectory
-        elif io.command == Command.START and s.loaded is not None and s.state == State.HOLDING:
-            # the move to the start is planned from the held pose, as the live system did
-            io.payload = self.plan_move(s.x_hold, s.loaded.start)
+        self._rerun_payload(io)
         self.step(io)
         return io

@@ -267,6 +267,61 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.jog_request[:] = v[135:138]
 
 
+INPUT_STRUCT = struct.Struct(
+    '<Qq8xq28xB4d4d4B4BH4i4H622x3d'
+)
+OUTPUT_STRUCT_0 = struct.Struct(
+    '<BHBH4d4d3d3d4ddhdd3d3d3d3d3ddBd'
+)
+OUTPUT_STRUCT_1 = struct.Struct(
+    '<dB3dIIH4dBHhBB4QH3d3d3d3d3d3dIB'
+)
+
+
+def unpack_inputs(buf: Any, off: int, o: TickIO) -> None:
+    """Unpack the tick's inputs (record.INPUT_FIELDS) from buf at off into o; the other
+    fields of o keep what they hold (the re-run: the tick writes every output)."""
+    v = INPUT_STRUCT.unpack_from(buf, off)
+    o.cycle = v[0]
+    o.t_ns = v[1]
+    o.lateness_ns = v[2]
+    o.command = v[3]
+    o.q1M[:] = v[4:8]
+    o.tau_actual[:] = v[8:12]
+    o.fresh[:] = v[12:16]
+    o.drive_state[:] = v[16:20]
+    o.fault_flags = v[20]
+    o.counts[:] = v[21:25]
+    o.statusword[:] = v[25:29]
+    o.jog_request[:] = v[29:32]
+
+
+def pack_outputs(buf: Any, off: int, o: TickIO) -> None:
+    """Pack the fields the tick computes (record.OUTPUT_FIELDS) into the record at off of
+    buf; its other bytes are left as they are (the re-run: the logged inputs)."""
+    OUTPUT_STRUCT_0.pack_into(
+        buf, off + 175,
+        o.state, o.reason, o.request, o.missed, o.q1M_dot[0], o.q1M_dot[1],
+        o.q1M_dot[2], o.q1M_dot[3], o.tau_cmd[0], o.tau_cmd[1], o.tau_cmd[2], o.tau_cmd[3],
+        o.x_est[0], o.x_est[1], o.x_est[2], o.xd_est[0], o.xd_est[1], o.xd_est[2],
+        o.residual[0], o.residual[1], o.residual[2], o.residual[3], o.residual_n, o.dk_iterations,
+        o.dk_error, o.traj_t, o.x_ref[0], o.x_ref[1], o.x_ref[2], o.xd_ref[0],
+        o.xd_ref[1], o.xd_ref[2], o.xdd_ref[0], o.xdd_ref[1], o.xdd_ref[2], o.err[0],
+        o.err[1], o.err[2], o.wrench[0], o.wrench[1], o.wrench[2], o.preload,
+        o.saturated, o.scale,
+    )
+    OUTPUT_STRUCT_1.pack_into(
+        buf, off + 516,
+        o.traj_rate, o.traj_phase, o.x_hold[0], o.x_hold[1], o.x_hold[2], o.state_cycles,
+        o.sat_cycles, o.missed_on_time, o.q_used[0], o.q_used[1], o.q_used[2], o.q_used[3],
+        o.initialised, o.resetting, o.startup_retry, o.quick, o.shutdown, o.miss_window[0],
+        o.miss_window[1], o.miss_window[2], o.miss_window[3], o.verdict, o.x_obs[0], o.x_obs[1],
+        o.x_obs[2], o.wrench_prev[0], o.wrench_prev[1], o.wrench_prev[2], o.d_obs[0], o.d_obs[1],
+        o.d_obs[2], o.jog_x[0], o.jog_x[1], o.jog_x[2], o.jog_v[0], o.jog_v[1],
+        o.jog_v[2], o.jog_target[0], o.jog_target[1], o.jog_target[2], o.jog_left, o.jog_limited,
+    )
+
+
 class TickState:
     """The tick's state carried from one cycle to the next (runtime.record.CARRIED)."""
 

@@ -5,7 +5,10 @@
 
 The generated module is plain typed Python, so mypy checks it and mypyc compiles it to native
 classes with unboxed fields; a test keeps it in step with the record:
-- `TickIO`: one attribute per record field, with explicit pack and unpack (one struct call each);
+- `TickIO`: one attribute per record field, with explicit pack and unpack (one struct call each),
+  and the re-run's pair `unpack_inputs` (the tick's inputs only, one struct call that skips the
+  rest) and `pack_outputs` (the fields the tick computes, one struct call per contiguous run, the
+  bytes in between left as they are);
 - `TickState`: the tick's carried state, one attribute per CARRIED entry, with `reset()`,
   `load(io)` (restore from a logged cycle) and `store(io)` (write into this cycle's record).
 """
@@ -17,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtcontrol.runtime.record import CARRIED, RECORD_DTYPE, Carried
+from rtcontrol.runtime.record import CARRIED, INPUT_FIELDS, OUTPUT_FIELDS, RECORD_DTYPE, Carried
 
 TARGET = Path(__file__).with_name("tickio.py")
 _CODES = {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i", "u8": "Q", "i8": "q",
@@ -34,9 +37,73 @@ def _fields() -> list[tuple[str, str, int]]:
     return out
 
 
+def _fmt(code: str, n: int) -> str:
+    return (str(n) if n > 1 else "") + code
+
+
+def _runs(fields: list[tuple[str, str, int]], chosen: set[str]) -> list[tuple[int, list[tuple[str, str, int]]]]:
+    """(byte offset, fields) of each run of consecutive record fields in `chosen`."""
+    runs: list[tuple[int, list[tuple[str, str, int]]]] = []
+    prev = False
+    for f in fields:
+        if f[0] in chosen:
+            if not prev:
+                runs.append((int(RECORD_DTYPE.fields[f[0]][1]), []))  # type: ignore[index]
+            runs[-1][1].append(f)
+        prev = f[0] in chosen
+    return runs
+
+
+def _assign(name: str, n: int, pos: int) -> tuple[str, int]:
+    if n:
+        return f"    o.{name}[:] = v[{pos}:{pos + n}]", pos + n
+    return f"    o.{name} = v[{pos}]", pos + 1
+
+
+def _rerun_source(fields: list[tuple[str, str, int]]) -> list[str]:
+    """unpack_inputs (pad bytes skip the other fields) and pack_outputs (one call per run)."""
+    inputs = set(INPUT_FIELDS)
+    fmt_in, pad = "<", 0
+    for name, c, n in fields[:max(i for i, f in enumerate(fields) if f[0] in inputs) + 1]:
+        if name in inputs:
+            fmt_in += (f"{pad}x" if pad else "") + _fmt(c, n)
+            pad = 0
+        else:   # skipped: pad bytes
+            pad += RECORD_DTYPE.fields[name][0].itemsize  # type: ignore[index]
+    lines = ["", "", "INPUT_STRUCT = struct.Struct(",
+             *[f"    {fmt_in[i:i + 80]!r}" for i in range(0, len(fmt_in), 80)], ")"]
+    runs = _runs(fields, set(OUTPUT_FIELDS))
+    for k, (_off, run) in enumerate(runs):
+        fmt = "<" + "".join(_fmt(c, n) for _, c, n in run)
+        lines += [f"OUTPUT_STRUCT_{k} = struct.Struct(", *[f"    {fmt[i:i + 80]!r}" for i in range(0, len(fmt), 80)],
+                  ")"]
+    lines += ["", "", "def unpack_inputs(buf: Any, off: int, o: TickIO) -> None:",
+              '    """Unpack the tick\'s inputs (record.INPUT_FIELDS) from buf at off into o; the other',
+              '    fields of o keep what they hold (the re-run: the tick writes every output)."""',
+              "    v = INPUT_STRUCT.unpack_from(buf, off)"]
+    pos = 0
+    for name, _c, n in fields:
+        if name in inputs:
+            line, pos = _assign(name, n, pos)
+            lines.append(line)
+    lines += ["", "", "def pack_outputs(buf: Any, off: int, o: TickIO) -> None:",
+              '    """Pack the fields the tick computes (record.OUTPUT_FIELDS) into the record at off of',
+              '    buf; its other bytes are left as they are (the re-run: the logged inputs)."""']
+    for k, (roff, run) in enumerate(runs):
+        args: list[str] = []
+        for name, _, n in run:
+            args += [f"o.{name}[{i}]" for i in range(n)] if n else [f"o.{name}"]
+        lines.append(f"    OUTPUT_STRUCT_{k}.pack_into(")
+        lines.append(f"        buf, off + {roff},")
+        for i in range(0, len(args), 6):
+            lines.append("        " + ", ".join(args[i:i + 6]) + ",")
+        lines.append("    )")
+    return lines
+
+
 def source() -> str:
     fields = _fields()
-    fmt = "<" + "".join((str(n) if n > 1 else "") + c for _, c, n in fields)
+    fmt = "<" + "".join(_fmt(c, n) for _, c, n in fields)
     lines = [
         '"""One cycle\'s values (TickIO, field for field as runtime.record.RECORD_DTYPE) and the tick\'s',
         "carried state (TickState, one attribute per runtime.record.CARRIED entry).",
@@ -95,12 +162,9 @@ def source() -> str:
               "    v = RECORD_STRUCT.unpack_from(buf, off)"]
     pos = 0
     for name, _code, n in fields:
-        if n:
-            lines.append(f"    o.{name}[:] = v[{pos}:{pos + n}]")
-            pos += n
-        else:
-            lines.append(f"    o.{name} = v[{pos}]")
-            pos += 1
+        line, pos = _assign(name, n, pos)
+        lines.append(line)
+    lines += _rerun_source(fields)
     lines += _state_source()
     return "\n".join(lines) + "\n"
 

@@ -23,6 +23,10 @@ TICK_INPUTS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive_
 
 
 class RerunTick(Protocol):
+    """What the re-run needs of a tick. A tick may also have `rerun_at(buf, off)`: the step for
+    the record at byte `off` of `buf`, its outputs written over the logged ones in place (then
+    used instead of rerun_step: no record object per cycle)."""
+
     def restore(self, prev_rec: Any) -> None: ...
     def rerun_step(self, rec_in: Any, rec_out: Any) -> Any: ...
 
@@ -166,6 +170,7 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
         dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
         cycles = r["cycle"].tolist()
         t0 = time.perf_counter()
+        at = getattr(tick, "rerun_at", None)
         for i in range(m):
             c = cycles[i]
             if last_cycle is not None and c != last_cycle + 1:
@@ -179,6 +184,10 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
                 if before is not None:
                     tick.restore(before)
                 rebuilds.append(c)
+                at = getattr(tick, "rerun_at", None)
+            if at is not None:
+                at(dest, i * RECORD_SIZE)    # the inputs from out_all's copy, outputs over them
+                continue
             # 0-d views, not r[i] (a numpy.void): converting a void record back to an array, as
             # reading its fields does, costs more than the compiled tick's whole step
             out = out_all[i, ...]            # the output record in place: the inputs, as logged
