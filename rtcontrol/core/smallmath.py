@@ -104,6 +104,12 @@ def min_norm43(J: Mat43, F: Sequence[float]) -> list[float]:
     return j_v(J, mat3_v(inv3(jtj(J)), F))
 
 
+def _det3(a: Sequence[float], b: Sequence[float], c: Sequence[float]) -> float:
+    """det of the 3x3 matrix with rows a, b, c (module level: a closure is a Python call)."""
+    return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
+
+
 def null_jt(J: Mat43) -> list[float]:
     """Unit vector n with J^T n = 0 (the 1-D null space of J^T for a rank-3 4x3 J).
 
@@ -111,12 +117,7 @@ def null_jt(J: Mat43) -> list[float]:
     Sign fixed so that n[0] >= 0, which keeps it continuous along a path away from n[0] = 0.
     """
     r0, r1, r2, r3 = J[0], J[1], J[2], J[3]
-
-    def det3(a: Sequence[float], b: Sequence[float], c: Sequence[float]) -> float:
-        return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
-                + a[2] * (b[0] * c[1] - b[1] * c[0]))
-
-    n = [det3(r1, r2, r3), -det3(r0, r2, r3), det3(r0, r1, r3), -det3(r0, r1, r2)]
+    n = [_det3(r1, r2, r3), -_det3(r0, r2, r3), _det3(r0, r1, r3), -_det3(r0, r1, r2)]
     norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
     if norm == 0.0:
         raise ZeroDivisionError("J1 has rank < 3: no unique null direction")

@@ -41,9 +41,12 @@ def _fmt(code: str, n: int) -> str:
     return (str(n) if n > 1 else "") + code
 
 
-def _runs(fields: list[tuple[str, str, int]], chosen: set[str]) -> list[tuple[int, list[tuple[str, str, int]]]]:
+Field = tuple[str, str, int]
+
+
+def _runs(fields: list[Field], chosen: set[str]) -> list[tuple[int, list[Field]]]:
     """(byte offset, fields) of each run of consecutive record fields in `chosen`."""
-    runs: list[tuple[int, list[tuple[str, str, int]]]] = []
+    runs: list[tuple[int, list[Field]]] = []
     prev = False
     for f in fields:
         if f[0] in chosen:
@@ -60,7 +63,7 @@ def _assign(name: str, n: int, pos: int) -> tuple[str, int]:
     return f"    o.{name} = v[{pos}]", pos + 1
 
 
-def _rerun_source(fields: list[tuple[str, str, int]]) -> list[str]:
+def _rerun_source(fields: list[Field]) -> list[str]:
     """unpack_inputs (pad bytes skip the other fields) and pack_outputs (one call per run)."""
     inputs = set(INPUT_FIELDS)
     fmt_in, pad = "<", 0
@@ -75,8 +78,8 @@ def _rerun_source(fields: list[tuple[str, str, int]]) -> list[str]:
     runs = _runs(fields, set(OUTPUT_FIELDS))
     for k, (_off, run) in enumerate(runs):
         fmt = "<" + "".join(_fmt(c, n) for _, c, n in run)
-        lines += [f"OUTPUT_STRUCT_{k} = struct.Struct(", *[f"    {fmt[i:i + 80]!r}" for i in range(0, len(fmt), 80)],
-                  ")"]
+        lines += [f"OUTPUT_STRUCT_{k} = struct.Struct(",
+                  *[f"    {fmt[i:i + 80]!r}" for i in range(0, len(fmt), 80)], ")"]
     lines += ["", "", "def unpack_inputs(buf: Any, off: int, o: TickIO) -> None:",
               '    """Unpack the tick\'s inputs (record.INPUT_FIELDS) from buf at off into o; the other',
               '    fields of o keep what they hold (the re-run: the tick writes every output)."""',

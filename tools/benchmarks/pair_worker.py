@@ -149,9 +149,9 @@ def rerun_and_summary(log_path: str, reps: int) -> tuple[float, float, float]:
 
 
 def _steady_rerun_s(log) -> float:  # type: ignore[no-untyped-def]
-    """The re-run's per-cycle work alone: every cycle's rerun_step (as rerun() calls it, on 0-d
-    record views) and the packing of its result, summed over the cycles that neither rebuild
-    the tick nor plan a move (LOAD, START)."""
+    """The re-run's per-cycle work alone: every cycle's step as rerun() makes it (rerun_at in
+    place, or rerun_step on 0-d record views and the packing of its result), summed over the
+    cycles that neither rebuild the tick nor plan a move (LOAD, START)."""
     from rtcontrol.runtime.record import RECORD_SIZE, pack_io
     from rtcontrol.runtime.tick import Command
 
@@ -163,8 +163,12 @@ def _steady_rerun_s(log) -> float:  # type: ignore[no-untyped-def]
     perf = PERF
     for i in range(len(r)):
         tick = next(ticks)
+        at = getattr(tick, "rerun_at", None)   # in place, as rerun() does where the tick has it
         t0 = perf()
-        pack_io(dest, i * RECORD_SIZE, tick.rerun_step(r[i, ...], outputs[i, ...]))
+        if at is not None:
+            at(dest, i * RECORD_SIZE)
+        else:
+            pack_io(dest, i * RECORD_SIZE, tick.rerun_step(r[i, ...], outputs[i, ...]))
         dt = perf() - t0
         if int(r["command"][i]) not in (Command.LOAD, Command.START):
             total += dt
