@@ -7,7 +7,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rtcontrol.runtime import tickio_gen
-from rtcontrol.runtime.record import INPUT_FIELDS, OUTPUT_FIELDS, RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io, unpack_io
+from rtcontrol.runtime.record import (
+    INPUT_FIELDS,
+    OUTPUT_FIELDS,
+    RECORD_DTYPE,
+    RECORD_SIZE,
+    TickIO,
+    pack_io,
+    unpack_io,
+)
 from rtcontrol.runtime.tickio import pack_outputs, unpack_inputs
 
 
