@@ -78,3 +78,48 @@ def test_rerun_of_a_log_of_the_earlier_observer_is_bit_identical():
     assert log.fields_missing == ["d_obs", "jog_x", "jog_v", "jog_target", "jog_left", "jog_limited",
                                   "jog_request"]
     assert "d_obs" not in {d.field for d in rep.fields}
+
+
+class _StepOnly:
+    """The same tick without rerun_at: the re-run then goes through rerun_step (a TickIO per
+    cycle from the whole record, packed whole)."""
+
+    def __init__(self, tick: Tick) -> None:
+        self.tick = tick
+
+    def restore(self, rec):
+        self.tick.restore(rec)
+
+    def rerun_step(self, rec_in, rec_out):
+        return self.tick.rerun_step(rec_in, rec_out)
+
+
+def test_rerun_in_place_equals_the_whole_record_path():
+    """rerun_at (inputs unpacked into one reused TickIO, outputs packed over the logged record)
+    gives the same records, byte for byte, as rerun_step on the whole record, and both re-run
+    the repository fixture identically."""
+    from rtcontrol.runtime.record import RECORD_SIZE, pack_io
+
+    log = replay.read_log(ROOT / "tests/data/rerun_fixture_short_line.mcap")
+    a = replay.rerun(log, Tick.from_metadata)
+    b = replay.rerun(log, lambda md: _StepOnly(Tick.from_metadata(md)))
+    assert a.identical and b.identical, replay.format_rerun(a) + replay.format_rerun(b)
+    # cycle by cycle, without the comparison: the two paths' whole records
+    r = log.records
+    fast, slow = r.copy(), r.copy()
+    metadata = {k: dict(v) for k, v in log.metadata.items()}
+    t_fast, t_slow = Tick.from_metadata(metadata), Tick.from_metadata(metadata)
+    texts = {int(t["cycle"]): t for t in log.texts}
+    buf = memoryview(fast.view(np.uint8).reshape(-1))
+    slow_buf = memoryview(slow.view(np.uint8).reshape(-1))
+    for i in range(len(r)):
+        t = texts.get(int(r["cycle"][i]))
+        if t is not None:   # the trajectory's text takes effect: both ticks rebuilt, as rerun() does
+            metadata[str(t["name"])] = {"text": str(t["text"])}
+            t_fast, t_slow = Tick.from_metadata(metadata), Tick.from_metadata(metadata)
+            t_fast.restore(r[i - 1])
+            t_slow.restore(r[i - 1])
+        t_fast.rerun_at(buf, i * RECORD_SIZE)
+        pack_io(slow_buf, i * RECORD_SIZE, t_slow.rerun_step(r[i, ...]))
+    assert fast.tobytes() == slow.tobytes()
+    assert (fast["state"] == 3).any()   # it moved: the trajectory was loaded and started
