@@ -99,11 +99,12 @@ def emulator_direct(quick: bool) -> list[int]:
     return _bench_module("bench_emulator").sync_direct(1000 if quick else 3000)
 
 
-def push_times(quick: bool) -> tuple[list[int], list[int]]:
-    """The loop's log push at 500 Hz, paced: record copy, and TickIO pack (bench_log)."""
+def push_times(quick: bool) -> tuple[list[int], list[int], list[int]]:
+    """The loop's log push at 500 Hz, paced: record copy, TickIO pack, and the floor: an empty
+    call timed the same way in the same paced cycles (bench_log)."""
     with tempfile.TemporaryDirectory() as d:
         r = _bench_module("bench_log").paced_run(Path(d), 4.0 if quick else 20.0)
-    return r["push"], r["push_io"]
+    return r["push"], r["push_io"], r["base"]
 
 
 def emulator_sync(quick: bool) -> list[int]:
@@ -190,9 +191,10 @@ def main() -> int:
     res["emulator period, direct (us)"] = _p(emulator_direct(a.quick))
     res["emulator SYNC, own thread (us)"] = _p(emulator_sync(a.quick))
     res["transport per cycle (us)"] = _p(transport(a.quick))
-    push, push_io = push_times(a.quick)
+    push, push_io, floor = push_times(a.quick)
     res["log push, record (us)"] = _p(push)
     res["log push_io, TickIO (us)"] = _p(push_io)
+    res["log push floor: empty call (us)"] = _p(floor)
     rr, sm, steady = rerun_and_summary(logs["p"], reps)
     res["re-run, x real time"] = [rr, rr]
     res["re-run w/o LOAD+START, x real time"] = [steady, steady]
