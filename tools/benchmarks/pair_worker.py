@@ -99,11 +99,12 @@ def emulator_direct(quick: bool) -> list[int]:
     return _bench_module("bench_emulator").sync_direct(1000 if quick else 3000)
 
 
-def push_times(quick: bool) -> tuple[list[int], list[int]]:
-    """The loop's log push at 500 Hz, paced: record copy, and TickIO pack (bench_log)."""
+def push_times(quick: bool) -> tuple[list[int], list[int], list[int]]:
+    """The loop's log push at 500 Hz, paced: record copy, TickIO pack, and the floor: an empty
+    call timed the same way in the same paced cycles (bench_log)."""
     with tempfile.TemporaryDirectory() as d:
         r = _bench_module("bench_log").paced_run(Path(d), 4.0 if quick else 20.0)
-    return r["push"], r["push_io"]
+    return r["push"], r["push_io"], r["base"]
 
 
 def emulator_sync(quick: bool) -> list[int]:
@@ -149,9 +150,9 @@ def rerun_and_summary(log_path: str, reps: int) -> tuple[float, float, float]:
 
 
 def _steady_rerun_s(log) -> float:  # type: ignore[no-untyped-def]
-    """The re-run's per-cycle work alone: every cycle's rerun_step (as rerun() calls it, on 0-d
-    record views) and the packing of its result, summed over the cycles that neither rebuild
-    the tick nor plan a move (LOAD, START)."""
+    """The re-run's per-cycle work alone: every cycle's step as rerun() makes it (rerun_at in
+    place, or rerun_step on 0-d record views and the packing of its result), summed over the
+    cycles that neither rebuild the tick nor plan a move (LOAD, START)."""
     from rtcontrol.runtime.record import RECORD_SIZE, pack_io
     from rtcontrol.runtime.tick import Command
 
@@ -163,8 +164,12 @@ def _steady_rerun_s(log) -> float:  # type: ignore[no-untyped-def]
     perf = PERF
     for i in range(len(r)):
         tick = next(ticks)
+        at = getattr(tick, "rerun_at", None)   # in place, as rerun() does where the tick has it
         t0 = perf()
-        pack_io(dest, i * RECORD_SIZE, tick.rerun_step(r[i, ...], outputs[i, ...]))
+        if at is not None:
+            at(dest, i * RECORD_SIZE)
+        else:
+            pack_io(dest, i * RECORD_SIZE, tick.rerun_step(r[i, ...], outputs[i, ...]))
         dt = perf() - t0
         if int(r["command"][i]) not in (Command.LOAD, Command.START):
             total += dt
@@ -186,9 +191,10 @@ def main() -> int:
     res["emulator period, direct (us)"] = _p(emulator_direct(a.quick))
     res["emulator SYNC, own thread (us)"] = _p(emulator_sync(a.quick))
     res["transport per cycle (us)"] = _p(transport(a.quick))
-    push, push_io = push_times(a.quick)
+    push, push_io, floor = push_times(a.quick)
     res["log push, record (us)"] = _p(push)
     res["log push_io, TickIO (us)"] = _p(push_io)
+    res["log push floor: empty call (us)"] = _p(floor)
     rr, sm, steady = rerun_and_summary(logs["p"], reps)
     res["re-run, x real time"] = [rr, rr]
     res["re-run w/o LOAD+START, x real time"] = [steady, steady]
