@@ -118,3 +118,26 @@ def test_console_entry_point(cfgdir):
                            "--no-trajectories"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "configuration valid" in proc.stdout
+
+
+def test_jog_caps_shown_and_capped_by_the_platform_limits(capsys, cfgdir):
+    """A [jog] speed above robot.toml's max_platform_speed is named as capped; the jog in force is
+    the smaller of the two (what runtime.jog.jog_limits gives the tick)."""
+    robot = tomllib.loads((cfgdir / "robot.toml").read_text())
+    platform_speed = robot["limits"]["max_platform_speed"]
+    edit(cfgdir / "controller.toml", "speed = 0.02 ", f"speed = {platform_speed * 3:g} ")
+    code, out, err = check(capsys, cfgdir, "--no-trajectories")
+    assert code == 0, err
+    line = next(line for line in out.splitlines() if line.strip().startswith("jog:"))
+    assert f"up to {platform_speed:g} m/s" in line
+    assert f"speed {platform_speed * 3:g} capped by robot.toml max_platform_speed" in line
+    assert "rate" not in line.split("(", 1)[1]
+
+
+def test_jog_line_without_caps(capsys, cfgdir):
+    jog = tomllib.loads((cfgdir / "controller.toml").read_text())["jog"]
+    code, out, _ = check(capsys, cfgdir, "--no-trajectories")
+    assert code == 0
+    line = next(line for line in out.splitlines() if line.strip().startswith("jog:"))
+    assert line.strip() == (f"jog: up to {jog['speed']:g} m/s, {jog['rate']:g} rad/s, deadman "
+                            f"{jog['deadman_s'] * 1e3:g} ms")

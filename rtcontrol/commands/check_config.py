@@ -67,6 +67,7 @@ def describe(cfg: Any) -> list[str]:
         f"controller {c.controller}, preload {c.preload:g} N m",
         f"  safety: max missed feedback {c.safety.max_missed_feedback}, max stall "
         f"{c.safety.max_stall_s * 1e3:g} ms, following error {c.safety.max_following_error * 1e3:g} mm",
+        _jog_line(c, lim),
         "bus:",
         f"  {b.interface} channel {b.channel!r} at {b.bitrate // 1000} kbit/s, nodes {list(b.node_ids)}, "
         f"controller heartbeat id 0x{b.controller_id:02X}",
@@ -85,6 +86,18 @@ def describe(cfg: Any) -> list[str]:
     ]
     out.append(describe_emulator(cfg))
     return out
+
+
+def _jog_line(c: Any, lim: Any) -> str:
+    """The jog caps in force: [jog] speed/rate, each capped by robot.toml's platform limits."""
+    j = c.jog
+    speed, rate = min(j.speed, lim.max_platform_speed), min(j.rate, lim.max_platform_rate)
+    capped = [f"{name} {asked:g} capped by robot.toml {limit_name} {limit:g}"
+              for name, asked, limit_name, limit in (
+                  ("speed", j.speed, "max_platform_speed", lim.max_platform_speed),
+                  ("rate", j.rate, "max_platform_rate", lim.max_platform_rate)) if asked > limit]
+    return (f"  jog: up to {speed:g} m/s, {rate:g} rad/s, deadman {j.deadman_s * 1e3:g} ms"
+            + (f" ([jog] {'; '.join(capped)})" if capped else ""))
 
 
 def describe_emulator(cfg: Any) -> str:
