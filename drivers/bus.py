@@ -20,6 +20,7 @@ import can
 from rtcontrol.drivers.cia402 import COB_EMCY, COB_HEARTBEAT, COB_SDO_TX, COB_TPDO1, COB_TPDO2
 from rtcontrol.drivers.config import BusConfig
 from rtcontrol.drivers.netlink import LinkError, LinkInfo, query_link
+from rtcontrol.drivers.socketcan_fast import FastSocketcanBus
 
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 
@@ -76,9 +77,15 @@ def open_bus(cfg: BusConfig, **extra: object) -> tuple[can.BusABC, BusInfo]:
             warnings.append(f"{cfg.channel}: link state not checked ({exc.strerror or exc})")
     where = f"interface={cfg.interface!r} channel={cfg.channel!r}"
     notes = _CanLogNotes()
+    bus: can.BusABC
     try:
         with notes:
-            bus = can.Bus(**kwargs)  # type: ignore[arg-type]
+            if cfg.interface == "socketcan":
+                # python-can's SocketCAN bus with a cheaper per-frame send/recv (socketcan_fast.py)
+                extra_kwargs = {k: v for k, v in kwargs.items() if k not in ("interface", "channel")}
+                bus = FastSocketcanBus(channel=cfg.channel, **extra_kwargs)
+            else:
+                bus = can.Bus(**kwargs)  # type: ignore[arg-type]
     except Exception as exc:  # noqa: BLE001 - a missing vendor library fails in any way (NameError)
         raise BusError(f"cannot open CAN bus {where}: {_why(exc)}{notes.text()}") from None
     try:

@@ -12,7 +12,9 @@
    bus in Python, SocketCAN in the kernel) and without. python-can's virtual bus deep-copies every
    frame it sends, which is most of `send`; SocketCAN packs the frame instead.
 3. with --socketcan=IF: the same on SocketCAN interface IF (vcan0 on the controller PC; the
-   responder is a second socket on it, the kernel filters installed).
+   responder is a second socket on it, the kernel filters installed), with python-can's
+   SocketcanBus and with the loop's `FastSocketcanBus` (drivers/socketcan_fast.py), alternating
+   in rounds so both see the same machine.
 Measures only; never passes or fails on a timing.
 """
 
@@ -33,6 +35,7 @@ import can  # noqa: E402
 
 from rtcontrol.drivers import cia402 as c  # noqa: E402
 from rtcontrol.drivers.config import BusConfig  # noqa: E402
+from rtcontrol.drivers.socketcan_fast import FastSocketcanBus  # noqa: E402
 from rtcontrol.drivers.transport import CanTransport, NodeSetup  # noqa: E402
 from rtcontrol.runtime.io import DriveRequest, Feedback  # noqa: E402
 
@@ -99,7 +102,8 @@ class _Responder:
         self.spent = time.perf_counter_ns() - t0
 
 
-def bench_transport(cycles: int, filters: bool, socketcan: str | None = None) -> dict[str, list[int]]:
+def bench_transport(cycles: int, filters: bool, socketcan: str | None = None,
+                    fast: bool = False) -> dict[str, list[int]]:
     with open(ROOT / "configs" / "bus.toml", "rb") as f:
         d = tomllib.load(f)
     d["bus"]["interface"] = "socketcan" if socketcan else "virtual"
@@ -107,7 +111,8 @@ def bench_transport(cycles: int, filters: bool, socketcan: str | None = None) ->
     d["bus"]["hardware_filters"] = filters
     cfg = BusConfig.from_dict(d)
     responder = _Responder(cfg.channel, cfg.interface)
-    bus = can.Bus(interface=cfg.interface, channel=cfg.channel)
+    bus = FastSocketcanBus(channel=cfg.channel) if fast else can.Bus(interface=cfg.interface,
+                                                                      channel=cfg.channel)
     scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
     tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=responder.barrier)
     fb = Feedback()
@@ -154,9 +159,17 @@ def main(argv: list[str]) -> int:
             print(_row(f"virtual bus, {label}: {name}", res[name]))
     iface = next((a.split("=", 1)[1] for a in argv if a.startswith("--socketcan=")), None)
     if iface:
-        res = bench_transport(cycles, True, socketcan=iface)
-        for name in ("start_cycle", "collect", "send", "total"):
-            print(_row(f"SocketCAN {iface}: {name}", res[name]))
+        both: dict[bool, dict[str, list[int]]] = {False: {}, True: {}}
+        rounds = 4
+        for _ in range(rounds):
+            for fast in (False, True):
+                part = bench_transport(cycles // rounds, True, socketcan=iface, fast=fast)
+                for name, values in part.items():
+                    both[fast].setdefault(name, []).extend(values)
+        for fast in (False, True):
+            label = "FastSocketcanBus" if fast else "python-can SocketcanBus"
+            for name in ("start_cycle", "collect", "send", "total"):
+                print(_row(f"{iface} {label}: {name}", both[fast][name]))
     else:
         print("\n(SocketCAN: --socketcan=vcan0 with an interface that is up)")
     return 0
