@@ -61,11 +61,12 @@ def unpack_frame(buf: bytes | bytearray | memoryview, stamp: float, is_rx: bool)
     m.timestamp = stamp
     m.arbitration_id = can_id & (0x1FFFFFFF if extended else 0x7FF)
     m.is_extended_id = extended
-    m.is_remote_frame = bool(can_id & k.CAN_RTR_FLAG)
+    remote = bool(can_id & k.CAN_RTR_FLAG)
+    m.is_remote_frame = remote
     m.is_error_frame = bool(can_id & k.CAN_ERR_FLAG)
     m.channel = None
     m.dlc = dlc
-    m.data = bytearray(buf[8:8 + n])
+    m.data = bytearray() if remote else bytearray(buf[8:8 + n])   # a remote frame carries no data
     m.is_fd = False
     m.is_rx = is_rx
     m.bitrate_switch = False

@@ -8,7 +8,7 @@ import struct
 import can
 from can.interfaces.socketcan import constants as k
 from can.interfaces.socketcan import socketcan as pc
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from rtcontrol.drivers.socketcan_fast import pack_frame, unpack_frame
@@ -53,6 +53,9 @@ def _python_can_parse(frame: bytes, stamp: float, is_rx: bool) -> can.Message:
 @given(can_id=st.integers(0, 2**32 - 1), length=st.integers(0, 8), len8=st.integers(0, 15),
        pad=st.integers(0, 255), data=st.binary(min_size=8, max_size=8), is_rx=st.booleans(),
        stamp=st.floats(0, 2e9, allow_nan=False))
+@example(can_id=k.CAN_RTR_FLAG | 0x201, length=4, len8=4, pad=0, data=b"\x01" * 8, is_rx=True, stamp=1.0)
+@example(can_id=k.CAN_EFF_FLAG | k.CAN_ERR_FLAG | 0x1FFFFFFF, length=8, len8=12, pad=7, data=bytes(8),
+         is_rx=False, stamp=0.0)
 def test_unpack_equals_python_cans_parse(can_id, length, len8, pad, data, is_rx, stamp):
     """Any 16 bytes the kernel may hand over (any flags, len8_dlc values, padding) give the
     message python-can would build."""
