@@ -101,25 +101,31 @@ class FastSocketcanBus(pc.SocketcanBus):  # type: ignore[misc]
         raise can.CanOperationError("Failed to transmit: short write")
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            msg = self._read()
-            if msg is None:
-                left = None
-                if deadline is not None:
-                    left = deadline - time.monotonic()
-                    if left <= 0.0:
-                        return None
-                try:
-                    # select: microsecond timeouts (poll and epoll round up to whole ms)
-                    select.select(self._rlist, (), (), left)
-                except OSError as error:
-                    raise _error("Failed to receive", error) from error
-                continue
+        read = self._read
+        msg = read()
+        while msg is not None:             # the common case: a frame is waiting, no clock read
             if self._is_filtered or self._matches_filters(msg):
                 return msg
-            if deadline is not None and time.monotonic() >= deadline:
-                return None
+            msg = read()
+        if timeout is not None and timeout <= 0.0:
+            return None
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None
+            if deadline is not None:
+                left = deadline - time.monotonic()
+                if left <= 0.0:
+                    return None
+            try:
+                # select: microsecond timeouts (poll and epoll round up to whole ms)
+                select.select(self._rlist, (), (), left)
+            except OSError as error:
+                raise _error("Failed to receive", error) from error
+            msg = read()
+            while msg is not None:
+                if self._is_filtered or self._matches_filters(msg):
+                    return msg
+                msg = read()
 
     def _read(self) -> can.Message | None:
         try:

@@ -15,6 +15,10 @@
    responder is a second socket on it, the kernel filters installed), with python-can's
    SocketcanBus and with the loop's `FastSocketcanBus` (drivers/socketcan_fast.py), alternating
    in rounds so both see the same machine.
+4. always: the bus objects' own cost per frame, python-can's SocketcanBus vs FastSocketcanBus,
+   on an AF_UNIX datagram socket pair standing in for a CAN socket (same system calls: send,
+   select / recvmsg with SO_TIMESTAMPNS; kernels without AF_CAN can run it; the buses are built
+   around the pair without their socket set-up).
 Measures only; never passes or fails on a timing.
 """
 
@@ -146,6 +150,50 @@ def bench_transport(cycles: int, filters: bool, socketcan: str | None = None,
     return res
 
 
+def bench_bus_standin(frames: int) -> list[tuple[str, list[int]]]:
+    import socket
+
+    from can.interfaces.socketcan import constants as k
+    from can.interfaces.socketcan import socketcan as pc
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    for s in (a, b):
+        s.setsockopt(socket.SOL_SOCKET, k.SO_TIMESTAMPNS, 1)
+
+    def around(cls: type, sock: socket.socket) -> can.BusABC:
+        bus = object.__new__(cls)
+        bus.socket, bus.channel, bus._is_filtered, bus._filters = sock, "vcan0", True, None
+        if cls is FastSocketcanBus:
+            bus._rx = bytearray(k.CANFD_MTU)
+            bus._rx_view = memoryview(bus._rx)
+            bus._rlist = [sock]
+        return bus
+
+    msg = can.Message(arbitration_id=0x201, data=bytes(6), is_extended_id=False)
+    out: dict[str, list[int]] = {}
+    clock = time.perf_counter_ns
+    for _ in range(4):          # alternating rounds: both see the same machine
+        for cls in (pc.SocketcanBus, FastSocketcanBus):
+            tx, rx = around(cls, a), around(cls, b)
+            name = cls.__name__
+            send, recv, empty = (out.setdefault(f"{name}: {w}", []) for w in ("send", "recv", "empty recv"))
+            for _ in range(frames // 4):
+                t0 = clock()
+                tx.send(msg)
+                t1 = clock()
+                got = rx.recv(0.0)
+                t2 = clock()
+                none = rx.recv(0.0)
+                t3 = clock()
+                assert got is not None and none is None and got.arbitration_id == 0x201
+                send.append(t1 - t0)
+                recv.append(t2 - t1)
+                empty.append(t3 - t2)
+    a.close()
+    b.close()
+    return sorted(out.items())
+
+
 def main(argv: list[str]) -> int:
     cycles = 2000 if "--quick" in argv else 20000
     print(f"cycles: {cycles}, python {sys.version.split()[0]}, python-can {can.__version__}\n")
@@ -171,7 +219,12 @@ def main(argv: list[str]) -> int:
             for name in ("start_cycle", "collect", "send", "total"):
                 print(_row(f"{iface} {label}: {name}", both[fast][name]))
     else:
-        print("\n(SocketCAN: --socketcan=vcan0 with an interface that is up)")
+        print("(SocketCAN: --socketcan=vcan0 with an interface that is up)")
+    print("\nper frame (us), AF_UNIX datagram pair standing in for the CAN socket:")
+    print("| bus object: call                   |   median |      p99 |    p99.9 |      max |")
+    print("|------------------------------------|---------:|---------:|---------:|---------:|")
+    for name, values in bench_bus_standin(cycles * 2):
+        print(_row(name, values))
     return 0
 
 
