@@ -4,11 +4,12 @@ python-can opens and configures the socket (binding, loopback, error-frame mask,
 stamps, kernel filters, shutdown); only the two calls the loop makes every period are replaced.
 python-can's `send` logs twice, reads the clock, builds the frame through a chain of helpers and
 polls the socket with `select` before writing; its `recv` goes through `BusABC.recv`'s loop,
-`select`, `recvmsg` (a new buffer each time) and a checked `Message` construction. Here: one
-`struct.pack` and one non-blocking `send`; one non-blocking `recvmsg_into` into a preallocated
-buffer, `select` only when there is time to wait, and the message built without argument checks
-(`frames.data_frame`'s way). Same results as python-can's for every classic frame, including
-error, remote and extended frames; CAN FD frames (72-byte reads) go to python-can's own parser.
+`select`, `recvmsg` and a checked `Message` construction. Here: one `struct.pack` and one
+non-blocking `send`; one non-blocking `recvmsg`, `select` only when there is time to wait, and
+the message built without argument checks (`frames.data_frame`'s way). The emulator's process
+keeps python-can's own bus, so the two ends of the wire do not share this framing code. Same
+results as python-can's for every classic frame, including error, remote and extended frames;
+CAN FD frames (72-byte reads) go to python-can's own parser.
 """
 
 from __future__ import annotations
@@ -79,8 +80,6 @@ class FastSocketcanBus(pc.SocketcanBus):  # type: ignore[misc]
 
     def __init__(self, channel: str = "", **kwargs: Any) -> None:
         super().__init__(channel=channel, **kwargs)
-        self._rx = bytearray(k.CANFD_MTU)
-        self._rx_view = memoryview(self._rx)
         self._rlist = [self.socket]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -129,7 +128,9 @@ class FastSocketcanBus(pc.SocketcanBus):  # type: ignore[misc]
 
     def _read(self) -> can.Message | None:
         try:
-            n, anc, flags, _addr = self.socket.recvmsg_into([self._rx_view], _ANC, socket.MSG_DONTWAIT)
+            # a new buffer per frame (not a shared one): two threads may read (canopen's Notifier
+            # while it stops, the loop), and a frame must never be overwritten by the next
+            frame, anc, flags, _addr = self.socket.recvmsg(k.CANFD_MTU, _ANC, socket.MSG_DONTWAIT)
         except BlockingIOError:
             return None
         except OSError as error:
@@ -140,9 +141,9 @@ class FastSocketcanBus(pc.SocketcanBus):  # type: ignore[misc]
                 sec, nsec = _STAMP.unpack_from(data)
                 stamp = sec + nsec * 1e-9
         is_rx = not (flags & socket.MSG_DONTROUTE)
-        if n != CAN_MTU:
-            return _fd_message(bytes(self._rx[:n]), stamp, is_rx, self.channel)
-        msg = unpack_frame(self._rx_view, stamp, is_rx)
+        if len(frame) != CAN_MTU:
+            return _fd_message(frame, stamp, is_rx, self.channel)
+        msg = unpack_frame(frame, stamp, is_rx)
         msg.channel = self.channel or None
         return msg
 

@@ -163,10 +163,7 @@ def bench_bus_standin(frames: int) -> list[tuple[str, list[int]]]:
     def around(cls: type, sock: socket.socket) -> can.BusABC:
         bus = object.__new__(cls)
         bus.socket, bus.channel, bus._is_filtered, bus._filters = sock, "vcan0", True, None
-        if cls is FastSocketcanBus:
-            bus._rx = bytearray(k.CANFD_MTU)
-            bus._rx_view = memoryview(bus._rx)
-            bus._rlist = [sock]
+        bus._rlist = [sock]
         return bus
 
     msg = can.Message(arbitration_id=0x201, data=bytes(6), is_extended_id=False)
