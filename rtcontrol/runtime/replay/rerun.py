@@ -23,6 +23,10 @@ TICK_INPUTS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive_
 
 
 class RerunTick(Protocol):
+    """What the re-run needs of a tick. A tick may also have `rerun_at(buf, off)`: the step for
+    the record at byte `off` of `buf`, its outputs written over the logged ones in place (then
+    used instead of rerun_step: no record object per cycle)."""
+
     def restore(self, prev_rec: Any) -> None: ...
     def rerun_step(self, rec_in: Any, rec_out: Any) -> Any: ...
 
@@ -166,6 +170,7 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
         dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
         cycles = r["cycle"].tolist()
         t0 = time.perf_counter()
+        at = getattr(tick, "rerun_at", None)
         for i in range(m):
             c = cycles[i]
             if last_cycle is not None and c != last_cycle + 1:
@@ -179,6 +184,10 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
                 if before is not None:
                     tick.restore(before)
                 rebuilds.append(c)
+                at = getattr(tick, "rerun_at", None)
+            if at is not None:
+                at(dest, i * RECORD_SIZE)    # the inputs from out_all's copy, outputs over them
+                continue
             # 0-d views, not r[i] (a numpy.void): converting a void record back to an array, as
             # reading its fields does, costs more than the compiled tick's whole step
             out = out_all[i, ...]            # the output record in place: the inputs, as logged
@@ -197,6 +206,9 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
         notes.append(f"log lacks tick inputs {needed}; differences are expected")
     if gaps:
         notes.append(f"{gaps} gap(s) in the cycle sequence; the tick ran on without the missing cycles")
+    note = algorithm_note(metadata)
+    if note:
+        notes.append(note)
     # outputs added to the record after the log was written: nothing logged to compare with
     unlogged = [f for f in log.fields_missing if f in OUTPUT_FIELDS]
     if unlogged:
@@ -205,6 +217,21 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     log_s = ((last_t - first_t) / 1e9 + period.period(log.metadata)) if n and first_t is not None else 0.0
     return RerunReport(cycles=n, identical=first is None, fields=diffs, first_cycle=first,
                        seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes)
+
+
+def algorithm_note(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
+    """Why the torques of a predictive log cannot re-run bit-identical on this build: the log was
+    written by another version of the controller's computation (None if the same or not predictive)."""
+    rt = metadata.get("rtcontrol", {})
+    if rt.get("controller") != "predictive":
+        return None
+    from rtcontrol.core.predictive import ALGORITHM  # noqa: PLC0415
+
+    logged = rt.get("predictive_algorithm", "1")      # logs from before the key are version 1
+    if logged == str(ALGORITHM):
+        return None
+    return (f"log written by predictive controller algorithm {logged}, this build runs {ALGORITHM}: "
+            "the controller's outputs (and what follows from them) differ in the last bits")
 
 
 def format_rerun(rep: RerunReport) -> str:
