@@ -12,7 +12,9 @@ the controller unpickles with a handful of copies, never an object per sample.
 The worker runs at normal priority (SCHED_OTHER, nice 10) and dies with its parent (Linux
 PR_SET_PDEATHSIG), so a killed controller leaves nothing behind. A worker that dies is replaced
 by a new one (the request that was running gets one retry); only when no worker can be started at
-all does the work run on the calling thread (`fallback_reason` says why).
+all does the work run on the calling thread (`fallback_reason` says why). A plan that runs longer
+than `plan_timeout_s` (a valid but enormous trajectory: a 500 s line planned and checked at 2 ms
+takes minutes) is refused and its worker killed and replaced, so one load cannot hold up the next.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import signal
 import sys
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
@@ -32,6 +35,8 @@ from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.validate import ConfigError
 
 PR_SET_PDEATHSIG = 1   # include/uapi/linux/prctl.h
+PLAN_TIMEOUT_S = 20.0  # below the control plane's 30 s link timeout: the client gets the refusal
+WARM_UP_LIMIT_S = 60.0  # a worker's start-up (not counted in PLAN_TIMEOUT_S) is waited for this long
 
 
 def check(params: RobotParams, traj: Any) -> list[Any]:
@@ -166,9 +171,12 @@ class TrajectoryChecker:
     suffers).
     """
 
-    def __init__(self, params: RobotParams, in_process: bool = False) -> None:
+    def __init__(self, params: RobotParams, in_process: bool = False,
+                 plan_timeout_s: float = PLAN_TIMEOUT_S) -> None:
         self.params = params
         self.in_process = in_process
+        self.plan_timeout_s = plan_timeout_s
+        self.timeouts = 0
         self.fallback_reason = ""
         self.restarts = 0
         self._pool: ProcessPoolExecutor | None = None
@@ -216,24 +224,49 @@ class TrajectoryChecker:
         self.restarts += 1
         self.warm_up()
 
-    def _run(self, fn: Any, arg: Any) -> Any:
+    def _run(self, fn: Any, arg: Any, timeout: float | None = None) -> Any:
         """fn(params, arg) in the worker; a dead worker is replaced and the call tried once more.
-        Returns (True, result) or (False, why) when even the new worker failed."""
+        Returns (True, result), (False, why) when even the new worker failed, or (None, why)
+        when it ran longer than `timeout` (its worker is killed and replaced; no retry)."""
         why = ""
         for _attempt in range(2):
             pool = self._get_pool()
             if pool is None:      # no worker can be started: the calling thread (see fallback_reason)
                 return True, fn(self.params, arg)
+            warm = self._warm
+            if timeout is not None and warm is not None:
+                # the limit is the plan's own time, not the worker's start-up (spawn and imports)
+                try:
+                    warm.result(WARM_UP_LIMIT_S)
+                except Exception:  # noqa: BLE001, S110 - a broken worker shows in the submit below
+                    pass
             try:
-                return True, pool.submit(fn, self.params, arg).result()
+                return True, pool.submit(fn, self.params, arg).result(timeout)
+            except FutureTimeout:
+                self._kill_workers(pool)
+                self._restart()
+                self.timeouts += 1
+                return None, f"it took longer than {timeout:g} s"
             except _BROKEN as exc:
                 why = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
                 self._restart()
         return False, why
 
+    @staticmethod
+    def _kill_workers(pool: ProcessPoolExecutor) -> None:
+        # the executor has no way to stop a running call: end its worker process
+        for proc in list(getattr(pool, "_processes", {}).values()):
+            try:
+                proc.kill()
+            except (OSError, ValueError):
+                pass
+
     def plan(self, req: PlanRequest) -> Planned:
         """Plan, check and tabulate `req` off this process (see `plan`); never raises."""
-        ok, out = self._run(plan, req)
+        ok, out = self._run(plan, req, self.plan_timeout_s)
+        if ok is None:
+            return Planned(failure=f"planning stopped: {out}, the planner's limit (split the "
+                                   "trajectory into shorter ones, or raise its speeds)")
         if not ok:
             return Planned(failure=f"the planning process failed twice ({out})")
         return out

@@ -26,13 +26,19 @@ EXIT_REFUSED = ExitCode.REFUSED          # the daemon answered "error ..."
 EXIT_USAGE = ExitCode.USAGE
 EXIT_UNREACHABLE = ExitCode.UNREACHABLE  # no daemon on the socket, or no answer in time
 EXIT_BAD_FILE = ExitCode.CONFIG          # `load FILE`: unreadable, not a regular file, too big, not text
+DEFAULT_TIMEOUT_S = 10.0
+# 'load' and 'move' are planned and checked first (the planner's limit is 20 s, the control
+# link's 30 s): wait longer than both, so the reply is the daemon's verdict, not a guess
+PLANNING_TIMEOUT_S = 35.0
+MAY_STILL_APPLY = " (the daemon may still carry the command out: see 'rtcontrol ctl status')"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--socket", metavar="PATH",
                         help="control socket (default: $RTCONTROL_SOCKET or /run/rtcontrol/control.sock)")
-    parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
-                        help="seconds to wait for the reply (default 10)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help=f"seconds to wait for the reply (default {DEFAULT_TIMEOUT_S:g}; 'load' and "
+                             f"'move', which the daemon plans first: {PLANNING_TIMEOUT_S:g})")
     parser.add_argument("--json", action="store_true", help="print the status reply as JSON")
     parser.add_argument("command", choices=COMMANDS, help="what to ask the daemon")
     parser.add_argument("--for", dest="for_s", type=float, metavar="S",
@@ -72,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
     )
 
     line = args.command
+    if args.timeout is None:
+        args.timeout = PLANNING_TIMEOUT_S if args.command in ("load", "move") else DEFAULT_TIMEOUT_S
     if args.command == "load":
         if not args.file or args.more:
             report("ctl", "'load' needs a trajectory FILE")
@@ -109,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         report("ctl", f"load: {exc}")
         return EXIT_BAD_FILE
     except TimeoutError:
-        report("ctl", f"no reply from {path} within {args.timeout:g} s")
+        report("ctl", f"no reply from {path} within {args.timeout:g} s{MAY_STILL_APPLY}")
         return EXIT_UNREACHABLE
     except OSError as exc:
         report("ctl", f"cannot reach the daemon at {path}: {exc.strerror or exc}")
@@ -221,7 +229,7 @@ def _jog(path: str, line: str, moving: bool, args: argparse.Namespace) -> int:
             print("jog released: the deadman brakes it to rest", flush=True)
         return EXIT_OK
     except TimeoutError:
-        report("ctl", f"no reply from {path} within {args.timeout:g} s")
+        report("ctl", f"no reply from {path} within {args.timeout:g} s{MAY_STILL_APPLY}")
         return EXIT_UNREACHABLE
     except OSError as exc:
         report("ctl", f"cannot reach the daemon at {path}: {exc.strerror or exc}")
