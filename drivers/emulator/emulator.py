@@ -176,7 +176,12 @@ class Emulator:
         self._sync_rx = 0
         self._dead = False
         self.error: BaseException | None = None
-        self._pending: list[tuple[int, int, bytes]] = []
+        # delayed TPDOs: (due, COB-ID, data, last send time inside the sync window or 0)
+        self._pending: list[tuple[int, int, bytes, int]] = []
+        # SocketCAN in real time: frames carry the kernel's receive stamp and get it again when
+        # they leave, so a SYNC counts from its stamp and a late TPDO past its window is dropped
+        self._kernel_stamps = False
+        self.window_tx_drops = 0
         self._pending_lock = threading.Lock()   # serve_due runs in the caller's thread
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
         self._sync_cobs: frozenset[int] = frozenset(d.sync_cob for d in self.drives)
@@ -225,6 +230,7 @@ class Emulator:
         if self._truth_path is not None:
             self._truth = TruthWriter(self._truth_path)
         self._bus = self._bus_factory()
+        self._kernel_stamps = self._realtime and _kernel_stamped(self._bus)
         if self.tx_stamps != "bus" and hasattr(self._bus, "preserve_timestamps"):
             self._bus.preserve_timestamps = True   # python-can virtual bus: keep the drive's stamp
         self._wall_to_clock = self._now() - time.time_ns()
@@ -360,6 +366,11 @@ class Emulator:
             self.frames_rx += 1
             if self.rx_time == "timestamp":
                 t = int(round(msg.timestamp * 1e9))
+            elif self._kernel_stamps and msg.timestamp > 0.0:
+                # when the frame reached the bus, not when this (maybe starved) thread read it
+                ts = int(msg.timestamp * 1e9) + self._wall_to_clock
+                if 0 <= t - ts < 1_000_000_000:
+                    t = ts
             self._stamp_t = t
             k = self._sync_rx
             self._dispatch(msg, t)
@@ -453,17 +464,22 @@ class Emulator:
 
     def _poll(self, t: int) -> None:
         if self._pending:
-            self._send_due(t)
+            self._send_due(t, sending_now=True)
         self._stamp_t = t
         for d in self.drives:
             d.poll(t)
 
-    def _send_due(self, t: int) -> None:
+    def _send_due(self, t: int, sending_now: bool = False) -> None:
         with self._pending_lock:
             ready = [p for p in self._pending if p[0] <= t]
             if ready:
                 self._pending = [p for p in self._pending if p[0] > t]
-                for due, cob, data in sorted(ready, key=lambda p: p[0]):
+                for due, cob, data, last in sorted(ready, key=lambda p: p[0]):
+                    if sending_now and self._kernel_stamps and last and t > last:
+                        # this thread was held up past the SYNC's window: a drive does not send
+                        # a synchronous PDO after its window (the kernel would stamp it late)
+                        self.window_tx_drops += 1
+                        continue
                     self._send_at(cob, data, due)   # sent when the drive sends it, not when served
 
     def serve_due(self, t_ns: int) -> None:
@@ -587,15 +603,24 @@ class Emulator:
         else:
             q, qd = _floats(mech.q), _floats(mech.qd)
         send_at = self._send_at
+        kernel = self._kernel_stamps
+        now = self._now() if kernel else t
         for i, d in enumerate(drives):
             d.sample(q[i], qd[i])
             if accepted[i]:
+                w = d.window_us * 1000
+                # the last moment to hand a frame to the kernel inside the window (a margin for
+                # the system call, so its stamp is inside too)
+                last = t + w - w // 20 if w and kernel else 0
                 for due, out_cob, payload in d.sync_transmit(k, t):
                     if due <= t:
+                        if last and now > last:
+                            self.window_tx_drops += 1
+                            continue
                         send_at(out_cob, payload, t)
                     else:
                         with self._pending_lock:
-                            self._pending.append((due, out_cob, payload))
+                            self._pending.append((due, out_cob, payload, last))
         for i, d in enumerate(drives):
             if accepted[i]:
                 d.sync_latch()
@@ -626,3 +651,11 @@ def make_virtual_bus_factory(channel: str, **kwargs: Any) -> BusFactory:
     """A factory of python-can virtual buses on one channel (in-process tests and the demo)."""
     return lambda: can.Bus(interface="virtual", channel=channel, **kwargs)
 
+
+def _kernel_stamped(bus: Any) -> bool:
+    """A SocketCAN bus: the kernel stamps every frame when it is received and when it is sent."""
+    try:
+        from can.interfaces.socketcan import SocketcanBus  # noqa: PLC0415
+    except ImportError:
+        return False
+    return isinstance(bus, SocketcanBus)
