@@ -16,14 +16,14 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-# One BLAS thread: the controller's matrices are 24x24 at most, and on a small controller PC a
-# BLAS thread pool only competes with the loop for cores (it took ~5 % of the CPU beside the
-# tick). Set before numpy is imported; an operator's own setting wins.
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
-
 from rtcontrol import __version__
 from rtcontrol.exitcodes import CommandError, ExitCode, epilog, one_line, report
+
+# One BLAS thread: the controller's matrices are 24x24 at most, and on a small controller PC a
+# BLAS thread pool only competes with the loop for cores (it took ~5 % of the CPU beside the
+# tick). Set before numpy is imported (nothing above imports it); an operator's own setting wins.
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
 
 COMMANDS = (
     "demo", "run", "ctl", "emulate", "plan", "dk-sim", "replay",
