@@ -1,6 +1,7 @@
 """Over SocketCAN the emulator's process may be held up (a starved guest) past a SYNC's window
-before it sends a late answer; a drive never sends a synchronous PDO after its window, so the
-emulator drops it rather than put a frame on the bus that the kernel stamps past the window.
+before it sends a delayed answer (late_response); a drive never sends a synchronous PDO after
+its window, so the emulator drops it rather than put a frame on the bus that the kernel stamps
+past the window. (An answer due at once is sent however late the SYNC was read.)
 
 The kernel's stamps exist only on SocketCAN (tests/socketcan run the real thing); here the rule
 itself runs on python-can's virtual bus with the emulator told its bus stamps like the kernel

@@ -604,19 +604,17 @@ class Emulator:
             q, qd = _floats(mech.q), _floats(mech.qd)
         send_at = self._send_at
         kernel = self._kernel_stamps
-        now = self._now() if kernel else t
         for i, d in enumerate(drives):
             d.sample(q[i], qd[i])
             if accepted[i]:
                 w = d.window_us * 1000
-                # the last moment to hand a frame to the kernel inside the window (a margin for
-                # the system call, so its stamp is inside too)
+                # a delayed answer's last moment to reach the kernel inside the window (a margin
+                # for the system call, so its stamp is inside too). An answer due at once is sent
+                # however late this thread got the SYNC: at 1 ms in a software-emulated guest it
+                # is always late, and the controller's attribution judges it by its stamp.
                 last = t + w - w // 20 if w and kernel else 0
                 for due, out_cob, payload in d.sync_transmit(k, t):
                     if due <= t:
-                        if last and now > last:
-                            self.window_tx_drops += 1
-                            continue
                         send_at(out_cob, payload, t)
                     else:
                         with self._pending_lock:
