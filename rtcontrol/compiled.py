@@ -29,6 +29,7 @@ HOT_MODULES = (
     "rtcontrol.core.distribution",
     "rtcontrol.core.safety",
     "rtcontrol.core.dynamics",
+    "rtcontrol.core.spd_blocks",
     "rtcontrol.core.predictive",
     "rtcontrol.core.velocity_observer",
     "rtcontrol.runtime.tickio",

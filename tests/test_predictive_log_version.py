@@ -1,10 +1,11 @@
-"""The predictive controller's algorithm version in the log: a log written by version 1 (the
-numpy form, before the scalar loops) re-runs with differences in the last bits only, and the
-re-run says why; a log written now records the version and re-runs bit-identical.
+"""The predictive controller's algorithm version in the log: a log written by an older version
+(1: the numpy form, before the scalar loops; 2: numpy products and LAPACK's Cholesky) re-runs with
+differences in the last bits only, and the re-run says why; a log written now records the
+version and re-runs bit-identical.
 
-tests/data/rerun_fixture_predictive_v1.mcap: `python -m rtcontrol.scripted_run --controller
-predictive --trajectory tests/data/short_line.toml`, written by the pure-Python code of version 1
-(its metadata has no `predictive_algorithm`)."""
+tests/data/rerun_fixture_predictive_v1.mcap and _v2.mcap: `python -m rtcontrol.scripted_run
+--controller predictive --trajectory tests/data/short_line.toml`, written by the pure-Python code
+of version 1 (its metadata has no `predictive_algorithm`) and of version 2."""
 
 from __future__ import annotations
 
@@ -12,13 +13,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from rtcontrol.core.predictive import ALGORITHM
 from rtcontrol.runtime import replay
 from rtcontrol.runtime.replay.rerun import algorithm_note
 from rtcontrol.runtime.tick import Tick
 
 ROOT = Path(__file__).resolve().parents[1]
-V1 = ROOT / "tests/data/rerun_fixture_predictive_v1.mcap"
+OLD = {1: ROOT / "tests/data/rerun_fixture_predictive_v1.mcap",
+       2: ROOT / "tests/data/rerun_fixture_predictive_v2.mcap"}
 
 
 def test_note_only_for_predictive_logs_of_another_version():
@@ -29,12 +33,14 @@ def test_note_only_for_predictive_logs_of_another_version():
     assert note is not None and "algorithm 1" in note and f"runs {ALGORITHM}" in note
 
 
-def test_version_1_log_reruns_with_last_bit_differences_and_says_why():
-    log = replay.read_log(V1)
-    assert "predictive_algorithm" not in log.metadata["rtcontrol"]
+@pytest.mark.parametrize("version", sorted(OLD))
+def test_older_log_reruns_with_last_bit_differences_and_says_why(version):
+    assert version < ALGORITHM
+    log = replay.read_log(OLD[version])
+    assert log.metadata["rtcontrol"].get("predictive_algorithm", "1") == str(version)
     rep = replay.rerun(log, Tick.from_metadata)
-    assert any("algorithm 1" in n for n in rep.notes), replay.format_rerun(rep)
-    assert "algorithm 1" in replay.format_rerun(rep)
+    assert any(f"algorithm {version}" in n for n in rep.notes), replay.format_rerun(rep)
+    assert f"algorithm {version}" in replay.format_rerun(rep)
     # the same problem solved with other rounding: torques equal to ~1e-15 N m, never more
     assert not rep.identical
     tau = {d.field: d for d in rep.fields if d.field.startswith("tau_cmd")}

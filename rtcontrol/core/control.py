@@ -50,7 +50,7 @@ class Reference(Protocol):
         ...
 
     def window(self, n: int) -> tuple[Any, Any, Any]:
-        """(n, 3) arrays of x, xd, xdd at t + Ts, ..., t + n Ts."""
+        """x, xd, xdd at t + Ts, ..., t + n Ts: (n, 3) arrays, or flat lists of 3 n floats."""
         ...
 
 

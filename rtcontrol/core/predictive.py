@@ -84,6 +84,7 @@ from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import inv3, null_jt
+from rtcontrol.core.spd_blocks import Block4, block_cholesky_solve
 from rtcontrol.core.validate import ConfigError, Table
 
 __all__ = ["ALGORITHM", "PredictiveController", "PredictiveError", "default_blocks"]
@@ -93,9 +94,11 @@ CONFIG_KEY = "controller.predictive"
 # Version of the computation's floating-point operations, recorded in the log's metadata
 # (rtcontrol/predictive_algorithm): a log written by another version re-runs with differences in
 # the last bits of the torques, and the re-run says why. 1: per-sample numpy arrays (logs without
-# the key); 2: scalar loops along the horizon, tanh from exp (same problem, same solution to
-# ~1e-14 relative, see tests/test_predictive_qp.py).
-ALGORITHM = 2
+# the key); 2: scalar loops along the horizon, tanh from exp; 3: the gradient by sweeps along the
+# horizon (no Lam matrix products), the Hessian assembled and factorised in 4x4 blocks of native
+# floats (no numpy, no LAPACK on the usual path). The same problem, the same solution to ~1e-14
+# relative (tests/test_predictive_qp.py).
+ALGORITHM = 3
 
 
 class PredictiveError(ValueError):
@@ -254,6 +257,17 @@ class PredictiveController:
         self._Kpat = np.column_stack([self._A2.reshape(-1), self._A1.reshape(-1),
                                       np.diag(self._wl).reshape(-1)])
         # plain-float copies for the scalar loops
+        self._block_of: list[int] = [int(b) for b in block_of]
+        self._A1_l: list[float] = self._A1.reshape(-1).tolist()
+        self._A2_l: list[float] = self._A2.reshape(-1).tolist()
+        # the torque-change and torque terms: every 4x4 block of H_fixed is diagonal
+        hf = self._H_fixed.reshape(nb, 4, nb, 4).transpose(0, 2, 1, 3)
+        assert np.array_equal(hf, hf * np.eye(4)), "H_fixed blocks are diagonal by construction"
+        self._hf_l: list[float] = np.diagonal(hf, axis1=2, axis2=3).reshape(-1).tolist()
+        # scratch for the Hessian blocks (lower ones) and the three 4x4 matrices of a cycle: every
+        # entry is written before it is read in each cycle, nothing carries over
+        self._hblocks: list[Block4] = [Block4() for _ in range(nb * nb)]
+        self._Mp, self._Mv, self._Mn = Block4(), Block4(), Block4()
         self._Pc_l: list[list[float]] = self._Pc.tolist()
         self._qp_l: list[float] = self._qp.tolist()
         self._qv_l: list[float] = self._qv.tolist()
@@ -300,32 +314,42 @@ class PredictiveController:
         return pe
 
     # -- the model along the reference -------------------------------------------------------
-    def _node_rows(self, RX: list[list[float]], RV: list[list[float]]) -> list[list[float]]:
+    def _node_rows(self, RX: list[float], RV: list[float]) -> list[list[float]]:
         """The full model at the linearisation nodes: rows of
         [Mx^-1 (9), Mx^-1 J1^T (12), J1 (12), C Xd (3), n (4)] (40 floats each)."""
         dyn = self.dyn
         rows: list[list[float]] = []
         for j in self.nodes:
-            x = RX[j]
-            v = RV[j]
+            k = 3 * j
             try:
-                tm = dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False)
+                tm = dyn.evaluate(RX[k], RX[k + 1], RX[k + 2], RV[k], RV[k + 1], RV[k + 2], need_q=False)
                 Mi = inv3(tm.M)
                 n = null_jt(tm.J1)
             except Unreachable as exc:
-                raise PredictiveError(f"reference sample {j} ({x[0]:.5f}, {x[1]:.5f}, {x[2]:.5f}) "
+                raise PredictiveError(f"reference sample {j} ({RX[k]:.5f}, {RX[k + 1]:.5f}, {RX[k + 2]:.5f}) "
                                       f"is out of reach: {exc}") from None
             except ZeroDivisionError:
                 raise PredictiveError(f"reference sample {j} is at a singularity") from None
             J = tm.J1
-            G = [Mi[r][0] * J[i][0] + Mi[r][1] * J[i][1] + Mi[r][2] * J[i][2]
-                 for r in range(3) for i in range(4)]
-            rows.append(Mi[0] + Mi[1] + Mi[2] + G + J[0] + J[1] + J[2] + J[3] + tm.h + n)
+            m0, m1, m2 = Mi[0], Mi[1], Mi[2]
+            j0, j1, j2, j3 = J[0], J[1], J[2], J[3]
+            h = tm.h
+            row = [m0[0], m0[1], m0[2], m1[0], m1[1], m1[2], m2[0], m2[1], m2[2]]
+            for r in range(3):
+                mr = Mi[r]
+                a0, a1, a2 = mr[0], mr[1], mr[2]
+                row.append(a0 * j0[0] + a1 * j0[1] + a2 * j0[2])
+                row.append(a0 * j1[0] + a1 * j1[1] + a2 * j1[2])
+                row.append(a0 * j2[0] + a1 * j2[1] + a2 * j2[2])
+                row.append(a0 * j3[0] + a1 * j3[1] + a2 * j3[2])
+            row += [j0[0], j0[1], j0[2], j1[0], j1[1], j1[2], j2[0], j2[1], j2[2], j3[0], j3[1], j3[2],
+                    h[0], h[1], h[2], n[0], n[1], n[2], n[3]]
+            rows.append(row)
         return rows
 
     def _reference_model(self, RX: Any, RV: Any) -> np.ndarray:
         """The node rows interpolated to every sample (N, 40) (for inspection and tests)."""
-        rows = self._node_rows(np.asarray(RX, dtype=float).tolist(), np.asarray(RV, dtype=float).tolist())
+        rows = self._node_rows(_ref(RX, self.horizon, "ref_X"), _ref(RV, self.horizon, "ref_Xd"))
         out = []
         for j in range(self.horizon):
             r0 = rows[self._seg[j]]
@@ -335,7 +359,7 @@ class PredictiveController:
             out.append([c0 * r0[k] + c1 * r1[k] for k in range(40)])
         return np.array(out)
 
-    def _drift(self, rows: list[list[float]], RV: list[list[float]], RA: list[list[float]]) -> list[float]:
+    def _drift(self, rows: list[list[float]], RV: list[float], RA: list[float]) -> list[float]:
         """Drift plus reference acceleration w (3 per sample, flat (3 N)) along the horizon: the
         node rows interpolated linearly, friction (tanh) at every sample's reference joint speed."""
         N = self.horizon
@@ -354,11 +378,11 @@ class PredictiveController:
             F0 = c0 * r0[33] + c1 * r1[33]
             F1 = c0 * r0[34] + c1 * r1[34]
             F2 = c0 * r0[35] + c1 * r1[35]
+            j3 = 3 * j
             if fric:
-                v = RV[j]
-                vx = v[0]
-                vy = v[1]
-                vp = v[2]
+                vx = RV[j3]
+                vy = RV[j3 + 1]
+                vp = RV[j3 + 2]
                 for i in range(4):
                     k = 21 + 3 * i
                     ja = c0 * r0[k] + c1 * r1[k]
@@ -369,12 +393,47 @@ class PredictiveController:
                     F0 += ja * tf
                     F1 += jb * tf
                     F2 += jc * tf
-            a = RA[j]
             for r in range(3):
                 k = 3 * r
-                w[3 * j + r] = ((c0 * r0[k] + c1 * r1[k]) * F0 + (c0 * r0[k + 1] + c1 * r1[k + 1]) * F1
-                                + (c0 * r0[k + 2] + c1 * r1[k + 2]) * F2 + a[r])
+                w[j3 + r] = ((c0 * r0[k] + c1 * r1[k]) * F0 + (c0 * r0[k + 1] + c1 * r1[k + 1]) * F1
+                             + (c0 * r0[k + 2] + c1 * r1[k + 2]) * F2 + RA[j3 + r])
         return w
+
+    def _gradient_sweeps(self, ep: list[float], ev: list[float], w: list[float]) -> list[float]:
+        """y (3 per block, flat) = [Lam2^T Qp c_p + Lam1^T Qv c_v] for the free response c (no
+        decision torques): forward, the double integrator from (ep, ev) under -w (trapezoid per
+        interval); backward, the adjoint sums lambda_i = sum_{j>i} Ts^2 (j-i-1/2) Qp c_p(j) +
+        Ts Qv c_v(j), added per block. O(N), no (blocks x N) matrix product."""
+        Ts = self.Ts
+        h2 = 0.5 * Ts * Ts
+        nI = self.horizon - 1
+        qp = self._qp_l
+        qv = self._qv_l
+        bo = self._block_of
+        y = [0.0] * (3 * len(self.blocks))
+        c = [0.0] * (6 * nI)
+        for r in range(3):
+            p = ep[r]
+            v = ev[r]
+            for i in range(nI):
+                a = -0.5 * (w[3 * i + r] + w[3 * i + 3 + r])
+                p = p + Ts * v + h2 * a
+                v = v + Ts * a
+                c[6 * i + r] = p
+                c[6 * i + 3 + r] = v
+        Ts2 = Ts * Ts
+        for r in range(3):
+            sa = 0.0
+            sb = 0.0
+            sc = 0.0
+            wp = qp[r]
+            wv = qv[r]
+            for i in range(nI - 1, -1, -1):
+                sa += wp * c[6 * i + r]
+                sb += sa
+                sc += wv * c[6 * i + 3 + r]
+                y[3 * bo[i] + r] += Ts2 * (sb - 0.5 * sa) + Ts * sc
+        return y
 
     # -- one cycle -----------------------------------------------------------------------------
     def update(self, X_est: Sequence[float], Xd_est: Sequence[float], tau_prev: Sequence[float],
@@ -409,9 +468,6 @@ class PredictiveController:
 
         rows = self._node_rows(RX, RV)
         w = self._drift(rows, RV, RA)
-        # Lam^T applied to the drift, per interval averaged (trapezoid): one product with the
-        # precomputed (2 nb, N) matrix Wc T (T: the trapezoid); rows = blocks (positions, velocities)
-        Cw: list[list[float]] = (self._WcT @ np.array(w).reshape(N, 3)).tolist()
         # the first decision interval: mean of samples 0 and 1 (sample 0 is node 0 itself)
         r0 = rows[0]
         r1 = rows[self._seg[1] + 1]
@@ -424,78 +480,85 @@ class PredictiveController:
 
         # error at t_k against the reference extrapolated back one period, then the first period
         # with the torque already sent -> error at sample 0 (t_{k+1})
-        rx, rv, ra = RX[0], RV[0], RA[0]
         h2 = 0.5 * Ts * Ts
         lag = self.velocity_lag * Ts
         ep, ev = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         for i in range(3):
-            e_x = x0[i] - (rx[i] - rv[i] * Ts + h2 * ra[i])
+            rx, rv, ra = RX[i], RV[i], RA[i]
+            e_x = x0[i] - (rx - rv * Ts + h2 * ra)
             if i == 2:
                 e_x = _wrap(e_x)
-            e_v = v0[i] + lag * ra[i] - (rv[i] - ra[i] * Ts)
+            e_v = v0[i] + lag * ra - (rv - ra * Ts)
             k = 9 + 4 * i                                               # G at t_{k+1}: node 0
             a = (r0[k] * u_prev[0] + r0[k + 1] * u_prev[1] + r0[k + 2] * u_prev[2]
                  + r0[k + 3] * u_prev[3] - w[i])
             ep[i] = e_x + Ts * e_v + h2 * a
             ev[i] = e_v + Ts * a
 
-        # gradient: Lam^T c for positions (rows 0..nb-1) and velocities (nb..2nb-1), then G^T
+        # gradient: G^T [Lam2^T Qp c_p + Lam1^T Qv c_v] per block, the preload and torque-change parts
         nb = len(self.blocks)
-        Pc = self._Pc_l
-        qp = self._qp_l
-        qv = self._qv_l
+        y = self._gradient_sweeps(ep, ev, w)
         wl = self._wl_l
         rdu = self._r_du0_l
-        g = [0.0] * (4 * nb)
+        v = [0.0] * (4 * nb)                                            # -g, solved in place
         for b in range(nb):
-            pp = Pc[b]
-            pv = Pc[nb + b]
-            cp = Cw[b]
-            cv = Cw[nb + b]
-            y0 = ((pp[0] * ep[0] + pp[1] * ev[0] - cp[0]) * qp[0]
-                  + (pv[0] * ep[0] + pv[1] * ev[0] - cv[0]) * qv[0])
-            y1 = ((pp[0] * ep[1] + pp[1] * ev[1] - cp[1]) * qp[1]
-                  + (pv[0] * ep[1] + pv[1] * ev[1] - cv[1]) * qv[1])
-            y2 = ((pp[0] * ep[2] + pp[1] * ev[2] - cp[2]) * qp[2]
-                  + (pv[0] * ep[2] + pv[1] * ev[2] - cv[2]) * qv[2])
+            y0 = y[3 * b]
+            y1 = y[3 * b + 1]
+            y2 = y[3 * b + 2]
             wlam = wl[b] * lam
             for i in range(4):
-                g[4 * b + i] = y0 * G[i] + y1 * G[4 + i] + y2 * G[8 + i] - wlam * n[i]
+                v[4 * b + i] = wlam * n[i] - (y0 * G[i] + y1 * G[4 + i] + y2 * G[8 + i])
         for i in range(4):
-            g[i] -= rdu[i] * u_prev[i]
-        # Hessian: Kronecker products of the constant block patterns with three 4x4 matrices
-        m = [0.0] * 48
-        for i in range(4):
-            for j in range(4):
-                gi0, gi1, gi2 = G[i], G[4 + i], G[8 + i]
-                gj0, gj1, gj2 = G[j], G[4 + j], G[8 + j]
-                m[4 * i + j] = gi0 * qp[0] * gj0 + gi1 * qp[1] * gj1 + gi2 * qp[2] * gj2
-                m[16 + 4 * i + j] = gi0 * qv[0] * gj0 + gi1 * qv[1] * gj1 + gi2 * qv[2] * gj2
-                m[32 + 4 * i + j] = n[i] * n[j]
-        nu = self.nu
-        H = (self._Kpat @ np.array(m).reshape(3, 16)).reshape(nb, nb, 4, 4).transpose(0, 2, 1, 3) \
-            .reshape(nu, nu) + self._H_fixed
-        garr = np.array(g)
-        U = _spd_solve(H, -garr)
-        Ul: list[float] = U.tolist()
+            v[i] += rdu[i] * u_prev[i]
+        # Hessian blocks H_ab = A2_ab G^T Qp G + A1_ab G^T Qv G + [a = b] w_l,a n n^T + H_fixed,ab
+        qp = self._qp_l
+        qv = self._qv_l
+        Mp, Mv, Mn = self._Mp, self._Mv, self._Mn
+        Mp.set_gram(G, qp[0], qp[1], qp[2])
+        Mv.set_gram(G, qv[0], qv[1], qv[2])
+        Mn.set_outer(n[0], n[1], n[2], n[3])
+        A1 = self._A1_l
+        A2 = self._A2_l
+        hf = self._hf_l
+        blocks = self._hblocks
+        for ia in range(nb):
+            for ib in range(ia + 1):
+                ab = ia * nb + ib
+                f = 4 * ab
+                blocks[ab].set_sum(A2[ab], Mp, A1[ab], Mv, wl[ia] if ia == ib else 0.0, Mn,
+                                   hf[f], hf[f + 1], hf[f + 2], hf[f + 3])
+        rhs = list(v)
+        if block_cholesky_solve(blocks, nb, v):
+            Ul = v
+        else:   # not numerically positive definite: the general solver on the dense matrix
+            Ul = np.linalg.solve(self._dense_hessian(G, n), np.array(rhs)).tolist()
         iters = 0
         converged = True
         if min(Ul) < self._lo or max(Ul) > self._hi:
-            U, iters, converged = _active_set(H, garr, U, self._lo, self._hi, self.max_iterations)
+            U, iters, converged = _active_set(self._dense_hessian(G, n), -np.array(rhs), np.array(Ul),
+                                              self._lo, self._hi, self.max_iterations)
             Ul = U.tolist()
         t0, t1, t2, t3 = Ul[0], Ul[1], Ul[2], Ul[3]
         # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
         self._wrench = [t0 * r0[21 + k] + t1 * r0[24 + k] + t2 * r0[27 + k] + t3 * r0[30 + k]
                         for k in range(3)]
-        n0 = r0[36:40]
-        self.preload = ((n0[0] * t0 + n0[1] * t1 + n0[2] * t2 + n0[3] * t3)
-                        / math.sqrt(n0[0] * n0[0] + n0[1] * n0[1] + n0[2] * n0[2] + n0[3] * n0[3]))
+        n00, n01, n02, n03 = r0[36], r0[37], r0[38], r0[39]
+        self.preload = ((n00 * t0 + n01 * t1 + n02 * t2 + n03 * t3)
+                        / math.sqrt(n00 * n00 + n01 * n01 + n02 * n02 + n03 * n03))
         self.saturated = max(abs(t0), abs(t1), abs(t2), abs(t3)) >= self.torque_limit * (1.0 - 1e-9)
         self.iterations = iters
         self.converged = converged
         self._U = Ul
         self._last = (Ul, G, ep, ev, w)
         return [t0, t1, t2, t3]
+
+    def _dense_hessian(self, G: list[float], n: list[float]) -> np.ndarray:
+        """The Hessian as one (4 blocks)^2 matrix (the active set works on it; rare)."""
+        Gm = np.array(G).reshape(3, 4)
+        nv = np.array(n)
+        return (np.kron(self._A2, Gm.T @ (self._qp[:, None] * Gm))
+                + np.kron(self._A1, Gm.T @ (self._qv[:, None] * Gm))
+                + np.kron(np.diag(self._wl), np.outer(nv, nv)) + self._H_fixed)
 
     def torques(self, x: Sequence[float], xd: Sequence[float], J1: list[list[float]],
                 n_null: list[float] | None, tau_prev: Sequence[float], ref: Reference, preload: float,
@@ -596,16 +659,28 @@ def _vec(v: Any, n: int, name: str) -> list[float]:
     return out
 
 
-def _ref(a: Any, N: int, name: str) -> list[list[float]]:
-    """An (N, 3) reference window as row lists of finite floats."""
+def _ref(a: Any, N: int, name: str) -> list[float]:
+    """An (N, 3) reference window (an array, or flat: sample j at 3j..3j+2) as 3 N finite floats,
+    flat. A flat list of floats (the tick's window) is used as it is."""
+    if isinstance(a, list) and len(a) == 3 * N and _finite_floats(a):
+        return a
     arr = np.asarray(a, dtype=float)
-    if arr.shape != (N, 3):
+    if arr.shape != (N, 3) and arr.shape != (3 * N,):
         raise PredictiveError(f"{name}: expected shape ({N}, 3) (the horizon), got {arr.shape}")
-    rows: list[list[float]] = arr.tolist()
-    for r in rows:
-        if not (r[0] - r[0] == 0.0 and r[1] - r[1] == 0.0 and r[2] - r[2] == 0.0):   # NaN, inf
-            raise PredictiveError(f"{name}: non-finite reference values")
-    return rows
+    flat: list[float] = arr.reshape(-1).tolist()
+    if not _finite_floats(flat):
+        raise PredictiveError(f"{name}: non-finite reference values")
+    return flat
+
+
+def _finite_floats(a: list[Any]) -> bool:
+    for e in a:
+        if not isinstance(e, float):
+            return False
+        f: float = e
+        if not f - f == 0.0:                 # NaN or inf
+            return False
+    return True
 
 
 def _tanh(x: float) -> float:

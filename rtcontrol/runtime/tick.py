@@ -103,6 +103,9 @@ STARTUP_RETRY_CYCLES = 250
 CALIBRATE_HINT = "see `rtcontrol calibrate`, docs/calibration.md"
 
 
+WINDOW_PAD = 512              # samples a reference window may reach past a trajectory's end
+
+
 class RefTable:
     """A trajectory's samples at Ts in flat buffers, evaluated in O(1) per cycle.
 
@@ -118,7 +121,7 @@ class RefTable:
     replacing it in the loop thread frees a few buffers, not an object per sample.
     """
 
-    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "aX", "aXd", "aXdd", "duration", "start", "end")
+    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "duration", "start", "end")
 
     def __init__(self, traj: Any) -> None:
         from array import array  # noqa: PLC0415
@@ -126,11 +129,6 @@ class RefTable:
         import numpy as np  # noqa: PLC0415
 
         self.Ts = float(traj.Ts)
-        # numpy copies for horizons (predictive control), padded with the final pose at rest
-        pad = 512
-        self.aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
-        self.aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
-        self.aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
         self.X = array("d", np.ascontiguousarray(traj.X, dtype=np.float64).tobytes())
         self.Xd = array("d", np.ascontiguousarray(traj.Xd, dtype=np.float64).tobytes())
         self.Xdd = array("d", np.ascontiguousarray(traj.Xdd, dtype=np.float64).tobytes())
@@ -165,13 +163,22 @@ class RefTable:
         return Xo, V, A
 
 
-    def window(self, t: float, n: int) -> tuple[Any, Any, Any] | None:
-        """Samples at t + Ts, ..., t + n Ts as (n, 3) arrays when t is on the grid, else None."""
+    def window(self, t: float, n: int) -> tuple[list[float], list[float], list[float]] | None:
+        """Samples at t + Ts, ..., t + n Ts as flat lists (sample j at 3j..3j+2; what the
+        predictive controller takes without conversion) when t is on the grid, else None. Past
+        the end (at most WINDOW_PAD samples) the final sample at rest."""
         u = t / self.Ts
         k = round(u)
-        if abs(u - k) > 1e-9 or k + n >= len(self.aX):
+        if abs(u - k) > 1e-9 or k + n >= self.n + WINDOW_PAD:
             return None
-        return self.aX[k + 1:k + 1 + n], self.aXd[k + 1:k + 1 + n], self.aXdd[k + 1:k + 1 + n]
+        a, b = 3 * (k + 1), 3 * (k + 1 + n)
+        X, Xd, Xdd = self.X[a:b].tolist(), self.Xd[a:b].tolist(), self.Xdd[a:b].tolist()
+        short = n - len(X) // 3
+        if short > 0:
+            X += self.X[-3:].tolist() * short
+            Xd += [0.0] * (3 * short)
+            Xdd += [0.0] * (3 * short)
+        return X, Xd, Xdd
 
 
 def ref_table(traj: Any) -> RefTable:
@@ -277,7 +284,7 @@ class _Preview:
     def ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
         return self.tick._sample_ahead(lead)
 
-    def window(self, n: int) -> tuple[Any, Any, Any]:
+    def window(self, n: int) -> tuple[list[float], list[float], list[float]]:
         return self.tick._window(n)
 
 
@@ -1005,11 +1012,10 @@ class Tick:
         else:
             s.startup_retry = STARTUP_RETRY_CYCLES
 
-    def _window(self, N: int) -> tuple[Any, Any, Any]:
-        """The reference at t + Ts, ..., t + N Ts: the trajectory's own samples when it runs at the
-        nominal rate on its grid, else sampled at the current time scaling."""
-        import numpy as np  # noqa: PLC0415
-
+    def _window(self, N: int) -> tuple[list[float], list[float], list[float]]:
+        """The reference at t + Ts, ..., t + N Ts (flat lists, sample j at 3j..3j+2): the
+        trajectory's own samples when it runs at the nominal rate on its grid, else sampled at the
+        current time scaling."""
         s = self.s
         Ts = self.Ts
         traj = s.move if s.traj_phase == 1 else s.active if s.traj_phase == 2 else None
@@ -1018,9 +1024,15 @@ class Tick:
                 and s.state in _MOTION):
             win = traj.window(s.traj_t, N)
         if win is None:  # holding, or the time scaling is braking / resuming
-            refs = [self._sample_ahead(k * Ts) for k in range(1, N + 1)]
-            win = (np.array([r[0] for r in refs]), np.array([r[1] for r in refs]),
-                   np.array([r[2] for r in refs]))
+            X: list[float] = []
+            Xd: list[float] = []
+            Xdd: list[float] = []
+            for k in range(1, N + 1):
+                x, xd, xdd = self._sample_ahead(k * Ts)
+                X += x
+                Xd += xd
+                Xdd += xdd
+            win = (X, Xd, Xdd)
         return win
 
     def _sample_ahead(self, lead: float) -> tuple[list[float], list[float], list[float]]:
