@@ -84,7 +84,7 @@ from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
 from rtcontrol.core.smallmath import inv3, null_jt
-from rtcontrol.core.spd_blocks import Block4, block_cholesky_solve
+from rtcontrol.core.spd_blocks import Block4, Vec4, block_cholesky_solve
 from rtcontrol.core.validate import ConfigError, Table
 
 __all__ = ["ALGORITHM", "PredictiveController", "PredictiveError", "default_blocks"]
@@ -119,6 +119,43 @@ def default_blocks(n_intervals: int) -> list[int]:
         out.append(min(8, rest))
         rest -= out[-1]
     return out
+
+
+class _Node:
+    """The full model at one linearisation node, as native floats: Mx^-1 (m, 3x3), G = Mx^-1 J1^T
+    (g, 3x4), J1 (j, 4x3), C Xd (h) and the unit null vector n of J1^T, all row-major."""
+
+    def __init__(self, Mi: list[list[float]], J: list[list[float]], h: list[float], n: list[float]) -> None:
+        m0, m1, m2 = Mi[0], Mi[1], Mi[2]
+        j0, j1, j2, j3 = J[0], J[1], J[2], J[3]
+        self.m0, self.m1, self.m2 = m0[0], m0[1], m0[2]
+        self.m3, self.m4, self.m5 = m1[0], m1[1], m1[2]
+        self.m6, self.m7, self.m8 = m2[0], m2[1], m2[2]
+        self.j0, self.j1, self.j2 = j0[0], j0[1], j0[2]
+        self.j3, self.j4, self.j5 = j1[0], j1[1], j1[2]
+        self.j6, self.j7, self.j8 = j2[0], j2[1], j2[2]
+        self.j9, self.j10, self.j11 = j3[0], j3[1], j3[2]
+        self.g: list[float] = [
+            self.m0 * self.j0 + self.m1 * self.j1 + self.m2 * self.j2,
+            self.m0 * self.j3 + self.m1 * self.j4 + self.m2 * self.j5,
+            self.m0 * self.j6 + self.m1 * self.j7 + self.m2 * self.j8,
+            self.m0 * self.j9 + self.m1 * self.j10 + self.m2 * self.j11,
+            self.m3 * self.j0 + self.m4 * self.j1 + self.m5 * self.j2,
+            self.m3 * self.j3 + self.m4 * self.j4 + self.m5 * self.j5,
+            self.m3 * self.j6 + self.m4 * self.j7 + self.m5 * self.j8,
+            self.m3 * self.j9 + self.m4 * self.j10 + self.m5 * self.j11,
+            self.m6 * self.j0 + self.m7 * self.j1 + self.m8 * self.j2,
+            self.m6 * self.j3 + self.m7 * self.j4 + self.m8 * self.j5,
+            self.m6 * self.j6 + self.m7 * self.j7 + self.m8 * self.j8,
+            self.m6 * self.j9 + self.m7 * self.j10 + self.m8 * self.j11]
+        self.h0, self.h1, self.h2 = h[0], h[1], h[2]
+        self.n: list[float] = [n[0], n[1], n[2], n[3]]
+
+    def row(self) -> list[float]:
+        """[Mx^-1 (9), G (12), J1 (12), C Xd (3), n (4)]."""
+        return ([self.m0, self.m1, self.m2, self.m3, self.m4, self.m5, self.m6, self.m7, self.m8]
+                + self.g + [self.j0, self.j1, self.j2, self.j3, self.j4, self.j5, self.j6, self.j7,
+                            self.j8, self.j9, self.j10, self.j11, self.h0, self.h1, self.h2] + self.n)
 
 
 class PredictiveController:
@@ -235,29 +272,13 @@ class PredictiveController:
         self._L1, self._L2, self._jTs = L1, L2, jTs
         self._A1 = Lam1.T @ Lam1              # Kronecker factors of the tracking Hessian
         self._A2 = Lam2.T @ Lam2
-        # gradient pieces: Lam^T c with c_p = e_p0 + jTs e_v0 - L2 w, c_v = e_v0 - L1 w
-        self._g2_p = Lam2.sum(axis=0)
-        self._g2_v = Lam2.T @ jTs
-        self._g2_w = Lam2.T @ L2
-        self._g1_v = Lam1.sum(axis=0)
-        self._g1_w = Lam1.T @ L1
         self._Lam1, self._Lam2 = Lam1, Lam2
         self._wl = self.preload_weight * self._block_len
-        # [Lam2^T c_p; Lam1^T c_v] = Pc [e_p0; e_v0] - Wc w
-        self._Pc = np.vstack([np.column_stack([self._g2_p, self._g2_v]),
-                              np.column_stack([np.zeros(nb), self._g1_v])])
-        self._Wc = np.vstack([self._g2_w, self._g1_w])
-        trap = np.zeros((nI, N))                                   # w per sample -> per interval
-        trap[np.arange(nI), np.arange(nI)] = 0.5
-        trap[np.arange(nI), np.arange(1, N)] = 0.5
-        self._WcT = self._Wc @ trap
         self._lo = -self.torque_limit
         self._hi = self.torque_limit
-        # the Hessian's block patterns, (a, b) x (tracking of positions, of velocities, preload)
-        self._Kpat = np.column_stack([self._A2.reshape(-1), self._A1.reshape(-1),
-                                      np.diag(self._wl).reshape(-1)])
         # plain-float copies for the scalar loops
-        self._block_of: list[int] = [int(b) for b in block_of]
+        # where each block's intervals start (and, last, where the horizon ends)
+        self._block_start: list[int] = [sum(self.blocks[:b]) for b in range(nb + 1)]
         self._A1_l: list[float] = self._A1.reshape(-1).tolist()
         self._A2_l: list[float] = self._A2.reshape(-1).tolist()
         # the torque-change and torque terms: every 4x4 block of H_fixed is diagonal
@@ -268,7 +289,7 @@ class PredictiveController:
         # entry is written before it is read in each cycle, nothing carries over
         self._hblocks: list[Block4] = [Block4() for _ in range(nb * nb)]
         self._Mp, self._Mv, self._Mn = Block4(), Block4(), Block4()
-        self._Pc_l: list[list[float]] = self._Pc.tolist()
+        self._vblocks: list[Vec4] = [Vec4() for _ in range(nb)]
         self._qp_l: list[float] = self._qp.tolist()
         self._qv_l: list[float] = self._qv.tolist()
         self._wl_l: list[float] = self._wl.tolist()
@@ -314,11 +335,10 @@ class PredictiveController:
         return pe
 
     # -- the model along the reference -------------------------------------------------------
-    def _node_rows(self, RX: list[float], RV: list[float]) -> list[list[float]]:
-        """The full model at the linearisation nodes: rows of
-        [Mx^-1 (9), Mx^-1 J1^T (12), J1 (12), C Xd (3), n (4)] (40 floats each)."""
+    def _nodes(self, RX: list[float], RV: list[float]) -> list[_Node]:
+        """The full model at the linearisation nodes."""
         dyn = self.dyn
-        rows: list[list[float]] = []
+        out: list[_Node] = []
         for j in self.nodes:
             k = 3 * j
             try:
@@ -330,26 +350,14 @@ class PredictiveController:
                                       f"is out of reach: {exc}") from None
             except ZeroDivisionError:
                 raise PredictiveError(f"reference sample {j} is at a singularity") from None
-            J = tm.J1
-            m0, m1, m2 = Mi[0], Mi[1], Mi[2]
-            j0, j1, j2, j3 = J[0], J[1], J[2], J[3]
-            h = tm.h
-            row = [m0[0], m0[1], m0[2], m1[0], m1[1], m1[2], m2[0], m2[1], m2[2]]
-            for r in range(3):
-                mr = Mi[r]
-                a0, a1, a2 = mr[0], mr[1], mr[2]
-                row.append(a0 * j0[0] + a1 * j0[1] + a2 * j0[2])
-                row.append(a0 * j1[0] + a1 * j1[1] + a2 * j1[2])
-                row.append(a0 * j2[0] + a1 * j2[1] + a2 * j2[2])
-                row.append(a0 * j3[0] + a1 * j3[1] + a2 * j3[2])
-            row += [j0[0], j0[1], j0[2], j1[0], j1[1], j1[2], j2[0], j2[1], j2[2], j3[0], j3[1], j3[2],
-                    h[0], h[1], h[2], n[0], n[1], n[2], n[3]]
-            rows.append(row)
-        return rows
+            out.append(_Node(Mi, tm.J1, tm.h, n))
+        return out
 
     def _reference_model(self, RX: Any, RV: Any) -> np.ndarray:
-        """The node rows interpolated to every sample (N, 40) (for inspection and tests)."""
-        rows = self._node_rows(_ref(RX, self.horizon, "ref_X"), _ref(RV, self.horizon, "ref_Xd"))
+        """The node rows [Mx^-1 (9), G (12), J1 (12), C Xd (3), n (4)] interpolated to every
+        sample (N, 40) (for inspection and tests)."""
+        N = self.horizon
+        rows = [nd.row() for nd in self._nodes(_ref(RX, N, "ref_X"), _ref(RV, N, "ref_Xd"))]
         out = []
         for j in range(self.horizon):
             r0 = rows[self._seg[j]]
@@ -359,9 +367,9 @@ class PredictiveController:
             out.append([c0 * r0[k] + c1 * r1[k] for k in range(40)])
         return np.array(out)
 
-    def _drift(self, rows: list[list[float]], RV: list[float], RA: list[float]) -> list[float]:
+    def _drift(self, nodes: list[_Node], RV: list[float], RA: list[float]) -> list[float]:
         """Drift plus reference acceleration w (3 per sample, flat (3 N)) along the horizon: the
-        node rows interpolated linearly, friction (tanh) at every sample's reference joint speed."""
+        node models interpolated linearly, friction (tanh) at every sample's reference joint speed."""
         N = self.horizon
         seg = self._seg
         frac = self._frac
@@ -371,68 +379,95 @@ class PredictiveController:
         inv_vs = 1.0 / self.dyn.v_s
         w = [0.0] * (3 * N)
         for j in range(N):
-            r0 = rows[seg[j]]
-            r1 = rows[seg[j] + 1]
+            A = nodes[seg[j]]
+            B = nodes[seg[j] + 1]
             c1 = frac[j]
             c0 = 1.0 - c1
-            F0 = c0 * r0[33] + c1 * r1[33]
-            F1 = c0 * r0[34] + c1 * r1[34]
-            F2 = c0 * r0[35] + c1 * r1[35]
+            F0 = c0 * A.h0 + c1 * B.h0
+            F1 = c0 * A.h1 + c1 * B.h1
+            F2 = c0 * A.h2 + c1 * B.h2
             j3 = 3 * j
             if fric:
                 vx = RV[j3]
                 vy = RV[j3 + 1]
                 vp = RV[j3 + 2]
-                for i in range(4):
-                    k = 21 + 3 * i
-                    ja = c0 * r0[k] + c1 * r1[k]
-                    jb = c0 * r0[k + 1] + c1 * r1[k + 1]
-                    jc = c0 * r0[k + 2] + c1 * r1[k + 2]
-                    qd = ja * vx + jb * vy + jc * vp
-                    tf = bv * qd + tc * _tanh(qd * inv_vs)
-                    F0 += ja * tf
-                    F1 += jb * tf
-                    F2 += jc * tf
-            for r in range(3):
-                k = 3 * r
-                w[j3 + r] = ((c0 * r0[k] + c1 * r1[k]) * F0 + (c0 * r0[k + 1] + c1 * r1[k + 1]) * F1
-                             + (c0 * r0[k + 2] + c1 * r1[k + 2]) * F2 + RA[j3 + r])
+                # the four drives' rows of J1 (unrolled: native attributes, no list traffic)
+                ja, jb, jc = c0 * A.j0 + c1 * B.j0, c0 * A.j1 + c1 * B.j1, c0 * A.j2 + c1 * B.j2
+                qd = ja * vx + jb * vy + jc * vp
+                tf = bv * qd + tc * _tanh(qd * inv_vs)
+                F0 += ja * tf
+                F1 += jb * tf
+                F2 += jc * tf
+                ja, jb, jc = c0 * A.j3 + c1 * B.j3, c0 * A.j4 + c1 * B.j4, c0 * A.j5 + c1 * B.j5
+                qd = ja * vx + jb * vy + jc * vp
+                tf = bv * qd + tc * _tanh(qd * inv_vs)
+                F0 += ja * tf
+                F1 += jb * tf
+                F2 += jc * tf
+                ja, jb, jc = c0 * A.j6 + c1 * B.j6, c0 * A.j7 + c1 * B.j7, c0 * A.j8 + c1 * B.j8
+                qd = ja * vx + jb * vy + jc * vp
+                tf = bv * qd + tc * _tanh(qd * inv_vs)
+                F0 += ja * tf
+                F1 += jb * tf
+                F2 += jc * tf
+                ja, jb, jc = c0 * A.j9 + c1 * B.j9, c0 * A.j10 + c1 * B.j10, c0 * A.j11 + c1 * B.j11
+                qd = ja * vx + jb * vy + jc * vp
+                tf = bv * qd + tc * _tanh(qd * inv_vs)
+                F0 += ja * tf
+                F1 += jb * tf
+                F2 += jc * tf
+            w[j3] = ((c0 * A.m0 + c1 * B.m0) * F0 + (c0 * A.m1 + c1 * B.m1) * F1
+                     + (c0 * A.m2 + c1 * B.m2) * F2 + RA[j3])
+            w[j3 + 1] = ((c0 * A.m3 + c1 * B.m3) * F0 + (c0 * A.m4 + c1 * B.m4) * F1
+                         + (c0 * A.m5 + c1 * B.m5) * F2 + RA[j3 + 1])
+            w[j3 + 2] = ((c0 * A.m6 + c1 * B.m6) * F0 + (c0 * A.m7 + c1 * B.m7) * F1
+                         + (c0 * A.m8 + c1 * B.m8) * F2 + RA[j3 + 2])
         return w
 
     def _gradient_sweeps(self, ep: list[float], ev: list[float], w: list[float]) -> list[float]:
         """y (3 per block, flat) = [Lam2^T Qp c_p + Lam1^T Qv c_v] for the free response c (no
-        decision torques): forward, the double integrator from (ep, ev) under -w (trapezoid per
-        interval); backward, the adjoint sums lambda_i = sum_{j>i} Ts^2 (j-i-1/2) Qp c_p(j) +
-        Ts Qv c_v(j), added per block. O(N), no (blocks x N) matrix product."""
+        decision torques, the drift w per interval by the trapezoid). Per axis two sweeps, no
+        (blocks x N) matrix product and no stored trajectory: forward to the free response at the
+        last sample; backward from there, undoing one interval at a time, with the adjoint sums
+        lambda_i = sum_{j>i} Ts^2 (j-i-1/2) Qp c_p(j) + Ts Qv c_v(j), summed per block."""
         Ts = self.Ts
         h2 = 0.5 * Ts * Ts
+        Ts2 = Ts * Ts
         nI = self.horizon - 1
+        starts = self._block_start
+        nb = len(self.blocks)
         qp = self._qp_l
         qv = self._qv_l
-        bo = self._block_of
-        y = [0.0] * (3 * len(self.blocks))
-        c = [0.0] * (6 * nI)
+        y = [0.0] * (3 * nb)
         for r in range(3):
             p = ep[r]
             v = ev[r]
+            wp = w[r]
             for i in range(nI):
-                a = -0.5 * (w[3 * i + r] + w[3 * i + 3 + r])
+                wn = w[3 * i + 3 + r]
+                a = -0.5 * (wp + wn)
                 p = p + Ts * v + h2 * a
                 v = v + Ts * a
-                c[6 * i + r] = p
-                c[6 * i + 3 + r] = v
-        Ts2 = Ts * Ts
-        for r in range(3):
+                wp = wn
             sa = 0.0
             sb = 0.0
             sc = 0.0
-            wp = qp[r]
-            wv = qv[r]
-            for i in range(nI - 1, -1, -1):
-                sa += wp * c[6 * i + r]
-                sb += sa
-                sc += wv * c[6 * i + 3 + r]
-                y[3 * bo[i] + r] += Ts2 * (sb - 0.5 * sa) + Ts * sc
+            qpr = qp[r]
+            qvr = qv[r]
+            wn = w[3 * nI + r]
+            for b in range(nb - 1, -1, -1):
+                acc = 0.0
+                for i in range(starts[b + 1] - 1, starts[b] - 1, -1):
+                    sa += qpr * p                       # (p, v): the free response at sample i + 1
+                    sb += sa
+                    sc += qvr * v
+                    acc += Ts2 * (sb - 0.5 * sa) + Ts * sc
+                    wp = w[3 * i + r]
+                    a = -0.5 * (wp + wn)
+                    v = v - Ts * a
+                    p = p - Ts * v - h2 * a
+                    wn = wp
+                y[3 * b + r] = acc
         return y
 
     # -- one cycle -----------------------------------------------------------------------------
@@ -466,15 +501,17 @@ class PredictiveController:
         if not lam - lam == 0.0:                                        # NaN or inf
             raise PredictiveError(f"preload_target: expected a finite number, got {preload_target!r}")
 
-        rows = self._node_rows(RX, RV)
-        w = self._drift(rows, RV, RA)
+        nodes = self._nodes(RX, RV)
+        w = self._drift(nodes, RV, RA)
         # the first decision interval: mean of samples 0 and 1 (sample 0 is node 0 itself)
-        r0 = rows[0]
-        r1 = rows[self._seg[1] + 1]
+        A0 = nodes[0]
+        B1 = nodes[self._seg[1] + 1]
         c1 = self._frac[1]
         c0 = 1.0 - c1
-        G = [0.5 * (r0[k] + (c0 * r0[k] + c1 * r1[k])) for k in range(9, 21)]
-        n = [0.5 * (r0[k] + (c0 * r0[k] + c1 * r1[k])) for k in range(36, 40)]
+        ga, gb = A0.g, B1.g
+        G = [0.5 * (ga[k] + (c0 * ga[k] + c1 * gb[k])) for k in range(12)]
+        na, nb1 = A0.n, B1.n
+        n = [0.5 * (na[k] + (c0 * na[k] + c1 * nb1[k])) for k in range(4)]
         s = 1.0 / math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
         n = [n[0] * s, n[1] * s, n[2] * s, n[3] * s]
 
@@ -489,34 +526,45 @@ class PredictiveController:
             if i == 2:
                 e_x = _wrap(e_x)
             e_v = v0[i] + lag * ra - (rv - ra * Ts)
-            k = 9 + 4 * i                                               # G at t_{k+1}: node 0
-            a = (r0[k] * u_prev[0] + r0[k + 1] * u_prev[1] + r0[k + 2] * u_prev[2]
-                 + r0[k + 3] * u_prev[3] - w[i])
+            k = 4 * i                                                   # G at t_{k+1}: node 0
+            a = (ga[k] * u_prev[0] + ga[k + 1] * u_prev[1] + ga[k + 2] * u_prev[2]
+                 + ga[k + 3] * u_prev[3] - w[i])
             ep[i] = e_x + Ts * e_v + h2 * a
             ev[i] = e_v + Ts * a
 
-        # gradient: G^T [Lam2^T Qp c_p + Lam1^T Qv c_v] per block, the preload and torque-change parts
+        # gradient: G^T [Lam2^T Qp c_p + Lam1^T Qv c_v] per block, the preload and torque-change
+        # parts; its negative goes into the blocks of v (solved in place)
         nb = len(self.blocks)
         y = self._gradient_sweeps(ep, ev, w)
         wl = self._wl_l
         rdu = self._r_du0_l
-        v = [0.0] * (4 * nb)                                            # -g, solved in place
+        g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11 = (G[0], G[1], G[2], G[3], G[4], G[5], G[6],
+                                                            G[7], G[8], G[9], G[10], G[11])
+        n0, n1, n2, n3 = n[0], n[1], n[2], n[3]
+        v = self._vblocks
         for b in range(nb):
             y0 = y[3 * b]
             y1 = y[3 * b + 1]
             y2 = y[3 * b + 2]
             wlam = wl[b] * lam
-            for i in range(4):
-                v[4 * b + i] = wlam * n[i] - (y0 * G[i] + y1 * G[4 + i] + y2 * G[8 + i])
-        for i in range(4):
-            v[i] += rdu[i] * u_prev[i]
+            vb = v[b]
+            vb.x0 = wlam * n0 - (y0 * g0 + y1 * g4 + y2 * g8)
+            vb.x1 = wlam * n1 - (y0 * g1 + y1 * g5 + y2 * g9)
+            vb.x2 = wlam * n2 - (y0 * g2 + y1 * g6 + y2 * g10)
+            vb.x3 = wlam * n3 - (y0 * g3 + y1 * g7 + y2 * g11)
+        v0b = v[0]
+        v0b.x0 += rdu[0] * u_prev[0]
+        v0b.x1 += rdu[1] * u_prev[1]
+        v0b.x2 += rdu[2] * u_prev[2]
+        v0b.x3 += rdu[3] * u_prev[3]
+        rhs = [e for vb in v for e in (vb.x0, vb.x1, vb.x2, vb.x3)]
         # Hessian blocks H_ab = A2_ab G^T Qp G + A1_ab G^T Qv G + [a = b] w_l,a n n^T + H_fixed,ab
         qp = self._qp_l
         qv = self._qv_l
         Mp, Mv, Mn = self._Mp, self._Mv, self._Mn
         Mp.set_gram(G, qp[0], qp[1], qp[2])
         Mv.set_gram(G, qv[0], qv[1], qv[2])
-        Mn.set_outer(n[0], n[1], n[2], n[3])
+        Mn.set_outer(n0, n1, n2, n3)
         A1 = self._A1_l
         A2 = self._A2_l
         hf = self._hf_l
@@ -527,9 +575,8 @@ class PredictiveController:
                 f = 4 * ab
                 blocks[ab].set_sum(A2[ab], Mp, A1[ab], Mv, wl[ia] if ia == ib else 0.0, Mn,
                                    hf[f], hf[f + 1], hf[f + 2], hf[f + 3])
-        rhs = list(v)
         if block_cholesky_solve(blocks, nb, v):
-            Ul = v
+            Ul = [e for vb in v for e in (vb.x0, vb.x1, vb.x2, vb.x3)]
         else:   # not numerically positive definite: the general solver on the dense matrix
             Ul = np.linalg.solve(self._dense_hessian(G, n), np.array(rhs)).tolist()
         iters = 0
@@ -540,9 +587,10 @@ class PredictiveController:
             Ul = U.tolist()
         t0, t1, t2, t3 = Ul[0], Ul[1], Ul[2], Ul[3]
         # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
-        self._wrench = [t0 * r0[21 + k] + t1 * r0[24 + k] + t2 * r0[27 + k] + t3 * r0[30 + k]
-                        for k in range(3)]
-        n00, n01, n02, n03 = r0[36], r0[37], r0[38], r0[39]
+        self._wrench = [t0 * A0.j0 + t1 * A0.j3 + t2 * A0.j6 + t3 * A0.j9,
+                        t0 * A0.j1 + t1 * A0.j4 + t2 * A0.j7 + t3 * A0.j10,
+                        t0 * A0.j2 + t1 * A0.j5 + t2 * A0.j8 + t3 * A0.j11]
+        n00, n01, n02, n03 = na[0], na[1], na[2], na[3]
         self.preload = ((n00 * t0 + n01 * t1 + n02 * t2 + n03 * t3)
                         / math.sqrt(n00 * n00 + n01 * n01 + n02 * n02 + n03 * n03))
         self.saturated = max(abs(t0), abs(t1), abs(t2), abs(t3)) >= self.torque_limit * (1.0 - 1e-9)

@@ -1,8 +1,9 @@
 """Symmetric positive-definite systems in 4x4 blocks (the predictive controller's Hessian).
 
-A block is a native class of sixteen floats (a0..a15, row-major), so when compiled every
-operation on it is straight-line C on unboxed doubles; a list of floats would box every entry
-and cost several times LAPACK's call overhead at this size (24 x 24). The block Cholesky
+A block is a native class of sixteen floats (a0..a15, row-major), a vector block one of four
+(x0..x3), so when compiled every operation on them is straight-line C on unboxed doubles; lists
+of floats box every entry written (a 24 x 24 Cholesky on lists takes ~30 us compiled, several
+times LAPACK's call overhead at this size). The block Cholesky
 factorisation below performs the same IEEE operations in the compiled and the pure build
 (no fused multiply-add: tools/build-compiled), so both give bit-identical solutions.
 """
@@ -11,7 +12,17 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["Block4", "block_cholesky_solve"]
+__all__ = ["Block4", "Vec4", "block_cholesky_solve"]
+
+
+class Vec4:
+    """A block of four entries of a vector, as native floats."""
+
+    def __init__(self, x0: float = 0.0, x1: float = 0.0, x2: float = 0.0, x3: float = 0.0) -> None:
+        self.x0 = x0
+        self.x1 = x1
+        self.x2 = x2
+        self.x3 = x3
 
 
 class Block4:
@@ -120,43 +131,43 @@ class Block4:
         self.a14 = (self.a14 - self.a12 * L.a8 - self.a13 * L.a9) / L.a10
         self.a15 = (self.a15 - self.a12 * L.a12 - self.a13 * L.a13 - self.a14 * L.a14) / L.a15
 
-    def sub_mv(self, v: list[float], o: int, x: list[float], p: int) -> None:
-        """v[o:o+4] -= self x[p:p+4]."""
-        x0, x1, x2, x3 = x[p], x[p + 1], x[p + 2], x[p + 3]
-        v[o] -= self.a0 * x0 + self.a1 * x1 + self.a2 * x2 + self.a3 * x3
-        v[o + 1] -= self.a4 * x0 + self.a5 * x1 + self.a6 * x2 + self.a7 * x3
-        v[o + 2] -= self.a8 * x0 + self.a9 * x1 + self.a10 * x2 + self.a11 * x3
-        v[o + 3] -= self.a12 * x0 + self.a13 * x1 + self.a14 * x2 + self.a15 * x3
+    def sub_mv(self, v: Vec4, x: Vec4) -> None:
+        """v -= self x."""
+        x0, x1, x2, x3 = x.x0, x.x1, x.x2, x.x3
+        v.x0 -= self.a0 * x0 + self.a1 * x1 + self.a2 * x2 + self.a3 * x3
+        v.x1 -= self.a4 * x0 + self.a5 * x1 + self.a6 * x2 + self.a7 * x3
+        v.x2 -= self.a8 * x0 + self.a9 * x1 + self.a10 * x2 + self.a11 * x3
+        v.x3 -= self.a12 * x0 + self.a13 * x1 + self.a14 * x2 + self.a15 * x3
 
-    def sub_mtv(self, v: list[float], o: int, x: list[float], p: int) -> None:
-        """v[o:o+4] -= self^T x[p:p+4]."""
-        x0, x1, x2, x3 = x[p], x[p + 1], x[p + 2], x[p + 3]
-        v[o] -= self.a0 * x0 + self.a4 * x1 + self.a8 * x2 + self.a12 * x3
-        v[o + 1] -= self.a1 * x0 + self.a5 * x1 + self.a9 * x2 + self.a13 * x3
-        v[o + 2] -= self.a2 * x0 + self.a6 * x1 + self.a10 * x2 + self.a14 * x3
-        v[o + 3] -= self.a3 * x0 + self.a7 * x1 + self.a11 * x2 + self.a15 * x3
+    def sub_mtv(self, v: Vec4, x: Vec4) -> None:
+        """v -= self^T x."""
+        x0, x1, x2, x3 = x.x0, x.x1, x.x2, x.x3
+        v.x0 -= self.a0 * x0 + self.a4 * x1 + self.a8 * x2 + self.a12 * x3
+        v.x1 -= self.a1 * x0 + self.a5 * x1 + self.a9 * x2 + self.a13 * x3
+        v.x2 -= self.a2 * x0 + self.a6 * x1 + self.a10 * x2 + self.a14 * x3
+        v.x3 -= self.a3 * x0 + self.a7 * x1 + self.a11 * x2 + self.a15 * x3
 
-    def forward(self, v: list[float], o: int) -> None:
-        """v[o:o+4] = L^-1 v[o:o+4] for the lower factor in self."""
-        y0 = v[o] / self.a0
-        y1 = (v[o + 1] - self.a4 * y0) / self.a5
-        y2 = (v[o + 2] - self.a8 * y0 - self.a9 * y1) / self.a10
-        y3 = (v[o + 3] - self.a12 * y0 - self.a13 * y1 - self.a14 * y2) / self.a15
-        v[o] = y0
-        v[o + 1] = y1
-        v[o + 2] = y2
-        v[o + 3] = y3
+    def forward(self, v: Vec4) -> None:
+        """v = L^-1 v for the lower factor L in self."""
+        y0 = v.x0 / self.a0
+        y1 = (v.x1 - self.a4 * y0) / self.a5
+        y2 = (v.x2 - self.a8 * y0 - self.a9 * y1) / self.a10
+        y3 = (v.x3 - self.a12 * y0 - self.a13 * y1 - self.a14 * y2) / self.a15
+        v.x0 = y0
+        v.x1 = y1
+        v.x2 = y2
+        v.x3 = y3
 
-    def backward(self, v: list[float], o: int) -> None:
-        """v[o:o+4] = L^-T v[o:o+4] for the lower factor in self."""
-        x3 = v[o + 3] / self.a15
-        x2 = (v[o + 2] - self.a14 * x3) / self.a10
-        x1 = (v[o + 1] - self.a9 * x2 - self.a13 * x3) / self.a5
-        x0 = (v[o] - self.a4 * x1 - self.a8 * x2 - self.a12 * x3) / self.a0
-        v[o] = x0
-        v[o + 1] = x1
-        v[o + 2] = x2
-        v[o + 3] = x3
+    def backward(self, v: Vec4) -> None:
+        """v = L^-T v for the lower factor L in self."""
+        x3 = v.x3 / self.a15
+        x2 = (v.x2 - self.a14 * x3) / self.a10
+        x1 = (v.x1 - self.a9 * x2 - self.a13 * x3) / self.a5
+        x0 = (v.x0 - self.a4 * x1 - self.a8 * x2 - self.a12 * x3) / self.a0
+        v.x0 = x0
+        v.x1 = x1
+        v.x2 = x2
+        v.x3 = x3
     def set_gram(self, G: list[float], q0: float, q1: float, q2: float) -> None:
         """self = G^T diag(q) G for G (3x4, row-major)."""
         g0, g1, g2, g3 = G[0], G[1], G[2], G[3]
@@ -199,11 +210,11 @@ class Block4:
         self.a15 = n3 * n3
 
 
-def block_cholesky_solve(blocks: list[Block4], nb: int, v: list[float]) -> bool:
-    """Solve H x = v in place for the symmetric positive-definite H of nb x nb blocks, given
-    as its lower blocks (blocks[i * nb + j] for j <= i, each symmetric position filled). The
-    blocks are overwritten by the factor L (H = L L^T). False (v then undefined) if H is not
-    numerically positive definite."""
+def block_cholesky_solve(blocks: list[Block4], nb: int, v: list[Vec4]) -> bool:
+    """Solve H x = v in place (v: nb blocks of four) for the symmetric positive-definite H of
+    nb x nb blocks, given as its lower blocks (blocks[i * nb + j] for j <= i, each with all
+    sixteen entries). The blocks are overwritten by the factor L (H = L L^T). False (v then
+    undefined) if H is not numerically positive definite."""
     for j in range(nb):
         jn = j * nb
         d = blocks[jn + j]
@@ -220,11 +231,13 @@ def block_cholesky_solve(blocks: list[Block4], nb: int, v: list[float]) -> bool:
             b.solve_right_lt(d)
     for j in range(nb):
         jn = j * nb
+        vj = v[j]
         for k in range(j):
-            blocks[jn + k].sub_mv(v, 4 * j, v, 4 * k)
-        blocks[jn + j].forward(v, 4 * j)
+            blocks[jn + k].sub_mv(vj, v[k])
+        blocks[jn + j].forward(vj)
     for j in range(nb - 1, -1, -1):
+        vj = v[j]
         for k in range(j + 1, nb):
-            blocks[k * nb + j].sub_mtv(v, 4 * j, v, 4 * k)
-        blocks[j * nb + j].backward(v, 4 * j)
+            blocks[k * nb + j].sub_mtv(vj, v[k])
+        blocks[j * nb + j].backward(vj)
     return True
