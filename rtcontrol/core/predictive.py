@@ -83,7 +83,6 @@ from rtcontrol.core.control import ControlOutput, Reference
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
-from rtcontrol.core.smallmath import inv3, null_jt
 from rtcontrol.core.spd_blocks import Block4, Vec4, block_cholesky_solve
 from rtcontrol.core.validate import ConfigError, Table
 
@@ -121,20 +120,37 @@ def default_blocks(n_intervals: int) -> list[int]:
     return out
 
 
+def _det3(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float,
+          c0: float, c1: float, c2: float) -> float:
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+
+
 class _Node:
     """The full model at one linearisation node, as native floats: Mx^-1 (m, 3x3), G = Mx^-1 J1^T
-    (g, 3x4), J1 (j, 4x3), C Xd (h) and the unit null vector n of J1^T, all row-major."""
+    (g, 3x4), J1 (j, 4x3), C Xd (h) and the unit null vector n of J1^T (sign: n[0] >= 0), all
+    row-major. The inverse (cofactors) and the null vector (generalised cross product) as in
+    core.smallmath's inv3 and null_jt, on scalars; ZeroDivisionError where they are singular."""
 
-    def __init__(self, Mi: list[list[float]], J: list[list[float]], h: list[float], n: list[float]) -> None:
-        m0, m1, m2 = Mi[0], Mi[1], Mi[2]
-        j0, j1, j2, j3 = J[0], J[1], J[2], J[3]
-        self.m0, self.m1, self.m2 = m0[0], m0[1], m0[2]
-        self.m3, self.m4, self.m5 = m1[0], m1[1], m1[2]
-        self.m6, self.m7, self.m8 = m2[0], m2[1], m2[2]
-        self.j0, self.j1, self.j2 = j0[0], j0[1], j0[2]
-        self.j3, self.j4, self.j5 = j1[0], j1[1], j1[2]
-        self.j6, self.j7, self.j8 = j2[0], j2[1], j2[2]
-        self.j9, self.j10, self.j11 = j3[0], j3[1], j3[2]
+    def __init__(self, M: list[list[float]], J: list[list[float]], h: list[float]) -> None:
+        a, b, c = M[0][0], M[0][1], M[0][2]
+        d, e, f = M[1][0], M[1][1], M[1][2]
+        g, hh, k = M[2][0], M[2][1], M[2][2]
+        c00 = e * k - f * hh
+        c01 = f * g - d * k
+        c02 = d * hh - e * g
+        det = a * c00 + b * c01 + c * c02
+        if not (det != 0.0 and det - det == 0.0):
+            raise ZeroDivisionError("singular 3x3 matrix")
+        inv = 1.0 / det
+        self.m0, self.m1, self.m2 = c00 * inv, (c * hh - b * k) * inv, (b * f - c * e) * inv
+        self.m3, self.m4, self.m5 = c01 * inv, (a * k - c * g) * inv, (c * d - a * f) * inv
+        self.m6, self.m7, self.m8 = c02 * inv, (b * g - a * hh) * inv, (a * e - b * d) * inv
+        r0, r1, r2, r3 = J[0], J[1], J[2], J[3]
+        self.j0, self.j1, self.j2 = r0[0], r0[1], r0[2]
+        self.j3, self.j4, self.j5 = r1[0], r1[1], r1[2]
+        self.j6, self.j7, self.j8 = r2[0], r2[1], r2[2]
+        self.j9, self.j10, self.j11 = r3[0], r3[1], r3[2]
+        self.h0, self.h1, self.h2 = h[0], h[1], h[2]
         self.g: list[float] = [
             self.m0 * self.j0 + self.m1 * self.j1 + self.m2 * self.j2,
             self.m0 * self.j3 + self.m1 * self.j4 + self.m2 * self.j5,
@@ -148,8 +164,15 @@ class _Node:
             self.m6 * self.j3 + self.m7 * self.j4 + self.m8 * self.j5,
             self.m6 * self.j6 + self.m7 * self.j7 + self.m8 * self.j8,
             self.m6 * self.j9 + self.m7 * self.j10 + self.m8 * self.j11]
-        self.h0, self.h1, self.h2 = h[0], h[1], h[2]
-        self.n: list[float] = [n[0], n[1], n[2], n[3]]
+        n0 = _det3(self.j3, self.j4, self.j5, self.j6, self.j7, self.j8, self.j9, self.j10, self.j11)
+        n1 = -_det3(self.j0, self.j1, self.j2, self.j6, self.j7, self.j8, self.j9, self.j10, self.j11)
+        n2 = _det3(self.j0, self.j1, self.j2, self.j3, self.j4, self.j5, self.j9, self.j10, self.j11)
+        n3 = -_det3(self.j0, self.j1, self.j2, self.j3, self.j4, self.j5, self.j6, self.j7, self.j8)
+        norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+        if norm == 0.0:
+            raise ZeroDivisionError("J1 has rank < 3: no unique null direction")
+        s = 1.0 / norm if n0 >= 0.0 else -1.0 / norm
+        self.n: list[float] = [n0 * s, n1 * s, n2 * s, n3 * s]
 
     def row(self) -> list[float]:
         """[Mx^-1 (9), G (12), J1 (12), C Xd (3), n (4)]."""
@@ -290,6 +313,7 @@ class PredictiveController:
         self._hblocks: list[Block4] = [Block4() for _ in range(nb * nb)]
         self._Mp, self._Mv, self._Mn = Block4(), Block4(), Block4()
         self._vblocks: list[Vec4] = [Vec4() for _ in range(nb)]
+        self._rhs: list[Vec4] = [Vec4() for _ in range(nb)]
         self._qp_l: list[float] = self._qp.tolist()
         self._qv_l: list[float] = self._qv.tolist()
         self._wl_l: list[float] = self._wl.tolist()
@@ -343,14 +367,13 @@ class PredictiveController:
             k = 3 * j
             try:
                 tm = dyn.evaluate(RX[k], RX[k + 1], RX[k + 2], RV[k], RV[k + 1], RV[k + 2], need_q=False)
-                Mi = inv3(tm.M)
-                n = null_jt(tm.J1)
+                node = _Node(tm.M, tm.J1, tm.h)
             except Unreachable as exc:
                 raise PredictiveError(f"reference sample {j} ({RX[k]:.5f}, {RX[k + 1]:.5f}, {RX[k + 2]:.5f}) "
                                       f"is out of reach: {exc}") from None
             except ZeroDivisionError:
                 raise PredictiveError(f"reference sample {j} is at a singularity") from None
-            out.append(_Node(Mi, tm.J1, tm.h, n))
+            out.append(node)
         return out
 
     def _reference_model(self, RX: Any, RV: Any) -> np.ndarray:
@@ -557,7 +580,11 @@ class PredictiveController:
         v0b.x1 += rdu[1] * u_prev[1]
         v0b.x2 += rdu[2] * u_prev[2]
         v0b.x3 += rdu[3] * u_prev[3]
-        rhs = [e for vb in v for e in (vb.x0, vb.x1, vb.x2, vb.x3)]
+        rhs = self._rhs                                                 # -g kept for the rare paths
+        for b in range(nb):
+            vb = v[b]
+            rb = rhs[b]
+            rb.x0, rb.x1, rb.x2, rb.x3 = vb.x0, vb.x1, vb.x2, vb.x3
         # Hessian blocks H_ab = A2_ab G^T Qp G + A1_ab G^T Qv G + [a = b] w_l,a n n^T + H_fixed,ab
         qp = self._qp_l
         qv = self._qv_l
@@ -575,15 +602,26 @@ class PredictiveController:
                 f = 4 * ab
                 blocks[ab].set_sum(A2[ab], Mp, A1[ab], Mv, wl[ia] if ia == ib else 0.0, Mn,
                                    hf[f], hf[f + 1], hf[f + 2], hf[f + 3])
+        lo = self._lo
+        hi = self._hi
+        Ul: list[float] = []
+        inside = True
         if block_cholesky_solve(blocks, nb, v):
-            Ul = [e for vb in v for e in (vb.x0, vb.x1, vb.x2, vb.x3)]
+            for vb in v:
+                Ul.append(vb.x0)
+                Ul.append(vb.x1)
+                Ul.append(vb.x2)
+                Ul.append(vb.x3)
+                if min(vb.x0, vb.x1, vb.x2, vb.x3) < lo or max(vb.x0, vb.x1, vb.x2, vb.x3) > hi:
+                    inside = False
         else:   # not numerically positive definite: the general solver on the dense matrix
-            Ul = np.linalg.solve(self._dense_hessian(G, n), np.array(rhs)).tolist()
+            Ul = np.linalg.solve(self._dense_hessian(G, n), _flat(rhs)).tolist()
+            inside = min(Ul) >= lo and max(Ul) <= hi
         iters = 0
         converged = True
-        if min(Ul) < self._lo or max(Ul) > self._hi:
-            U, iters, converged = _active_set(self._dense_hessian(G, n), -np.array(rhs), np.array(Ul),
-                                              self._lo, self._hi, self.max_iterations)
+        if not inside:
+            U, iters, converged = _active_set(self._dense_hessian(G, n), -_flat(rhs), np.array(Ul),
+                                              lo, hi, self.max_iterations)
             Ul = U.tolist()
         t0, t1, t2, t3 = Ul[0], Ul[1], Ul[2], Ul[3]
         # read-outs for the log: wrench and preload at the pose where tau acts (sample 0 = t_{k+1})
@@ -688,6 +726,10 @@ def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     if info != 0:
         return np.asarray(np.linalg.solve(A, b))
     return np.asarray(x)
+
+
+def _flat(v: list[Vec4]) -> np.ndarray:
+    return np.array([e for b in v for e in (b.x0, b.x1, b.x2, b.x3)])
 
 
 def _wrap(a: float) -> float:
