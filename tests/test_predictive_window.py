@@ -60,3 +60,19 @@ def test_flat_and_array_windows_give_the_same_torques():
         ctl.update(x, RV[0].tolist(), tau_prev, bad, win[1], win[2], 0.2)
     with pytest.raises(PredictiveError, match="shape"):
         ctl.update(x, RV[0].tolist(), tau_prev, win[0][:-3], win[1], win[2], 0.2)
+
+
+def test_consecutive_windows_one_sample_on_are_the_planned_samples():
+    """Cycle after cycle the window moves by one sample (the table reuses the last one): every
+    window is still the planner's, through the end of the trajectory and after a jump back."""
+    table = RefTable(TRAJ)
+    ks = [*range(TABLE.n - 60, TABLE.n + 10), 5, 6, 7, 300, 301]
+    for k in ks:
+        win = table.window(k * TS, N)
+        assert win is not None
+        for flat, want in zip(win, TRAJ.window(k + 1, N), strict=True):
+            assert np.array_equal(np.array(flat).reshape(N, 3), want), k
+    first = table.window(302 * TS, N)
+    table.window(303 * TS, N)
+    assert first is not None
+    assert np.array_equal(np.array(first[0]).reshape(N, 3), TRAJ.window(303, N)[0])   # not changed since

@@ -52,19 +52,24 @@ Constraints and solver
     dense Hessians.
 
 Cost per cycle (what the compiled build spends its time on)
-    The per-sample work (the node rows interpolated, the friction tanh, Mx^-1 F) and everything
-    of size 3 or 4 are scalar loops over plain floats, which mypyc compiles to C; tanh is formed
-    from exp (a native operation there). numpy is kept where an array is large enough to pay for
-    the call: the drift's projection onto the blocks (one (2 nb, N) x (N, 3) product), the
-    Hessian (one (nb^2, 3) x (3, 16) product of the block patterns with the 4x4 matrices
-    G^T W_p^2 G, G^T W_v^2 G, n n^T, rearranged, plus the constant torque-change part) and the
-    Cholesky solve (LAPACK). An exact solve in a few 4x4 operations does not exist here: the
-    tracking, torque-change and preload patterns are not simultaneously diagonalisable, so the
-    24x24 system is solved as such (~5 us, most of it the call).
+    Everything is scalar code on native floats, which mypyc compiles to C; numpy and LAPACK only
+    on the rare paths (bounds active, or a Hessian not numerically positive definite). The node
+    models and the Hessian's 4x4 blocks are native classes (`_Node`, spd_blocks.Block4): a list
+    of floats boxes every entry written, which at these sizes costs more than the arithmetic (a
+    24x24 Cholesky on lists ~30 us compiled, LAPACK's call ~5 us, the blocks ~2 us). The drift
+    is interpolated per sample (friction tanh formed from exp, a native operation there); the
+    gradient's projection onto the blocks is two sweeps along the horizon per axis (the free
+    response forward, the adjoint sums backward), O(N) with no (blocks x N) product; the Hessian
+    is assembled block by block from the constant patterns and three 4x4 matrices G^T W_p^2 G,
+    G^T W_v^2 G, n n^T, then factorised by a block Cholesky. An exact solve in a few 4x4
+    operations does not exist: the tracking, torque-change and preload patterns are not
+    simultaneously diagonalisable. The reference window comes from the tick as flat lists (no
+    conversion); (N, 3) arrays are accepted and converted (~6 us for three).
 
 Determinism
     `update` is a pure function of its arguments: no warm start, no state from earlier cycles
-    (`reset` only clears the read-outs). A log replays bit for bit on the same numpy/BLAS; the
+    (`reset` only clears the read-outs; the preallocated blocks are scratch, every entry written
+    before it is read in each cycle). A log replays bit for bit on the same numpy/BLAS; the
     compiled and the pure build perform the same IEEE operations. `ALGORITHM` numbers the
     operations' order: a log records it, and a re-run of a log of another version says why its
     torques differ in the last bits.

@@ -121,7 +121,7 @@ class RefTable:
     replacing it in the loop thread frees a few buffers, not an object per sample.
     """
 
-    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "duration", "start", "end")
+    __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "duration", "start", "end", "_win")
 
     def __init__(self, traj: Any) -> None:
         from array import array  # noqa: PLC0415
@@ -136,6 +136,9 @@ class RefTable:
         self.duration = float(traj.duration)
         self.start = [float(v) for v in traj.start]
         self.end = [float(v) for v in traj.end]
+        # the last window (k, lists; one attribute, read at once): the next cycle's window
+        # overlaps it in all but one sample
+        self._win: tuple[int, list[float], list[float], list[float]] = (-2, [], [], [])
 
     def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
         X, Xd, Xdd = self.X, self.Xd, self.Xdd
@@ -171,13 +174,29 @@ class RefTable:
         k = round(u)
         if abs(u - k) > 1e-9 or k + n >= self.n + WINDOW_PAD:
             return None
-        a, b = 3 * (k + 1), 3 * (k + 1 + n)
-        X, Xd, Xdd = self.X[a:b].tolist(), self.Xd[a:b].tolist(), self.Xdd[a:b].tolist()
-        short = n - len(X) // 3
-        if short > 0:
-            X += self.X[-3:].tolist() * short
-            Xd += [0.0] * (3 * short)
-            Xdd += [0.0] * (3 * short)
+        b = 3 * (k + n)                     # the sample that enters the window (index k + n)
+        pk, pX, pXd, pXdd = self._win
+        if k == pk + 1 and len(pX) == 3 * n:
+            # one sample on: new lists (a returned window is never changed), no float boxed twice
+            X, Xd, Xdd = pX[3:], pXd[3:], pXdd[3:]
+            if b < 3 * self.n:
+                sX, sXd, sXdd = self.X, self.Xd, self.Xdd
+                X += [sX[b], sX[b + 1], sX[b + 2]]
+                Xd += [sXd[b], sXd[b + 1], sXd[b + 2]]
+                Xdd += [sXdd[b], sXdd[b + 1], sXdd[b + 2]]
+            else:
+                X += self.X[-3:].tolist()
+                Xd += [0.0, 0.0, 0.0]
+                Xdd += [0.0, 0.0, 0.0]
+        else:
+            a = 3 * (k + 1)
+            X, Xd, Xdd = self.X[a:b + 3].tolist(), self.Xd[a:b + 3].tolist(), self.Xdd[a:b + 3].tolist()
+            short = n - len(X) // 3
+            if short > 0:
+                X += self.X[-3:].tolist() * short
+                Xd += [0.0] * (3 * short)
+                Xdd += [0.0] * (3 * short)
+        self._win = (k, X, Xd, Xdd)
         return X, Xd, Xdd
 
 
