@@ -17,7 +17,9 @@ Parts (median / p99 in us unless said otherwise):
   (bench_emulator.sync_direct); emulator SYNC, own thread: its SYNC processing during a scripted
   lockstep run in its own thread, which includes waiting for the loop thread's interpreter lock;
 - transport: start_cycle + collect + send of one cycle on python-can's virtual bus (lockstep,
-  the responder's time inside the barrier excluded) -- tools/benchmarks/bench_transport;
+  the responder's time inside the barrier excluded) -- tools/benchmarks/bench_transport; and
+  the same cycle with FastSocketcanBus on an AF_UNIX datagram pair standing in for the CAN
+  socket (same system calls; this kernel has no AF_CAN);
 - log push: the loop's record push into the log ring at 500 Hz, paced (bench_log);
 - re-run: `replay --rerun` throughput, x real time (best of the runs), also without the LOAD and
   START cycles (one-off planning); summary: `replay` summary, x real time;

@@ -18,7 +18,10 @@
 4. always: the bus objects' own cost per frame, python-can's SocketcanBus vs FastSocketcanBus,
    on an AF_UNIX datagram socket pair standing in for a CAN socket (same system calls: send,
    select / recvmsg with SO_TIMESTAMPNS; kernels without AF_CAN can run it; the buses are built
-   around the pair without their socket set-up).
+   around the pair without their socket set-up); and the whole transport cycle of item 2 with
+   FastSocketcanBus on that pair (the responder packs its four TPDO1 onto the other end; its time
+   is subtracted): the nearest this kernel comes to the SocketCAN figure. The kernel's work per
+   frame differs between AF_UNIX and AF_CAN; the system calls and the Python work are the same.
 Measures only; never passes or fails on a timing.
 """
 
@@ -191,6 +194,91 @@ def bench_bus_standin(frames: int) -> list[tuple[str, list[int]]]:
     return sorted(out.items())
 
 
+class _RawResponder:
+    """bench_transport's responder on the far end of an AF_UNIX pair: packed frames, no bus."""
+
+    def __init__(self, sock: object) -> None:
+        from rtcontrol.drivers.socketcan_fast import pack_frame
+
+        self.sock = sock
+        self.frames = [pack_frame(can.Message(arbitration_id=0x180 + n, is_extended_id=False,
+                                              data=c.TPDO1.pack(0x0250, 100 * n, 0)))
+                       for n in (1, 2, 3, 4)]
+        self.spent = 0
+        self.syncs = 0
+
+    def barrier(self, k: int) -> None:
+        import socket
+
+        t0 = time.perf_counter_ns()
+        sock = self.sock
+        try:
+            while True:
+                frame = sock.recv(72, socket.MSG_DONTWAIT)   # type: ignore[attr-defined]
+                if len(frame) == 16 and frame[0] == 0x80 and frame[1] == 0 and frame[2] == 0:
+                    self.syncs += 1
+        except BlockingIOError:
+            pass
+        for f in self.frames:
+            sock.send(f)    # type: ignore[attr-defined]
+        self.spent = time.perf_counter_ns() - t0
+
+
+def bench_transport_standin(cycles: int) -> dict[str, list[int]]:
+    """CanTransport's cycle with FastSocketcanBus on an AF_UNIX datagram pair, host stamps."""
+    import socket
+
+    from can.interfaces.socketcan import constants as k
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    for s in (a, b):
+        s.setsockopt(socket.SOL_SOCKET, k.SO_TIMESTAMPNS, 1)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    bus = object.__new__(FastSocketcanBus)
+    bus.socket, bus.channel, bus._is_filtered, bus._filters = a, "vcan0", True, None
+    bus._rlist = [a]
+    with open(ROOT / "configs" / "bus.toml", "rb") as f:
+        d = tomllib.load(f)
+    d["bus"]["interface"] = "socketcan"
+    d["bus"]["channel"] = "vcan0"
+    d["bus"]["hardware_filters"] = False    # the kernel would filter; no set_filters on AF_UNIX
+    cfg = BusConfig.from_dict(d)
+    responder = _RawResponder(b)
+    scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
+    tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=responder.barrier,
+                      frame_clock=time.time)
+    fb = Feedback()
+    tau = [0.1, -0.1, 0.2, -0.2]
+    res: dict[str, list[int]] = {"start_cycle": [], "collect": [], "send": [], "total": []}
+    clock = time.perf_counter_ns
+    t = 0
+    gc.collect()
+    gc.disable()
+    try:
+        for n in range(1, cycles + 1):
+            t += cfg.period_ns
+            t0 = clock()
+            tr.start_cycle(n, t)
+            t1 = clock()
+            tr.collect(t + cfg.feedback_deadline_ns, fb)
+            t2 = clock()
+            tr.send(tau, DriveRequest.DISABLE, fb)
+            t3 = clock()
+            collect = t2 - t1 - responder.spent
+            res["start_cycle"].append(t1 - t0)
+            res["collect"].append(collect)
+            res["send"].append(t3 - t2)
+            res["total"].append(t1 - t0 + collect + t3 - t2)
+            assert fb.fresh == [True, True, True, True]
+    finally:
+        gc.enable()
+        tr.close()
+        a.close()
+        b.close()
+    assert responder.syncs >= cycles - 1
+    return res
+
+
 def main(argv: list[str]) -> int:
     cycles = 2000 if "--quick" in argv else 20000
     print(f"cycles: {cycles}, python {sys.version.split()[0]}, python-can {can.__version__}\n")
@@ -222,6 +310,12 @@ def main(argv: list[str]) -> int:
     print("|------------------------------------|---------:|---------:|---------:|---------:|")
     for name, values in bench_bus_standin(cycles * 2):
         print(_row(name, values))
+    print("\nper cycle (us), CanTransport with FastSocketcanBus on the AF_UNIX pair:")
+    print("| phase                              |   median |      p99 |    p99.9 |      max |")
+    print("|------------------------------------|---------:|---------:|---------:|---------:|")
+    res = bench_transport_standin(cycles)
+    for name in ("start_cycle", "collect", "send", "total"):
+        print(_row(f"AF_UNIX stand-in: {name}", res[name]))
     return 0
 
 

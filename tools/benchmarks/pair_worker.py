@@ -126,6 +126,10 @@ def transport(quick: bool) -> list[int]:
     return _bench_module("bench_transport").bench_transport(2000 if quick else 10000, True)["total"]
 
 
+def transport_standin(quick: bool) -> list[int]:
+    return _bench_module("bench_transport").bench_transport_standin(2000 if quick else 10000)["total"]
+
+
 def rerun_and_summary(log_path: str, reps: int) -> tuple[float, float, float]:
     """x real time of `replay --rerun` and of the summary (read + summarize) of one log, the best
     of `reps` runs each (throughput: the run least disturbed by the neighbours), and of the re-run
@@ -191,6 +195,7 @@ def main() -> int:
     res["emulator period, direct (us)"] = _p(emulator_direct(a.quick))
     res["emulator SYNC, own thread (us)"] = _p(emulator_sync(a.quick))
     res["transport per cycle (us)"] = _p(transport(a.quick))
+    res["transport, socket stand-in (us)"] = _p(transport_standin(a.quick))
     push, push_io, floor = push_times(a.quick)
     res["log push, record (us)"] = _p(push)
     res["log push_io, TickIO (us)"] = _p(push_io)
