@@ -170,3 +170,45 @@ def test_trajectory_check_runs_in_its_worker_process(compiled_dir, build, tmp_pa
                        env=_env(compiled_dir if build == "compiled" else None), timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.split() == ["0", "worker"], r.stdout + r.stderr
+
+
+_PLAN_IN_WORKER = """
+import os
+import pickle
+from rtcontrol.checker import PlanRequest, TrajectoryChecker, plan
+from rtcontrol.config import load_config_dir
+from rtcontrol.configdir import packaged_dir
+from rtcontrol.runtime.tick import ref_table
+
+if __name__ == "__main__":
+    cfg = load_config_dir(packaged_dir())
+    text = (packaged_dir() / "trajectories" / "paper_spiral_arc.toml").read_text()
+    req = PlanRequest("text", 0.002, text, "paper_spiral_arc.toml")
+    checker = TrajectoryChecker(cfg.robot)
+    out = checker.plan(req)
+    assert out.error is None and out.failure == "", (out.error, out.failure)
+    assert checker.fallback_reason == "", checker.fallback_reason
+    here = plan(cfg.robot, req)         # the same plan in this process, as the reference
+    a, b = ref_table(out.traj), ref_table(here.traj)
+    same = [bytes(getattr(a, k)) == bytes(getattr(b, k)) for k in ("X", "Xd", "Xdd")]
+    same += [getattr(a, k).tobytes() == getattr(b, k).tobytes() for k in ("aX", "aXd", "aXdd")]
+    same += [getattr(a, k) == getattr(b, k) for k in ("Ts", "n", "duration", "start", "end")]
+    again = pickle.loads(pickle.dumps(a))
+    same.append(bytes(again.X) == bytes(a.X) and again.end == a.end and again.n == a.n)
+    print("worker" if out.pid not in (0, os.getpid()) else "here", all(same), a.n)
+    checker.close()
+"""
+
+
+@pytest.mark.parametrize("build", ("pure", "compiled"))
+def test_a_trajectory_planned_in_the_worker_reaches_the_controller(compiled_dir, build, tmp_path):
+    # load / move / the move to a start are planned and tabulated in the worker process, and the
+    # RefTable comes back pickled: compiled (a native class) it once could not be unpickled, and
+    # every load of a compiled install failed
+    script = tmp_path / "plan_in_worker.py"
+    script.write_text(_PLAN_IN_WORKER)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
+                       env=_env(compiled_dir if build == "compiled" else None), timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    where, same, n = r.stdout.split()
+    assert (where, same) == ("worker", "True") and int(n) > 1000, r.stdout + r.stderr

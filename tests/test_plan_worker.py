@@ -51,7 +51,7 @@ def _no_planning_here(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(rtcontrol.core.trajectory, "trajectory_from_dict", boom)
     monkeypatch.setattr(rtcontrol.core.trajectory, "plan_point_to_point", boom)
     monkeypatch.setattr(rtcontrol.core.trajectory_check, "check_trajectory", boom)
-    monkeypatch.setattr(rtcontrol.runtime.tick.RefTable, "__init__", boom)
+    monkeypatch.setattr(rtcontrol.runtime.tick, "_tabulate", boom)
 
 
 def _wait(system: System, pred, timeout: float = 120.0) -> None:
@@ -77,7 +77,7 @@ def test_a_plan_comes_back_ready_from_another_process(checker, monkeypatch):
     assert out.error is None and out.failure == ""
     assert out.pid not in (0, os.getpid()) and out.pid == checker.worker_pid
     traj = out.traj
-    table = traj._ref_table            # built there: RefTable.__init__ raises here
+    table = traj._ref_table            # built there: tabulating raises here
     assert isinstance(table, RefTable)
     assert np.array_equal(traj.X, reference.X) and np.array_equal(traj.Xd, reference.Xd)
     for k in (0, 1, len(reference.X) // 2, len(reference.X) - 2):   # the last one is the end, at rest

@@ -26,6 +26,7 @@ the feedback invalid quick-stop the drives at once.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Callable, Mapping
 from enum import IntEnum
 from typing import Any, Final
@@ -119,25 +120,29 @@ class RefTable:
     """
 
     __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "aX", "aXd", "aXdd", "duration", "start", "end")
+    Ts: float
+    n: int
+    X: array[float]
+    Xd: array[float]
+    Xdd: array[float]
+    aX: Any
+    aXd: Any
+    aXdd: Any
+    duration: float
+    start: list[float]
+    end: list[float]
 
-    def __init__(self, traj: Any) -> None:
-        from array import array  # noqa: PLC0415
+    def __init__(self, traj: Any, fields: tuple[Any, ...] | None = None) -> None:
+        # `fields`: the table as __reduce__ gives it (unpickled), not tabulated again
+        (self.Ts, self.n, self.X, self.Xd, self.Xdd, self.aX, self.aXd, self.aXdd, self.duration,
+         self.start, self.end) = fields if fields is not None else _tabulate(traj)
 
-        import numpy as np  # noqa: PLC0415
-
-        self.Ts = float(traj.Ts)
-        # numpy copies for horizons (predictive control), padded with the final pose at rest
-        pad = 512
-        self.aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
-        self.aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
-        self.aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
-        self.X = array("d", np.ascontiguousarray(traj.X, dtype=np.float64).tobytes())
-        self.Xd = array("d", np.ascontiguousarray(traj.Xd, dtype=np.float64).tobytes())
-        self.Xdd = array("d", np.ascontiguousarray(traj.Xdd, dtype=np.float64).tobytes())
-        self.n = len(self.X) // 3
-        self.duration = float(traj.duration)
-        self.start = [float(v) for v in traj.start]
-        self.end = [float(v) for v in traj.end]
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # The table crosses from the planning worker to the controller. Compiled (a mypyc native
+        # class) the default pickling would call __init__ without its arguments, so every load
+        # of a compiled install failed in the worker's reply.
+        return RefTable, (None, (self.Ts, self.n, self.X, self.Xd, self.Xdd, self.aX, self.aXd,
+                                 self.aXdd, self.duration, self.start, self.end))
 
     def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
         X, Xd, Xdd = self.X, self.Xd, self.Xdd
@@ -172,6 +177,22 @@ class RefTable:
         if abs(u - k) > 1e-9 or k + n >= len(self.aX):
             return None
         return self.aX[k + 1:k + 1 + n], self.aXd[k + 1:k + 1 + n], self.aXdd[k + 1:k + 1 + n]
+
+
+def _tabulate(traj: Any) -> tuple[Any, ...]:
+    """RefTable's fields for a trajectory, in __slots__ order."""
+    import numpy as np  # noqa: PLC0415
+
+    # numpy copies for horizons (predictive control), padded with the final pose at rest
+    pad = 512
+    aX = np.vstack([traj.X, np.repeat(traj.X[-1:], pad, axis=0)])
+    aXd = np.vstack([traj.Xd, np.zeros((pad, 3))])
+    aXdd = np.vstack([traj.Xdd, np.zeros((pad, 3))])
+    X = array("d", np.ascontiguousarray(traj.X, dtype=np.float64).tobytes())
+    Xd = array("d", np.ascontiguousarray(traj.Xd, dtype=np.float64).tobytes())
+    Xdd = array("d", np.ascontiguousarray(traj.Xdd, dtype=np.float64).tobytes())
+    return (float(traj.Ts), len(X) // 3, X, Xd, Xdd, aX, aXd, aXdd, float(traj.duration),
+            [float(v) for v in traj.start], [float(v) for v in traj.end])
 
 
 def ref_table(traj: Any) -> RefTable:
