@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from rtcontrol.core.direct_kinematics import newton
@@ -279,10 +279,14 @@ def test_round_trip_warm_start_one_sample_away(X: tuple[float, float, float]) ->
 
 @SETTINGS
 @given(poses, st.lists(st.integers(-1, 1), min_size=4, max_size=4))
+@example((0.04566864415381061, 0.04566864415381061, -0.08071422802290636), [-1, -1, -1, -1])
 def test_round_trip_with_quantised_counts_stays_within_the_floor(X: tuple[float, float, float],
                                                                  jitter: list[int]) -> None:
     """Rounded counts (plus up to one count of jitter) move the Newton solution by no more than the
-    pseudo-inverse of J1 applied to the count error (linearised bound with 20 % slack)."""
+    pseudo-inverse of J1 applied to the count error, plus the same applied to the second-order
+    remainder of the IK along that step (evaluated by the IK itself), with 20 % slack. The
+    second-order part matters in a component whose first-order move is tiny (1e-8 m beside a
+    6e-4 rad move of psi)."""
     rpc = PARAMS.drive.rad_per_count
     q = KIN.ik(*X)
     qm = [(round(v / rpc) + j) * rpc for v, j in zip(q, jitter, strict=True)]
@@ -290,7 +294,10 @@ def test_round_trip_with_quantised_counts_stays_within_the_floor(X: tuple[float,
     assert res.converged
     dq = np.array(qm) - q
     J = np.array(KIN.jacobian(*X))
-    bound = np.abs(np.linalg.pinv(J) @ dq)
+    P = np.linalg.pinv(J)
+    dx = P @ dq
+    remainder = np.array(KIN.ik(*(np.array(X) + dx))) - np.array(q) - J @ dx
+    bound = np.abs(dx) + np.abs(P @ remainder)
     assert np.all(np.abs(np.array(res.x) - X) <= 1.2 * bound + 1e-12)
     # the reported residual is the loop-closure error |C_i - B_i| - l2 at the solution
     C = np.array(KIN.attachment_points(*res.x))
