@@ -76,3 +76,14 @@ def test_consecutive_windows_one_sample_on_are_the_planned_samples():
     table.window(303 * TS, N)
     assert first is not None
     assert np.array_equal(np.array(first[0]).reshape(N, 3), TRAJ.window(303, N)[0])   # not changed since
+
+
+def test_a_pickled_table_gives_the_same_windows():
+    """The table crosses from the planning worker by pickle; the last-window cache does not."""
+    import pickle
+
+    table = RefTable(TRAJ)
+    table.window(400 * TS, N)
+    copy = pickle.loads(pickle.dumps(table))
+    for k in (401, 402, 1000):
+        assert copy.window(k * TS, N) == table.window(k * TS, N)

@@ -26,6 +26,7 @@ the feedback invalid quick-stop the drives at once.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Callable, Mapping
 from enum import IntEnum
 from typing import Any, Final
@@ -122,23 +123,30 @@ class RefTable:
     """
 
     __slots__ = ("Ts", "n", "X", "Xd", "Xdd", "duration", "start", "end", "_win")
+    Ts: float
+    n: int
+    X: array[float]
+    Xd: array[float]
+    Xdd: array[float]
+    duration: float
+    start: list[float]
+    end: list[float]
+    # the last window (k, lists; one attribute, read at once): the next cycle's window overlaps
+    # it in all but one sample
+    _win: tuple[int, list[float], list[float], list[float]]
 
-    def __init__(self, traj: Any) -> None:
-        from array import array  # noqa: PLC0415
+    def __init__(self, traj: Any, fields: tuple[Any, ...] | None = None) -> None:
+        # `fields`: the table as __reduce__ gives it (unpickled), not tabulated again
+        (self.Ts, self.n, self.X, self.Xd, self.Xdd, self.duration,
+         self.start, self.end) = fields if fields is not None else _tabulate(traj)
+        self._win = (-2, [], [], [])
 
-        import numpy as np  # noqa: PLC0415
-
-        self.Ts = float(traj.Ts)
-        self.X = array("d", np.ascontiguousarray(traj.X, dtype=np.float64).tobytes())
-        self.Xd = array("d", np.ascontiguousarray(traj.Xd, dtype=np.float64).tobytes())
-        self.Xdd = array("d", np.ascontiguousarray(traj.Xdd, dtype=np.float64).tobytes())
-        self.n = len(self.X) // 3
-        self.duration = float(traj.duration)
-        self.start = [float(v) for v in traj.start]
-        self.end = [float(v) for v in traj.end]
-        # the last window (k, lists; one attribute, read at once): the next cycle's window
-        # overlaps it in all but one sample
-        self._win: tuple[int, list[float], list[float], list[float]] = (-2, [], [], [])
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # The table crosses from the planning worker to the controller. Compiled (a mypyc native
+        # class) the default pickling would call __init__ without its arguments, so every load
+        # of a compiled install failed in the worker's reply.
+        return RefTable, (None, (self.Ts, self.n, self.X, self.Xd, self.Xdd, self.duration,
+                                 self.start, self.end))
 
     def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
         X, Xd, Xdd = self.X, self.Xd, self.Xdd
@@ -198,6 +206,17 @@ class RefTable:
                 Xdd += [0.0] * (3 * short)
         self._win = (k, X, Xd, Xdd)
         return X, Xd, Xdd
+
+
+def _tabulate(traj: Any) -> tuple[Any, ...]:
+    """RefTable's fields for a trajectory, in __slots__ order."""
+    import numpy as np  # noqa: PLC0415
+
+    X = array("d", np.ascontiguousarray(traj.X, dtype=np.float64).tobytes())
+    Xd = array("d", np.ascontiguousarray(traj.Xd, dtype=np.float64).tobytes())
+    Xdd = array("d", np.ascontiguousarray(traj.Xdd, dtype=np.float64).tobytes())
+    return (float(traj.Ts), len(X) // 3, X, Xd, Xdd, float(traj.duration),
+            [float(v) for v in traj.start], [float(v) for v in traj.end])
 
 
 def ref_table(traj: Any) -> RefTable:
