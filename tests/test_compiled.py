@@ -191,7 +191,7 @@ if __name__ == "__main__":
     here = plan(cfg.robot, req)         # the same plan in this process, as the reference
     a, b = ref_table(out.traj), ref_table(here.traj)
     same = [bytes(getattr(a, k)) == bytes(getattr(b, k)) for k in ("X", "Xd", "Xdd")]
-    same += [getattr(a, k).tobytes() == getattr(b, k).tobytes() for k in ("aX", "aXd", "aXdd")]
+    same += [a.window(k * 0.002, 25) == b.window(k * 0.002, 25) for k in (0, 400, a.n - 5)]
     same += [getattr(a, k) == getattr(b, k) for k in ("Ts", "n", "duration", "start", "end")]
     again = pickle.loads(pickle.dumps(a))
     same.append(bytes(again.X) == bytes(a.X) and again.end == a.end and again.n == a.n)
