@@ -21,7 +21,7 @@ import struct
 import time
 import zlib
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from io import BytesIO
@@ -59,34 +59,18 @@ class Channel:
     dtype: np.dtype | None = None      # fixed CDR layout, when the schema is one
 
 
-def _gather(arr: np.ndarray, chunk: bytes, starts: np.ndarray, size: int) -> np.ndarray:
-    """Rows of `size` bytes starting at `starts`, as a (n, size) uint8 array.
-
-    A channel's messages are usually evenly spaced in a chunk (one per cycle, the same set of
-    channels every cycle), broken only where an event or a /truth gap intervenes: each evenly
-    spaced run is copied with one strided view."""
+def _gather(arr: np.ndarray, starts: np.ndarray, size: int) -> np.ndarray:
+    """Rows of `size` bytes starting at `starts`, as a (n, size) uint8 array: one fancy-index
+    copy through a view of the chunk as overlapping `size`-byte items, one at every byte."""
     n = len(starts)
     if n == 0:
         return np.zeros((0, size), np.uint8)
-    if n == 1:
-        first = int(starts[0])
-        return arr[first:first + size].reshape(1, size).copy()
-    d = np.diff(starts)
-    # a run continues while the spacing equals the previous spacing
-    brk = np.flatnonzero(d[1:] != d[:-1]) + 1
-    bounds = [0, *brk.tolist(), n - 1]
-    if len(bounds) > n // 4 + 2:        # irregular: per-message slices are cheaper
-        joined = b"".join([chunk[o:o + size] for o in starts.tolist()])
-        return np.frombuffer(joined, np.uint8).reshape(n, size)
-    out = np.empty((n, size), np.uint8)
-    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-        first = int(starts[lo])
-        m = hi - lo + 1
-        stride = int(d[lo]) if lo < len(d) else size
-        if stride < size:
-            raise LogError("overlapping messages in a chunk")
-        out[lo:hi + 1] = np.lib.stride_tricks.as_strided(arr[first:], shape=(m, size), strides=(stride, 1))
-    return out
+    if n > 1 and bool((np.diff(starts) < size).any()):
+        raise LogError("overlapping messages in a chunk")
+    if int(starts[0]) < 0 or int(starts[-1]) + size > len(arr):
+        raise ValueError("a message runs past the end of its chunk")
+    items = np.ndarray((len(arr) - size + 1,), dtype=np.dtype((np.void, size)), buffer=arr, strides=(1,))
+    return items[starts].view(np.uint8).reshape(n, size)
 
 
 def _string(buf: memoryview | bytes, pos: int) -> tuple[str, int]:
@@ -152,10 +136,17 @@ class ChunkReader:
     """One pass over a file. After each yield of `chunks()`, `take()` hands over what was decoded."""
 
     def __init__(self, path: Path, progress: Callable[[int, int], None] | None = None,
-                 json_only: bool = False) -> None:
+                 json_only: bool = False, json_topics: Collection[str] | None = None,
+                 skip_unwanted: bool = False) -> None:
         self.path = path
         self.progress = progress
         self.json_only = json_only          # skip the fixed-size channels (a pass for the texts)
+        # the JSON topics decoded (None: all); the others are skipped like undecodable ones
+        self.json_topics = None if json_topics is None else frozenset(json_topics)
+        # json_only with json_topics: a chunk whose message indexes name only known channels of
+        # other topics is not inflated (nothing in it is wanted)
+        self.index_skip = skip_unwanted and json_only and json_topics is not None
+        self.chunks_skipped = 0
         self.channels: dict[int, Channel] = {}
         self.schemas: dict[int, tuple[str, str, str]] = {}
         self.parts: dict[str, list[np.ndarray]] = {}
@@ -226,16 +217,17 @@ class ChunkReader:
             if ch.dtype is not None:
                 if self.json_only:
                     continue
-                lens = _gather(arr, chunk, offs + 1, 8).view("<u8").ravel()
+                lens = _gather(arr, offs + 1, 8).view("<u8").ravel()
                 bad = lens != ch.dtype.itemsize + _MSG_HEAD - 9
                 if bad.any():
                     self.problems.append(f"{ch.topic}: {int(bad.sum())} message(s) of the wrong "
                                          "size; channel skipped")
                     ch.dtype = None
                     continue
-                self.parts.setdefault(ch.topic, []).append(_gather(arr, chunk, offs + _MSG_HEAD,
-                                                                   ch.dtype.itemsize))
+                self.parts.setdefault(ch.topic, []).append(_gather(arr, offs + _MSG_HEAD, ch.dtype.itemsize))
             elif ch.encoding == "json":
+                if self.json_topics is not None and ch.topic not in self.json_topics:
+                    continue
                 out = self.json_msgs.setdefault(ch.topic, [])
                 for o in offs.tolist():
                     (_, ln, *_rest) = _MSG.unpack_from(chunk, o)
@@ -243,6 +235,15 @@ class ChunkReader:
                         out.append(json.loads(chunk[o + _MSG_HEAD:o + 9 + ln]))
                     except ValueError:
                         self.problems.append(f"{ch.topic}: undecodable JSON message")
+
+    def _unwanted(self, indexes: Index) -> bool:
+        """The chunk's messages are all on known channels whose topics are not wanted."""
+        wanted = self.json_topics or frozenset()
+        for cid, o in indexes:
+            ch = self.channels.get(int(cid))
+            if len(o) and (ch is None or ch.topic in wanted):
+                return False
+        return True
 
     def _indexed(self, chunk: bytes, indexes: Index) -> Index | None:
         """The (channel id, offsets) groups of the message indexes, if they account for the whole
@@ -340,6 +341,9 @@ class ChunkReader:
 
         def submit(body: bytes, idx: Index, complete: bool) -> Iterator[None]:
             self.seen_chunk = True      # metadata after this point is "later" metadata
+            if complete and self.index_skip and self._unwanted(idx):
+                self.chunks_skipped += 1
+                return
             inflight.append((pool.submit(_inflate, body), idx, complete))
             while len(inflight) > _INFLIGHT:
                 fut, i, c = inflight.popleft()

@@ -14,7 +14,7 @@ order beyond that window, or repeated) is ignored and counted in `problems`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -57,7 +57,8 @@ class LogSource(Protocol):
     problems: list[str]
     fields_missing: list[str]                  # record fields absent from the log
 
-    def batches(self, progress: Progress | None = None) -> Iterator[Batch]: ...
+    def batches(self, progress: Progress | None = None, *,
+                json_topics: Collection[str] | None = None) -> Iterator[Batch]: ...
 
 
 def _copy_fields(src: np.ndarray, dst: np.ndarray, present: set[str]) -> None:
@@ -222,8 +223,10 @@ class LogStream:
         self.read_through = False             # a pass reached the end: the above are final
         self.texts_known = False              # `texts` is complete
 
-    def batches(self, progress: Progress | None = None) -> Iterator[Batch]:
-        rd = ChunkReader(self.path, progress)
+    def batches(self, progress: Progress | None = None, *,
+                json_topics: Collection[str] | None = None) -> Iterator[Batch]:
+        """One pass; `json_topics` limits the JSON messages decoded into the batches (None: all)."""
+        rd = ChunkReader(self.path, progress, json_topics=json_topics)
         join = _Joiner(rd)
         texts: list[dict[str, Any]] = []
         self.metadata = rd.metadata
@@ -256,12 +259,23 @@ class LogStream:
 
     def scan_texts(self, progress: Progress | None = None) -> None:
         """A quick pass for the texts alone (the records are not decoded)."""
-        rd = ChunkReader(self.path, progress, json_only=True)
+        texts = self._scan_texts(progress, skip=True)
+        if texts is None:       # a channel defined in a chunk passed over: read every chunk
+            texts = self._scan_texts(progress, skip=False)
+        self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
+        self.texts_known = True
+
+    def _scan_texts(self, progress: Progress | None, skip: bool) -> list[dict[str, Any]] | None:
+        """The /text messages; with `skip`, chunks whose message indexes show none are not
+        inflated (None if that left a message's channel undefined: the pass must not skip)."""
+        rd = ChunkReader(self.path, progress, json_only=True, json_topics=(ls.TEXT_TOPIC,),
+                         skip_unwanted=skip)
         texts: list[dict[str, Any]] = []
         for _ in rd.chunks():
             texts.extend(rd.take()[1].get(ls.TEXT_TOPIC, []))
-        self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
-        self.texts_known = True
+        if rd.chunks_skipped and any(p.startswith("message on unknown channel") for p in rd.problems):
+            return None
+        return texts
 
 
 def open_log(path: str | Path) -> LogStream:
@@ -291,7 +305,8 @@ class LogData:
     def has_truth(self) -> bool:
         return self.truth is not None and bool(self.truth.any())
 
-    def batches(self, progress: Progress | None = None) -> Iterator[Batch]:
+    def batches(self, progress: Progress | None = None, *,
+                json_topics: Collection[str] | None = None) -> Iterator[Batch]:
         """The records in slices (views: changes to `records` are seen), side channels first."""
         n = len(self.records)
         truth = self.truth if self.truth is not None else np.zeros(n, bool)

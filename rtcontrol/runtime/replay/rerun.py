@@ -15,9 +15,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from rtcontrol.runtime.log_schema import TEXT_TOPIC
 from rtcontrol.runtime.record import OUTPUT_FIELDS, RECORD_DTYPE, RECORD_SIZE, pack_io
 from rtcontrol.runtime.replay.reader import LogSource, LogStream, Progress
-from rtcontrol.runtime.replay.summary import PeriodEstimate
+from rtcontrol.runtime.replay.summary import PeriodEstimate, logged_period
 
 TICK_INPUTS = ("cycle", "t_ns", "command", "q1M", "tau_actual", "fresh", "drive_state", "fault_flags")
 
@@ -69,6 +70,15 @@ def _equal_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return eq.reshape(len(a), -1).all(axis=1)
 
 
+def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
+    """Every byte of the two record arrays equal (then every field is bit-identical)."""
+    if a.shape != b.shape:
+        return False
+    ua = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+    ub = np.ascontiguousarray(b).reshape(-1).view(np.uint8)
+    return bool(np.array_equal(ua, ub))
+
+
 class _Tally:
     """Differences of one output field, over the batches so far."""
 
@@ -108,6 +118,8 @@ class Comparison:
         self.tallies = [_Tally(f) for f in OUTPUT_FIELDS if f in (RECORD_DTYPE.names or ())]
 
     def add(self, logged: np.ndarray, rerun: np.ndarray) -> None:
+        if logged.dtype == rerun.dtype and _same_bytes(logged, rerun):
+            return      # the usual case: one byte comparison of the whole batch
         cycles = logged["cycle"]
         for t in self.tallies:
             t.add(logged, rerun, cycles)
@@ -155,7 +167,7 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     metadata: dict[str, dict[str, str]] = {}
     prev: np.ndarray | None = None
     last_cycle: int | None = None
-    for b in log.batches(progress):
+    for b in log.batches(progress, json_topics=(TEXT_TOPIC,)):   # events are not needed
         if tick is None:                   # the metadata is complete once the first chunk is in
             metadata = {k: dict(v) for k, v in log.metadata.items()}
             tick = factory(metadata)
@@ -195,7 +207,8 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
         seconds += time.perf_counter() - t0
         prev = r[m - 1].copy()
         cmp.add(r, out_all)
-        period.add(r["t_ns"])
+        if logged_period(log.metadata) is None:     # else the period is known: no spacing needed
+            period.add(r["t_ns"])
         if first_t is None:
             first_t = int(r["t_ns"][0])
         last_t = int(r["t_ns"][-1])
