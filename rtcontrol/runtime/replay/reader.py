@@ -261,7 +261,7 @@ class LogStream:
         """A quick pass for the texts alone (the records are not decoded)."""
         texts = self._scan_texts(progress, skip=True)
         if texts is None:       # a channel defined in a chunk passed over: read every chunk
-            texts = self._scan_texts(progress, skip=False)
+            texts = self._scan_texts(progress, skip=False) or []
         self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
         self.texts_known = True
 
