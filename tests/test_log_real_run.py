@@ -19,17 +19,31 @@ from rtcontrol.runtime import recorder as recorder_module
 from rtcontrol.runtime.record import RECORD_DTYPE
 
 
+def _record_of(io) -> np.ndarray:  # noqa: ANN001
+    """A TickIO's fields set one by one into a numpy record (not through pack_io's struct)."""
+    r = np.zeros((), RECORD_DTYPE)
+    for name in RECORD_DTYPE.names or ():
+        r[name] = getattr(io, name)
+    return r
+
+
 @pytest.fixture(scope="module")
 def real_run(tmp_path_factory):
     pushed: list[np.ndarray] = []
     original = recorder_module.Recorder.push
+    original_io = recorder_module.Recorder.push_io
 
     def push(self, rec):  # the loop's record, copied before the next cycle overwrites it
         pushed.append(np.array(rec, dtype=RECORD_DTYPE, copy=True))
         return original(self, rec)
 
+    def push_io(self, io):  # the loop's TickIO, as a record (numpy's own field assignment)
+        pushed.append(_record_of(io))
+        return original_io(self, io)
+
     mp = pytest.MonkeyPatch()
     mp.setattr(recorder_module.Recorder, "push", push)
+    mp.setattr(recorder_module.Recorder, "push_io", push_io)
     try:
         d = tmp_path_factory.mktemp("realrun")
         run(d, trajectory=CONFIGS / "trajectories/line_arc.toml")

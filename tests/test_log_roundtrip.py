@@ -229,6 +229,30 @@ def test_ring_full_drops_are_counted_and_the_rest_written(tmp_path: Path) -> Non
     assert log.log_stats[-1]["dropped"] == 7
 
 
+def test_push_io_ring_full_drops_are_counted_and_the_rest_written(tmp_path: Path) -> None:
+    """The loop's path (the TickIO packed into the slot): a full ring drops and counts, never
+    blocks, and what fits is written as numpy's record of the same values."""
+    cfg = RecorderConfig(directory=tmp_path, ring_s=0.2, period_s=0.002)   # 100 slots
+    rec = Recorder(cfg)
+    recs = random_records(cfg.capacity + 5, seed=4)
+    ios = []
+    for i in range(len(recs)):
+        io = TickIO()
+        for name in RECORD_DTYPE.names or ():
+            v = recs[name][i]
+            setattr(io, name, v.tolist() if v.shape else v.item())
+        ios.append(io)
+    results = [rec.push_io(io) for io in ios]       # writer not started
+    assert results == [True] * cfg.capacity + [False] * 5
+    assert (rec.stats().pushed, rec.stats().dropped) == (cfg.capacity, 5)
+    rec.start()
+    s = rec.stop()
+    rec.close()
+    assert s.written == cfg.capacity and s.dropped == 5
+    log = replay.read_log(next(tmp_path.glob("*.mcap")))
+    assert log.records.tobytes() == recs[:cfg.capacity].tobytes()
+
+
 def test_rotation_snapshot_each_file_standalone(tmp_path: Path) -> None:
     recs = random_records(1200, seed=5)
     rec = Recorder(RecorderConfig(directory=tmp_path, rotate_s=None, rotate_bytes=None))

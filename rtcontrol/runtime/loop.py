@@ -2,7 +2,7 @@
 
 The loop owns time and I/O; the tick owns the decisions. Per cycle:
     sleep to the absolute deadline -> SYNC -> collect TPDOs until deadline + feedback_deadline
-    -> tick.step -> RPDOs -> pack the record (one struct call) -> hand it to the recorder.
+    -> tick.step -> RPDOs -> pack the record (one struct call) straight into the recorder's ring.
 Deadlines advance by whole periods from the start time and never drift; a cycle that wakes a
 period or more late skips the missed periods (counted) instead of running them back to back.
 """
@@ -152,6 +152,9 @@ def apply_realtime(rt: RealtimeSettings) -> RealtimeReport:
 
 
 class Recorder(Protocol):
+    """The loop's log. It may also have `push_io(io)`: the cycle's TickIO packed into the log
+    (runtime.record.pack_io's bytes), used instead of packing it here and `push`ing the record."""
+
     def push(self, rec: Any) -> bool: ...
     def push_event(self, cycle: int, t_ns: int, level: int, code: int, node: int = 0,
                    value: int = 0) -> bool: ...
@@ -291,6 +294,8 @@ class Loop:
         clock, tick, tr, io, fb = self.clock, self.tick, self.transport, self.io, self.fb
         period = self.period
         rec = self.recorder
+        # a recorder that packs the TickIO into its ring itself saves the loop a copy of the record
+        push_io = getattr(rec, "push_io", None)
         perf = time.perf_counter_ns
         tick.stage_clock = perf   # stage times of the tick, on the same clock as the phases
         next_t = clock.now_ns() + period
@@ -388,9 +393,12 @@ class Loop:
             if self.truth is not None:
                 X, _ = self.truth()
                 io.x_true[:] = X
-            pack_io(self.buf, 0, io)
             if rec is not None:
-                rec.push(self.rec_view)
+                if push_io is not None:
+                    push_io(io)          # packed straight into the ring's slot
+                else:
+                    pack_io(self.buf, 0, io)
+                    rec.push(self.rec_view)
                 for ev in tick.events:
                     rec.push_event(cyc, next_t, ev[0], ev[1], ev[2], ev[3])
             if tick.events:

@@ -2,6 +2,7 @@
 cycle on disk, replay speed (summary and re-run) as a multiple of real time.
 
     tools/bench log                     # 10 s paced run at 500 Hz + a 60 s burst-written log
+                                        # (the push beside an empty call timed in the same cycles)
     tools/bench log --seconds=30 --log=logs/demo/x.mcap   # also re-run a real log with the tick
 
 Records are synthetic but shaped like a run (smooth poses and angles, noisy torques, integer
@@ -20,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from rtcontrol.runtime import replay
-from rtcontrol.runtime.record import RECORD_DTYPE, TickIO, empty_record
+from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, empty_record, pack_io, unpack_io
 from rtcontrol.runtime.recorder import Recorder, RecorderConfig, config_metadata
 
 PERIOD_NS = 2_000_000
@@ -82,16 +83,25 @@ def _noop(x: Any) -> None:
 
 
 def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
+    """The loop's record push at 500 Hz, paced, four ways in turn (every fourth cycle each):
+    `pack_push`, the loop's former path (pack the TickIO into its own buffer, then copy that
+    record into the ring); `push_io`, the loop's path (the TickIO packed straight into the ring's
+    slot); `push`, the record copy alone. `base` is an empty call timed the same way in every
+    cycle just before: the floor of this machine's timing after a 2 ms sleep."""
     n = int(seconds * 1e9 / PERIOD_NS)
     recs = synthetic(n)
     rec = Recorder(RecorderConfig(directory=directory, prefix="paced"),
                    {"config": config_metadata({"bench.toml": "x = 1\n"})})
     rec.start()
     cost = np.zeros(n, np.int64)
-    cost_io = np.zeros(n, np.int64)
     base = np.zeros(n, np.int64)
     slot = empty_record()
+    buf = bytearray(RECORD_SIZE)
+    view = np.frombuffer(buf, dtype=RECORD_DTYPE).reshape(())   # the loop's own record buffer
     io = TickIO()
+    raw = recs.tobytes()
+    private = memoryview(bytearray(rec.config.capacity * RECORD_SIZE))
+    src = memoryview(slot.reshape(1).view(np.uint8))
     perf = time.perf_counter_ns
     t0 = time.monotonic_ns() + PERIOD_NS
     w0 = time.monotonic()
@@ -100,38 +110,53 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
         now = time.monotonic_ns()
         if deadline > now:
             time.sleep((deadline - now) / 1e9)
+        unpack_io(raw, i * RECORD_SIZE, io)      # the cycle's values, as the loop has them
         a = perf()
         _noop(slot)
         base[i] = perf() - a
-        slot[()] = recs[i]
-        if i % 2 == 0:
+        way = i % 4
+        if way == 0:
             a = perf()
-            rec.push(slot)
+            pack_io(buf, 0, io)
+            rec.push(view)
             cost[i] = perf() - a
-        else:   # half the cycles through the TickIO path the loop uses
-            io.cycle = int(recs["cycle"][i])
-            io.t_ns = int(recs["t_ns"][i])
-            io.wall_ns = int(recs["wall_ns"][i])
-            io.x_est[:] = recs["x_est"][i].tolist()
+        elif way == 1:
             a = perf()
             rec.push_io(io)
-            cost_io[i] = perf() - a
+            cost[i] = perf() - a
+        elif way == 2:
+            # the loop's own record buffer, as in the former path (push caches its source's view)
+            buf[:] = raw[i * RECORD_SIZE:(i + 1) * RECORD_SIZE]
+            a = perf()
+            rec.push(view)
+            cost[i] = perf() - a
+        else:
+            off = (i % rec.config.capacity) * RECORD_SIZE
+            a = perf()
+            private[off:off + RECORD_SIZE] = src
+            cost[i] = perf() - a
     wall = time.monotonic() - w0
     # the same pushes back to back (warm caches), ring drained in between
     warm = np.zeros(4000, np.int64)
+    warm_io = np.zeros(4000, np.int64)
     for k in range(0, 4000, 1000):
         while rec.stats().lag:
             time.sleep(0.005)
-        for j in range(k, k + 1000):
+        for j in range(k, k + 1000, 2):
             a = perf()
-            rec.push(slot)
+            rec.push(view)
             warm[j] = perf() - a
+            a = perf()
+            rec.push_io(io)
+            warm_io[j] = perf() - a
     stats = rec.stop()
     rec.close()
     files = sorted(directory.glob("paced-*.mcap"))
     size = sum(f.stat().st_size for f in files)
-    return {"n": n, "wall": wall, "push": cost[0::2], "push_io": cost_io[1::2], "stats": stats,
-            "bytes_per_cycle": size / n, "base": base, "warm": warm}
+    return {"n": n, "wall": wall, "pack_push": cost[0::4], "push_io": cost[1::4], "push": cost[2::4],
+            "copy": cost[3::4], "base": base, "base_pack_push": base[0::4], "base_push_io": base[1::4],
+            "base_push": base[2::4], "base_copy": base[3::4],
+            "stats": stats, "bytes_per_cycle": size / n, "warm": warm[0::2], "warm_io": warm_io[0::2]}
 
 
 def writer_cpu_share(directory: Path, seconds: float) -> tuple[float, float]:
@@ -203,14 +228,16 @@ def main(argv: list[str]) -> int:
         s = r["stats"]
         rows += [
             ("records at 500 Hz", f"{r['n']} in {r['wall']:.1f} s"),
-            ("push (record copy), paced 500 Hz", f"p50 {pct(r['push'], 50) / 1e3:.2f} us  "
-             f"p99 {pct(r['push'], 99) / 1e3:.2f} us  max {np.max(r['push']) / 1e3:.1f} us"),
-            ("push_io (TickIO pack), paced 500 Hz", f"p50 {pct(r['push_io'], 50) / 1e3:.2f} us  "
-             f"p99 {pct(r['push_io'], 99) / 1e3:.2f} us  max {np.max(r['push_io']) / 1e3:.1f} us"),
-            ("  baseline: a no-op call, same place", f"p50 {pct(r['base'], 50) / 1e3:.2f} us  "
-             f"p99 {pct(r['base'], 99) / 1e3:.2f} us  (cold caches after each sleep)"),
-            ("push back to back (warm)", f"p50 {pct(r['warm'], 50) / 1e3:.2f} us  "
-             f"p99 {pct(r['warm'], 99) / 1e3:.2f} us"),
+            *[(label, f"p50 {pct(r[k], 50) / 1e3:.2f} us  p99 {pct(r[k], 99) / 1e3:.2f} us  "
+               f"max {np.max(r[k]) / 1e3:.1f} us   (empty call, same cycles: p50 "
+               f"{pct(r['base_' + k], 50) / 1e3:.2f}  p99 {pct(r['base_' + k], 99) / 1e3:.2f} us)")
+              for k, label in (("push_io", "loop push: TickIO packed into the slot"),
+                               ("pack_push", "former: pack to own buffer + record copy"),
+                               ("push", "record copy alone (push)"),
+                               ("copy", "692 B copy to a private buffer"))],
+            ("push back to back (warm): copy / push_io", f"p50 {pct(r['warm'], 50) / 1e3:.2f} / "
+             f"{pct(r['warm_io'], 50) / 1e3:.2f} us  p99 {pct(r['warm'], 99) / 1e3:.2f} / "
+             f"{pct(r['warm_io'], 99) / 1e3:.2f} us"),
             ("dropped (ring full) / disk", f"{s.dropped} / {s.disk_dropped}"),
             ("bytes per cycle on disk", f"{r['bytes_per_cycle']:.0f} B "
              f"({r['bytes_per_cycle'] * 500 / 1e3:.0f} kB/s, {r['bytes_per_cycle'] * 1.8:.0f} MB/h)"),

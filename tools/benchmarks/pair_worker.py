@@ -99,12 +99,12 @@ def emulator_direct(quick: bool) -> list[int]:
     return _bench_module("bench_emulator").sync_direct(1000 if quick else 3000)
 
 
-def push_times(quick: bool) -> tuple[list[int], list[int], list[int]]:
-    """The loop's log push at 500 Hz, paced: record copy, TickIO pack, and the floor: an empty
-    call timed the same way in the same paced cycles (bench_log)."""
+def push_times(quick: bool) -> dict[str, list[int]]:
+    """The loop's log push at 500 Hz, paced (bench_log.paced_run): the loop's path (TickIO packed
+    into the ring slot), the former one (pack into its own buffer + record copy), and the floor:
+    an empty call timed the same way in the same paced cycles."""
     with tempfile.TemporaryDirectory() as d:
-        r = _bench_module("bench_log").paced_run(Path(d), 4.0 if quick else 20.0)
-    return r["push"], r["push_io"], r["base"]
+        return _bench_module("bench_log").paced_run(Path(d), 4.0 if quick else 20.0)
 
 
 def emulator_sync(quick: bool) -> list[int]:
@@ -191,10 +191,11 @@ def main() -> int:
     res["emulator period, direct (us)"] = _p(emulator_direct(a.quick))
     res["emulator SYNC, own thread (us)"] = _p(emulator_sync(a.quick))
     res["transport per cycle (us)"] = _p(transport(a.quick))
-    push, push_io, floor = push_times(a.quick)
-    res["log push, record (us)"] = _p(push)
-    res["log push_io, TickIO (us)"] = _p(push_io)
-    res["log push floor: empty call (us)"] = _p(floor)
+    push = push_times(a.quick)
+    res["log push, loop: push_io (us)"] = _p(push["push_io"])
+    res["  empty call, same cycles (us)"] = _p(push["base_push_io"])
+    res["log push, former: pack + copy (us)"] = _p(push["pack_push"])
+    res["  empty call, same cycles (us) "] = _p(push["base_pack_push"])
     rr, sm, steady = rerun_and_summary(logs["p"], reps)
     res["re-run, x real time"] = [rr, rr]
     res["re-run w/o LOAD+START, x real time"] = [steady, steady]
