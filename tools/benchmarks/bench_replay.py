@@ -6,6 +6,7 @@ on a long log, each in a fresh process (so its peak RSS is its own).
     tools/bench replay --log=logs/x.mcap        # a real log; the re-run then uses the real tick
     tools/bench replay --log=x.mcap --tick=null # a log without tick metadata
     tools/bench replay --lockstep=2             # a 2 min lockstep emulator run, re-run with the tick
+    tools/bench replay --log=x.mcap --split     # the re-run's CPU per cycle, part by part
 
 The synthetic log is written through the real recorder (records shaped like a run, see
 bench_log.synthetic, 30 000 at a time); its re-run uses a tick that computes nothing, so the
@@ -145,6 +146,100 @@ def lockstep_log(directory: Path, minutes: float) -> Path:
     return max(directory.glob("*.mcap"), key=lambda f: f.stat().st_size)
 
 
+def split(path: Path, reps: int = 3) -> dict[str, float]:
+    """Per-cycle CPU time (us, the best of `reps`, process time: the inflating threads count) of
+    `replay --rerun` with the real tick, and of its parts, each timed over the whole log on its
+    own: reading (the texts pass and the stream's batches), unpacking the inputs, the tick's
+    step, packing the outputs, the comparison with the log; "outside the tick" is the whole
+    re-run less the tick's step."""
+    import numpy as np
+
+    from rtcontrol.runtime import replay as rp
+    from rtcontrol.runtime.log_schema import TEXT_TOPIC
+    from rtcontrol.runtime.record import RECORD_SIZE
+    from rtcontrol.runtime.replay.rerun import Comparison
+    from rtcontrol.runtime.tick import Tick
+    from rtcontrol.runtime.tickio import TickIO, pack_outputs, unpack_inputs
+
+    cpu = time.process_time
+    best: dict[str, float] = {}
+
+    def put(k: str, v: float) -> None:
+        best[k] = min(best.get(k, float("inf")), v)
+
+    n = 0
+    for _ in range(reps):
+        t0 = cpu()
+        rep = rp.rerun(rp.open_log(path), Tick.from_metadata)
+        put("whole re-run", cpu() - t0)
+        n = rep.cycles
+        if not rep.identical:
+            raise SystemExit("bench replay --split: the re-run differs from the log")
+        t0 = cpu()
+        log = rp.open_log(path)
+        log.scan_texts()
+        try:
+            batches = [b.records for b in log.batches(json_topics=(TEXT_TOPIC,)) if len(b.records)]
+        except TypeError:       # a reader without the JSON topic filter
+            batches = [b.records for b in log.batches() if len(b.records)]
+        put("read: texts pass + batches", cpu() - t0)
+        recs = np.concatenate(batches)
+        buf = memoryview(recs.copy().view(np.uint8).reshape(-1))
+        io = TickIO()
+        t0 = cpu()
+        for i in range(n):
+            unpack_inputs(buf, i * RECORD_SIZE, io)
+        put("unpack_inputs", cpu() - t0)
+        t0 = cpu()
+        for i in range(n):
+            pack_outputs(buf, i * RECORD_SIZE, io)
+        put("pack_outputs", cpu() - t0)
+        t0 = cpu()
+        cmp = Comparison()
+        for b in batches:
+            cmp.add(b, b.copy())
+        put("compare (incl. the batch copy)", cpu() - t0)
+        # the tick's rerun_at over every record in order (rebuilt where the log loads a text)
+        md = {k: dict(v) for k, v in log.metadata.items()}
+        changes = {int(t["cycle"]): t for t in log.texts}
+        tick = Tick.from_metadata(md)
+        if log.snapshot is not None:
+            tick.restore(log.snapshot)
+        out = memoryview(recs.copy().view(np.uint8).reshape(-1))
+        cycles = recs["cycle"].tolist()
+        t0 = cpu()
+        for i in range(n):
+            t = changes.get(cycles[i])
+            if t is not None:
+                md[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
+                                      "cycle": str(cycles[i]), "id": str(t.get("id", ""))}
+                tick = Tick.from_metadata(md)
+                if i:
+                    tick.restore(recs[i - 1])
+            tick.rerun_at(out, i * RECORD_SIZE)
+        put("rerun_at (unpack + step + pack)", cpu() - t0)
+    res = {k: v / n * 1e6 for k, v in best.items()}
+    res["tick step (rerun_at - unpack - pack)"] = (res["rerun_at (unpack + step + pack)"]
+                                                   - res["unpack_inputs"] - res["pack_outputs"])
+    res["outside the tick (whole - step)"] = res["whole re-run"] - res["tick step (rerun_at - unpack - pack)"]
+    res["cycles"] = n
+    return res
+
+
+def print_split(path: Path) -> None:
+    from rtcontrol import compiled
+
+    r = split(path)
+    period_us = 2000.0
+    print(f"re-run split, {compiled.summary()}, {int(r.pop('cycles'))} cycles, CPU us per cycle "
+          f"(load average {Path('/proc/loadavg').read_text().split()[0]}):")
+    for k, v in r.items():
+        print(f"  {k:40s} {v:8.2f}")
+    out = r["outside the tick (whole - step)"]
+    print(f"  x real time at this CPU cost: {period_us / r['whole re-run']:.1f}x; with a tick of 15 / 20 us: "
+          f"{period_us / (out + 15):.0f}x / {period_us / (out + 20):.0f}x")
+
+
 def run_job(job: str, path: Path, tick: str) -> tuple[int, float, float, float]:
     """(cycles, log seconds, wall seconds, peak RSS in MB) of one job in a child process."""
     r, w = os.pipe()
@@ -172,6 +267,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--tick", choices=("real", "null"), default=None,
                    help="tick of the re-run (default: real for --log, null for the synthetic log)")
     p.add_argument("--jobs", default="summary,csv,rerun", help="comma-separated: summary,csv,rerun")
+    p.add_argument("--split", action="store_true",
+                   help="with --log or --lockstep: the re-run's CPU per cycle, part by part")
     args = p.parse_args(argv)
     jobs = [j for j in args.jobs.split(",") if j]
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,6 +283,9 @@ def main(argv: list[str]) -> int:
             path = synthetic_log(Path(tmp), args.minutes)
             print(f"synthetic log written in {time.perf_counter() - t0:.0f} s", flush=True)
             tick = args.tick or "null"
+        if args.split:
+            print_split(path)
+            return 0
         size = path.stat().st_size
         rows = []
         for job in jobs:

@@ -270,8 +270,8 @@ class ChunkReader:
                 return None
             if ch.dtype is not None:
                 total += len(o) * (ch.dtype.itemsize + _MSG_HEAD)   # sizes verified in _messages
-            else:
-                total += sum(_REC.unpack_from(chunk, x)[1] + 9 for x in o.tolist())
+            else:       # the records' lengths, read at once
+                total += int(_gather(arr, o + 1, 8).view("<u8").sum()) + 9 * len(o)
         return groups if total == n - start else None
 
     def _walk_chunk(self, chunk: bytes, end: int | None = None) -> tuple[np.ndarray, np.ndarray]:

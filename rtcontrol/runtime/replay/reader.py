@@ -61,17 +61,48 @@ class LogSource(Protocol):
                 json_topics: Collection[str] | None = None) -> Iterator[Batch]: ...
 
 
+_Plan = tuple[list[tuple[int, int, int]], list[tuple[str, str]], list[str]]
+_PLANS: dict[np.dtype, _Plan] = {}
+
+
+def _plan(src: np.dtype) -> _Plan:
+    """How a channel's rows fill record fields: byte runs (source offset, record offset, length)
+    for fields of the same type on both sides, adjacent fields merged; (channel field, record
+    field) pairs converted by value; the record fields filled."""
+    plan = _PLANS.get(src)
+    if plan is None:
+        runs: list[tuple[int, int, int]] = []
+        convert: list[tuple[str, str]] = []
+        filled: list[str] = []
+        for name in src.names or ():
+            rf = ls.RECORD_FIELD_OF_ROS.get(name)
+            if name == "_encap" or rf is None:
+                continue
+            sf, so = src.fields[name][:2]           # type: ignore[index]
+            df, do = RECORD_DTYPE.fields[rf][:2]    # type: ignore[index]
+            if df.shape != sf.shape:
+                continue
+            filled.append(rf)
+            if sf != df:
+                convert.append((name, rf))
+            elif runs and runs[-1][0] + runs[-1][2] == so and runs[-1][1] + runs[-1][2] == do:
+                runs[-1] = (runs[-1][0], runs[-1][1], runs[-1][2] + sf.itemsize)
+            else:
+                runs.append((so, do, sf.itemsize))
+        plan = _PLANS[src] = (runs, convert, filled)
+    return plan
+
+
 def _copy_fields(src: np.ndarray, dst: np.ndarray, present: set[str]) -> None:
-    for name in src.dtype.names or ():
-        if name == "_encap":
-            continue
-        rf = ls.RECORD_FIELD_OF_ROS.get(name)
-        if rf is None:
-            continue
-        if dst.dtype.fields[rf][0].shape != src.dtype.fields[name][0].shape:  # type: ignore[index]
-            continue
+    """The record fields a channel's rows carry, into `dst` (RECORD_DTYPE rows, as many)."""
+    runs, convert, filled = _plan(src.dtype)
+    s8 = np.ascontiguousarray(src).view(np.uint8).reshape(len(src), src.dtype.itemsize)
+    d8 = dst.view(np.uint8).reshape(len(dst), RECORD_DTYPE.itemsize)
+    for so, do, k in runs:
+        d8[:, do:do + k] = s8[:, so:so + k]
+    for name, rf in convert:
         dst[rf] = src[name]
-        present.add(rf)
+    present.update(filled)
 
 
 def _first_per_cycle(arr: np.ndarray) -> np.ndarray:
