@@ -197,3 +197,60 @@ def test_comparison_equals_a_per_record_one(seed: int, changes: list[tuple[int, 
     assert got == want
     firsts = [v[1] for v in want.values() if v[1] is not None]
     assert first == (min(firsts) if firsts else None)
+
+
+# --- the re-run's batches ---------------------------------------------------------------------
+class _Cut:
+    """A log's records handed out in batches cut at the given places (a stand-in for the chunk
+    boundaries of a file), the side information as the log has it."""
+
+    def __init__(self, log: replay.LogData, records: np.ndarray, cuts: list[int]) -> None:
+        self.log, self.records, self.cuts = log, records, sorted(set(cuts))
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.log, name)
+
+    def batches(self, progress: object = None, *, json_topics: object = None):  # type: ignore[no-untyped-def]
+        bounds = [0, *[c for c in self.cuts if 0 < c < len(self.records)], len(self.records)]
+        first = True
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            yield replay.Batch(self.records[lo:hi], np.zeros(hi - lo, bool),
+                               texts=list(self.log.texts) if first else [])
+            first = False
+
+
+@pytest.fixture(scope="module")
+def fake_tick_log(tmp_path_factory: pytest.TempPathFactory) -> replay.LogData:
+    from test_replay import make_log
+
+    d = tmp_path_factory.mktemp("fake")
+    make_log(d, n=700, rotate_at=None, load_at=400)
+    (f,) = sorted(d.glob("*.mcap"))
+    return replay.read_log(f)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cuts=st.lists(st.integers(1, 699), max_size=8), at_text=st.booleans(),
+       dropped=st.lists(st.integers(1, 698), max_size=4, unique=True))
+def test_rerun_does_not_depend_on_batch_boundaries(fake_tick_log: replay.LogData, cuts: list[int],
+                                                  at_text: bool, dropped: list[int]) -> None:
+    """Batches cut anywhere (also right at the record where the text takes effect), cycles
+    missing: the same report as one batch, the tick rebuilt once at the text's cycle, every gap
+    in the cycle sequence counted."""
+    from test_replay import FakeTick
+
+    keep = np.ones(700, bool)
+    keep[dropped] = False
+    recs = fake_tick_log.records[keep]
+    text_index = int(np.flatnonzero(recs["cycle"] == 400)[0]) if 400 not in dropped else None
+    if at_text and text_index is not None:
+        cuts = [*cuts, text_index]
+    whole = replay.rerun(_Cut(fake_tick_log, recs, []), FakeTick.from_metadata)
+    cut = replay.rerun(_Cut(fake_tick_log, recs, cuts), FakeTick.from_metadata)
+    assert cut.cycles == whole.cycles == int(keep.sum())
+    assert cut.fields == whole.fields and cut.first_cycle == whole.first_cycle
+    assert cut.notes == whole.notes and cut.rebuilds == whole.rebuilds
+    assert whole.rebuilds == ([] if text_index is None else [400])
+    gaps = int(np.count_nonzero(np.diff(recs["cycle"].astype(np.int64)) != 1))
+    assert any(f"{gaps} gap(s)" in n for n in whole.notes) == (gaps > 0)
+    assert whole.identical == (not dropped)

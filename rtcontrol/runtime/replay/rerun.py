@@ -53,10 +53,15 @@ class RerunReport:
     log_seconds: float               # duration of the log
     rebuilds: list[int]              # cycles at which the tick was rebuilt for a new text
     notes: list[str] = field(default_factory=list)
+    total_seconds: float = 0.0       # wall time of the whole re-run, reading and comparing included
 
     @property
     def speed(self) -> float:
         return self.log_seconds / self.seconds if self.seconds > 0 else float("inf")
+
+    @property
+    def total_speed(self) -> float:
+        return self.log_seconds / self.total_seconds if self.total_seconds > 0 else float("inf")
 
 
 def _equal_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -152,9 +157,11 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     """Feed the logged inputs through a tick rebuilt from the log; compare every output field."""
     if isinstance(log, LogStream) and not log.texts_known:
         log.scan_texts()                    # the texts, before the cycles they apply at
+    started = time.perf_counter()
     changes: dict[int, list[dict[str, Any]]] = {}
     for t in log.texts:
         changes.setdefault(int(t["cycle"]), []).append(t)
+    text_cycles = np.array(sorted(changes), dtype=np.int64)
     cmp = Comparison()
     period = PeriodEstimate()
     rebuilds: list[int] = []
@@ -180,30 +187,36 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
             continue
         out_all = r.copy()
         dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
-        cycles = r["cycle"].tolist()
+        cyc = r["cycle"].astype(np.int64)
+        if last_cycle is not None and int(cyc[0]) != last_cycle + 1:
+            gaps += 1
+        gaps += int(np.count_nonzero(np.diff(cyc) != 1))
+        last_cycle = int(cyc[-1])
+        # the records where a text takes effect split the batch; between them, one tick steps
+        at_text = set(np.flatnonzero(np.isin(cyc, text_cycles)).tolist()) if text_cycles.size else set()
+        bounds = sorted({0, m, *at_text})
         t0 = time.perf_counter()
-        at = getattr(tick, "rerun_at", None)
-        for i in range(m):
-            c = cycles[i]
-            if last_cycle is not None and c != last_cycle + 1:
-                gaps += 1
-            last_cycle = c
-            for t in changes.get(c, ()):
-                metadata[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
-                                            "cycle": str(c), "id": str(t.get("id", ""))}
-                tick = factory(metadata)
-                before = r[i - 1] if i else prev
-                if before is not None:
-                    tick.restore(before)
-                rebuilds.append(c)
-                at = getattr(tick, "rerun_at", None)
+        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+            if lo in at_text:
+                c = int(cyc[lo])
+                for t in changes[c]:
+                    metadata[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
+                                                "cycle": str(c), "id": str(t.get("id", ""))}
+                    tick = factory(metadata)
+                    before = r[lo - 1] if lo else prev
+                    if before is not None:
+                        tick.restore(before)
+                    rebuilds.append(c)
+            at = getattr(tick, "rerun_at", None)
             if at is not None:
-                at(dest, i * RECORD_SIZE)    # the inputs from out_all's copy, outputs over them
+                for i in range(lo, hi):
+                    at(dest, i * RECORD_SIZE)    # the inputs from out_all's copy, outputs over them
                 continue
-            # 0-d views, not r[i] (a numpy.void): converting a void record back to an array, as
-            # reading its fields does, costs more than the compiled tick's whole step
-            out = out_all[i, ...]            # the output record in place: the inputs, as logged
-            _store(tick.rerun_step(r[i, ...], out), out, dest, i * RECORD_SIZE)
+            for i in range(lo, hi):
+                # 0-d views, not r[i] (a numpy.void): converting a void record back to an array,
+                # as reading its fields does, costs more than the compiled tick's whole step
+                out = out_all[i, ...]            # the output record in place: the inputs, as logged
+                _store(tick.rerun_step(r[i, ...], out), out, dest, i * RECORD_SIZE)
         seconds += time.perf_counter() - t0
         prev = r[m - 1].copy()
         cmp.add(r, out_all)
@@ -229,7 +242,8 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     diffs, first = cmp.result(skip=unlogged)
     log_s = ((last_t - first_t) / 1e9 + period.period(log.metadata)) if n and first_t is not None else 0.0
     return RerunReport(cycles=n, identical=first is None, fields=diffs, first_cycle=first,
-                       seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes)
+                       seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes,
+                       total_seconds=time.perf_counter() - started)
 
 
 def algorithm_note(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
@@ -250,7 +264,8 @@ def algorithm_note(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
 def format_rerun(rep: RerunReport) -> str:
     lines = [f"re-run of {rep.cycles} cycles: " + ("bit-identical" if rep.identical else
              f"DIFFERENT from cycle {rep.first_cycle}") +
-             f"  ({rep.seconds:.2f} s, {rep.speed:.0f}x real time)"]
+             f"  ({rep.seconds:.2f} s stepping, {rep.speed:.0f}x real time; "
+             f"{rep.total_seconds:.2f} s in all, {rep.total_speed:.0f}x)"]
     width = max((len(d.field) for d in rep.fields), default=5)
     lines.append(f"{'field':<{width}}  {'cycles differing':>16}  {'first cycle':>12}  {'max |diff|':>12}")
     for d in rep.fields:
