@@ -155,9 +155,9 @@ def _store(res: Any, out: np.ndarray, dest: memoryview, off: int) -> None:
 
 def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None) -> RerunReport:
     """Feed the logged inputs through a tick rebuilt from the log; compare every output field."""
+    started = time.perf_counter()
     if isinstance(log, LogStream) and not log.texts_known:
         log.scan_texts()                    # the texts, before the cycles they apply at
-    started = time.perf_counter()
     changes: dict[int, list[dict[str, Any]]] = {}
     for t in log.texts:
         changes.setdefault(int(t["cycle"]), []).append(t)
