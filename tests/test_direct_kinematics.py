@@ -9,6 +9,7 @@ and the pseudo-inverse of J1 computed with numpy.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from pathlib import Path
@@ -339,7 +340,7 @@ def test_startup_second_assembly_at_the_symmetric_pose() -> None:
 def test_startup_rejects_a_leg_in_the_other_working_mode() -> None:
     """Drive 2 measured with the elbow on the other side: the loops still close at the same pose,
     but no pose reproduces the angles in the configured mode -> not ok, reported as other mode."""
-    flipped = Kinematics(PARAMS.__class__(**{**PARAMS.__dict__, "sigma": (1, -1, 1, 1)}))
+    flipped = Kinematics(dataclasses.replace(PARAMS, sigma=(1, -1, 1, 1)))
     q = flipped.ik(*X_REST)
     res = dk.startup_pose(KIN, q)
     assert not res.ok and res.x is None

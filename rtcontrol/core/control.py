@@ -16,8 +16,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from rtcontrol.core.distribution import distribute
+from rtcontrol.core.distribution import distribute_rows
 from rtcontrol.core.picklable import reduce_fields
+from rtcontrol.core.smallmath import as_rows
 
 Vec3 = Sequence[float]
 Ref3 = tuple[list[float], list[float], list[float]]
@@ -71,9 +72,10 @@ class Controller(Protocol):
 def distributed(wrench: list[float], J1: list[list[float]], n_null: list[float] | None, preload: float,
                 limit: float) -> ControlOutput:
     """A wrench law's torques: the distribution of its wrench (scaled down when it does not fit)."""
-    d = distribute(J1, wrench, preload, limit, n_null)
+    d = distribute_rows(as_rows(J1), wrench[0], wrench[1], wrench[2], preload, limit, n_null)
     if d.scale != 1.0:
-        wrench = [w * d.scale for w in wrench]
+        sc = d.scale
+        wrench = [wrench[0] * sc, wrench[1] * sc, wrench[2] * sc]
     return ControlOutput(d.tau, wrench, d.preload, d.scale, d.saturated)
 
 
@@ -105,12 +107,27 @@ class ProportionalController:
         self.kd = gains.damping
 
     def update(self, x: Vec3, xd: Vec3, ref_x: Vec3, ref_xd: Vec3, ref_xdd: Vec3) -> list[float]:
-        kp, kd = self.kp, self.kd
-        return [kp[j] * (ref_x[j] - x[j]) + kd[j] * (ref_xd[j] - xd[j]) for j in range(3)]
+        return self.update_lists([float(v) for v in x], [float(v) for v in xd], [float(v) for v in ref_x],
+                                 [float(v) for v in ref_xd])
+
+    def update_lists(self, x: list[float], xd: list[float], ref_x: list[float],
+                     ref_xd: list[float]) -> list[float]:
+        """`update` on lists (the per-cycle call; the gains' tuples unpacked, not indexed in a loop)."""
+        kp0, kp1, kp2 = self.kp
+        kd0, kd1, kd2 = self.kd
+        return [kp0 * (ref_x[0] - x[0]) + kd0 * (ref_xd[0] - xd[0]),
+                kp1 * (ref_x[1] - x[1]) + kd1 * (ref_xd[1] - xd[1]),
+                kp2 * (ref_x[2] - x[2]) + kd2 * (ref_xd[2] - xd[2])]
 
     def torques(self, x: Vec3, xd: Vec3, J1: list[list[float]], n_null: list[float] | None,
                 tau_prev: Sequence[float], ref: Reference, preload: float, limit: float) -> ControlOutput:
         return distributed(self.update(x, xd, ref.x, ref.xd, ref.xdd), J1, n_null, preload, limit)
+
+    def torques_lists(self, x: list[float], xd: list[float], J1: list[list[float]],
+                      n_null: list[float] | None, ref_x: list[float], ref_xd: list[float], preload: float,
+                      limit: float) -> ControlOutput:
+        """`torques` with everything as lists (the tick's call)."""
+        return distributed(self.update_lists(x, xd, ref_x, ref_xd), J1, n_null, preload, limit)
 
     def reset(self) -> None:
         pass

@@ -45,10 +45,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 from rtcontrol.core.kinematics import TWO_PI, Kinematics, Unreachable
-from rtcontrol.core.smallmath import jt_v, jtj, mat3_v, null_jt, pinv_apply, pinv_apply2
+from rtcontrol.core.smallmath import (
+    Rows,
+    as_rows,
+    jt_v,
+    jtj6,
+    mat3_v,
+    null_jt_rows,
+    pinv_apply,
+    pinv_apply2,
+    pinv_apply2_rows,
+)
 
 METHODS = ("feedback_consistent", "feedback_literal", "feedback_gn", "eq26", "eq27", "newton")
 
@@ -394,7 +403,12 @@ def normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list[
     det / m <= lambda_3 <= 3 det / m. Refusing det / m < min_sigma^2 trips no later than
     sigma_min(J) < min_sigma and no earlier than sigma_min(J) < sqrt(3) min_sigma.
     """
-    (a00, a01, a02), (_, a11, a12), (_, _, a22) = jtj(J)
+    return normal_inverse_rows(as_rows(J), min_sigma)
+
+
+def normal_inverse_rows(J: Rows, min_sigma: float) -> list[list[float]]:
+    """`normal_inverse` on row lists (the per-cycle call)."""
+    a00, a01, a02, a11, a12, a22 = jtj6(J)
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -404,7 +418,7 @@ def normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list[
     minors = c00 + c11 + c22
     # 'not >=' also catches NaN
     if not det > 0.0 or not det >= min_sigma * min_sigma * minors:
-        if not math.isfinite(det):
+        if not det - det == 0.0:   # not finite
             raise DKFault("nonfinite", "J1 is not finite")
         bound = math.sqrt(max(0.0, det / minors)) if minors > 0.0 else 0.0
         raise DKFault("singular", f"J1 nearly singular: sigma_min <= {math.sqrt(3.0) * bound:.3g}, "
@@ -499,7 +513,11 @@ class Estimator:
         self.residual = [0.0, 0.0, 0.0, 0.0]
         self.iterations = 0
         self._q_prev = None
-        self._lin: tuple[Any, ...] | None = None
+        # q1, J1 and (J1^T J1)^-1 at the estimate _lin_x, left by FeedbackConsistent.step
+        self._lin_x: list[float] | None = None
+        self._lin_q: list[float] = []
+        self._lin_J: list[list[float]] = []
+        self._lin_M: list[list[float]] = []
         if q1M_prev is not None:
             qp = [float(v) for v in q1M_prev]
             if len(qp) != 4 or not all(math.isfinite(v) for v in qp):
@@ -509,7 +527,7 @@ class Estimator:
     @property
     def residual_n(self) -> float:
         """n^T residual in encoder counts, n the unit null vector of J1^T (sign: n[0] >= 0)."""
-        n = null_jt(self._J)
+        n = null_jt_rows(self._J)
         r = self.residual
         return (n[0] * r[0] + n[1] * r[1] + n[2] * r[2] + n[3] * r[3]) * self._counts_per_rad
 
@@ -519,9 +537,9 @@ class Estimator:
         return math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3])
 
     def _linearise(self, x: float, y: float, psi: float,
-                   q_ref: Sequence[float]) -> tuple[list[float], list[list[float]], list[list[float]]]:
+                   q_ref: list[float]) -> tuple[list[float], list[list[float]], list[list[float]]]:
         try:
-            q, J = self.kin.ik_jacobian(x, y, psi, q_ref)   # a native call when compiled
+            q, J = self.kin.ik_jacobian_list(x, y, psi, q_ref)   # a native call when compiled
         except Unreachable as exc:
             if not math.isfinite(exc.rho):
                 raise DKFault("nonfinite", f"non-finite estimate ({x}, {y}, {psi})") from None
@@ -531,18 +549,21 @@ class Estimator:
         except (ValueError, OverflowError):
             # unwrapping towards a NaN/inf measurement
             raise DKFault("nonfinite", f"non-finite measurement {list(q_ref)}") from None
-        return q, J, normal_inverse(J, self.min_sigma)
+        return q, J, normal_inverse_rows(J, self.min_sigma)
 
     def _commit(self, x: list[float], xd: list[float], e: list[float], J: list[list[float]],
                 M: list[list[float]], q1M: list[float], iterations: int) -> list[float]:
-        if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
-                and math.isfinite(xd[0]) and math.isfinite(xd[1]) and math.isfinite(xd[2])):
+        x0, x1, x2, v0, v1, v2 = x[0], x[1], x[2], xd[0], xd[1], xd[2]
+        # v - v == 0.0 exactly when v is finite (inf - inf and NaN give NaN): a comparison in the
+        # compiled build, where math.isfinite is a call into Python
+        if not (x0 - x0 == 0.0 and x1 - x1 == 0.0 and x2 - x2 == 0.0
+                and v0 - v0 == 0.0 and v1 - v1 == 0.0 and v2 - v2 == 0.0):
             raise DKFault("nonfinite", f"non-finite estimate {x} (input q1M or q1M_dot not finite?)")
         # An estimate no leg can reach is certainly wrong (garbage rates, encoder jump). Each
         # attachment point moves by at most |dp| + r_max |dpsi|, so while the steps since the
         # last full check stay inside its reach margin the new pose is reachable too.
         old = self.x
-        moved = math.hypot(x[0] - old[0], x[1] - old[1]) + self._r_max * abs(x[2] - old[2])
+        moved = math.hypot(x0 - old[0], x1 - old[1]) + self._r_max * abs(x2 - old[2])
         if moved < self._margin:
             self._margin -= moved
         else:
@@ -633,32 +654,38 @@ class FeedbackConsistent(_FeedbackEstimator):
 
     def step(self, q1M: Sequence[float], q1M_dot: Sequence[float]) -> list[float]:
         Ts = self.Ts
-        qm = [q1M[0], q1M[1], q1M[2], q1M[3]]
+        # a list copied in one call (compiled, indexing a Sequence is a generic call per item)
+        qm = list(q1M) if isinstance(q1M, list) and len(q1M) == 4 else [q1M[0], q1M[1], q1M[2], q1M[3]]
         qp = self._measurement_before(qm, q1M_dot)
-        x0, x1, x2 = self.x
-        lin = self._lin
-        if lin is not None and lin[0] is self.x:   # linearised at this estimate by the last step
-            q, J, M = lin[1], lin[2], lin[3]
+        xo = self.x
+        x0, x1, x2 = xo[0], xo[1], xo[2]
+        if self._lin_x is xo:   # linearised at this estimate by the last step
+            q, J, M = self._lin_q, self._lin_J, self._lin_M
         else:
             q, J, M = self._linearise(x0, x1, x2, qp)
         K = self.K
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
-        xd, c = pinv_apply2(J, M, q1M_dot, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
-        x = [x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts]
+        qd = [float(v) for v in q1M_dot] if not isinstance(q1M_dot, list) else q1M_dot
+        xd, c = pinv_apply2_rows(J, M, qd, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
+        n0, n1, n2 = x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts
+        x = [n0, n1, n2]
         # The next step needs q1(x_k), J1(x_k) (unwrapped towards q1M(t_k)): compute them now, so
         # a caller gets the residual and J1 at the current estimate for free (`at_estimate`).
-        finite = math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
-        nq, nJ, nM = self._linearise(x[0], x[1], x[2], qm) if finite else (q, J, M)
+        # (v - v == 0.0: v finite, see _commit)
+        if n0 - n0 == 0.0 and n1 - n1 == 0.0 and n2 - n2 == 0.0:
+            nq, nJ, nM = self._linearise(n0, n1, n2, qm)
+        else:
+            nq, nJ, nM = q, J, M
         out = self._commit(x, xd, e, J, M, qm, 1)
-        self._lin = (self.x, nq, nJ, nM)
+        self._lin_x = self.x
+        self._lin_q, self._lin_J, self._lin_M = nq, nJ, nM
         return out
 
     def at_estimate(self) -> tuple[list[float], list[list[float]]] | None:
         """(q1(x_k), J1(x_k)) at the current estimate, computed by the last step (None before)."""
-        lin = self._lin
-        if lin is None or lin[0] is not self.x:
+        if self._lin_x is not self.x:
             return None
-        return lin[1], lin[2]
+        return self._lin_q, self._lin_J
 
 
 class FeedbackGaussNewton(_FeedbackEstimator):

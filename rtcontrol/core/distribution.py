@@ -13,7 +13,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from rtcontrol.core.smallmath import min_norm43, null_jt
+from rtcontrol.core.smallmath import Rows, as_rows, min_norm43_rows, null_jt_rows
 
 _EPS = 1e-12
 
@@ -31,6 +31,11 @@ def preload_interval(tau0: Sequence[float], n: Sequence[float], limit: float) ->
     """Interval of lambda with |tau0_i + n_i lambda| <= limit for all i (lo > hi when empty)."""
     if len(tau0) != len(n):
         raise ValueError(f"{len(tau0)} torques against a null vector of {len(n)}")
+    return _preload_interval([float(v) for v in tau0], [float(v) for v in n], limit)
+
+
+def _preload_interval(tau0: list[float], n: list[float], limit: float) -> tuple[float, float]:
+    """`preload_interval` on lists of the same length."""
     lo, hi = -math.inf, math.inf
     for i in range(len(tau0)):   # indexed, not zip: a native loop when compiled
         t, ni = tau0[i], n[i]
@@ -80,20 +85,31 @@ def distribute(J1: Sequence[Sequence[float]], F: Sequence[float], preload: float
                limit: float, null: list[float] | None = None) -> Distribution:
     """Torques for wrench F with the preload target `preload`, inside |tau_i| <= limit.
     `null`: the unit null vector of J1^T when the caller has it already (smallmath.null_jt)."""
-    n = null if null is not None else null_jt(J1)
-    tau0 = min_norm43(J1, F)
-    lo, hi = preload_interval(tau0, n, limit)
+    return distribute_rows(as_rows(J1), float(F[0]), float(F[1]), float(F[2]), preload, limit,
+                           None if null is None else [float(v) for v in null])
+
+
+def distribute_rows(J1: Rows, F0: float, F1: float, F2: float, preload: float, limit: float,
+                    null: list[float] | None = None) -> Distribution:
+    """`distribute` for J1 as row lists and F = (F0, F1, F2) (the per-cycle call)."""
+    if len(J1) != 4:
+        raise ValueError(f"J1 needs 4 rows, got {len(J1)}")
+    n = null if null is not None else null_jt_rows(J1)
+    if len(n) != 4:
+        raise ValueError(f"4 torques against a null vector of {len(n)}")
+    tau0 = min_norm43_rows(J1, F0, F1, F2)
+    lo, hi = _preload_interval(tau0, n, limit)
     scale = 1.0
     saturated = False
     if lo > hi:
         scale = max_scale(tau0, n, limit)
-        tau0 = [t * scale for t in tau0]
-        lo, hi = preload_interval(tau0, n, limit * (1.0 + 1e-12))
+        tau0 = [tau0[0] * scale, tau0[1] * scale, tau0[2] * scale, tau0[3] * scale]
+        lo, hi = _preload_interval(tau0, n, limit * (1.0 + 1e-12))
         if lo > hi:  # numerical corner: take the midpoint of the crossing bounds
             lo = hi = 0.5 * (lo + hi)
         saturated = True
     lam = min(max(preload, lo), hi)
     if lam != preload:
         saturated = True
-    tau = [tau0[i] + n[i] * lam for i in range(4)]
+    tau = [tau0[0] + n[0] * lam, tau0[1] + n[1] * lam, tau0[2] + n[2] * lam, tau0[3] + n[3] * lam]
     return Distribution(tau, lam, scale, saturated, n)

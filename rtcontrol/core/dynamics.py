@@ -43,7 +43,7 @@ class ModelTerms:
     min_abs_sin: float           # min |sin(beta_i - q_i)| (leg-singularity margin)
 
 
-def _solve_sym3(M: Sequence[Sequence[float]], b: Sequence[float]) -> list[float]:
+def _solve_sym3(M: list[list[float]], b: list[float]) -> list[float]:
     """x with M x = b for a symmetric positive definite 3x3 M (cofactors)."""
     a, d, e = M[0][0], M[0][1], M[0][2]
     f, g = M[1][1], M[1][2]
@@ -273,13 +273,23 @@ class Dynamics:
     def accel_from_wrench(self, t: ModelTerms, F: Sequence[float]) -> list[float]:
         """Xdd = Mx^-1 (F - J1^T tau_f(qd) - C Xd) for an operational wrench F (3,) from precomputed
         terms (friction as configured)."""
-        J = t.J1
+        J, h = t.J1, t.h
+        F0, F1, F2 = float(F[0]), float(F[1]), float(F[2])
         if self.friction_on:
-            tf = self.friction_scalar(t.qd)
-            rhs = [F[j] - (J[0][j] * tf[0] + J[1][j] * tf[1] + J[2][j] * tf[2] + J[3][j] * tf[3]) - t.h[j]
-                   for j in range(3)]
+            # friction_scalar(t.qd), unrolled (the observer's per-cycle call)
+            qd = t.qd
+            bv, tc, inv_vs = self.b_v, self.tau_c, 1.0 / self.v_s
+            w0, w1, w2, w3 = qd[0], qd[1], qd[2], qd[3]
+            tf0 = bv * w0 + tc * math.tanh(w0 * inv_vs)
+            tf1 = bv * w1 + tc * math.tanh(w1 * inv_vs)
+            tf2 = bv * w2 + tc * math.tanh(w2 * inv_vs)
+            tf3 = bv * w3 + tc * math.tanh(w3 * inv_vs)
+            J0, J1, J2, J3 = J[0], J[1], J[2], J[3]
+            rhs = [F0 - (J0[0] * tf0 + J1[0] * tf1 + J2[0] * tf2 + J3[0] * tf3) - h[0],
+                   F1 - (J0[1] * tf0 + J1[1] * tf1 + J2[1] * tf2 + J3[1] * tf3) - h[1],
+                   F2 - (J0[2] * tf0 + J1[2] * tf1 + J2[2] * tf2 + J3[2] * tf3) - h[2]]
         else:
-            rhs = [F[j] - t.h[j] for j in range(3)]
+            rhs = [F0 - h[0], F1 - h[1], F2 - h[2]]
         return _solve_sym3(t.M, rhs)
 
     def forward(self, sol_or_X: LegSolution | Vector, Xd: Vector,

@@ -55,10 +55,11 @@ class Kinematics:
 
     def __init__(self, params: RobotParams) -> None:
         self.params = params
-        self.A = [tuple(map(float, a)) for a in params.drive_axes]
+        # fixed-length tuples: compiled, unpacking one is two reads, not a generic iteration
+        self.A: list[tuple[float, float]] = [(float(a[0]), float(a[1])) for a in params.drive_axes]
         self.l1 = [float(v) for v in params.l1]
         self.l2 = [float(v) for v in params.l2]
-        self.b = [tuple(map(float, p)) for p in params.attachments]
+        self.b: list[tuple[float, float]] = [(float(p[0]), float(p[1])) for p in params.attachments]
         self.sigma = [float(s) for s in params.sigma]
 
     # -- position level ---------------------------------------------------------------------
@@ -85,6 +86,11 @@ class Kinematics:
     def ik_jacobian(self, x: float, y: float, psi: float,
                     q_ref: Sequence[float] | None = None) -> tuple[list[float], list[list[float]]]:
         """q1(X) and J1(X) in one pass (the feedback DK needs both at the same pose)."""
+        return self.ik_jacobian_list(x, y, psi, None if q_ref is None else [float(v) for v in q_ref])
+
+    def ik_jacobian_list(self, x: float, y: float, psi: float,
+                         q_ref: list[float] | None) -> tuple[list[float], list[list[float]]]:
+        """`ik_jacobian` with q_ref a list (the per-cycle call)."""
         cp, sp = math.cos(psi), math.sin(psi)
         qs = [0.0, 0.0, 0.0, 0.0]
         J: list[list[float]] = [[], [], [], []]

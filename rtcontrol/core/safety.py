@@ -62,10 +62,14 @@ def leg_sin_from_jacobian(J1: Sequence[Sequence[float]], l1: Sequence[float]) ->
 
 def check_pose(lim: SafetyLimits, x: Sequence[float]) -> int:
     m = lim.workspace_margin
-    if not all(math.isfinite(v) for v in x):
+    x0, x1, x2 = x[0], x[1], x[2]
+    if len(x) > 3 and not all(math.isfinite(v) for v in x):
         return DK_FAILURE
-    if not (lim.x[0] - m <= x[0] <= lim.x[1] + m and lim.y[0] - m <= x[1] <= lim.y[1] + m
-            and lim.psi[0] - m <= x[2] <= lim.psi[1] + m):
+    # v - v == 0.0 exactly when v is finite: no call per value in the compiled build
+    if not (x0 - x0 == 0.0 and x1 - x1 == 0.0 and x2 - x2 == 0.0):
+        return DK_FAILURE
+    (xlo, xhi), (ylo, yhi), (plo, phi) = lim.x, lim.y, lim.psi
+    if not (xlo - m <= x0 <= xhi + m and ylo - m <= x1 <= yhi + m and plo - m <= x2 <= phi + m):
         return WORKSPACE
     return 0
 
@@ -78,8 +82,10 @@ def check_conditioning(lim: SafetyLimits, min_abs_sin: float, sigma_ok: bool) ->
 
 
 def check_velocity(lim: SafetyLimits, qd: Sequence[float], xd: Sequence[float]) -> int:
-    if any(abs(v) > lim.max_joint_velocity for v in qd):
-        return VELOCITY_LIMIT
+    vmax = lim.max_joint_velocity
+    for i in range(len(qd)):   # indexed, not a generator: a native loop when compiled
+        if abs(qd[i]) > vmax:
+            return VELOCITY_LIMIT
     if math.hypot(xd[0], xd[1]) > lim.max_platform_speed or abs(xd[2]) > lim.max_platform_rate:
         return VELOCITY_LIMIT
     return 0

@@ -2,6 +2,11 @@
 
 At these sizes plain floats beat numpy several times over (call overhead dominates), and the
 real-time tick calls these every 2 ms. Matrices are row lists: J[i][j], i = drive, j = (x, y, psi).
+
+The public functions take any sequences; the `*_rows` variants take `Rows` (a list of row lists,
+what the kinematics returns) and are what the per-cycle code calls: compiled, their element reads
+are plain list reads (a `Sequence` parameter is read through the generic item protocol), and the
+6-float `jtj6` comes back as an unboxed tuple. Both run the same operations in the same order.
 """
 
 from __future__ import annotations
@@ -11,12 +16,26 @@ from collections.abc import Sequence
 
 Mat43 = Sequence[Sequence[float]]
 Mat33 = list[list[float]]
+Rows = list[list[float]]
+Sym6 = tuple[float, float, float, float, float, float]   # a00, a01, a02, a11, a12, a22
 
 
-def jtj(J: Mat43) -> Mat33:
-    """J^T J (3x3, symmetric)."""
+def as_rows(J: Mat43) -> Rows:
+    """J as a list of row lists (J itself when it is one already, else a copy in floats)."""
+    if isinstance(J, list):
+        for r in J:
+            if not isinstance(r, list):
+                break
+        else:
+            return J
+    return [[float(v) for v in r] for r in J]
+
+
+def jtj6(J: Rows) -> Sym6:
+    """The six distinct entries of J^T J, (a00, a01, a02, a11, a12, a22)."""
     a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for r in J:
+    for i in range(len(J)):   # indexed, not iterated: a native loop when compiled
+        r = J[i]
         r0, r1, r2 = r[0], r[1], r[2]
         a00 += r0 * r0
         a01 += r0 * r1
@@ -24,6 +43,12 @@ def jtj(J: Mat43) -> Mat33:
         a11 += r1 * r1
         a12 += r1 * r2
         a22 += r2 * r2
+    return a00, a01, a02, a11, a12, a22
+
+
+def jtj(J: Mat43) -> Mat33:
+    """J^T J (3x3, symmetric)."""
+    a00, a01, a02, a11, a12, a22 = jtj6(as_rows(J))
     return [[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]]
 
 
@@ -45,9 +70,10 @@ def j_v(J: Mat43, x: Sequence[float]) -> list[float]:
 
 def inv3(A: Mat33) -> Mat33:
     """Inverse of a 3x3 matrix by cofactors; raises ZeroDivisionError when singular."""
-    a, b, c = A[0]
-    d, e, f = A[1]
-    g, h, k = A[2]
+    A0, A1, A2 = A[0], A[1], A[2]
+    a, b, c = A0[0], A0[1], A0[2]
+    d, e, f = A1[0], A1[1], A1[2]
+    g, h, k = A2[0], A2[1], A2[2]
     c00 = e * k - f * h
     c01 = f * g - d * k
     c02 = d * h - e * g
@@ -76,6 +102,11 @@ def pinv_apply(J: Mat43, M: Mat33, v: Sequence[float]) -> list[float]:
 def pinv_apply2(J: Mat43, M: Mat33, v: Sequence[float],
                 w: Sequence[float]) -> tuple[list[float], list[float]]:
     """(J^+ v, J^+ w) in one pass over J (the estimators' hot path: velocity and feedback)."""
+    return pinv_apply2_rows(as_rows(J), as_rows(M), [float(x) for x in v], [float(x) for x in w])
+
+
+def pinv_apply2_rows(J: Rows, M: Rows, v: list[float], w: list[float]) -> tuple[list[float], list[float]]:
+    """`pinv_apply2` on row lists."""
     s0 = s1 = s2 = t0 = t1 = t2 = 0.0
     for i in range(4):
         r = J[i]
@@ -87,7 +118,7 @@ def pinv_apply2(J: Mat43, M: Mat33, v: Sequence[float],
         t0 += r0 * wi
         t1 += r1 * wi
         t2 += r2 * wi
-    m0, m1, m2 = M
+    m0, m1, m2 = M[0], M[1], M[2]
     return ([m0[0] * s0 + m0[1] * s1 + m0[2] * s2, m1[0] * s0 + m1[1] * s1 + m1[2] * s2,
              m2[0] * s0 + m2[1] * s1 + m2[2] * s2],
             [m0[0] * t0 + m0[1] * t1 + m0[2] * t2, m1[0] * t0 + m1[1] * t1 + m1[2] * t2,
@@ -104,7 +135,30 @@ def min_norm43(J: Mat43, F: Sequence[float]) -> list[float]:
     return j_v(J, mat3_v(inv3(jtj(J)), F))
 
 
-def _det3(a: Sequence[float], b: Sequence[float], c: Sequence[float]) -> float:
+def min_norm43_rows(J: Rows, F0: float, F1: float, F2: float) -> list[float]:
+    """`min_norm43` on row lists, F = (F0, F1, F2): inv3 of J^T J by the same cofactors, no
+    intermediate matrices."""
+    a, b, c, e, f, k = jtj6(J)
+    d, g, h = b, c, f          # J^T J is symmetric: inv3's d, g, h
+    c00 = e * k - f * h
+    c01 = f * g - d * k
+    c02 = d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not det - det == 0.0:   # zero, or not finite (inv3)
+        raise ZeroDivisionError("singular 3x3 matrix")
+    inv = 1.0 / det
+    i00, i01, i02 = c00 * inv, (c * h - b * k) * inv, (b * f - c * e) * inv
+    i10, i11, i12 = c01 * inv, (a * k - c * g) * inv, (c * d - a * f) * inv
+    i20, i21, i22 = c02 * inv, (b * g - a * h) * inv, (a * e - b * d) * inv
+    x0 = i00 * F0 + i01 * F1 + i02 * F2
+    x1 = i10 * F0 + i11 * F1 + i12 * F2
+    x2 = i20 * F0 + i21 * F1 + i22 * F2
+    r0, r1, r2, r3 = J[0], J[1], J[2], J[3]
+    return [r0[0] * x0 + r0[1] * x1 + r0[2] * x2, r1[0] * x0 + r1[1] * x1 + r1[2] * x2,
+            r2[0] * x0 + r2[1] * x1 + r2[2] * x2, r3[0] * x0 + r3[1] * x1 + r3[2] * x2]
+
+
+def _det3(a: list[float], b: list[float], c: list[float]) -> float:
     """det of the 3x3 matrix with rows a, b, c (module level: a closure is a Python call)."""
     return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
             + a[2] * (b[0] * c[1] - b[1] * c[0]))
@@ -116,6 +170,11 @@ def null_jt(J: Mat43) -> list[float]:
     n_i = (-1)^i det(J without row i): the generalised cross product of J's three columns.
     Sign fixed so that n[0] >= 0, which keeps it continuous along a path away from n[0] = 0.
     """
+    return null_jt_rows(as_rows(J))
+
+
+def null_jt_rows(J: Rows) -> list[float]:
+    """`null_jt` on row lists."""
     r0, r1, r2, r3 = J[0], J[1], J[2], J[3]
     n = [_det3(r1, r2, r3), -_det3(r0, r2, r3), _det3(r0, r1, r3), -_det3(r0, r1, r2)]
     norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
@@ -157,11 +216,16 @@ def sigma_min_at_least43(J: Mat43, t: float) -> bool:
     """sigma_min(J) >= t without an eigenvalue solve: J^T J - t^2 I must be positive
     semi-definite, i.e. (Sylvester) its leading principal minors are >= 0 ... checked as > 0 on
     the 1x1 and 2x2 minors and >= 0 on the determinant."""
-    A = jtj(J)
+    return sigma_min_at_least43_rows(as_rows(J), t)
+
+
+def sigma_min_at_least43_rows(J: Rows, t: float) -> bool:
+    """`sigma_min_at_least43` on row lists."""
+    a00, a01, a02, a11, a12, a22 = jtj6(J)
     t2 = t * t
-    a, b, c = A[0][0] - t2, A[0][1], A[0][2]
-    d, e = A[1][1] - t2, A[1][2]
-    f = A[2][2] - t2
+    a, b, c = a00 - t2, a01, a02
+    d, e = a11 - t2, a12
+    f = a22 - t2
     if a <= 0.0:
         return False
     m2 = a * d - b * b

@@ -80,6 +80,14 @@ class VelocityObserver:
                    dt: float) -> tuple[list[float], list[float], list[float]]:
         """One period: (x^, v^, d^) at this sample from the previous ones, the measured pose and the
         model acceleration over the period since the previous sample."""
+        return self.step_accel_lists([float(v) for v in x_hat], [float(v) for v in v_hat],
+                                     [float(v) for v in d_hat], [float(v) for v in x_meas],
+                                     [float(v) for v in accel], dt)
+
+    def step_accel_lists(self, x_hat: list[float], v_hat: list[float], d_hat: list[float],
+                         x_meas: list[float], accel: list[float],
+                         dt: float) -> tuple[list[float], list[float], list[float]]:
+        """`step_accel` on lists of three (the tick's per-cycle call)."""
         g, hd, kd = self.alpha, self.beta / dt, self.gamma / (dt * dt)
         h = 0.5 * dt * dt
         xo = [0.0, 0.0, 0.0]

@@ -37,7 +37,7 @@ from rtcontrol.core.direct_kinematics import Estimator, FeedbackConsistent
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
-from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
+from rtcontrol.core.smallmath import null_jt_rows, sigma_min_at_least43_rows
 from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
@@ -721,11 +721,12 @@ class Tick:
             try:
                 fc = self._consistent
                 lin = fc.at_estimate() if fc is not None and fc is self.estimator else None
-                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
+                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian_list(x[0], x[1], x[2], q_used)
                 c.J1 = J1
-                residual = [q_used[i] - q_model[i] for i in range(4)]
+                residual = [q_used[0] - q_model[0], q_used[1] - q_model[1], q_used[2] - q_model[2],
+                            q_used[3] - q_model[3]]
                 c.residual = residual
-                n = c.n_null = null_jt(J1)
+                n = c.n_null = null_jt_rows(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
                 if self.obs_dynamics:
@@ -735,7 +736,8 @@ class Tick:
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
                 c.J1 = None
-            if not all(math.isfinite(v) for v in x):
+            x0, x1, x2 = x[0], x[1], x[2]
+            if not (x0 - x0 == 0.0 and x1 - x1 == 0.0 and x2 - x2 == 0.0):   # not all finite
                 dk_ok = False
                 c.J1 = None
         c.dk_ok = dk_ok
@@ -789,7 +791,7 @@ class Tick:
                 r = safety.check_pose(self.safety, s.x)
             if not r:
                 r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
-                                              sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
+                                              sigma_min_at_least43_rows(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, c.qdot, s.xd)
             if r:
@@ -827,7 +829,8 @@ class Tick:
                 x_c, xd_c = (c.x_ctl, c.xd_ctl) if self.obs_dynamics else (s.x, s.xd)
                 p_ctl = self._p_controller
                 if p_ctl is not None and p_ctl is self.controller:   # the same call, typed (native)
-                    out = p_ctl.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload, self.limit)
+                    out = p_ctl.torques_lists(x_c, xd_c, J1, c.n_null, c.ref_x, c.ref_xd, self.cfg.preload,
+                                              self.limit)
                 else:
                     out = self.controller.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
                                                   self.limit)
@@ -907,16 +910,23 @@ class Tick:
             s.state_cycles += 1
         s.store(io)
         io.request = int(request)
-        io.residual[:] = residual
+        # item by item into the record's lists (a slice assignment is a generic call compiled)
+        r = io.residual
+        r[0], r[1], r[2], r[3] = residual[0], residual[1], residual[2], residual[3]
         io.residual_n = residual_n
         est = self.estimator
         io.dk_iterations = est.iterations
         io.dk_error = est.error_norm
-        io.x_ref[:] = ref_x
-        io.xd_ref[:] = ref_xd
-        io.xdd_ref[:] = ref_xdd
+        r0, r1, r2 = ref_x[0], ref_x[1], ref_x[2]
+        v = io.x_ref
+        v[0], v[1], v[2] = r0, r1, r2
+        v = io.xd_ref
+        v[0], v[1], v[2] = ref_xd[0], ref_xd[1], ref_xd[2]
+        v = io.xdd_ref
+        v[0], v[1], v[2] = ref_xdd[0], ref_xdd[1], ref_xdd[2]
         x = s.x
-        io.err[:] = [ref_x[j] - x[j] for j in range(3)]
+        v = io.err
+        v[0], v[1], v[2] = r0 - x[0], r1 - x[1], r2 - x[2]
         io.preload = preload
         io.saturated = int(saturated)
         io.scale = scale
@@ -980,7 +990,8 @@ class Tick:
         x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else x
         a = self.dyn.accel_from_wrench(self.dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False),
                                        s.wrench_prev)
-        s.x_obs, s.xd, s.d_obs = self.observer.step_accel(x_obs, v, d, x, a, dt)  # type: ignore[union-attr]
+        s.x_obs, s.xd, s.d_obs = self.observer.step_accel_lists(  # type: ignore[union-attr]
+            x_obs, v, d, x, a, dt)
         lag, vn = self.obs_lag, s.xd
         c.xd_ctl = [vn[0] - lag * (a[0] + d[0]), vn[1] - lag * (a[1] + d[1]), vn[2] - lag * (a[2] + d[2])]
         c.x_ctl = s.x_obs if self.obs_pose else x
