@@ -29,7 +29,21 @@ class Unreachable(ValueError):
 
 def unwrap_to(angle: float, ref: float) -> float:
     """angle + 2 pi k closest to ref."""
-    return angle + TWO_PI * round((ref - angle) / TWO_PI)
+    return angle + TWO_PI * round_half_even((ref - angle) / TWO_PI)
+
+
+def round_half_even(u: float) -> int:
+    """round(u) (ties to even; ValueError for NaN, OverflowError for +-inf, as round raises) from
+    math.floor, which the compiled build calls natively (round() is a call into Python)."""
+    if -0.5 < u < 0.5:
+        return 0
+    f = math.floor(u)
+    d = u - f        # exact: floor(u) and u are within a factor of 2 of each other (Sterbenz)
+    if d > 0.5:
+        return f + 1
+    if d < 0.5:
+        return f
+    return f + (f & 1)
 
 
 @dataclass(slots=True)

@@ -52,6 +52,13 @@ def leg_sin_from_jacobian(J1: Sequence[Sequence[float]], l1: Sequence[float]) ->
     """min |sin(beta_i - q_i)| recovered from J1: row_i = [u_i, r_i x u_i] / (l1 s_i), |u_i| = 1."""
     if len(J1) != len(l1):
         raise ValueError(f"J1 has {len(J1)} rows for {len(l1)} legs")
+    return leg_sin_rows([[float(v) for v in r] for r in J1], [float(v) for v in l1])
+
+
+def leg_sin_rows(J1: list[list[float]], l1: list[float]) -> float:
+    """`leg_sin_from_jacobian` on row lists, one row per leg (the per-cycle call)."""
+    if len(J1) != len(l1):
+        raise ValueError(f"J1 has {len(J1)} rows for {len(l1)} legs")
     m = math.inf
     for i in range(len(J1)):   # indexed, not zip: a native loop when compiled
         row = J1[i]

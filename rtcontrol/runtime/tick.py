@@ -790,7 +790,7 @@ class Tick:
             if not r:
                 r = safety.check_pose(self.safety, s.x)
             if not r:
-                r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
+                r = safety.check_conditioning(self.safety, safety.leg_sin_rows(J1, self.kin.l1),
                                               sigma_min_at_least43_rows(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, c.qdot, s.xd)
@@ -990,9 +990,12 @@ class Tick:
         x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else x
         a = self.dyn.accel_from_wrench(self.dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False),
                                        s.wrench_prev)
-        s.x_obs, s.xd, s.d_obs = self.observer.step_accel_lists(  # type: ignore[union-attr]
-            x_obs, v, d, x, a, dt)
-        lag, vn = self.obs_lag, s.xd
+        obs = self.observer
+        if obs is None:   # (set whenever obs_dynamics is): typed, the call below is a native one
+            raise RuntimeError("observer on the dynamics without an observer")
+        x_new, vn, d_new = obs.step_accel_lists(x_obs, v, d, x, a, dt)
+        s.x_obs, s.xd, s.d_obs = x_new, vn, d_new
+        lag = self.obs_lag
         c.xd_ctl = [vn[0] - lag * (a[0] + d[0]), vn[1] - lag * (a[1] + d[1]), vn[2] - lag * (a[2] + d[2])]
         c.x_ctl = s.x_obs if self.obs_pose else x
 
