@@ -38,6 +38,14 @@ KIN = Kinematics(PARAMS)
 DYN = Dynamics(PARAMS, KIN)
 
 
+def outcome(f, *args):  # type: ignore[no-untyped-def]
+    """f's value, or the type of what it raises (denormal rows overflow 1 / (l1 g) in both)."""
+    try:
+        return f(*args)
+    except ArithmeticError as exc:
+        return type(exc)
+
+
 def bits(v: object) -> bytes:
     return np.asarray(v, dtype=np.float64).tobytes()
 
@@ -62,7 +70,7 @@ def test_row_variants_equal_the_general_forms(J, F, t):
     if ref is not None:
         assert bits(min_norm43_rows(rows, float(F[0]), float(F[1]), float(F[2]))) == bits(ref)
         assert bits(min_norm43(J, F)) == bits(ref)
-    assert leg_sin_rows(rows, KIN.l1) == leg_sin_from_jacobian(J, KIN.l1)
+    assert outcome(leg_sin_rows, rows, KIN.l1) == outcome(leg_sin_from_jacobian, J, KIN.l1)
 
 
 @settings(max_examples=200, deadline=None)

@@ -92,7 +92,11 @@ _F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
     int(Flag.BUS_OFF), int(Flag.EMCY), int(Flag.HEARTBEAT), int(Flag.TX_ERRORS), int(Flag.STALL),
     int(Flag.ENABLE_FAILED))
 _NAN3 = (math.nan, math.nan, math.nan)
-_DISABLE = int(DriveRequest.DISABLE)
+_DISABLE: Final = int(DriveRequest.DISABLE)
+_ENABLE: Final = int(DriveRequest.ENABLE)
+_QUICK_STOP: Final = int(DriveRequest.QUICK_STOP)
+_FAULT_RESET: Final = int(DriveRequest.FAULT_RESET)
+_NON_FINITE: Final = int(Reason.NON_FINITE)
 # placeholder of the _Cycle lists every cycle replaces before anything reads them (never written)
 _EMPTY: list[float] = []
 ENABLE_TIMEOUT_S = 2.0
@@ -814,15 +818,15 @@ class Tick:
         request."""
         s = self.s
         J1 = c.J1
-        request = DriveRequest.DISABLE
+        request = _DISABLE   # (DriveRequest values as plain ints: constants compiled)
         st = s.state
         c.st = st
         control_on = st in _ENABLED_STATES or (st == _DISABLING and not s.quick
                                                and s.state_cycles < self._hold_cycles())
         if st == _ENABLING:
-            request = DriveRequest.ENABLE
+            request = _ENABLE
         elif control_on:
-            request = DriveRequest.ENABLE
+            request = _ENABLE
             if J1 is not None:
                 pv = self.preview
                 pv.x, pv.xd, pv.xdd = c.ref_x, c.ref_xd, c.ref_xdd
@@ -840,24 +844,24 @@ class Tick:
                 if t_sum - t_sum != 0.0:   # NaN or +-inf somewhere: never sent, never kept
                     tau = [0.0, 0.0, 0.0, 0.0]
                     wrench = [0.0, 0.0, 0.0]
-                    c.verdict = c.verdict or int(Reason.NON_FINITE)
-                    self._verdict(int(Reason.NON_FINITE))
-                    request = DriveRequest.QUICK_STOP
+                    c.verdict = c.verdict or _NON_FINITE
+                    self._verdict(_NON_FINITE)
+                    request = _QUICK_STOP
                     control_on = False
                 c.tau = tau
                 c.wrench = wrench
             else:
-                request = DriveRequest.QUICK_STOP
+                request = _QUICK_STOP
         elif st == _DISABLING:
-            request = DriveRequest.QUICK_STOP if s.quick else DriveRequest.DISABLE
+            request = _QUICK_STOP if s.quick else _DISABLE
         elif st == _IDLE and s.resetting:
             ds = io.drive_state
-            request = DriveRequest.FAULT_RESET
+            request = _FAULT_RESET
             s.resetting -= 1
             if s.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
                 s.resetting = 0
         elif st == _SAFE_STOPPED:
-            request = DriveRequest.DISABLE
+            request = _DISABLE
         c.request = request
         c.control_on = control_on
 
