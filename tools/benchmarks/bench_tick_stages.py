@@ -1,17 +1,18 @@
-"""The tick's stages, timed one by one (`Tick.stage_clock`), on a logged run's inputs.
+"""The tick's stages, timed one by one (`Tick.stage_clock`), compiled and pure in one run.
 
-    python tools/benchmarks/bench_tick_stages.py LOG.mcap [--reps N] [--json]
+    tools/bench tick_stages                  # a scripted P run, then both builds on its records
+    tools/bench tick_stages --reps=3         # passes over the records (default 2)
+    python tools/benchmarks/bench_tick_stages.py --log=LOG.mcap --one   # this process's build only
 
 Steps every logged cycle's inputs through the tick rebuilt from the log (as `replay --rerun`
-does), with the stage clock set, and prints per stage the median / p99 in us over the cycles,
-and the whole step. The outputs are checked against the log (the timing is of the logged path).
-Run it in the build to measure (RTCONTROL_PURE=1 for the pure modules; PYTHONPATH=DIR for a
-copy built with tools/build-compiled --out DIR). tools/bench stages runs both side by side.
+does), with the stage clock set, and prints per stage the median / p99 in us over the cycles, and
+the whole step (the clock's own reads included, about 0.1 us each). The outputs are checked
+against the log, so the timing is of the logged path. The compiled side is the checkout's build
+or one made into build/compiled-bench (as tools/bench pairs); RTCONTROL_COMPILED_DIR names another.
 """
 
 from __future__ import annotations
 
-import argparse
 import gc
 import json
 import sys
@@ -68,22 +69,59 @@ def stage_times(log_path: str, reps: int) -> dict[str, list[int]]:
     return out
 
 
-def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("log")
-    ap.add_argument("--reps", type=int, default=2)
-    ap.add_argument("--json", action="store_true", help="one JSON line {stage: [p50, p99]}")
-    a = ap.parse_args(argv)
-    from rtcontrol.compiled import summary
+def _one(log: str, reps: int) -> dict[str, list[float]]:
+    t = stage_times(log, reps)
+    return {k: [float(np.median(v)) / 1e3, float(np.percentile(v, 99)) / 1e3] for k, v in t.items()}
 
-    t = stage_times(a.log, a.reps)
-    res = {k: [float(np.median(v)) / 1e3, float(np.percentile(v, 99)) / 1e3] for k, v in t.items()}
-    if a.json:
-        print(json.dumps({"build": summary(), **res}))
+
+def main(argv: list[str]) -> int:
+    import os
+    import subprocess
+    import tempfile
+
+    from bench_pairs import _compiled_root, _env
+
+    reps, log, one = 2, "", False
+    for a in argv:
+        if a.startswith("--reps="):
+            reps = int(a.split("=", 1)[1])
+        elif a.startswith("--log="):
+            log = a.split("=", 1)[1]
+        elif a == "--one":
+            one = True
+    if one:
+        from rtcontrol.compiled import summary
+
+        print(json.dumps({"build": summary(), **_one(log, reps)}))
         return 0
-    print(summary())
-    for k, (p50, p99) in res.items():
-        print(f"{k:12s} p50 {p50:8.2f}  p99 {p99:8.2f} us")
+    load0 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as d:
+        if not log:
+            r = subprocess.run([sys.executable, "-m", "rtcontrol.scripted_run", "--log-dir", d,
+                                "--controller", "p"], capture_output=True, text=True, cwd=d, env=_env(None))
+            if r.returncode != 0:
+                print(f"scripted run failed: {r.stderr[-2000:]}")
+                return 1
+            log = r.stdout.strip().splitlines()[-1]
+        res = {}
+        for kind, root in (("pure", None), ("compiled", _compiled_root())):
+            if kind == "compiled" and root is None:
+                print("no compiled build: pure only")
+                continue
+            out = subprocess.run([sys.executable, __file__, f"--log={log}", f"--reps={reps}", "--one"],
+                                 capture_output=True, text=True, env=_env(root))
+            if out.returncode != 0:
+                print(out.stderr[-2000:])
+                return 1
+            res[kind] = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"tick stages, P controller, {reps} pass(es) over a scripted run; load average "
+          f"{load0:.2f} -> {os.getloadavg()[0]:.2f}")
+    for kind, v in res.items():
+        print(f"  {kind}: {v.pop('build')}")
+    kinds = list(res)
+    print(f"{'stage':12s}" + "".join(f" {k + ' p50':>13s} {k + ' p99':>13s}" for k in kinds))
+    for name in (*STAGES, "step"):
+        print(f"{name:12s}" + "".join(f" {res[k][name][0]:13.2f} {res[k][name][1]:13.2f}" for k in kinds))
     return 0
 
 
