@@ -220,7 +220,7 @@ def _hold_then(fault_at: int, inject) -> tuple[Tick, np.ndarray, list]:
 
 def _controller_output(value):
     def inject(tick, at):
-        real = tick.controller.update
+        real = tick.controller.update_lists   # the wrench law's per-cycle entry (lists)
         calls = {"n": 0}
 
         def update(*args):
@@ -229,7 +229,7 @@ def _controller_output(value):
             if tick.s.state_cycles and tick.s.t_prev_ns == at * round(TS * 1e9):
                 w = [value, 0.0, 0.0]
             return w
-        tick.controller.update = update
+        tick.controller.update_lists = update
     return inject
 
 
@@ -257,7 +257,7 @@ def test_exactly_singular_jacobian_in_the_distribution_is_an_orderly_quick_stop(
     """The real distribution fed an exactly rank-2 J1 (its first two rows equal, third and fourth
     zero) raises; the tick must turn that into a quick stop with a reason, not an exception."""
     import rtcontrol.core.control as control_mod
-    from rtcontrol.core.distribution import distribute
+    from rtcontrol.core.distribution import distribute, distribute_rows
 
     J_sing = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]]
     with pytest.raises((ZeroDivisionError, ArithmeticError, ValueError)):
@@ -265,8 +265,8 @@ def test_exactly_singular_jacobian_in_the_distribution_is_an_orderly_quick_stop(
     state = {"on": False}
 
     def dist(J1, *args):
-        return distribute(J_sing if state["on"] else J1, *args)
-    monkeypatch.setattr(control_mod, "distribute", dist)
+        return distribute_rows(J_sing if state["on"] else J1, *args)
+    monkeypatch.setattr(control_mod, "distribute_rows", dist)   # the controllers' per-cycle call
 
     def fresh(k):
         state["on"] = k >= BAD_AT
