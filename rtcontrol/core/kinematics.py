@@ -29,7 +29,21 @@ class Unreachable(ValueError):
 
 def unwrap_to(angle: float, ref: float) -> float:
     """angle + 2 pi k closest to ref."""
-    return angle + TWO_PI * round((ref - angle) / TWO_PI)
+    return angle + TWO_PI * round_half_even((ref - angle) / TWO_PI)
+
+
+def round_half_even(u: float) -> int:
+    """round(u) (ties to even; ValueError for NaN, OverflowError for +-inf, as round raises) from
+    math.floor, which the compiled build calls natively (round() is a call into Python)."""
+    if -0.5 < u < 0.5:
+        return 0
+    f = math.floor(u)
+    d = u - f        # exact: floor(u) and u are within a factor of 2 of each other (Sterbenz)
+    if d > 0.5:
+        return f + 1
+    if d < 0.5:
+        return f
+    return f + (f & 1)
 
 
 @dataclass(slots=True)
@@ -55,10 +69,11 @@ class Kinematics:
 
     def __init__(self, params: RobotParams) -> None:
         self.params = params
-        self.A = [tuple(map(float, a)) for a in params.drive_axes]
+        # fixed-length tuples: compiled, unpacking one is two reads, not a generic iteration
+        self.A: list[tuple[float, float]] = [(float(a[0]), float(a[1])) for a in params.drive_axes]
         self.l1 = [float(v) for v in params.l1]
         self.l2 = [float(v) for v in params.l2]
-        self.b = [tuple(map(float, p)) for p in params.attachments]
+        self.b: list[tuple[float, float]] = [(float(p[0]), float(p[1])) for p in params.attachments]
         self.sigma = [float(s) for s in params.sigma]
 
     # -- position level ---------------------------------------------------------------------
@@ -85,6 +100,11 @@ class Kinematics:
     def ik_jacobian(self, x: float, y: float, psi: float,
                     q_ref: Sequence[float] | None = None) -> tuple[list[float], list[list[float]]]:
         """q1(X) and J1(X) in one pass (the feedback DK needs both at the same pose)."""
+        return self.ik_jacobian_list(x, y, psi, None if q_ref is None else [float(v) for v in q_ref])
+
+    def ik_jacobian_list(self, x: float, y: float, psi: float,
+                         q_ref: list[float] | None) -> tuple[list[float], list[list[float]]]:
+        """`ik_jacobian` with q_ref a list (the per-cycle call)."""
         cp, sp = math.cos(psi), math.sin(psi)
         qs = [0.0, 0.0, 0.0, 0.0]
         J: list[list[float]] = [[], [], [], []]

@@ -38,7 +38,7 @@ from rtcontrol.core.direct_kinematics import Estimator, FeedbackConsistent
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
-from rtcontrol.core.smallmath import null_jt, sigma_min_at_least43
+from rtcontrol.core.smallmath import null_jt_rows, sigma_min_at_least43_rows
 from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
@@ -93,7 +93,11 @@ _F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
     int(Flag.BUS_OFF), int(Flag.EMCY), int(Flag.HEARTBEAT), int(Flag.TX_ERRORS), int(Flag.STALL),
     int(Flag.ENABLE_FAILED))
 _NAN3 = (math.nan, math.nan, math.nan)
-_DISABLE = int(DriveRequest.DISABLE)
+_DISABLE: Final = int(DriveRequest.DISABLE)
+_ENABLE: Final = int(DriveRequest.ENABLE)
+_QUICK_STOP: Final = int(DriveRequest.QUICK_STOP)
+_FAULT_RESET: Final = int(DriveRequest.FAULT_RESET)
+_NON_FINITE: Final = int(Reason.NON_FINITE)
 # placeholder of the _Cycle lists every cycle replaces before anything reads them (never written)
 _EMPTY: list[float] = []
 ENABLE_TIMEOUT_S = 2.0
@@ -766,11 +770,12 @@ class Tick:
             try:
                 fc = self._consistent
                 lin = fc.at_estimate() if fc is not None and fc is self.estimator else None
-                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian(x[0], x[1], x[2], q_used)
+                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian_list(x[0], x[1], x[2], q_used)
                 c.J1 = J1
-                residual = [q_used[i] - q_model[i] for i in range(4)]
+                residual = [q_used[0] - q_model[0], q_used[1] - q_model[1], q_used[2] - q_model[2],
+                            q_used[3] - q_model[3]]
                 c.residual = residual
-                n = c.n_null = null_jt(J1)
+                n = c.n_null = null_jt_rows(J1)
                 residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
                               + n[3] * residual[3]) / self.rad_per_count
                 if self.obs_dynamics:
@@ -780,7 +785,8 @@ class Tick:
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
                 c.J1 = None
-            if not all(math.isfinite(v) for v in x):
+            x0, x1, x2 = x[0], x[1], x[2]
+            if not (x0 - x0 == 0.0 and x1 - x1 == 0.0 and x2 - x2 == 0.0):   # not all finite
                 dk_ok = False
                 c.J1 = None
         c.dk_ok = dk_ok
@@ -833,8 +839,8 @@ class Tick:
             if not r:
                 r = safety.check_pose(self.safety, s.x)
             if not r:
-                r = safety.check_conditioning(self.safety, safety.leg_sin_from_jacobian(J1, self.kin.l1),
-                                              sigma_min_at_least43(J1, self.safety.min_jacobian_sigma))
+                r = safety.check_conditioning(self.safety, safety.leg_sin_rows(J1, self.kin.l1),
+                                              sigma_min_at_least43_rows(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, c.qdot, s.xd)
             if r:
@@ -857,22 +863,23 @@ class Tick:
         request."""
         s = self.s
         J1 = c.J1
-        request = DriveRequest.DISABLE
+        request = _DISABLE   # (DriveRequest values as plain ints: constants compiled)
         st = s.state
         c.st = st
         control_on = st in _ENABLED_STATES or (st == _DISABLING and not s.quick
                                                and s.state_cycles < self._hold_cycles())
         if st == _ENABLING:
-            request = DriveRequest.ENABLE
+            request = _ENABLE
         elif control_on:
-            request = DriveRequest.ENABLE
+            request = _ENABLE
             if J1 is not None:
                 pv = self.preview
                 pv.x, pv.xd, pv.xdd = c.ref_x, c.ref_xd, c.ref_xdd
                 x_c, xd_c = (c.x_ctl, c.xd_ctl) if self.obs_dynamics else (s.x, s.xd)
                 p_ctl = self._p_controller
                 if p_ctl is not None and p_ctl is self.controller:   # the same call, typed (native)
-                    out = p_ctl.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload, self.limit)
+                    out = p_ctl.torques_lists(x_c, xd_c, J1, c.n_null, c.ref_x, c.ref_xd, self.cfg.preload,
+                                              self.limit)
                 else:
                     out = self.controller.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
                                                   self.limit)
@@ -882,24 +889,24 @@ class Tick:
                 if t_sum - t_sum != 0.0:   # NaN or +-inf somewhere: never sent, never kept
                     tau = [0.0, 0.0, 0.0, 0.0]
                     wrench = [0.0, 0.0, 0.0]
-                    c.verdict = c.verdict or int(Reason.NON_FINITE)
-                    self._verdict(int(Reason.NON_FINITE))
-                    request = DriveRequest.QUICK_STOP
+                    c.verdict = c.verdict or _NON_FINITE
+                    self._verdict(_NON_FINITE)
+                    request = _QUICK_STOP
                     control_on = False
                 c.tau = tau
                 c.wrench = wrench
             else:
-                request = DriveRequest.QUICK_STOP
+                request = _QUICK_STOP
         elif st == _DISABLING:
-            request = DriveRequest.QUICK_STOP if s.quick else DriveRequest.DISABLE
+            request = _QUICK_STOP if s.quick else _DISABLE
         elif st == _IDLE and s.resetting:
             ds = io.drive_state
-            request = DriveRequest.FAULT_RESET
+            request = _FAULT_RESET
             s.resetting -= 1
             if s.state_cycles >= RESET_MIN_CYCLES and not (_FAULT in ds or _FAULT_REACTION in ds):
                 s.resetting = 0
         elif st == _SAFE_STOPPED:
-            request = DriveRequest.DISABLE
+            request = _DISABLE
         c.request = request
         c.control_on = control_on
 
@@ -952,16 +959,23 @@ class Tick:
             s.state_cycles += 1
         s.store(io)
         io.request = int(request)
-        io.residual[:] = residual
+        # item by item into the record's lists (a slice assignment is a generic call compiled)
+        r = io.residual
+        r[0], r[1], r[2], r[3] = residual[0], residual[1], residual[2], residual[3]
         io.residual_n = residual_n
         est = self.estimator
         io.dk_iterations = est.iterations
         io.dk_error = est.error_norm
-        io.x_ref[:] = ref_x
-        io.xd_ref[:] = ref_xd
-        io.xdd_ref[:] = ref_xdd
+        r0, r1, r2 = ref_x[0], ref_x[1], ref_x[2]
+        v = io.x_ref
+        v[0], v[1], v[2] = r0, r1, r2
+        v = io.xd_ref
+        v[0], v[1], v[2] = ref_xd[0], ref_xd[1], ref_xd[2]
+        v = io.xdd_ref
+        v[0], v[1], v[2] = ref_xdd[0], ref_xdd[1], ref_xdd[2]
         x = s.x
-        io.err[:] = [ref_x[j] - x[j] for j in range(3)]
+        v = io.err
+        v[0], v[1], v[2] = r0 - x[0], r1 - x[1], r2 - x[2]
         io.preload = preload
         io.saturated = int(saturated)
         io.scale = scale
@@ -1025,8 +1039,12 @@ class Tick:
         x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else x
         a = self.dyn.accel_from_wrench(self.dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False),
                                        s.wrench_prev)
-        s.x_obs, s.xd, s.d_obs = self.observer.step_accel(x_obs, v, d, x, a, dt)  # type: ignore[union-attr]
-        lag, vn = self.obs_lag, s.xd
+        obs = self.observer
+        if obs is None:   # (set whenever obs_dynamics is): typed, the call below is a native one
+            raise RuntimeError("observer on the dynamics without an observer")
+        x_new, vn, d_new = obs.step_accel_lists(x_obs, v, d, x, a, dt)
+        s.x_obs, s.xd, s.d_obs = x_new, vn, d_new
+        lag = self.obs_lag
         c.xd_ctl = [vn[0] - lag * (a[0] + d[0]), vn[1] - lag * (a[1] + d[1]), vn[2] - lag * (a[2] + d[2])]
         c.x_ctl = s.x_obs if self.obs_pose else x
 

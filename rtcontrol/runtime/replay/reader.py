@@ -14,7 +14,7 @@ order beyond that window, or repeated) is ignored and counted in `problems`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -57,20 +57,52 @@ class LogSource(Protocol):
     problems: list[str]
     fields_missing: list[str]                  # record fields absent from the log
 
-    def batches(self, progress: Progress | None = None) -> Iterator[Batch]: ...
+    def batches(self, progress: Progress | None = None, *,
+                json_topics: Collection[str] | None = None) -> Iterator[Batch]: ...
+
+
+_Plan = tuple[list[tuple[int, int, int]], list[tuple[str, str]], list[str]]
+_PLANS: dict[np.dtype, _Plan] = {}
+
+
+def _plan(src: np.dtype) -> _Plan:
+    """How a channel's rows fill record fields: byte runs (source offset, record offset, length)
+    for fields of the same type on both sides, adjacent fields merged; (channel field, record
+    field) pairs converted by value; the record fields filled."""
+    plan = _PLANS.get(src)
+    if plan is None:
+        runs: list[tuple[int, int, int]] = []
+        convert: list[tuple[str, str]] = []
+        filled: list[str] = []
+        for name in src.names or ():
+            rf = ls.RECORD_FIELD_OF_ROS.get(name)
+            if name == "_encap" or rf is None:
+                continue
+            sf, so = src.fields[name][:2]           # type: ignore[index]
+            df, do = RECORD_DTYPE.fields[rf][:2]    # type: ignore[index]
+            if df.shape != sf.shape:
+                continue
+            filled.append(rf)
+            if sf != df:
+                convert.append((name, rf))
+            elif runs and runs[-1][0] + runs[-1][2] == so and runs[-1][1] + runs[-1][2] == do:
+                runs[-1] = (runs[-1][0], runs[-1][1], runs[-1][2] + sf.itemsize)
+            else:
+                runs.append((so, do, sf.itemsize))
+        plan = _PLANS[src] = (runs, convert, filled)
+    return plan
 
 
 def _copy_fields(src: np.ndarray, dst: np.ndarray, present: set[str]) -> None:
-    for name in src.dtype.names or ():
-        if name == "_encap":
-            continue
-        rf = ls.RECORD_FIELD_OF_ROS.get(name)
-        if rf is None:
-            continue
-        if dst.dtype.fields[rf][0].shape != src.dtype.fields[name][0].shape:  # type: ignore[index]
-            continue
+    """The record fields a channel's rows carry, into `dst` (RECORD_DTYPE rows, as many)."""
+    runs, convert, filled = _plan(src.dtype)
+    s8 = np.ascontiguousarray(src).view(np.uint8).reshape(len(src), src.dtype.itemsize)
+    d8 = dst.view(np.uint8).reshape(len(dst), RECORD_DTYPE.itemsize)
+    for so, do, k in runs:
+        d8[:, do:do + k] = s8[:, so:so + k]
+    for name, rf in convert:
         dst[rf] = src[name]
-        present.add(rf)
+    present.update(filled)
 
 
 def _first_per_cycle(arr: np.ndarray) -> np.ndarray:
@@ -222,8 +254,10 @@ class LogStream:
         self.read_through = False             # a pass reached the end: the above are final
         self.texts_known = False              # `texts` is complete
 
-    def batches(self, progress: Progress | None = None) -> Iterator[Batch]:
-        rd = ChunkReader(self.path, progress)
+    def batches(self, progress: Progress | None = None, *,
+                json_topics: Collection[str] | None = None) -> Iterator[Batch]:
+        """One pass; `json_topics` limits the JSON messages decoded into the batches (None: all)."""
+        rd = ChunkReader(self.path, progress, json_topics=json_topics)
         join = _Joiner(rd)
         texts: list[dict[str, Any]] = []
         self.metadata = rd.metadata
@@ -256,12 +290,23 @@ class LogStream:
 
     def scan_texts(self, progress: Progress | None = None) -> None:
         """A quick pass for the texts alone (the records are not decoded)."""
-        rd = ChunkReader(self.path, progress, json_only=True)
+        texts = self._scan_texts(progress, skip=True)
+        if texts is None:       # a channel defined in a chunk passed over: read every chunk
+            texts = self._scan_texts(progress, skip=False) or []
+        self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
+        self.texts_known = True
+
+    def _scan_texts(self, progress: Progress | None, skip: bool) -> list[dict[str, Any]] | None:
+        """The /text messages; with `skip`, chunks whose message indexes show none are not
+        inflated (None if that left a message's channel undefined: the pass must not skip)."""
+        rd = ChunkReader(self.path, progress, json_only=True, json_topics=(ls.TEXT_TOPIC,),
+                         skip_unwanted=skip)
         texts: list[dict[str, Any]] = []
         for _ in rd.chunks():
             texts.extend(rd.take()[1].get(ls.TEXT_TOPIC, []))
-        self.texts = sorted(texts, key=lambda t: int(t.get("cycle", 0)))
-        self.texts_known = True
+        if rd.chunks_skipped and any(p.startswith("message on unknown channel") for p in rd.problems):
+            return None
+        return texts
 
 
 def open_log(path: str | Path) -> LogStream:
@@ -291,7 +336,8 @@ class LogData:
     def has_truth(self) -> bool:
         return self.truth is not None and bool(self.truth.any())
 
-    def batches(self, progress: Progress | None = None) -> Iterator[Batch]:
+    def batches(self, progress: Progress | None = None, *,
+                json_topics: Collection[str] | None = None) -> Iterator[Batch]:
         """The records in slices (views: changes to `records` are seen), side channels first."""
         n = len(self.records)
         truth = self.truth if self.truth is not None else np.zeros(n, bool)

@@ -1,0 +1,129 @@
+"""The tick's stages, timed one by one (`Tick.stage_clock`), compiled and pure in one run.
+
+    tools/bench tick_stages                  # a scripted P run, then both builds on its records
+    tools/bench tick_stages --reps=3         # passes over the records (default 2)
+    python tools/benchmarks/bench_tick_stages.py --log=LOG.mcap --one   # this process's build only
+
+Steps every logged cycle's inputs through the tick rebuilt from the log (as `replay --rerun`
+does), with the stage clock set, and prints per stage the median / p99 in us over the cycles, and
+the whole step (the clock's own reads included, about 0.1 us each). The outputs are checked
+against the log, so the timing is of the logged path. The compiled side is the checkout's build
+or one made into build/compiled-bench (as tools/bench pairs); RTCONTROL_COMPILED_DIR names another.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tools" / "benchmarks"))
+
+from pair_worker import _check_outputs, _tick_for_cycles  # noqa: E402
+
+PERF = time.perf_counter_ns
+STAGES = ("feedback", "estimate", "supervision", "command", "verdicts", "reference", "control",
+          "limits", "output")
+
+
+def stage_times(log_path: str, reps: int) -> dict[str, list[int]]:
+    """Per stage (and 'step', the whole call) the time of every cycle, over `reps` passes."""
+    from rtcontrol.runtime.record import RECORD_SIZE, pack_io, record_to_io
+    from rtcontrol.runtime.replay import read_log
+    from rtcontrol.runtime.tick import Command, State
+
+    log = read_log(Path(log_path))
+    r = log.records
+    out: dict[str, list[int]] = {k: [] for k in (*STAGES, "step")}
+    for _ in range(reps):
+        ios = [record_to_io(r[i, ...]) for i in range(len(r))]
+        ticks = _tick_for_cycles(log)
+        outputs = r.copy()
+        dest = memoryview(outputs.view(np.uint8).reshape(-1))
+        gc.collect()
+        gc.freeze()
+        for i, io in enumerate(ios):
+            tick = next(ticks)
+            tick.stage_clock = PERF
+            if io.command == Command.LOAD:
+                io.payload = tick.rerun_trajectory
+            elif io.command == Command.START and tick.s.loaded is not None and tick.s.state == State.HOLDING:
+                io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
+            t0 = PERF()
+            tick.step(io)
+            t1 = PERF()
+            ends = tick.stage_end_ns
+            prev = t0
+            for k, name in enumerate(STAGES):
+                out[name].append(ends[k] - prev)
+                prev = ends[k]
+            out["step"].append(t1 - t0)
+            pack_io(dest, i * RECORD_SIZE, io)
+        gc.unfreeze()
+        _check_outputs(log, outputs)
+    return out
+
+
+def _one(log: str, reps: int) -> dict[str, list[float]]:
+    t = stage_times(log, reps)
+    return {k: [float(np.median(v)) / 1e3, float(np.percentile(v, 99)) / 1e3] for k, v in t.items()}
+
+
+def main(argv: list[str]) -> int:
+    import os
+    import subprocess
+    import tempfile
+
+    from bench_pairs import _compiled_root, _env
+
+    reps, log, one = 2, "", False
+    for a in argv:
+        if a.startswith("--reps="):
+            reps = int(a.split("=", 1)[1])
+        elif a.startswith("--log="):
+            log = a.split("=", 1)[1]
+        elif a == "--one":
+            one = True
+    if one:
+        from rtcontrol.compiled import summary
+
+        print(json.dumps({"build": summary(), **_one(log, reps)}))
+        return 0
+    load0 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as d:
+        if not log:
+            r = subprocess.run([sys.executable, "-m", "rtcontrol.scripted_run", "--log-dir", d,
+                                "--controller", "p"], capture_output=True, text=True, cwd=d, env=_env(None))
+            if r.returncode != 0:
+                print(f"scripted run failed: {r.stderr[-2000:]}")
+                return 1
+            log = r.stdout.strip().splitlines()[-1]
+        res = {}
+        for kind, root in (("pure", None), ("compiled", _compiled_root())):
+            if kind == "compiled" and root is None:
+                print("no compiled build: pure only")
+                continue
+            out = subprocess.run([sys.executable, __file__, f"--log={log}", f"--reps={reps}", "--one"],
+                                 capture_output=True, text=True, env=_env(root))
+            if out.returncode != 0:
+                print(out.stderr[-2000:])
+                return 1
+            res[kind] = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"tick stages, P controller, {reps} pass(es) over a scripted run; load average "
+          f"{load0:.2f} -> {os.getloadavg()[0]:.2f}")
+    for kind, v in res.items():
+        print(f"  {kind}: {v.pop('build')}")
+    kinds = list(res)
+    print(f"{'stage':12s}" + "".join(f" {k + ' p50':>13s} {k + ' p99':>13s}" for k in kinds))
+    for name in (*STAGES, "step"):
+        print(f"{name:12s}" + "".join(f" {res[k][name][0]:13.2f} {res[k][name][1]:13.2f}" for k in kinds))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
