@@ -122,6 +122,17 @@ def bench_transport(cycles: int, filters: bool, socketcan: str | None = None,
                                                                       channel=cfg.channel)
     scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
     tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=responder.barrier)
+    try:
+        return _timed_cycles(tr, cfg, responder, cycles)
+    finally:
+        tr.close()
+        bus.shutdown()
+        responder.bus.shutdown()
+
+
+def _timed_cycles(tr: CanTransport, cfg: BusConfig, responder: object, cycles: int) -> dict[str, list[int]]:
+    """Per-phase times of `cycles` lockstep cycles; the responder's time inside collect's barrier
+    (its `spent`) is subtracted."""
     fb = Feedback()
     tau = [0.1, -0.1, 0.2, -0.2]
     res: dict[str, list[int]] = {"start_cycle": [], "collect": [], "send": [], "total": []}
@@ -139,7 +150,7 @@ def bench_transport(cycles: int, filters: bool, socketcan: str | None = None,
             t2 = clock()
             tr.send(tau, DriveRequest.DISABLE, fb)
             t3 = clock()
-            collect = t2 - t1 - responder.spent
+            collect = t2 - t1 - responder.spent   # type: ignore[attr-defined]
             res["start_cycle"].append(t1 - t0)
             res["collect"].append(collect)
             res["send"].append(t3 - t2)
@@ -147,9 +158,6 @@ def bench_transport(cycles: int, filters: bool, socketcan: str | None = None,
             assert fb.fresh == [True, True, True, True]
     finally:
         gc.enable()
-        tr.close()
-        bus.shutdown()
-        responder.bus.shutdown()
     return res
 
 
@@ -247,31 +255,9 @@ def bench_transport_standin(cycles: int) -> dict[str, list[int]]:
     scaling = c.DriveScaling(units_per_rev=80000.0, gear_ratio=10.0, rated_torque_mnm=500, max_permille=1000)
     tr = CanTransport(bus, cfg, [NodeSetup(n, scaling) for n in (1, 2, 3, 4)], barrier=responder.barrier,
                       frame_clock=time.time)
-    fb = Feedback()
-    tau = [0.1, -0.1, 0.2, -0.2]
-    res: dict[str, list[int]] = {"start_cycle": [], "collect": [], "send": [], "total": []}
-    clock = time.perf_counter_ns
-    t = 0
-    gc.collect()
-    gc.disable()
     try:
-        for n in range(1, cycles + 1):
-            t += cfg.period_ns
-            t0 = clock()
-            tr.start_cycle(n, t)
-            t1 = clock()
-            tr.collect(t + cfg.feedback_deadline_ns, fb)
-            t2 = clock()
-            tr.send(tau, DriveRequest.DISABLE, fb)
-            t3 = clock()
-            collect = t2 - t1 - responder.spent
-            res["start_cycle"].append(t1 - t0)
-            res["collect"].append(collect)
-            res["send"].append(t3 - t2)
-            res["total"].append(t1 - t0 + collect + t3 - t2)
-            assert fb.fresh == [True, True, True, True]
+        res = _timed_cycles(tr, cfg, responder, cycles)
     finally:
-        gc.enable()
         tr.close()
         a.close()
         b.close()
