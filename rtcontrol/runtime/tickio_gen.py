@@ -186,12 +186,14 @@ def _load(c: Carried) -> str:
     return f"{c.type}({src})"
 
 
-def _store(c: Carried) -> str:
+def _store(c: Carried) -> list[str]:
     if c.type.startswith("list["):
-        return f"io.{c.record}[:] = self.{c.name}"
+        # item by item: compiled, a slice assignment is a slice object and a generic call each
+        n = int(np.prod(RECORD_DTYPE.fields[c.record][0].shape))   # type: ignore[index]
+        return [f"io.{c.record}[{i}] = self.{c.name}[{i}]" for i in range(n)]
     if c.type in _ENUMS or c.type == "bool":
-        return f"io.{c.record} = int(self.{c.name})"
-    return f"io.{c.record} = self.{c.name}"
+        return [f"io.{c.record} = int(self.{c.name})"]
+    return [f"io.{c.record} = self.{c.name}"]
 
 
 def _state_source() -> list[str]:
@@ -215,7 +217,7 @@ def _state_source() -> list[str]:
     lines += [f"        self.{c.name} = {_load(c)}" for c in CARRIED if c.record]
     lines += ["", "    def store(self, io: TickIO) -> None:",
               '        """Write the logged fields into this cycle\'s record."""']
-    lines += [f"        {_store(c)}" for c in CARRIED if c.record and not c.restore_only]
+    lines += [f"        {line}" for c in CARRIED if c.record and not c.restore_only for line in _store(c)]
     return lines
 
 
