@@ -13,7 +13,6 @@ or one made into build/compiled-bench (as tools/bench pairs); RTCONTROL_COMPILED
 
 from __future__ import annotations
 
-import gc
 import json
 import sys
 import time
@@ -24,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tools" / "benchmarks"))
 
-from pair_worker import _check_outputs, _tick_for_cycles  # noqa: E402
+from pair_worker import restep_timed  # noqa: E402
 
 PERF = time.perf_counter_ns
 STAGES = ("feedback", "estimate", "supervision", "command", "verdicts", "reference", "control",
@@ -33,39 +32,20 @@ STAGES = ("feedback", "estimate", "supervision", "command", "verdicts", "referen
 
 def stage_times(log_path: str, reps: int) -> dict[str, list[int]]:
     """Per stage (and 'step', the whole call) the time of every cycle, over `reps` passes."""
-    from rtcontrol.runtime.record import RECORD_SIZE, pack_io, record_to_io
-    from rtcontrol.runtime.replay import read_log
-    from rtcontrol.runtime.tick import Command, State
-
-    log = read_log(Path(log_path))
-    r = log.records
     out: dict[str, list[int]] = {k: [] for k in (*STAGES, "step")}
-    for _ in range(reps):
-        ios = [record_to_io(r[i, ...]) for i in range(len(r))]
-        ticks = _tick_for_cycles(log)
-        outputs = r.copy()
-        dest = memoryview(outputs.view(np.uint8).reshape(-1))
-        gc.collect()
-        gc.freeze()
-        for i, io in enumerate(ios):
-            tick = next(ticks)
-            tick.stage_clock = PERF
-            if io.command == Command.LOAD:
-                io.payload = tick.rerun_trajectory
-            elif io.command == Command.START and tick.s.loaded is not None and tick.s.state == State.HOLDING:
-                io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
-            t0 = PERF()
-            tick.step(io)
-            t1 = PERF()
-            ends = tick.stage_end_ns
-            prev = t0
-            for k, name in enumerate(STAGES):
-                out[name].append(ends[k] - prev)
-                prev = ends[k]
-            out["step"].append(t1 - t0)
-            pack_io(dest, i * RECORD_SIZE, io)
-        gc.unfreeze()
-        _check_outputs(log, outputs)
+
+    def prepare(tick) -> None:  # type: ignore[no-untyped-def]
+        tick.stage_clock = PERF
+
+    def took(tick, t0: int, t1: int) -> None:  # type: ignore[no-untyped-def]
+        ends = tick.stage_end_ns
+        prev = t0
+        for k, name in enumerate(STAGES):
+            out[name].append(ends[k] - prev)
+            prev = ends[k]
+        out["step"].append(t1 - t0)
+
+    restep_timed(log_path, reps, took, prepare)
     return out
 
 

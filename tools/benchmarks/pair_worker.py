@@ -57,13 +57,21 @@ def _check_outputs(log, outputs: np.ndarray) -> None:  # type: ignore[no-untyped
 def tick_times(log_path: str, reps: int) -> list[int]:
     """Tick.step on every logged cycle's inputs, the tick rebuilt from the log as the re-run does
     (also at the cycle the trajectory was loaded); outputs checked against the log."""
+    out: list[int] = []
+    restep_timed(log_path, reps, lambda tick, t0, t1: out.append(t1 - t0))
+    return out
+
+
+def restep_timed(log_path: str, reps: int, took, prepare=None) -> None:  # type: ignore[no-untyped-def]
+    """Step every logged cycle's inputs through the tick rebuilt from the log, `reps` times, and
+    call took(tick, t0, t1) with the clock read just around each step (prepare(tick) before it);
+    every pass's outputs are checked against the log."""
     from rtcontrol.runtime.record import RECORD_SIZE, pack_io, record_to_io
     from rtcontrol.runtime.replay import read_log
     from rtcontrol.runtime.tick import Command, State
 
     log = read_log(Path(log_path))
     r = log.records
-    out: list[int] = []
     for _ in range(reps):
         ios = [record_to_io(r[i, ...]) for i in range(len(r))]
         ticks = _tick_for_cycles(log)
@@ -73,17 +81,19 @@ def tick_times(log_path: str, reps: int) -> list[int]:
         gc.freeze()
         for i, io in enumerate(ios):
             tick = next(ticks)
+            if prepare is not None:
+                prepare(tick)
             if io.command == Command.LOAD:
                 io.payload = tick.rerun_trajectory
             elif io.command == Command.START and tick.s.loaded is not None and tick.s.state == State.HOLDING:
                 io.payload = tick.plan_move(tick.s.x_hold, tick.s.loaded.start)
             t0 = PERF()
             tick.step(io)
-            out.append(PERF() - t0)
+            t1 = PERF()
+            took(tick, t0, t1)
             pack_io(dest, i * RECORD_SIZE, io)
         gc.unfreeze()
         _check_outputs(log, outputs)
-    return out
 
 
 def _bench_module(name: str):  # type: ignore[no-untyped-def]
