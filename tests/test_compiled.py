@@ -143,6 +143,14 @@ def test_rerun_across_builds_is_bit_identical(run_pair, compiled_dir, controller
         assert "bit-identical" in r.stdout
 
 
+def _run_script(text: str, compiled_dir: Path | None, tmp_path: Path) -> subprocess.CompletedProcess:
+    """`text` as a script of its own (a __main__ the worker processes can import) with one build."""
+    script = tmp_path / "script.py"
+    script.write_text(text)
+    return subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
+                          env=_env(compiled_dir), timeout=600)
+
+
 _CHECK_IN_WORKER = """
 import pickle
 from rtcontrol.checker import TrajectoryChecker
@@ -164,10 +172,7 @@ if __name__ == "__main__":
 def test_trajectory_check_runs_in_its_worker_process(compiled_dir, build, tmp_path):
     # the robot's parameters cross a process boundary (pickle); compiled frozen dataclasses need
     # their own __reduce__, without which the check silently fell back into the loop's process
-    script = tmp_path / "check_in_worker.py"
-    script.write_text(_CHECK_IN_WORKER)
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
-                       env=_env(compiled_dir if build == "compiled" else None), timeout=600)
+    r = _run_script(_CHECK_IN_WORKER, compiled_dir if build == "compiled" else None, tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.split() == ["0", "worker"], r.stdout + r.stderr
 
@@ -205,10 +210,7 @@ def test_a_trajectory_planned_in_the_worker_reaches_the_controller(compiled_dir,
     # load / move / the move to a start are planned and tabulated in the worker process, and the
     # RefTable comes back pickled: compiled (a native class) it once could not be unpickled, and
     # every load of a compiled install failed
-    script = tmp_path / "plan_in_worker.py"
-    script.write_text(_PLAN_IN_WORKER)
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
-                       env=_env(compiled_dir if build == "compiled" else None), timeout=600)
+    r = _run_script(_PLAN_IN_WORKER, compiled_dir if build == "compiled" else None, tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     where, same, n = r.stdout.split()
     assert (where, same) == ("worker", "True") and int(n) > 1000, r.stdout + r.stderr
