@@ -257,16 +257,22 @@ def test_exactly_singular_jacobian_in_the_distribution_is_an_orderly_quick_stop(
     """The real distribution fed an exactly rank-2 J1 (its first two rows equal, third and fourth
     zero) raises; the tick must turn that into a quick stop with a reason, not an exception."""
     import rtcontrol.core.control as control_mod
-    from rtcontrol.core.distribution import distribute, distribute_rows
+    from rtcontrol.core.distribution import distribute, distribute12, distribute_rows
 
     J_sing = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 1.0, 0.0]]
+    J_sing12 = tuple(v for r in J_sing for v in r)
     with pytest.raises((ZeroDivisionError, ArithmeticError, ValueError)):
         distribute(J_sing, [1.0, 0.0, 0.0], 0.0, 5.0)
     state = {"on": False}
 
     def dist(J1, *args):
         return distribute_rows(J_sing if state["on"] else J1, *args)
-    monkeypatch.setattr(control_mod, "distribute_rows", dist)   # the controllers' per-cycle call
+
+    def dist12(J1, *args):
+        return distribute12(J_sing12 if state["on"] else J1, *args)
+    # the controllers' per-cycle calls (row lists; the P law's with J1 as a 12-tuple)
+    monkeypatch.setattr(control_mod, "distribute_rows", dist)
+    monkeypatch.setattr(control_mod, "distribute12", dist12)
 
     def fresh(k):
         state["on"] = k >= BAD_AT

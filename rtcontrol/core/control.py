@@ -16,9 +16,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from rtcontrol.core.distribution import distribute_rows
+from rtcontrol.core.distribution import Distribution, distribute12, distribute_rows
 from rtcontrol.core.picklable import reduce_fields
-from rtcontrol.core.smallmath import as_rows
+from rtcontrol.core.smallmath import J12, as_rows
 
 Vec3 = Sequence[float]
 Ref3 = tuple[list[float], list[float], list[float]]
@@ -79,6 +79,14 @@ def distributed(wrench: list[float], J1: list[list[float]], n_null: list[float] 
     return ControlOutput(d.tau, wrench, d.preload, d.scale, d.saturated)
 
 
+def _output(d: Distribution, wrench: list[float]) -> ControlOutput:
+    """`distributed`'s output for the wrench and its distribution d."""
+    sc = d.scale
+    if sc != 1.0:
+        wrench = [wrench[0] * sc, wrench[1] * sc, wrench[2] * sc]
+    return ControlOutput(d.tau, wrench, d.preload, sc, d.saturated)
+
+
 @dataclass(frozen=True, slots=True)
 class PGains:
     stiffness: tuple[float, float, float]   # N/m, N/m, N m/rad
@@ -126,8 +134,16 @@ class ProportionalController:
     def torques_lists(self, x: list[float], xd: list[float], J1: list[list[float]],
                       n_null: list[float] | None, ref_x: list[float], ref_xd: list[float], preload: float,
                       limit: float) -> ControlOutput:
-        """`torques` with everything as lists (the tick's call)."""
-        return distributed(self.update_lists(x, xd, ref_x, ref_xd), J1, n_null, preload, limit)
+        """`torques` with everything as lists: `distributed(update_lists(...))` without its
+        as_rows pass (the same operations in the same order)."""
+        w = self.update_lists(x, xd, ref_x, ref_xd)
+        return _output(distribute_rows(J1, w[0], w[1], w[2], preload, limit, n_null), w)
+
+    def torques12(self, x: list[float], xd: list[float], J1: J12, n_null: list[float] | None,
+                  ref_x: list[float], ref_xd: list[float], preload: float, limit: float) -> ControlOutput:
+        """`torques_lists` with J1 as its 12 entries row by row (smallmath.J12: the tick's call)."""
+        w = self.update_lists(x, xd, ref_x, ref_xd)
+        return _output(distribute12(J1, w[0], w[1], w[2], preload, limit, n_null), w)
 
     def reset(self) -> None:
         pass

@@ -45,19 +45,31 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Final
 
 from rtcontrol.core.kinematics import TWO_PI, Kinematics, Unreachable
 from rtcontrol.core.smallmath import (
+    J12,
     Rows,
+    Sym6,
     as_rows,
     jt_v,
     jtj6,
+    jtj6_12,
     mat3_v,
+    null_jt4_12,
     null_jt_rows,
     pinv_apply,
     pinv_apply2,
-    pinv_apply2_rows,
+    pinv_apply2_sym12,
+    rows12,
 )
+
+# FeedbackConsistent's _J and _M: it keeps J1 and (J1^T J1)^-1 unboxed (_J12, _lin_J12, _lin_M6)
+_ROWS_UNUSED: Final[list[list[float]]] = []
+_ZERO12: Final = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# math.hypot held once (compiled: a C static, not a look-up in the math module per call)
+_HYPOT: Final = math.hypot
 
 METHODS = ("feedback_consistent", "feedback_literal", "feedback_gn", "eq26", "eq27", "newton")
 
@@ -407,8 +419,25 @@ def normal_inverse(J: Sequence[Sequence[float]], min_sigma: float) -> list[list[
 
 
 def normal_inverse_rows(J: Rows, min_sigma: float) -> list[list[float]]:
-    """`normal_inverse` on row lists (the per-cycle call)."""
-    a00, a01, a02, a11, a12, a22 = jtj6(J)
+    """`normal_inverse` on row lists."""
+    c00, c01, c02, c11, c12, c22 = normal_inverse6(J, min_sigma)
+    return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
+
+
+def normal_inverse6(J: Rows, min_sigma: float) -> Sym6:
+    """`normal_inverse` on row lists as its six distinct entries (m00, m01, m02, m11, m12, m22),
+    an unboxed tuple."""
+    return normal_inverse_of6(jtj6(J), min_sigma)
+
+
+def normal_inverse6_12(J: J12, min_sigma: float) -> Sym6:
+    """`normal_inverse6` with J as its 12 entries row by row (smallmath.J12: the per-cycle call)."""
+    return normal_inverse_of6(jtj6_12(J), min_sigma)
+
+
+def normal_inverse_of6(A: Sym6, min_sigma: float) -> Sym6:
+    """`normal_inverse6` from J^T J's six entries."""
+    a00, a01, a02, a11, a12, a22 = A
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -430,7 +459,19 @@ def normal_inverse_rows(J: Rows, min_sigma: float) -> list[list[float]]:
     c00 *= inv
     c01 *= inv
     c02 *= inv
-    return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
+    return c00, c01, c02, c11, c12, c22
+
+
+def _ik_fault(exc: Exception, x: float, y: float, psi: float, q_ref: list[float]) -> DKFault:
+    """The DKFault for an error of the inverse kinematics at (x, y, psi) (unwrapped towards q_ref)."""
+    if isinstance(exc, Unreachable):
+        if not math.isfinite(exc.rho):
+            return DKFault("nonfinite", f"non-finite estimate ({x}, {y}, {psi})")
+        return DKFault("unreachable", f"estimate ({x:.6g}, {y:.6g}, {psi:.6g}): {exc}")
+    if isinstance(exc, ZeroDivisionError):
+        return DKFault("singular", f"leg singularity at ({x:.6g}, {y:.6g}, {psi:.6g})")
+    # ValueError or OverflowError: unwrapping towards a NaN/inf measurement
+    return DKFault("nonfinite", f"non-finite measurement {list(q_ref)}")
 
 
 def check_sample_time(Ts: float) -> float:
@@ -516,8 +557,9 @@ class Estimator:
         # q1, J1 and (J1^T J1)^-1 at the estimate _lin_x, left by FeedbackConsistent.step
         self._lin_x: list[float] | None = None
         self._lin_q: list[float] = []
-        self._lin_J: list[list[float]] = []
-        self._lin_M: list[list[float]] = []
+        self._lin_M6: Sym6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._lin_J12: J12 = _ZERO12
+        self._J12: J12 = _ZERO12
         if q1M_prev is not None:
             qp = [float(v) for v in q1M_prev]
             if len(qp) != 4 or not all(math.isfinite(v) for v in qp):
@@ -527,6 +569,9 @@ class Estimator:
     @property
     def residual_n(self) -> float:
         """n^T residual in encoder counts, n the unit null vector of J1^T (sign: n[0] >= 0)."""
+        return self._residual_counts()
+
+    def _residual_counts(self) -> float:
         n = null_jt_rows(self._J)
         r = self.residual
         return (n[0] * r[0] + n[1] * r[1] + n[2] * r[2] + n[3] * r[3]) * self._counts_per_rad
@@ -538,18 +583,25 @@ class Estimator:
 
     def _linearise(self, x: float, y: float, psi: float,
                    q_ref: list[float]) -> tuple[list[float], list[list[float]], list[list[float]]]:
+        q, J = self._ik(x, y, psi, q_ref)
+        return q, J, normal_inverse_rows(J, self.min_sigma)
+
+    def _ik(self, x: float, y: float, psi: float,
+            q_ref: list[float]) -> tuple[list[float], list[list[float]]]:
+        """q1(x) and J1(x), the kinematics' errors as DKFault."""
         try:
             q, J = self.kin.ik_jacobian_list(x, y, psi, q_ref)   # a native call when compiled
-        except Unreachable as exc:
-            if not math.isfinite(exc.rho):
-                raise DKFault("nonfinite", f"non-finite estimate ({x}, {y}, {psi})") from None
-            raise DKFault("unreachable", f"estimate ({x:.6g}, {y:.6g}, {psi:.6g}): {exc}") from None
-        except ZeroDivisionError:
-            raise DKFault("singular", f"leg singularity at ({x:.6g}, {y:.6g}, {psi:.6g})") from None
-        except (ValueError, OverflowError):
-            # unwrapping towards a NaN/inf measurement
-            raise DKFault("nonfinite", f"non-finite measurement {list(q_ref)}") from None
-        return q, J, normal_inverse_rows(J, self.min_sigma)
+        except (ValueError, ZeroDivisionError, OverflowError) as exc:   # (Unreachable: a ValueError)
+            raise _ik_fault(exc, x, y, psi, q_ref) from None
+        return q, J
+
+    def _ik12(self, x: float, y: float, psi: float, q_ref: list[float]) -> tuple[list[float], J12]:
+        """`_ik` with J1 as its 12 entries row by row (smallmath.J12)."""
+        try:
+            q, J = self.kin.ik_jacobian12(x, y, psi, q_ref)
+        except (ValueError, ZeroDivisionError, OverflowError) as exc:   # (Unreachable: a ValueError)
+            raise _ik_fault(exc, x, y, psi, q_ref) from None
+        return q, J
 
     def _commit(self, x: list[float], xd: list[float], e: list[float], J: list[list[float]],
                 M: list[list[float]], q1M: list[float], iterations: int) -> list[float]:
@@ -563,7 +615,7 @@ class Estimator:
         # attachment point moves by at most |dp| + r_max |dpsi|, so while the steps since the
         # last full check stay inside its reach margin the new pose is reachable too.
         old = self.x
-        moved = math.hypot(x0 - old[0], x1 - old[1]) + self._r_max * abs(x2 - old[2])
+        moved = _HYPOT(x0 - old[0], x1 - old[1]) + self._r_max * abs(x2 - old[2])
         if moved < self._margin:
             self._margin -= moved
         else:
@@ -660,32 +712,60 @@ class FeedbackConsistent(_FeedbackEstimator):
         xo = self.x
         x0, x1, x2 = xo[0], xo[1], xo[2]
         if self._lin_x is xo:   # linearised at this estimate by the last step
-            q, J, M = self._lin_q, self._lin_J, self._lin_M
+            q, J, M = self._lin_q, self._lin_J12, self._lin_M6
         else:
-            q, J, M = self._linearise(x0, x1, x2, qp)
+            q, J = self._ik12(x0, x1, x2, qp)
+            M = normal_inverse6_12(J, self.min_sigma)
         K = self.K
         e = [qp[0] - q[0], qp[1] - q[1], qp[2] - q[2], qp[3] - q[3]]
         qd = [float(v) for v in q1M_dot] if not isinstance(q1M_dot, list) else q1M_dot
-        xd, c = pinv_apply2_rows(J, M, qd, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
-        n0, n1, n2 = x0 + (xd[0] + c[0]) * Ts, x1 + (xd[1] + c[1]) * Ts, x2 + (xd[2] + c[2]) * Ts
+        xd, c = pinv_apply2_sym12(J, M, qd, [K[0] * e[0], K[1] * e[1], K[2] * e[2], K[3] * e[3]])
+        c0, c1, c2 = c
+        n0, n1, n2 = x0 + (xd[0] + c0) * Ts, x1 + (xd[1] + c1) * Ts, x2 + (xd[2] + c2) * Ts
         x = [n0, n1, n2]
         # The next step needs q1(x_k), J1(x_k) (unwrapped towards q1M(t_k)): compute them now, so
         # a caller gets the residual and J1 at the current estimate for free (`at_estimate`).
         # (v - v == 0.0: v finite, see _commit)
         if n0 - n0 == 0.0 and n1 - n1 == 0.0 and n2 - n2 == 0.0:
-            nq, nJ, nM = self._linearise(n0, n1, n2, qm)
+            nq, nJ = self._ik12(n0, n1, n2, qm)
+            nM = normal_inverse6_12(nJ, self.min_sigma)
         else:
             nq, nJ, nM = q, J, M
-        out = self._commit(x, xd, e, J, M, qm, 1)
+        # J1 and (J1^T J1)^-1 live unboxed in _J12 / _lin_J12 and _lin_M6, not in the base's
+        # row lists _J / _M (residual_n reads _J12)
+        out = self._commit(x, xd, e, _ROWS_UNUSED, _ROWS_UNUSED, qm, 1)
+        self._J12 = J
         self._lin_x = self.x
-        self._lin_q, self._lin_J, self._lin_M = nq, nJ, nM
+        self._lin_q, self._lin_J12, self._lin_M6 = nq, nJ, nM
         return out
+
+    def _residual_counts(self) -> float:
+        """residual_n with J1 where the last step linearised (at the reset pose before any step)."""
+        if self._lin_x is None:
+            n = null_jt_rows(self._J)
+            r = self.residual
+            return (n[0] * r[0] + n[1] * r[1] + n[2] * r[2] + n[3] * r[3]) * self._counts_per_rad
+        n0, n1, n2, n3 = null_jt4_12(self._J12)
+        r = self.residual
+        return (n0 * r[0] + n1 * r[1] + n2 * r[2] + n3 * r[3]) * self._counts_per_rad
 
     def at_estimate(self) -> tuple[list[float], list[list[float]]] | None:
         """(q1(x_k), J1(x_k)) at the current estimate, computed by the last step (None before)."""
         if self._lin_x is not self.x:
             return None
-        return self._lin_q, self._lin_J
+        return self._lin_q, rows12(self._lin_J12)
+
+    def linearised(self) -> bool:
+        """The last step left q1, J1 at the current estimate (lin_q, lin_J12)."""
+        return self._lin_x is self.x
+
+    def lin_q(self) -> list[float]:
+        """q1(x_k) at the current estimate (valid when `linearised`)."""
+        return self._lin_q
+
+    def lin_J12(self) -> J12:
+        """J1(x_k) at the current estimate as its 12 entries row by row (valid when `linearised`)."""
+        return self._lin_J12
 
 
 class FeedbackGaussNewton(_FeedbackEstimator):

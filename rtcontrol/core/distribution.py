@@ -13,7 +13,15 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from rtcontrol.core.smallmath import Rows, as_rows, min_norm43_rows, null_jt_rows
+from rtcontrol.core.smallmath import (
+    J12,
+    Rows,
+    as_rows,
+    min_norm43_12,
+    min_norm43_rows,
+    null_jt4_12,
+    null_jt_rows,
+)
 
 _EPS = 1e-12
 
@@ -97,7 +105,24 @@ def distribute_rows(J1: Rows, F0: float, F1: float, F2: float, preload: float, l
     n = null if null is not None else null_jt_rows(J1)
     if len(n) != 4:
         raise ValueError(f"4 torques against a null vector of {len(n)}")
-    tau0 = min_norm43_rows(J1, F0, F1, F2)
+    return _distribute_tau0(min_norm43_rows(J1, F0, F1, F2), n, preload, limit)
+
+
+def distribute12(J1: J12, F0: float, F1: float, F2: float, preload: float, limit: float,
+                 null: list[float] | None = None) -> Distribution:
+    """`distribute_rows` with J1 as its 12 entries row by row (smallmath.J12, the tick's call)."""
+    if null is not None:
+        n = null
+    else:
+        n0, n1, n2, n3 = null_jt4_12(J1)
+        n = [n0, n1, n2, n3]
+    if len(n) != 4:
+        raise ValueError(f"4 torques against a null vector of {len(n)}")
+    return _distribute_tau0(min_norm43_12(J1, F0, F1, F2), n, preload, limit)
+
+
+def _distribute_tau0(tau0: list[float], n: list[float], preload: float, limit: float) -> Distribution:
+    """The distribution from the minimum-norm torques tau0 and the unit null vector n."""
     lo, hi = _preload_interval(tau0, n, limit)
     scale = 1.0
     saturated = False

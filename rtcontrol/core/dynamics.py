@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 
@@ -29,6 +30,12 @@ from rtcontrol.core.kinematics import Kinematics, LegSolution, Unreachable, unwr
 __all__ = ["Dynamics", "ModelTerms", "Unreachable"]
 
 Vector = Sequence[float] | np.ndarray
+# math.tanh held once (compiled: a C static, not a look-up in the math module per call)
+_TANH: Final = math.tanh
+# tanh(u) for |u| > 22 is within 2 exp(-44) ~ 1.6e-19 of +-1, far inside half an ulp of 1
+# (5.5e-17): libm returns +-1.0 exactly there (glibc and musl short-cut at 22 and 20), so it is
+# not called (tests/test_unboxed_variants.py checks against math.tanh)
+TANH_ONE: Final = 22.0
 
 
 @dataclass(slots=True)
@@ -94,6 +101,10 @@ class Dynamics:
         self.tau_c = params.friction.coulomb
         self.v_s = params.friction.smoothing_velocity
         self.friction_on = friction
+        # per leg (bx, by, ax, ay, l1, l2, sigma, P, Q) in one tuple: compiled, one list read per leg
+        self._legs: list[tuple[float, float, float, float, float, float, float, float, float]] = [
+            (self.b[i][0], self.b[i][1], self.A[i][0], self.A[i][1], self.l1[i], self.l2[i], self.sigma[i],
+             self.P[i], self.Q[i]) for i in range(4)]
 
     # -- friction ------------------------------------------------------------------------------
     def friction_scalar(self, qd: Vector) -> list[float]:
@@ -291,6 +302,92 @@ class Dynamics:
         else:
             rhs = [F0 - h[0], F1 - h[1], F2 - h[2]]
         return _solve_sym3(t.M, rhs)
+
+    def accel_at(self, x: float, y: float, psi: float, xd: float, yd: float, psid: float,
+                 F0: float, F1: float, F2: float) -> tuple[float, float, float]:
+        """`accel_from_wrench(evaluate(x, y, psi, xd, yd, psid, need_q=False), (F0, F1, F2))` in
+        one pass (the observer's per-cycle call): the same operations in the same order, but the
+        model's J1, Mx and C Xd stay local floats (compiled: unboxed, no lists, no ModelTerms)."""
+        cp, sp = math.cos(psi), math.sin(psi)
+        m00 = m11 = self.mp
+        m22 = self.Ip
+        m01 = m02 = m12 = 0.0
+        h0 = h1 = h2 = 0.0
+        w2 = psid * psid
+        R = self.R
+        fr = self.friction_on
+        bv, tc = self.b_v, self.tau_c
+        inv_vs = 1.0 / self.v_s if fr else 0.0
+        f0 = f1 = f2 = 0.0      # J1^T tau_f, summed leg by leg from leg 0's term (as unrolled)
+        legs = self._legs
+        for i in range(4):
+            bx, by, ax, ay, l1, l2, sg, P, Q = legs[i]
+            rx = cp * bx - sp * by
+            ry = sp * bx + cp * by
+            dx = x + rx - ax
+            dy = y + ry - ay
+            rho = math.sqrt(dx * dx + dy * dy)
+            ca = (l1 * l1 + rho * rho - l2 * l2) / (2.0 * l1 * rho) if rho > 0.0 else 2.0
+            if not -1.0 <= ca <= 1.0:
+                raise Unreachable(i, rho, abs(l1 - l2), l1 + l2)
+            sa = sg * math.sqrt(1.0 - ca * ca)
+            cf, sf = dx / rho, dy / rho
+            cq = cf * ca - sf * sa
+            sq = sf * ca + cf * sa
+            ux = (dx - l1 * cq) / l2
+            uy = (dy - l1 * sq) / l2
+            s = cq * uy - sq * ux
+            c = cq * ux + sq * uy
+            k1 = 1.0 / (l1 * s)
+            k2 = -1.0 / (l2 * s)
+            a0, a1, a2 = ux * k1, uy * k1, (rx * uy - ry * ux) * k1          # J1_i
+            b0, b1, b2 = cq * k2, sq * k2, (rx * sq - ry * cq) * k2          # J2_i
+            qd = a0 * xd + a1 * yd + a2 * psid
+            bd = b0 * xd + b1 * yd + b2 * psid
+            acx, acy = -w2 * rx, -w2 * ry
+            qq, bb = qd * qd, bd * bd
+            qdd0 = (ux * acx + uy * acy + l1 * qq * c + l2 * bb) * k1
+            bdd0 = (cq * acx + sq * acy + l1 * qq + l2 * bb * c) * k2
+            Qc, Qs = Q * c, Q * s
+            m00 += P * a0 * a0 + 2.0 * Qc * a0 * b0 + R * b0 * b0
+            m11 += P * a1 * a1 + 2.0 * Qc * a1 * b1 + R * b1 * b1
+            m22 += P * a2 * a2 + 2.0 * Qc * a2 * b2 + R * b2 * b2
+            m01 += P * a0 * a1 + Qc * (a0 * b1 + b0 * a1) + R * b0 * b1
+            m02 += P * a0 * a2 + Qc * (a0 * b2 + b0 * a2) + R * b0 * b2
+            m12 += P * a1 * a2 + Qc * (a1 * b2 + b1 * a2) + R * b1 * b2
+            tq = P * qdd0 + Qc * bdd0 - Qs * bb
+            tb = R * bdd0 + Qc * qdd0 + Qs * qq
+            h0 += a0 * tq + b0 * tb
+            h1 += a1 * tq + b1 * tb
+            h2 += a2 * tq + b2 * tb
+            if fr:
+                u = qd * inv_vs
+                tf = bv * qd + tc * (1.0 if u > TANH_ONE else -1.0 if u < -TANH_ONE else _TANH(u))
+                if i == 0:
+                    f0, f1, f2 = a0 * tf, a1 * tf, a2 * tf
+                else:
+                    f0, f1, f2 = f0 + a0 * tf, f1 + a1 * tf, f2 + a2 * tf
+        if fr:
+            r0, r1, r2 = F0 - f0 - h0, F1 - f1 - h1, F2 - f2 - h2
+        else:
+            r0, r1, r2 = F0 - h0, F1 - h1, F2 - h2
+        # _solve_sym3(Mx, rhs), its cofactors in its order
+        a, d, e = m00, m01, m02
+        f, g = m11, m12
+        k = m22
+        c00 = f * k - g * g
+        c01 = e * g - d * k
+        c02 = d * g - e * f
+        det = a * c00 + d * c01 + e * c02
+        if not det > 0.0 or not det - det == 0.0:   # (det - det == 0.0: finite, no call compiled)
+            raise ZeroDivisionError(f"mass matrix not positive definite (det = {det!r})")
+        c11 = a * k - e * e
+        c12 = d * e - a * g
+        c22 = a * f - d * d
+        inv = 1.0 / det
+        return ((c00 * r0 + c01 * r1 + c02 * r2) * inv,
+                (c01 * r0 + c11 * r1 + c12 * r2) * inv,
+                (c02 * r0 + c12 * r1 + c22 * r2) * inv)
 
     def forward(self, sol_or_X: LegSolution | Vector, Xd: Vector,
                 tau: Vector, friction: bool | None = None) -> np.ndarray:

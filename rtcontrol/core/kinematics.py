@@ -10,11 +10,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Final
 
 from rtcontrol.core.geometry import RobotParams
-from rtcontrol.core.smallmath import sigma_min43
+from rtcontrol.core.smallmath import J12, sigma_min43
 
 TWO_PI = 2.0 * math.pi
+# math's atan2 and acos held once (compiled: a C static, not a look-up in the math module per call;
+# the same functions, so the same results)
+_ATAN2: Final = math.atan2
+_ACOS: Final = math.acos
 
 
 class Unreachable(ValueError):
@@ -75,6 +80,10 @@ class Kinematics:
         self.l2 = [float(v) for v in params.l2]
         self.b: list[tuple[float, float]] = [(float(p[0]), float(p[1])) for p in params.attachments]
         self.sigma = [float(s) for s in params.sigma]
+        # per leg (bx, by, ax, ay, l1, l2, sigma) in one tuple: compiled, one list read per leg
+        self._legs: list[tuple[float, float, float, float, float, float, float]] = [
+            (self.b[i][0], self.b[i][1], self.A[i][0], self.A[i][1], self.l1[i], self.l2[i], self.sigma[i])
+            for i in range(4)]
 
     # -- position level ---------------------------------------------------------------------
     def ik(self, x: float, y: float, psi: float, q_ref: Sequence[float] | None = None) -> list[float]:
@@ -104,34 +113,56 @@ class Kinematics:
 
     def ik_jacobian_list(self, x: float, y: float, psi: float,
                          q_ref: list[float] | None) -> tuple[list[float], list[list[float]]]:
-        """`ik_jacobian` with q_ref a list (the per-cycle call)."""
+        """`ik_jacobian` with q_ref a list."""
         cp, sp = math.cos(psi), math.sin(psi)
         qs = [0.0, 0.0, 0.0, 0.0]
         J: list[list[float]] = [[], [], [], []]
         for i in range(4):
-            bx, by = self.b[i]
-            ax, ay = self.A[i]
-            rx = cp * bx - sp * by
-            ry = sp * bx + cp * by
-            cx, cy = x + rx, y + ry
-            dx, dy = cx - ax, cy - ay
-            l1, l2 = self.l1[i], self.l2[i]
-            rho = math.sqrt(dx * dx + dy * dy)
-            ca = (l1 * l1 + rho * rho - l2 * l2) / (2.0 * l1 * rho) if rho > 0.0 else 2.0
-            if not -1.0 <= ca <= 1.0:
-                raise Unreachable(i, rho, abs(l1 - l2), l1 + l2)
-            q = math.atan2(dy, dx) + self.sigma[i] * math.acos(ca)
-            cq, sq = math.cos(q), math.sin(q)
-            ux = (cx - ax - l1 * cq) / l2
-            uy = (cy - ay - l1 * sq) / l2
-            # sin(beta - q) = cross(e(q), u)
-            s = cq * uy - sq * ux
-            k = 1.0 / (l1 * s)
-            J[i] = [ux * k, uy * k, (rx * uy - ry * ux) * k]
+            q, j0, j1, j2 = self._leg(i, x, y, cp, sp)
+            J[i] = [j0, j1, j2]
             if q_ref is not None:
                 q = unwrap_to(q, q_ref[i])
             qs[i] = q
         return qs, J
+
+    def ik_jacobian12(self, x: float, y: float, psi: float,
+                      q_ref: list[float] | None) -> tuple[list[float], J12]:
+        """`ik_jacobian_list` with J1 as one unboxed tuple of its 12 entries, row by row (the
+        per-cycle call): the same operations, leg by leg in the same order."""
+        cp, sp = math.cos(psi), math.sin(psi)
+        q0, a0, a1, a2 = self._leg(0, x, y, cp, sp)
+        if q_ref is not None:
+            q0 = unwrap_to(q0, q_ref[0])
+        q1, b0, b1, b2 = self._leg(1, x, y, cp, sp)
+        if q_ref is not None:
+            q1 = unwrap_to(q1, q_ref[1])
+        q2, c0, c1, c2 = self._leg(2, x, y, cp, sp)
+        if q_ref is not None:
+            q2 = unwrap_to(q2, q_ref[2])
+        q3, d0, d1, d2 = self._leg(3, x, y, cp, sp)
+        if q_ref is not None:
+            q3 = unwrap_to(q3, q_ref[3])
+        return [q0, q1, q2, q3], (a0, a1, a2, b0, b1, b2, c0, c1, c2, d0, d1, d2)
+
+    def _leg(self, i: int, x: float, y: float, cp: float, sp: float) -> tuple[float, float, float, float]:
+        """Leg i at the pose (x, y, psi), cp, sp = cos psi, sin psi: (q_i, not unwrapped, its J1 row)."""
+        bx, by, ax, ay, l1, l2, sg = self._legs[i]
+        rx = cp * bx - sp * by
+        ry = sp * bx + cp * by
+        cx, cy = x + rx, y + ry
+        dx, dy = cx - ax, cy - ay
+        rho = math.sqrt(dx * dx + dy * dy)
+        ca = (l1 * l1 + rho * rho - l2 * l2) / (2.0 * l1 * rho) if rho > 0.0 else 2.0
+        if not -1.0 <= ca <= 1.0:
+            raise Unreachable(i, rho, abs(l1 - l2), l1 + l2)
+        q = _ATAN2(dy, dx) + sg * _ACOS(ca)
+        cq, sq = math.cos(q), math.sin(q)
+        ux = (cx - ax - l1 * cq) / l2
+        uy = (cy - ay - l1 * sq) / l2
+        # sin(beta - q) = cross(e(q), u)
+        s = cq * uy - sq * ux
+        k = 1.0 / (l1 * s)
+        return q, ux * k, uy * k, (rx * uy - ry * ux) * k
 
     def solve(self, x: float, y: float, psi: float, q_ref: Sequence[float] | None = None) -> LegSolution:
         """Full inverse kinematics: drive and passive angles, J1, J2 and the leg conditions."""

@@ -18,6 +18,27 @@ Mat43 = Sequence[Sequence[float]]
 Mat33 = list[list[float]]
 Rows = list[list[float]]
 Sym6 = tuple[float, float, float, float, float, float]   # a00, a01, a02, a11, a12, a22
+Vec3t = tuple[float, float, float]
+Vec4t = tuple[float, float, float, float]
+# a 4x3 matrix as its 12 entries row by row (J[3 i + j]): compiled, an unboxed C struct
+J12 = tuple[float, float, float, float, float, float, float, float, float, float, float, float]
+
+
+def rows12(J: J12) -> Rows:
+    """The 12-tuple as row lists."""
+    a0, a1, a2, b0, b1, b2, c0, c1, c2, d0, d1, d2 = J
+    return [[a0, a1, a2], [b0, b1, b2], [c0, c1, c2], [d0, d1, d2]]
+
+
+def jtj6_12(J: J12) -> Sym6:
+    """`jtj6` of the 12-tuple: the same sums, row by row from 0.0."""
+    a0, a1, a2, b0, b1, b2, c0, c1, c2, d0, d1, d2 = J
+    return (0.0 + a0 * a0 + b0 * b0 + c0 * c0 + d0 * d0,
+            0.0 + a0 * a1 + b0 * b1 + c0 * c1 + d0 * d1,
+            0.0 + a0 * a2 + b0 * b2 + c0 * c2 + d0 * d2,
+            0.0 + a1 * a1 + b1 * b1 + c1 * c1 + d1 * d1,
+            0.0 + a1 * a2 + b1 * b2 + c1 * c2 + d1 * d2,
+            0.0 + a2 * a2 + b2 * b2 + c2 * c2 + d2 * d2)
 
 
 def as_rows(J: Mat43) -> Rows:
@@ -125,6 +146,25 @@ def pinv_apply2_rows(J: Rows, M: Rows, v: list[float], w: list[float]) -> tuple[
              m2[0] * t0 + m2[1] * t1 + m2[2] * t2])
 
 
+def pinv_apply2_sym12(J: J12, M: Sym6, v: list[float], w: list[float]) -> tuple[list[float], Vec3t]:
+    """`pinv_apply2_rows` with J as its 12 entries and M symmetric as its six (m00, m01, m02, m11,
+    m12, m22), the second result an unboxed tuple: the same sums, row by row from 0.0."""
+    a0, a1, a2, b0, b1, b2, c0, c1, c2, d0, d1, d2 = J
+    v0, v1, v2, v3 = v[0], v[1], v[2], v[3]
+    w0, w1, w2, w3 = w[0], w[1], w[2], w[3]
+    s0 = 0.0 + a0 * v0 + b0 * v1 + c0 * v2 + d0 * v3
+    s1 = 0.0 + a1 * v0 + b1 * v1 + c1 * v2 + d1 * v3
+    s2 = 0.0 + a2 * v0 + b2 * v1 + c2 * v2 + d2 * v3
+    t0 = 0.0 + a0 * w0 + b0 * w1 + c0 * w2 + d0 * w3
+    t1 = 0.0 + a1 * w0 + b1 * w1 + c1 * w2 + d1 * w3
+    t2 = 0.0 + a2 * w0 + b2 * w1 + c2 * w2 + d2 * w3
+    m00, m01, m02, m11, m12, m22 = M
+    return ([m00 * s0 + m01 * s1 + m02 * s2, m01 * s0 + m11 * s1 + m12 * s2,
+             m02 * s0 + m12 * s1 + m22 * s2],
+            (m00 * t0 + m01 * t1 + m02 * t2, m01 * t0 + m11 * t1 + m12 * t2,
+             m02 * t0 + m12 * t1 + m22 * t2))
+
+
 def lstsq43(J: Mat43, v: Sequence[float]) -> list[float]:
     """Left pseudo-inverse applied to v: (J^T J)^-1 J^T v (eq. 25)."""
     return pinv_apply(J, inv3(jtj(J)), v)
@@ -158,6 +198,28 @@ def min_norm43_rows(J: Rows, F0: float, F1: float, F2: float) -> list[float]:
             r2[0] * x0 + r2[1] * x1 + r2[2] * x2, r3[0] * x0 + r3[1] * x1 + r3[2] * x2]
 
 
+def min_norm43_12(J: J12, F0: float, F1: float, F2: float) -> list[float]:
+    """`min_norm43_rows` of the 12-tuple."""
+    a, b, c, e, f, k = jtj6_12(J)
+    d, g, h = b, c, f          # J^T J is symmetric: inv3's d, g, h
+    c00 = e * k - f * h
+    c01 = f * g - d * k
+    c02 = d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not det - det == 0.0:   # zero, or not finite (inv3)
+        raise ZeroDivisionError("singular 3x3 matrix")
+    inv = 1.0 / det
+    i00, i01, i02 = c00 * inv, (c * h - b * k) * inv, (b * f - c * e) * inv
+    i10, i11, i12 = c01 * inv, (a * k - c * g) * inv, (c * d - a * f) * inv
+    i20, i21, i22 = c02 * inv, (b * g - a * h) * inv, (a * e - b * d) * inv
+    x0 = i00 * F0 + i01 * F1 + i02 * F2
+    x1 = i10 * F0 + i11 * F1 + i12 * F2
+    x2 = i20 * F0 + i21 * F1 + i22 * F2
+    r00, r01, r02, r10, r11, r12, r20, r21, r22, r30, r31, r32 = J
+    return [r00 * x0 + r01 * x1 + r02 * x2, r10 * x0 + r11 * x1 + r12 * x2,
+            r20 * x0 + r21 * x1 + r22 * x2, r30 * x0 + r31 * x1 + r32 * x2]
+
+
 def _det3(a: list[float], b: list[float], c: list[float]) -> float:
     """det of the 3x3 matrix with rows a, b, c (module level: a closure is a Python call)."""
     return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
@@ -182,6 +244,21 @@ def null_jt_rows(J: Rows) -> list[float]:
         raise ZeroDivisionError("J1 has rank < 3: no unique null direction")
     s = 1.0 / norm if n[0] >= 0.0 else -1.0 / norm
     return [n[0] * s, n[1] * s, n[2] * s, n[3] * s]
+
+
+def null_jt4_12(J: J12) -> Vec4t:
+    """`null_jt_rows` of the 12-tuple as an unboxed tuple: the same operations in the same order."""
+    a0, a1, a2, b0, b1, b2, c0, c1, c2, d0, d1, d2 = J
+    # _det3(r1, r2, r3), -_det3(r0, r2, r3), _det3(r0, r1, r3), -_det3(r0, r1, r2)
+    n0 = b0 * (c1 * d2 - c2 * d1) - b1 * (c0 * d2 - c2 * d0) + b2 * (c0 * d1 - c1 * d0)
+    n1 = -(a0 * (c1 * d2 - c2 * d1) - a1 * (c0 * d2 - c2 * d0) + a2 * (c0 * d1 - c1 * d0))
+    n2 = a0 * (b1 * d2 - b2 * d1) - a1 * (b0 * d2 - b2 * d0) + a2 * (b0 * d1 - b1 * d0)
+    n3 = -(a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0))
+    norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    if norm == 0.0:
+        raise ZeroDivisionError("J1 has rank < 3: no unique null direction")
+    s = 1.0 / norm if n0 >= 0.0 else -1.0 / norm
+    return n0 * s, n1 * s, n2 * s, n3 * s
 
 
 def sym3_min_eig(A: Mat33) -> float:
@@ -221,7 +298,17 @@ def sigma_min_at_least43(J: Mat43, t: float) -> bool:
 
 def sigma_min_at_least43_rows(J: Rows, t: float) -> bool:
     """`sigma_min_at_least43` on row lists."""
-    a00, a01, a02, a11, a12, a22 = jtj6(J)
+    return sigma_min_at_least6(jtj6(J), t)
+
+
+def sigma_min_at_least43_12(J: J12, t: float) -> bool:
+    """`sigma_min_at_least43` of the 12-tuple."""
+    return sigma_min_at_least6(jtj6_12(J), t)
+
+
+def sigma_min_at_least6(A: Sym6, t: float) -> bool:
+    """`sigma_min_at_least43` from J^T J's six entries."""
+    a00, a01, a02, a11, a12, a22 = A
     t2 = t * t
     a, b, c = a00 - t2, a01, a02
     d, e = a11 - t2, a12

@@ -38,7 +38,7 @@ from rtcontrol.core.direct_kinematics import Estimator, FeedbackConsistent
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics, Unreachable
-from rtcontrol.core.smallmath import null_jt_rows, sigma_min_at_least43_rows
+from rtcontrol.core.smallmath import J12, null_jt4_12, rows12, sigma_min_at_least43_12
 from rtcontrol.core.velocity_observer import VelocityObserver
 from rtcontrol.runtime.controller_config import ControllerConfig
 from rtcontrol.runtime.events import REASON_TEXT, Command, EventCode, Flag, Level, Reason, State
@@ -93,6 +93,9 @@ _F_BUS_OFF, _F_EMCY, _F_HEARTBEAT, _F_TX, _F_STALL, _F_ENABLE = (
     int(Flag.BUS_OFF), int(Flag.EMCY), int(Flag.HEARTBEAT), int(Flag.TX_ERRORS), int(Flag.STALL),
     int(Flag.ENABLE_FAILED))
 _NAN3 = (math.nan, math.nan, math.nan)
+_ZERO12: J12 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# x, y, psi, their rates and accelerations (RefTable.sample9): an unboxed tuple compiled
+Sample9 = tuple[float, float, float, float, float, float, float, float, float]
 _DISABLE: Final = int(DriveRequest.DISABLE)
 _ENABLE: Final = int(DriveRequest.ENABLE)
 _QUICK_STOP: Final = int(DriveRequest.QUICK_STOP)
@@ -153,11 +156,19 @@ class RefTable:
                                  self.start, self.end))
 
     def sample(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        """(x, xd, xdd) at t as new lists."""
+        x0, x1, x2, v0, v1, v2, a0, a1, a2 = self.sample9(t)
+        return [x0, x1, x2], [v0, v1, v2], [a0, a1, a2]
+
+    def sample9(self, t: float) -> Sample9:
+        """`sample` as one unboxed tuple (x, y, psi, their rates, their accelerations): Hermite
+        on the positions and rates, linear on the accelerations, between the table's samples."""
         X, Xd, Xdd = self.X, self.Xd, self.Xdd
         if t <= 0.0:
-            return [X[0], X[1], X[2]], [Xd[0], Xd[1], Xd[2]], [Xdd[0], Xdd[1], Xdd[2]]
+            return X[0], X[1], X[2], Xd[0], Xd[1], Xd[2], Xdd[0], Xdd[1], Xdd[2]
         if t >= self.duration:
-            return list(self.end), [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+            e = self.end
+            return e[0], e[1], e[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         u = t / self.Ts
         k = int(u)
         f = u - k
@@ -165,18 +176,22 @@ class RefTable:
             k, f = k + 1, 0.0
         if f < 1e-9 or k + 1 >= self.n:
             i = 3 * min(k, self.n - 1)
-            return ([X[i], X[i + 1], X[i + 2]], [Xd[i], Xd[i + 1], Xd[i + 2]],
-                    [Xdd[i], Xdd[i + 1], Xdd[i + 2]])
+            return (X[i], X[i + 1], X[i + 2], Xd[i], Xd[i + 1], Xd[i + 2],
+                    Xdd[i], Xdd[i + 1], Xdd[i + 2])
         i = 3 * k
         h = self.Ts
         f2, f3 = f * f, f * f * f
         h00, h10, h01, h11 = 2 * f3 - 3 * f2 + 1, f3 - 2 * f2 + f, -2 * f3 + 3 * f2, f3 - f2
-        Xo = [h00 * X[i + j] + h10 * h * Xd[i + j] + h01 * X[i + 3 + j] + h11 * h * Xd[i + 3 + j]
-              for j in range(3)]
-        V = [Xd[i + j] + f * (Xd[i + 3 + j] - Xd[i + j]) for j in range(3)]
-        A = [Xdd[i + j] + f * (Xdd[i + 3 + j] - Xdd[i + j]) for j in range(3)]
-        return Xo, V, A
-
+        p0, p1, p2 = X[i], X[i + 1], X[i + 2]
+        P0, P1, P2 = X[i + 3], X[i + 4], X[i + 5]
+        d0, d1, d2 = Xd[i], Xd[i + 1], Xd[i + 2]
+        D0, D1, D2 = Xd[i + 3], Xd[i + 4], Xd[i + 5]
+        b0, b1, b2 = Xdd[i], Xdd[i + 1], Xdd[i + 2]
+        return (h00 * p0 + h10 * h * d0 + h01 * P0 + h11 * h * D0,
+                h00 * p1 + h10 * h * d1 + h01 * P1 + h11 * h * D1,
+                h00 * p2 + h10 * h * d2 + h01 * P2 + h11 * h * D2,
+                d0 + f * (D0 - d0), d1 + f * (D1 - d1), d2 + f * (D2 - d2),
+                b0 + f * (Xdd[i + 3] - b0), b1 + f * (Xdd[i + 4] - b1), b2 + f * (Xdd[i + 5] - b2))
 
     def window(self, t: float, n: int) -> tuple[list[float], list[float], list[float]] | None:
         """Samples at t + Ts, ..., t + n Ts as flat lists (sample j at 3j..3j+2; what the
@@ -275,7 +290,7 @@ class _Cycle:
     state carried to the next cycle is the Tick's, and the record's). One per Tick, cleared at
     the start of every cycle (no per-cycle allocation of the object itself)."""
 
-    __slots__ = ("dt", "all_fresh", "window_over", "q_used", "qdot", "dk_ok", "J1", "n_null",
+    __slots__ = ("dt", "all_fresh", "window_over", "q_used", "qdot", "dk_ok", "J1", "has_J1", "n_null",
                  "residual", "residual_n", "verdict", "ref_x", "ref_xd", "ref_xdd", "st", "tau",
                  "wrench", "preload", "scale", "saturated", "request", "control_on", "x_ctl", "xd_ctl")
 
@@ -291,7 +306,8 @@ class _Cycle:
         self.q_used: list[float] = []
         self.qdot: list[float] = []
         self.dk_ok = True
-        self.J1: list[list[float]] | None = None
+        self.J1: J12 = _ZERO12            # J1 at the estimate, row by row (valid when has_J1)
+        self.has_J1 = False
         self.n_null: list[float] | None = None
         self.residual = [0.0, 0.0, 0.0, 0.0]
         self.residual_n = 0.0
@@ -769,26 +785,29 @@ class Tick:
             x = s.x
             try:
                 fc = self._consistent
-                lin = fc.at_estimate() if fc is not None and fc is self.estimator else None
-                q_model, J1 = lin if lin is not None else self.kin.ik_jacobian_list(x[0], x[1], x[2], q_used)
+                if fc is not None and fc is self.estimator and fc.linearised():
+                    q_model, J1 = fc.lin_q(), fc.lin_J12()
+                else:
+                    q_model, J1 = self.kin.ik_jacobian12(x[0], x[1], x[2], q_used)
                 c.J1 = J1
-                residual = [q_used[0] - q_model[0], q_used[1] - q_model[1], q_used[2] - q_model[2],
-                            q_used[3] - q_model[3]]
-                c.residual = residual
-                n = c.n_null = null_jt_rows(J1)
-                residual_n = (n[0] * residual[0] + n[1] * residual[1] + n[2] * residual[2]
-                              + n[3] * residual[3]) / self.rad_per_count
+                c.has_J1 = True
+                e0, e1, e2, e3 = (q_used[0] - q_model[0], q_used[1] - q_model[1], q_used[2] - q_model[2],
+                                  q_used[3] - q_model[3])
+                c.residual = [e0, e1, e2, e3]
+                n0, n1, n2, n3 = null_jt4_12(J1)   # an unboxed tuple compiled
+                c.n_null = [n0, n1, n2, n3]
+                residual_n = (n0 * e0 + n1 * e1 + n2 * e2 + n3 * e3) / self.rad_per_count
                 if self.obs_dynamics:
                     self._observe_dynamics(dt, c)
                 elif self.observer is not None:
-                    self._observe(J1, dt)
+                    self._observe(rows12(J1), dt)
             except (Unreachable, ZeroDivisionError, ValueError):
                 dk_ok = False
-                c.J1 = None
+                c.has_J1 = False
             x0, x1, x2 = x[0], x[1], x[2]
             if not (x0 - x0 == 0.0 and x1 - x1 == 0.0 and x2 - x2 == 0.0):   # not all finite
                 dk_ok = False
-                c.J1 = None
+                c.has_J1 = False
         c.dk_ok = dk_ok
         c.residual_n = residual_n
         self._residual_n = residual_n
@@ -834,13 +853,14 @@ class Tick:
         also during a staged stop (a quick-stop reason then escalates it: _verdict)."""
         s = self.s
         J1 = c.J1
-        if s.initialised and c.dk_ok and J1 is not None and c.all_fresh:
+        if s.initialised and c.dk_ok and c.has_J1 and c.all_fresh:
             r = safety.check_residual(self.safety, c.residual_n)
             if not r:
                 r = safety.check_pose(self.safety, s.x)
             if not r:
-                r = safety.check_conditioning(self.safety, safety.leg_sin_rows(J1, self.kin.l1),
-                                              sigma_min_at_least43_rows(J1, self.safety.min_jacobian_sigma))
+                legs_ok = safety.legs_clear12(J1, self.kin.l1, self.safety.min_leg_singularity)
+                r = safety.check_conditioning_flags(
+                    legs_ok, sigma_min_at_least43_12(J1, self.safety.min_jacobian_sigma))
             if not r:
                 r = safety.check_velocity(self.safety, c.qdot, s.xd)
             if r:
@@ -872,17 +892,17 @@ class Tick:
             request = _ENABLE
         elif control_on:
             request = _ENABLE
-            if J1 is not None:
+            if c.has_J1:
                 pv = self.preview
                 pv.x, pv.xd, pv.xdd = c.ref_x, c.ref_xd, c.ref_xdd
                 x_c, xd_c = (c.x_ctl, c.xd_ctl) if self.obs_dynamics else (s.x, s.xd)
                 p_ctl = self._p_controller
                 if p_ctl is not None and p_ctl is self.controller:   # the same call, typed (native)
-                    out = p_ctl.torques_lists(x_c, xd_c, J1, c.n_null, c.ref_x, c.ref_xd, self.cfg.preload,
-                                              self.limit)
+                    out = p_ctl.torques12(x_c, xd_c, J1, c.n_null, c.ref_x, c.ref_xd, self.cfg.preload,
+                                          self.limit)
                 else:
-                    out = self.controller.torques(x_c, xd_c, J1, c.n_null, s.tau_prev, pv, self.cfg.preload,
-                                                  self.limit)
+                    out = self.controller.torques(x_c, xd_c, rows12(J1), c.n_null, s.tau_prev, pv,
+                                                  self.cfg.preload, self.limit)
                 tau, wrench = out.tau, out.wrench
                 c.preload, c.scale, c.saturated = out.preload, out.scale, out.saturated
                 t_sum = tau[0] + tau[1] + tau[2] + tau[3]
@@ -914,7 +934,7 @@ class Tick:
         """Limits on the output (torque rate, saturation, following error), then the end of a
         disable once the drives confirm it."""
         s = self.s
-        if c.control_on and c.J1 is not None:
+        if c.control_on and c.has_J1:
             s.sat_cycles = s.sat_cycles + 1 if c.saturated else 0
             r = 0
             tau, dt = c.tau, c.dt
@@ -1037,15 +1057,16 @@ class Tick:
         s = self.s
         x, v, d = s.x, s.xd, s.d_obs
         x_obs = s.x_obs if s.x_obs[0] == s.x_obs[0] else x
-        a = self.dyn.accel_from_wrench(self.dyn.evaluate(x[0], x[1], x[2], v[0], v[1], v[2], need_q=False),
-                                       s.wrench_prev)
+        w = s.wrench_prev
+        # evaluate + accel_from_wrench fused: the model's terms stay local floats
+        a0, a1, a2 = self.dyn.accel_at(x[0], x[1], x[2], v[0], v[1], v[2], w[0], w[1], w[2])
         obs = self.observer
         if obs is None:   # (set whenever obs_dynamics is): typed, the call below is a native one
             raise RuntimeError("observer on the dynamics without an observer")
-        x_new, vn, d_new = obs.step_accel_lists(x_obs, v, d, x, a, dt)
+        x_new, vn, d_new = obs.step_accel_lists(x_obs, v, d, x, [a0, a1, a2], dt)
         s.x_obs, s.xd, s.d_obs = x_new, vn, d_new
         lag = self.obs_lag
-        c.xd_ctl = [vn[0] - lag * (a[0] + d[0]), vn[1] - lag * (a[1] + d[1]), vn[2] - lag * (a[2] + d[2])]
+        c.xd_ctl = [vn[0] - lag * (a0 + d[0]), vn[1] - lag * (a1 + d[1]), vn[2] - lag * (a2 + d[2])]
         c.x_ctl = s.x_obs if self.obs_pose else x
 
     def _hold_cycles(self) -> int:
@@ -1118,11 +1139,10 @@ class Tick:
             rdot = (r - r_old) / self.Ts
             s.traj_rate = r
             s.traj_t = min(s.traj_t + r * self.Ts, traj.duration)
-            X, Xd, Xdd = traj.sample(s.traj_t)
-            ref_x = X      # a new list of floats (RefTable.sample)
-            ref_xd = [r * Xd[0], r * Xd[1], r * Xd[2]]
-            ref_xdd = [r * r * Xdd[0] + rdot * Xd[0], r * r * Xdd[1] + rdot * Xd[1],
-                       r * r * Xdd[2] + rdot * Xd[2]]
+            x0, x1, x2, v0, v1, v2, a0, a1, a2 = traj.sample9(s.traj_t)   # unboxed compiled
+            ref_x = [x0, x1, x2]
+            ref_xd = [r * v0, r * v1, r * v2]
+            ref_xdd = [r * r * a0 + rdot * v0, r * r * a1 + rdot * v1, r * r * a2 + rdot * v2]
             if s.traj_t >= traj.duration:
                 if s.traj_phase == 1:
                     s.traj_phase = 2

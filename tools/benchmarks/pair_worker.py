@@ -109,10 +109,21 @@ def emulator_direct(quick: bool) -> list[int]:
     return _bench_module("bench_emulator").sync_direct(1000 if quick else 3000)
 
 
+def emulator_direct_cpu(quick: bool) -> tuple[list[int], list[int]]:
+    """A second run of the period: its thread CPU time (without the time the thread was
+    preempted), and one mechanism step on the same input timed between the periods (a fixed
+    input repeated: the machine's own p99 / median at that moment)."""
+    cpu: list[int] = []
+    fixed: list[int] = []
+    _bench_module("bench_emulator").sync_direct(1000 if quick else 3000, cpu=cpu, fixed=fixed)
+    return cpu, fixed
+
+
 def push_times(quick: bool) -> dict[str, list[int]]:
     """The loop's log push at 500 Hz, paced (bench_log.paced_run): the loop's path (TickIO packed
-    into the ring slot), the former one (pack into its own buffer + record copy), and the floor:
-    an empty call timed the same way in the same paced cycles."""
+    into the ring slot by the build's packer), the same with one struct call (pack_io), the former
+    one (pack into its own buffer + record copy), and the floor: an empty call timed the same way
+    in the same paced cycles."""
     with tempfile.TemporaryDirectory() as d:
         return _bench_module("bench_log").paced_run(Path(d), 4.0 if quick else 20.0)
 
@@ -203,12 +214,17 @@ def main() -> int:
     for ctl, path in logs.items():
         res[names[ctl] + " (us)"] = _p(tick_times(path, reps))
     res["emulator period, direct (us)"] = _p(emulator_direct(a.quick))
+    cpu, fixed = emulator_direct_cpu(a.quick)
+    res["  thread CPU time of the period (us)"] = _p(cpu)
+    res["  a fixed mechanism step between (us)"] = _p(fixed)
     res["emulator SYNC, own thread (us)"] = _p(emulator_sync(a.quick))
     res["transport per cycle (us)"] = _p(transport(a.quick))
     res["transport, socket stand-in (us)"] = _p(transport_standin(a.quick))
     push = push_times(a.quick)
     res["log push, loop: push_io (us)"] = _p(push["push_io"])
     res["  empty call, same cycles (us)"] = _p(push["base_push_io"])
+    res["log push_io, one struct call (us)"] = _p(push["push_io_struct"])
+    res["  empty call, same cycles (us)  "] = _p(push["base_push_io_struct"])
     res["log push, former: pack + copy (us)"] = _p(push["pack_push"])
     res["  empty call, same cycles (us) "] = _p(push["base_pack_push"])
     rr, sm, steady = rerun_and_summary(logs["p"], reps)
