@@ -20,6 +20,7 @@ import pytest
 from rtcontrol.core.geometry import RobotParams
 from rtcontrol.core.kinematics import Kinematics
 from rtcontrol.drivers.emulator import Emulator, EmulatorConfig, FaultSpec, read_truth
+from rtcontrol.drivers.emulator.drive import Drive, DrivePhysics
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))
@@ -497,3 +498,19 @@ def test_real_time_clock_runs_the_heartbeat_by_itself() -> None:
     finally:
         emu.stop()
         bus.shutdown()
+
+
+def test_a_drives_live_values_are_its_getters():
+    """The TPDO packer reads live objects without their getter methods: the same value for every
+    live object, in a state with all of them non-trivial (errors active, torque limited)."""
+    d = Drive(DrivePhysics(node_id=3, increments_per_motor_rev=4096, gear_ratio=12.5,
+                           rated_torque_mNm=500, power_on_offset=1234), lambda cob, data: None)
+    d.boot(0)
+    d.sample(0.731, -2.4)
+    d._target, d._cw_last, d._mode = -321, 0x0F, 10
+    d._add_error(0x8130, 2)
+    d.fault(0x2310, 0, 0)
+    assert d._error_register() and d._error_code and d._pos and d._vel and d._raw
+    # through the instance: compiled, a native class's class attribute is read through instances
+    for index, name in d._LIVE_GETTERS.items():
+        assert d._live(index) == getattr(d, name)(), hex(index)

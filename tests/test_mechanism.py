@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rtcontrol.core.dynamics import Dynamics
 from rtcontrol.core.geometry import RobotParams
@@ -160,3 +162,75 @@ def test_unreachable_start_and_bad_input_refused():
         m.step([0.0] * 4, 0.0)
     with pytest.raises(ValueError, match="substeps"):
         Mechanism(PARAMS, [0.0, 0.0, 0.0], substeps=0)
+
+
+# -- the integrator against the textbook RK4 on the model's own terms ---------------------------
+
+def _reference_step(m: Mechanism, dyn: Dynamics, x: list[float], v: list[float], q_ref: list[float],
+                    tau: list[float], dt: float) -> tuple[list[float], list[float], list[float]]:
+    """Classical RK4 over lists, each stage through Dynamics.evaluate and accel_from_terms: the
+    operations the mechanism has to perform, in this order (x + h/2 v, ..., x + h/6 (k1 + 2 k2
+    + 2 k3 + k4) per coordinate)."""
+    def acc(xs: list[float], vs: list[float]) -> list[float]:
+        t = dyn.evaluate(*xs, *vs, None, False)
+        return dyn.accel_from_terms(t, tau, m.friction)
+
+    h = dt / m.substeps
+    h2, h6 = 0.5 * h, h / 6.0
+    for _ in range(m.substeps):
+        a1 = acc(x, v)
+        x2 = [x[j] + h2 * v[j] for j in range(3)]
+        v2 = [v[j] + h2 * a1[j] for j in range(3)]
+        a2 = acc(x2, v2)
+        x3 = [x[j] + h2 * v2[j] for j in range(3)]
+        v3 = [v[j] + h2 * a2[j] for j in range(3)]
+        a3 = acc(x3, v3)
+        x4 = [x[j] + h * v3[j] for j in range(3)]
+        v4 = [v[j] + h * a3[j] for j in range(3)]
+        a4 = acc(x4, v4)
+        x = [x[j] + h6 * (v[j] + 2.0 * v2[j] + 2.0 * v3[j] + v4[j]) for j in range(3)]
+        v = [v[j] + h6 * (a1[j] + 2.0 * a2[j] + 2.0 * a3[j] + a4[j]) for j in range(3)]
+        q_ref = dyn.evaluate(*x, *v, q_ref).q
+    return x, v, q_ref
+
+
+def _bits(values) -> bytes:
+    return np.asarray(values, dtype=float).tobytes()
+
+
+@pytest.mark.parametrize(("substeps", "friction"), [(1, True), (2, True), (3, False)])
+def test_step_is_bit_identical_to_the_textbook_rk4(substeps, friction):
+    """Every step of a 600-step run under torques that reverse: the same doubles as the list-based
+    RK4 over Dynamics (the emulator's lockstep records depend on every bit)."""
+    rng = np.random.default_rng(substeps)
+    m = Mechanism(PARAMS, [0.01, -0.02, 0.05], [0.02, 0.01, -0.1], substeps=substeps, friction=friction)
+    dyn = Dynamics(PARAMS, friction=friction)
+    x, v, q = list(m.pose_state()[0]), list(m.pose_state()[1]), list(m.joint_state()[0])
+    for k in range(600):
+        tau = [float(t) for t in rng.uniform(-0.2, 0.2, 4)]
+        dt = TS if k % 5 else 0.0013
+        m.step(tau, dt)
+        x, v, q = _reference_step(m, dyn, x, v, q, tau, dt)
+        X, Xd = m.pose_state()
+        assert _bits(X) == _bits(x) and _bits(Xd) == _bits(v), f"step {k}"
+        assert _bits(m.joint_state()[0]) == _bits(q), f"step {k}"
+
+
+
+@settings(max_examples=300, deadline=None)
+@given(x=st.floats(-0.3, 0.3), y=st.floats(-0.3, 0.3), psi=st.floats(-1.2, 1.2),
+       xd=st.floats(-2.0, 2.0), yd=st.floats(-2.0, 2.0), psid=st.floats(-20.0, 20.0),
+       tau=st.lists(st.floats(-5.0, 5.0), min_size=4, max_size=4), friction=st.booleans())
+def test_stage_acceleration_is_evaluate_then_accel_from_terms(x, y, psi, xd, yd, psid, tau, friction):
+    """The fused stage acceleration against Dynamics.evaluate + accel_from_terms, over poses out
+    of reach and near singularities too: the same doubles, or the same refusal."""
+    # min_leg_sin 0.3: the singularity refusal is reached often, not only beyond the reach
+    m = Mechanism(PARAMS, [0.0, 0.0, 0.0], friction=friction, min_leg_sin=0.3)
+    try:
+        ref = m._accel(m._eval([x, y, psi], [xd, yd, psid], None, False), tau)
+    except MechanismError as exc:
+        with pytest.raises(MechanismError) as got:
+            m._stage_accel(x, y, psi, xd, yd, psid, tau)
+        assert str(got.value) == str(exc)
+        return
+    assert _bits(m._stage_accel(x, y, psi, xd, yd, psid, tau)) == _bits(ref)

@@ -61,6 +61,7 @@ from dataclasses import dataclass, field
 from enum import IntEnum
 from importlib import resources
 from pathlib import Path
+from typing import Final
 
 import canopen
 from canopen.objectdictionary import ObjectDictionary, ODVariable
@@ -72,7 +73,7 @@ from rtcontrol.drivers.profile import DriveProfile
 # through the package, not __file__: a compiled (mypyc) module's __file__ is not its source's path
 EDS_PATH = Path(str(resources.files("rtcontrol.drivers") / "eds" / "rtdrive.eds"))
 
-TWO_PI = 2.0 * math.pi
+TWO_PI: Final = 2.0 * math.pi
 
 
 class Nmt(IntEnum):
@@ -98,52 +99,67 @@ class PowerState(IntEnum):
 
 
 S = PowerState
+# The members as module constants: a member looked up through its enum class costs ~100 ns in
+# CPython 3.11 (the state machine compares a dozen per SYNC and drive); a Final module constant is
+# one global lookup in pure Python and a C static when compiled.
+NOT_READY_TO_SWITCH_ON: Final = PowerState.NOT_READY_TO_SWITCH_ON
+SWITCH_ON_DISABLED: Final = PowerState.SWITCH_ON_DISABLED
+READY_TO_SWITCH_ON: Final = PowerState.READY_TO_SWITCH_ON
+SWITCHED_ON: Final = PowerState.SWITCHED_ON
+OPERATION_ENABLED: Final = PowerState.OPERATION_ENABLED
+QUICK_STOP_ACTIVE: Final = PowerState.QUICK_STOP_ACTIVE
+FAULT_REACTION_ACTIVE: Final = PowerState.FAULT_REACTION_ACTIVE
+FAULT: Final = PowerState.FAULT
+NMT_INITIALISING: Final = Nmt.INITIALISING
+NMT_STOPPED: Final = Nmt.STOPPED
+NMT_OPERATIONAL: Final = Nmt.OPERATIONAL
+NMT_PRE_OPERATIONAL: Final = Nmt.PRE_OPERATIONAL
 # Statusword state bits (0, 1, 2, 3, 5, 6) per CiA 402 table 30.
-STATE_BITS = {
-    S.NOT_READY_TO_SWITCH_ON: 0x0000,
-    S.SWITCH_ON_DISABLED: 0x0040,
-    S.READY_TO_SWITCH_ON: 0x0021,
-    S.SWITCHED_ON: 0x0023,
-    S.OPERATION_ENABLED: 0x0027,
-    S.QUICK_STOP_ACTIVE: 0x0007,
-    S.FAULT_REACTION_ACTIVE: 0x000F,
-    S.FAULT: 0x0008,
+STATE_BITS: Final = {
+    NOT_READY_TO_SWITCH_ON: 0x0000,
+    SWITCH_ON_DISABLED: 0x0040,
+    READY_TO_SWITCH_ON: 0x0021,
+    SWITCHED_ON: 0x0023,
+    OPERATION_ENABLED: 0x0027,
+    QUICK_STOP_ACTIVE: 0x0007,
+    FAULT_REACTION_ACTIVE: 0x000F,
+    FAULT: 0x0008,
 }
-SW_VOLTAGE_ENABLED = 0x0010
-SW_WARNING = 0x0080
-SW_REMOTE = 0x0200
-SW_INTERNAL_LIMIT = 0x0800
-SW_FOLLOWS_COMMAND = 0x1000   # CST: target torque used as input of the control loop
+SW_VOLTAGE_ENABLED: Final = 0x0010
+SW_WARNING: Final = 0x0080
+SW_REMOTE: Final = 0x0200
+SW_INTERNAL_LIMIT: Final = 0x0800
+SW_FOLLOWS_COMMAND: Final = 0x1000   # CST: target torque used as input of the control loop
 
-MODE_CST = 10
-POWER_ON = (S.READY_TO_SWITCH_ON, S.SWITCHED_ON, S.OPERATION_ENABLED, S.QUICK_STOP_ACTIVE)
+MODE_CST: Final = 10
+POWER_ON: Final = (READY_TO_SWITCH_ON, SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP_ACTIVE)
 
 # EMCY error codes (CiA 301 / CiA 402)
-EMCY_RESET = 0x0000
-EMCY_COMMUNICATION = 0x8100
-EMCY_HEARTBEAT = 0x8130
-EMCY_PDO_LENGTH = 0x8210
-EMCY_PDO_LENGTH_EXCEEDED = 0x8220
-EMCY_SYNC_LENGTH = 0x8240
-EMCY_RPDO_TIMEOUT = 0x8250
+EMCY_RESET: Final = 0x0000
+EMCY_COMMUNICATION: Final = 0x8100
+EMCY_HEARTBEAT: Final = 0x8130
+EMCY_PDO_LENGTH: Final = 0x8210
+EMCY_PDO_LENGTH_EXCEEDED: Final = 0x8220
+EMCY_SYNC_LENGTH: Final = 0x8240
+EMCY_RPDO_TIMEOUT: Final = 0x8250
 
 # SDO abort codes (CiA 301 table 22)
-ABORT_UNSUPPORTED_ACCESS = 0x06010000
-ABORT_NOT_MAPPABLE = 0x06040041
-ABORT_PDO_LENGTH = 0x06040042
-ABORT_PARAMETER_INCOMPATIBLE = 0x06040043
-ABORT_VALUE_RANGE = 0x06090030
-ABORT_VALUE_TOO_HIGH = 0x06090031
-ABORT_VALUE_TOO_LOW = 0x06090032
-ABORT_NOT_IN_OD = 0x06020000
-ABORT_DEVICE_STATE = 0x08000022
+ABORT_UNSUPPORTED_ACCESS: Final = 0x06010000
+ABORT_NOT_MAPPABLE: Final = 0x06040041
+ABORT_PDO_LENGTH: Final = 0x06040042
+ABORT_PARAMETER_INCOMPATIBLE: Final = 0x06040043
+ABORT_VALUE_RANGE: Final = 0x06090030
+ABORT_VALUE_TOO_HIGH: Final = 0x06090031
+ABORT_VALUE_TOO_LOW: Final = 0x06090032
+ABORT_NOT_IN_OD: Final = 0x06020000
+ABORT_DEVICE_STATE: Final = 0x08000022
 
-FAULT_HISTORY_DEPTH = 8
+FAULT_HISTORY_DEPTH: Final = 8
 
 # struct codes of the mappable CANopen basic types (CiA 301 data type indices)
-_STRUCT_CODE = {0x01: "?", 0x02: "b", 0x03: "h", 0x04: "i", 0x05: "B", 0x06: "H", 0x07: "I"}
+_STRUCT_CODE: Final = {0x01: "?", 0x02: "b", 0x03: "h", 0x04: "i", 0x05: "B", 0x06: "H", 0x07: "I"}
 
-_I32 = 1 << 32
+_I32: Final = 1 << 32
 
 
 def wrap_i32(v: int) -> int:
@@ -220,6 +236,7 @@ class _Pdo:
     fmt: struct.Struct = field(default_factory=lambda: struct.Struct("<"))
     entries: list[tuple[int, int]] = field(default_factory=list)
     getters: list[Callable[[], int]] = field(default_factory=list)
+    sources: list[int] = field(default_factory=list)   # per getter: its live object or -1
     setters: list[Callable[[int], None]] = field(default_factory=list)
     sync_seen: int = 0
     pending: bytes | None = None
@@ -277,7 +294,7 @@ class Drive:
         self.sdo_writes = 0                # SDO download requests served (scan must send none)
         self.sdo_requests = 0
         self.apply_sync_window = True      # False: RPDOs are never judged late (lockstep)
-        self.nmt = Nmt.INITIALISING
+        self.nmt = NMT_INITIALISING
         self._power_on_state()
 
     # -- construction / reset ------------------------------------------------------------------
@@ -307,7 +324,7 @@ class Drive:
                 var.default = int(value)
 
     def _power_on_state(self) -> None:
-        self.state = S.NOT_READY_TO_SWITCH_ON
+        self.state = NOT_READY_TO_SWITCH_ON
         self._cw_last = 0
         self._target = 0
         self._applied = 0               # per mille, the torque applied until the next SYNC
@@ -326,7 +343,7 @@ class Drive:
         self.tau_joint = 0.0
         self.node.data_store.clear()
         self._reset_comm_state()
-        self.state = S.SWITCH_ON_DISABLED   # transition 1: self-test passed
+        self.state = SWITCH_ON_DISABLED   # transition 1: self-test passed
 
     def _reset_comm_state(self) -> None:
         self._consumers: list[list[int | None]] = []   # [node, timeout_ns, last_ns, timed_out]
@@ -427,6 +444,7 @@ class Drive:
             pdo.entries.append((index, subindex))
             if tx:
                 pdo.getters.append(self._getter(index, subindex))
+                pdo.sources.append(index if subindex == 0 and index in self._LIVE_GETTERS else -1)
             else:
                 pdo.setters.append(self._setter(index, subindex))
         pdo.fmt = struct.Struct(codes)
@@ -475,6 +493,29 @@ class Drive:
         0x606C: "_vel_value", 0x6077: "_torque_actual_value", 0x6040: "_cw_value",
         0x6071: "_target_value",
     }
+
+    def _live(self, index: int) -> int:
+        """The value of the live object `index` (a key of _LIVE_GETTERS): what its getter
+        returns, read here without a call through Python for every mapped entry."""
+        if index == 0x6041:
+            return self.statusword()
+        if index == 0x6064:
+            return self._pos
+        if index == 0x6077:
+            return self._torque_actual
+        if index == 0x606C:
+            return self._vel
+        if index == 0x603F:
+            return self._error_code
+        if index == 0x6061:
+            return self._mode
+        if index == 0x6063:
+            return self._raw
+        if index == 0x1001:
+            return self._error_register()
+        if index == 0x6040:
+            return self._cw_last
+        return self._target     # 0x6071
 
     def _getter(self, index: int, sub: int) -> Callable[[], int]:
         name = self._LIVE_GETTERS.get(index) if sub == 0 else None
@@ -530,13 +571,13 @@ class Drive:
 
     def statusword(self) -> int:
         sw = STATE_BITS[self.state] | SW_REMOTE
-        if self.state != S.NOT_READY_TO_SWITCH_ON:
+        if self.state != NOT_READY_TO_SWITCH_ON:
             sw |= SW_VOLTAGE_ENABLED
-        if self.state == S.OPERATION_ENABLED and self._mode == MODE_CST:
+        if self.state == OPERATION_ENABLED and self._mode == MODE_CST:
             sw |= SW_FOLLOWS_COMMAND
         if self._limited:
             sw |= SW_INTERNAL_LIMIT
-        if self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE) and self._errors:
+        if self.state not in (FAULT, FAULT_REACTION_ACTIVE) and self._errors:
             sw |= SW_WARNING
         return sw
 
@@ -655,7 +696,7 @@ class Drive:
 
     def on_sdo(self, data: bytes, t_ns: int) -> None:
         """An SDO request to this drive (COB-ID 0x600 + n)."""
-        if self.nmt not in (Nmt.PRE_OPERATIONAL, Nmt.OPERATIONAL) or len(data) < 8:
+        if self.nmt not in (NMT_PRE_OPERATIONAL, NMT_OPERATIONAL) or len(data) < 8:
             return
         self._dirty = False
         hb_before = self.hb_ms
@@ -687,23 +728,23 @@ class Drive:
         self._enter_preop(t_ns)
 
     def _enter_preop(self, t_ns: int) -> None:
-        self.nmt = Nmt.PRE_OPERATIONAL
+        self.nmt = NMT_PRE_OPERATIONAL
         self._tx(0x700 + self.node_id, b"\x00")
         self._hb_next = t_ns + self.hb_ms * 1_000_000 if self.hb_ms else None
 
     def on_nmt(self, command: int, t_ns: int) -> None:
         if command == 0x01:
-            if self.nmt in (Nmt.PRE_OPERATIONAL, Nmt.STOPPED):
-                self.nmt = Nmt.OPERATIONAL
+            if self.nmt in (NMT_PRE_OPERATIONAL, NMT_STOPPED):
+                self.nmt = NMT_OPERATIONAL
                 for p in self.rpdos + self.tpdos:
                     p.sync_seen, p.pending, p.last_rx_ns, p.timed_out = 0, None, None, False
                     p.held.clear()
         elif command == 0x02:
             self._leave_operational(t_ns)
-            self.nmt = Nmt.STOPPED
+            self.nmt = NMT_STOPPED
         elif command == 0x80:
             self._leave_operational(t_ns)
-            self.nmt = Nmt.PRE_OPERATIONAL
+            self.nmt = NMT_PRE_OPERATIONAL
         elif command == 0x81:
             self._leave_operational(t_ns)
             self.boot(t_ns)
@@ -718,12 +759,12 @@ class Drive:
             self._enter_preop(t_ns)
 
     def _leave_operational(self, t_ns: int) -> None:
-        if self.nmt == Nmt.OPERATIONAL and self.state in POWER_ON:
+        if self.nmt == NMT_OPERATIONAL and self.state in POWER_ON:
             self._abort_connection(t_ns, None)
 
     def on_guard(self, t_ns: int) -> None:
         """A node-guarding request (remote frame on 0x700 + id): NMT state with the toggle bit."""
-        if self.nmt == Nmt.INITIALISING:
+        if self.nmt == NMT_INITIALISING:
             return
         self._tx(0x700 + self.node_id, bytes((int(self.nmt) | self._guard_toggle,)))
         self._guard_toggle ^= 0x80
@@ -758,7 +799,7 @@ class Drive:
             self._hb_next += step
             if self._hb_next <= t_ns:
                 self._hb_next = t_ns + step
-        if self.nmt == Nmt.INITIALISING:
+        if self.nmt == NMT_INITIALISING:
             return
         for c in self._consumers:
             last, timeout = c[2], c[1]
@@ -771,7 +812,7 @@ class Drive:
             self._guard_lost = True                 # life guarding: the controller went silent
             self._add_error(EMCY_HEARTBEAT, 0)
             self._abort_connection(t_ns, EMCY_HEARTBEAT)
-        if self.nmt == Nmt.OPERATIONAL:
+        if self.nmt == NMT_OPERATIONAL:
             for p in self.rpdos:
                 if (p.valid and p.event_ms and p.last_rx_ns is not None and not p.timed_out
                         and t_ns - p.last_rx_ns > p.event_ms * 1_000_000):
@@ -780,11 +821,11 @@ class Drive:
                     self._abort_connection(t_ns, EMCY_RPDO_TIMEOUT)
         else:
             # without SYNC the automatic transitions run on the clock
-            if self.state == S.FAULT_REACTION_ACTIVE and (
+            if self.state == FAULT_REACTION_ACTIVE and (
                     self._fra_since is None or t_ns - self._fra_since >= max(self.period_us, 2000) * 1000):
-                self.state = S.FAULT
-            elif self.state == S.QUICK_STOP_ACTIVE and self._qs_pending:
-                self.state = S.SWITCH_ON_DISABLED
+                self.state = FAULT
+            elif self.state == QUICK_STOP_ACTIVE and self._qs_pending:
+                self.state = SWITCH_ON_DISABLED
                 self._qs_pending = False
 
     def next_timer_ns(self) -> int | None:
@@ -822,8 +863,8 @@ class Drive:
     def fault(self, code: int, info: int = 0, t_ns: int | None = None) -> None:
         """A drive fault (CiA 402 transition 13): EMCY, torque off, FAULT_REACTION_ACTIVE."""
         self._add_error(code, info)
-        if self.state not in (S.FAULT_REACTION_ACTIVE, S.FAULT):
-            self.state = S.FAULT_REACTION_ACTIVE
+        if self.state not in (FAULT_REACTION_ACTIVE, FAULT):
+            self.state = FAULT_REACTION_ACTIVE
             self._fra_since = t_ns
             self._error_code = code
             self._torque_off()
@@ -835,13 +876,13 @@ class Drive:
         if option == 1 or option < 0:
             self.fault(code if code is not None else EMCY_COMMUNICATION, 0, t_ns)
         elif option == 2:
-            self.state = S.SWITCH_ON_DISABLED
+            self.state = SWITCH_ON_DISABLED
             self._torque_off()
         elif option == 3:
-            if self.state == S.OPERATION_ENABLED:
+            if self.state == OPERATION_ENABLED:
                 self._enter_quick_stop()
             else:
-                self.state = S.SWITCH_ON_DISABLED
+                self.state = SWITCH_ON_DISABLED
                 self._torque_off()
 
     def _torque_off(self) -> None:
@@ -851,20 +892,20 @@ class Drive:
     def _enter_quick_stop(self) -> None:
         self._torque_off()
         if self.qs_option == 0:
-            self.state = S.SWITCH_ON_DISABLED
+            self.state = SWITCH_ON_DISABLED
         else:
-            self.state = S.QUICK_STOP_ACTIVE
+            self.state = QUICK_STOP_ACTIVE
             self._qs_pending = self.qs_option <= 4
 
     # -- CiA 402 state machine ------------------------------------------------------------------------
     def _apply_controlword(self, cw: int, t_ns: int | None) -> None:
         prev, self._cw_last = self._cw_last, cw
         st = self.state
-        if st == S.FAULT:
+        if st == FAULT:
             if cw & 0x80 and not prev & 0x80:
                 self._fault_reset()
             return
-        if st in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE) or cw & 0x80:
+        if st in (NOT_READY_TO_SWITCH_ON, FAULT_REACTION_ACTIVE) or cw & 0x80:
             return
         disable_voltage = not cw & 0x02          # xxxx xx0x
         quick_stop = (cw & 0x06) == 0x02         # xxxx x01x
@@ -872,49 +913,49 @@ class Drive:
         switch_on = (cw & 0x0F) == 0x07          # xxxx 0111 (also "disable operation")
         enable = (cw & 0x0F) == 0x0F             # xxxx 1111
         new = st
-        if st == S.SWITCH_ON_DISABLED:
+        if st == SWITCH_ON_DISABLED:
             if shutdown:
-                new = S.READY_TO_SWITCH_ON                       # 2
-        elif st == S.READY_TO_SWITCH_ON:
+                new = READY_TO_SWITCH_ON                       # 2
+        elif st == READY_TO_SWITCH_ON:
             if switch_on:
-                new = S.SWITCHED_ON                              # 3
+                new = SWITCHED_ON                              # 3
             elif enable:
-                new = S.OPERATION_ENABLED                        # 3 + 4
+                new = OPERATION_ENABLED                        # 3 + 4
             elif disable_voltage or quick_stop:
-                new = S.SWITCH_ON_DISABLED                       # 7
-        elif st == S.SWITCHED_ON:
+                new = SWITCH_ON_DISABLED                       # 7
+        elif st == SWITCHED_ON:
             if shutdown:
-                new = S.READY_TO_SWITCH_ON                       # 6
+                new = READY_TO_SWITCH_ON                       # 6
             elif enable:
-                new = S.OPERATION_ENABLED                        # 4
+                new = OPERATION_ENABLED                        # 4
             elif disable_voltage or quick_stop:
-                new = S.SWITCH_ON_DISABLED                       # 10
-        elif st == S.OPERATION_ENABLED:
+                new = SWITCH_ON_DISABLED                       # 10
+        elif st == OPERATION_ENABLED:
             if switch_on:
-                new = S.SWITCHED_ON                              # 5
+                new = SWITCHED_ON                              # 5
             elif shutdown:
-                new = S.READY_TO_SWITCH_ON                       # 8
+                new = READY_TO_SWITCH_ON                       # 8
             elif disable_voltage:
-                new = S.SWITCH_ON_DISABLED                       # 9
+                new = SWITCH_ON_DISABLED                       # 9
             elif quick_stop:
                 self._enter_quick_stop()                         # 11
                 return
-        elif st == S.QUICK_STOP_ACTIVE:
+        elif st == QUICK_STOP_ACTIVE:
             if disable_voltage:
-                new = S.SWITCH_ON_DISABLED                       # 12
+                new = SWITCH_ON_DISABLED                       # 12
             elif enable and self.qs_option >= 5:
-                new = S.OPERATION_ENABLED                        # 16
+                new = OPERATION_ENABLED                        # 16
         if new != st:
             self.state = new
             self._qs_pending = False
-            if new != S.OPERATION_ENABLED:
+            if new != OPERATION_ENABLED:
                 self._torque_off()
 
     def _fault_reset(self) -> None:
         if self.faults.fault_cause or self._guard_lost or any(c[3] for c in self._consumers) or any(
                 p.timed_out for p in self.rpdos):
             return
-        self.state = S.SWITCH_ON_DISABLED                        # 15
+        self.state = SWITCH_ON_DISABLED                        # 15
         code, self._error_code = self._error_code, 0
         self._fra_since = None
         if code:
@@ -924,7 +965,7 @@ class Drive:
     def sync_accept(self, data: bytes, t_ns: int) -> bool:
         """First phase of a SYNC: length check against 0x1019 and the state of the drive.
         Returns True when the drive takes part in this SYNC (NMT OPERATIONAL, valid SYNC)."""
-        if self.nmt != Nmt.OPERATIONAL:
+        if self.nmt != NMT_OPERATIONAL:
             return False
         expected = 1 if self.sync_overflow else 0
         if len(data) != expected and not (self.sync_length_tolerant and len(data) <= 1):
@@ -978,7 +1019,9 @@ class Drive:
                 continue
             if p.number in f.drop_tpdo:
                 continue
-            data = p.fmt.pack(*[g() for g in p.getters])
+            sources, getters = p.sources, p.getters
+            data = p.fmt.pack(*[self._live(sources[i]) if sources[i] >= 0 else getters[i]()
+                                for i in range(len(getters))])
             delay = f.delay_tpdo.get(p.number, 0)
             if delay:
                 p.held.append((sync_index + delay, data))
@@ -994,10 +1037,10 @@ class Drive:
     def sync_latch(self) -> None:
         """Last phase of a SYNC: automatic transitions, then the RPDOs received since the previous
         SYNC take effect, then the torque for the next period is set."""
-        if self.state == S.FAULT_REACTION_ACTIVE:
-            self.state = S.FAULT
-        elif self.state == S.QUICK_STOP_ACTIVE and self._qs_pending:
-            self.state = S.SWITCH_ON_DISABLED
+        if self.state == FAULT_REACTION_ACTIVE:
+            self.state = FAULT
+        elif self.state == QUICK_STOP_ACTIVE and self._qs_pending:
+            self.state = SWITCH_ON_DISABLED
             self._qs_pending = False
         for p in self.rpdos:
             if p.pending is not None and p.ttype <= 240:
@@ -1006,8 +1049,11 @@ class Drive:
         self._update_torque()
 
     def _unpack(self, p: _Pdo, data: bytes) -> None:
-        for setter, value in zip(p.setters, p.fmt.unpack_from(data), strict=True):
-            setter(value)
+        # fmt and setters come from the same mapping entries (_build_pdo): one value per setter
+        values = p.fmt.unpack_from(data)
+        setters = p.setters
+        for i in range(len(setters)):
+            setters[i](values[i])
 
     def _rx_controlword(self, value: int) -> None:
         self._apply_controlword(value, None)
@@ -1016,7 +1062,7 @@ class Drive:
         self._target = value
 
     def _update_torque(self) -> None:
-        if self.state != S.OPERATION_ENABLED or self._mode != MODE_CST:
+        if self.state != OPERATION_ENABLED or self._mode != MODE_CST:
             self._applied = 0
             self._limited = False
             self.tau_joint = 0.0
@@ -1033,7 +1079,7 @@ class Drive:
 
     def on_rpdo(self, p: _Pdo, data: bytes, t_ns: int) -> None:
         """An RPDO frame for this drive."""
-        if self.nmt != Nmt.OPERATIONAL or not p.valid:
+        if self.nmt != NMT_OPERATIONAL or not p.valid:
             return
         size = p.fmt.size
         if len(data) < size:
@@ -1050,7 +1096,8 @@ class Drive:
                     and t_ns - last > self.window_us * 1000):
                 self.rpdo_window_drops += 1
                 return
-            p.pending = bytes(data[:size])
+            # the frame's own bytes when they are the PDO's (immutable: nothing to copy)
+            p.pending = data if type(data) is bytes and len(data) == size else bytes(data[:size])
         else:
             self._unpack(p, bytes(data[:size]))
             self._update_torque()

@@ -55,10 +55,13 @@ from typing import IO, Any
 import can
 
 from rtcontrol.core.geometry import RobotParams
+from rtcontrol.drivers.emulator import stageclock as sc
 from rtcontrol.drivers.emulator.config import EmulatorConfig
 from rtcontrol.drivers.emulator.drive import Drive, DrivePhysics
+from rtcontrol.drivers.emulator.drive import _Pdo as Pdo
 from rtcontrol.drivers.emulator.faults import FaultScript, FaultSpec
-from rtcontrol.drivers.emulator.mechanism import MechanismError
+from rtcontrol.drivers.emulator.mechanism import Mechanism, MechanismError
+from rtcontrol.drivers.emulator.stageclock import StageClock
 from rtcontrol.drivers.frames import data_frame
 
 log = logging.getLogger(__name__)
@@ -173,6 +176,10 @@ class Emulator:
         self._stop = threading.Event()
         self._booted = threading.Event()
         self._cond = threading.Condition()
+        # threads inside wait_answered / wait_received: with none, a frame handled notifies
+        # nobody and skips the condition (most frames; a waiter that comes later checks the
+        # state it waits for under the condition's lock after counting itself in)
+        self._waiters = 0
         self._sync_rx = 0
         self._dead = False
         self.error: BaseException | None = None
@@ -184,6 +191,7 @@ class Emulator:
         self.window_tx_drops = 0
         self._pending_lock = threading.Lock()   # serve_due runs in the caller's thread
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        self._rpdo_routes: dict[int, list[tuple[Drive, Pdo]]] = {}
         self._sync_cobs: frozenset[int] = frozenset(d.sync_cob for d in self.drives)
         self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
@@ -204,6 +212,8 @@ class Emulator:
         self.sync_cost_ns: list[int] | None = None      # SYNC processing incl. physics, ns
         self.period_cost_ns: list[int] | None = None    # every frame handled in one period, ns
         self.physics_cost_ns: list[int] | None = None   # mechanism.step alone, ns
+        # time per stage of each period (drivers/emulator/stageclock.py), one handling thread
+        self.stage_cost_ns: StageClock | None = None
 
     @classmethod
     def from_config(cls, robot_params: RobotParams, emulator_cfg: EmulatorConfig | Mapping[str, Any] | None,
@@ -223,8 +233,6 @@ class Emulator:
         if self._mechanism_factory is not None:
             self.mechanism = self._mechanism_factory(self.true_params, X0, Xd0)
         else:
-            from rtcontrol.drivers.emulator.mechanism import Mechanism
-
             self.mechanism = Mechanism(self.true_params, X0, Xd0, substeps=self.cfg.substeps,
                                        friction=self.cfg.friction)
         if self._truth_path is not None:
@@ -292,13 +300,21 @@ class Emulator:
         """True once the k-th SYNC since start (1-based) has been fully processed: its TPDOs and
         EMCY sent (or dropped/held by the fault script), its RPDO latch done."""
         with self._cond:
-            self._cond.wait_for(lambda: self._sync_rx >= k or self._dead, timeout)
+            self._waiters += 1
+            try:
+                self._cond.wait_for(lambda: self._sync_rx >= k or self._dead, timeout)
+            finally:
+                self._waiters -= 1
             return self._sync_rx >= k
 
     def wait_received(self, n: int, timeout: float) -> bool:
         """True once the emulator has taken n frames off the bus and handled them (tests)."""
         with self._cond:
-            self._cond.wait_for(lambda: self.frames_rx >= n or self._dead, timeout)
+            self._waiters += 1
+            try:
+                self._cond.wait_for(lambda: self.frames_rx >= n or self._dead, timeout)
+            finally:
+                self._waiters -= 1
             return self.frames_rx >= n
 
     def true_pose(self) -> tuple[Any, Any]:
@@ -321,11 +337,14 @@ class Emulator:
 
     def _set_pose(self, k: int) -> None:
         m = self.mechanism
-        pose_state = getattr(m, "pose_state", None)
-        if pose_state is not None:
-            X, Xd = pose_state()
+        if isinstance(m, Mechanism):
+            X, Xd = m.pose_state()      # a direct call when compiled
         else:
-            X, Xd = tuple(_floats(m.X)), tuple(_floats(m.Xd))
+            pose_state = getattr(m, "pose_state", None)
+            if pose_state is not None:
+                X, Xd = pose_state()
+            else:
+                X, Xd = tuple(_floats(m.X)), tuple(_floats(m.Xd))
         self._pose = (X, Xd)
         self._history.append((k, X, Xd))
 
@@ -359,9 +378,14 @@ class Emulator:
 
     def _handle(self, msg: can.Message | None) -> None:
         perf = time.perf_counter_ns
-        c0 = perf()
+        c0 = perf() if self.period_cost_ns is not None else 0
+        stages = self.stage_cost_ns
+        if stages is not None:
+            stages.start()
         t = self._now()
         self._poll(t)
+        if stages is not None:
+            stages.mark(sc.TIMERS)
         if msg is not None:
             self.frames_rx += 1
             if self.rx_time == "timestamp":
@@ -374,7 +398,11 @@ class Emulator:
             self._stamp_t = t
             k = self._sync_rx
             self._dispatch(msg, t)
+            if stages is not None:
+                stages.mark(sc.OTHER_FRAMES)
             self._notify_rx()
+            if stages is not None:
+                stages.mark(sc.NOTIFY)
             if self.period_cost_ns is not None:
                 self._acc += perf() - c0
                 if self._sync_rx != k:      # a SYNC closed the period
@@ -447,11 +475,20 @@ class Emulator:
     def _handle_at(self, msg: can.Message, t: int) -> None:
         """Handle a frame as received at emulator time t, in the caller's thread (benchmarks of
         the emulator's own work: `go_inline` first)."""
+        stages = self.stage_cost_ns
+        if stages is not None:
+            stages.start()
         self._poll(t)
+        if stages is not None:
+            stages.mark(sc.TIMERS)
         self._stamp_t = t
         self.frames_rx += 1
         self._dispatch(msg, t)
+        if stages is not None:
+            stages.mark(sc.OTHER_FRAMES)
         self._notify_rx()
+        if stages is not None:
+            stages.mark(sc.NOTIFY)
 
     def _timeout(self) -> float:
         if not self._realtime:
@@ -511,18 +548,31 @@ class Emulator:
             stamp = stamp_ns * 1e-9
         else:
             stamp = 0.0
+        stages = self.stage_cost_ns
+        frame = data_frame(cob, data, stamp)
+        if stages is not None:
+            stages.mark(sc.FRAME)
         try:
-            bus.send(data_frame(cob, data, stamp))
+            bus.send(frame)
             self.frames_tx += 1
         except can.CanError:
             self.tx_errors += 1
+        if stages is not None:
+            stages.mark(sc.BUS_SEND)
 
     def _rebuild_routes(self) -> None:
         routes: dict[int, list[Callable[[bytes, int], None]]] = {}
+        rpdos: dict[int, list[tuple[Drive, Pdo]]] = {}
         for d in self.drives:
             for cob, handler in d.routes().items():
                 routes.setdefault(cob, []).append(handler)
+            # the same RPDO routes as (drive, PDO), called directly: one per COB-ID and drive,
+            # the last valid one, as in d.routes()
+            own = {p.cob: p for p in d.rpdos if p.valid}
+            for cob, p in own.items():
+                rpdos.setdefault(cob, []).append((d, p))
         self._routes = routes
+        self._rpdo_routes = rpdos
         self._sync_cobs = frozenset(d.sync_cob for d in self.drives)
 
     def _dispatch(self, msg: can.Message, t: int) -> None:
@@ -553,14 +603,20 @@ class Emulator:
             for d in drives:
                 d.on_heartbeat(cob - 0x700, t)
             return
+        targets = self._rpdo_routes.get(cob)
+        if targets is not None:
+            for d, p in targets:
+                d.on_rpdo(p, data, t)
+            return
         handlers = self._routes.get(cob)
         if handlers:
             for h in handlers:
                 h(data, t)
 
     def _notify_rx(self) -> None:
-        with self._cond:
-            self._cond.notify_all()
+        if self._waiters:
+            with self._cond:
+                self._cond.notify_all()
 
     def _period_s(self) -> float:
         for d in self.drives:
@@ -571,7 +627,10 @@ class Emulator:
     def _step_mechanism(self, tau: list[float], dt: float) -> None:
         mech = self.mechanism
         try:
-            mech.step(tau, dt)
+            if isinstance(mech, Mechanism):
+                mech.step(tau, dt)      # a direct call when compiled (the attribute is Any)
+            else:
+                mech.step(tau, dt)
         except MechanismError as exc:   # a hard stop: the platform stays where it is
             self.mechanism_errors += 1
             self.last_mechanism_error = str(exc)
@@ -581,6 +640,7 @@ class Emulator:
     def _on_sync(self, cob: int, data: bytes, t: int) -> None:
         perf = time.perf_counter_ns
         t0 = perf() if self.sync_cost_ns is not None else 0
+        stages = self.stage_cost_ns
         k = self._sync_rx + 1
         drives = self.drives
         accepted = [d.sync_cob == cob and d.sync_accept(data, t) for d in drives]
@@ -595,17 +655,24 @@ class Emulator:
         self._last_sync_t = t
         if self.faults.specs:
             self.faults.apply(k, self.by_node, t)
+        if stages is not None:
+            stages.mark(sc.SYNC_ACCEPT)
         # Answer first: the state at this SYNC was integrated at the end of the previous one, so
         # the TPDOs leave at once and the physics runs while the controller computes.
-        joint_state = getattr(mech, "joint_state", None)
-        if joint_state is not None:
-            q, qd = joint_state()
+        if isinstance(mech, Mechanism):
+            q, qd = mech.joint_state()
         else:
-            q, qd = _floats(mech.q), _floats(mech.qd)
+            joint_state = getattr(mech, "joint_state", None)
+            if joint_state is not None:
+                q, qd = joint_state()
+            else:
+                q, qd = _floats(mech.q), _floats(mech.qd)
         send_at = self._send_at
         kernel = self._kernel_stamps
         for i, d in enumerate(drives):
             d.sample(q[i], qd[i])
+            if stages is not None:
+                stages.mark(sc.SAMPLE)
             if accepted[i]:
                 w = d.window_us * 1000
                 # a delayed answer's last moment to reach the kernel inside the window (a margin
@@ -613,7 +680,10 @@ class Emulator:
                 # however late this thread got the SYNC: at 1 ms in a software-emulated guest it
                 # is always late, and the controller's attribution judges it by its stamp.
                 last = t + w - w // 20 if w and kernel else 0
-                for due, out_cob, payload in d.sync_transmit(k, t):
+                out = d.sync_transmit(k, t)
+                if stages is not None:
+                    stages.mark(sc.TPDO_ENCODE)
+                for due, out_cob, payload in out:
                     if due <= t:
                         send_at(out_cob, payload, t)
                     else:
@@ -622,11 +692,15 @@ class Emulator:
         for i, d in enumerate(drives):
             if accepted[i]:
                 d.sync_latch()
+        if stages is not None:
+            stages.mark(sc.RPDO_LATCH)
         self._set_pose(k)
         tau = [d.tau_joint for d in drives]
         if self._truth is not None:
             X, Xd = self._pose
             self._truth.write(k, self._physics_t, X, Xd, q, tau)
+        if stages is not None:
+            stages.mark(sc.POSE)
         # Then the mechanism to the next SYNC under the torques just latched.
         p0 = perf() if self.physics_cost_ns is not None else 0
         self._step_mechanism(tau, period_ns * 1e-9)
@@ -634,9 +708,13 @@ class Emulator:
             self.physics_cost_ns.append(perf() - p0)
         if self.sync_cost_ns is not None:
             self.sync_cost_ns.append(perf() - t0)
-        with self._cond:
-            self._sync_rx = k
-            self._cond.notify_all()
+        self._sync_rx = k
+        if stages is not None:
+            stages.mark(sc.PHYSICS)
+        self._notify_rx()
+        if stages is not None:
+            stages.mark(sc.NOTIFY)
+            stages.close_period()
 
 
 def _floats(v: Any) -> list[float]:

@@ -18,12 +18,14 @@ Times are microseconds in this CPython process; they measure, they do not judge.
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import pathlib
 import struct
 import sys
 import time
 import tomllib
+from typing import Any
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
@@ -118,12 +120,20 @@ def run_loop(bus: can.BusABC, cycles: int, amplitude: int) -> tuple[list[int], l
     return response, lateness, missing, skipped
 
 
-def sync_direct(cycles: int = 3000, period_ns: int = 2_000_000) -> list[int]:
+def sync_direct(cycles: int = 3000, period_ns: int = 2_000_000,
+                stages: Any = None, cpu: list[int] | None = None,
+                fixed: list[int] | None = None) -> list[int]:
     """The emulator's work for one period driven from this thread, no emulator thread and so no
     interpreter-lock hand-over: the drives' timers, one SYNC (TPDOs sent, RPDOs latched, physics)
     and four RPDO1, ns per period. The drives are configured and enabled as in `main`; the TPDOs
     go to one other bus object on the channel (the virtual bus copies each frame once), drained
-    outside the timed part."""
+    outside the timed part. With `stages`, the emulator's stage clock runs too (its marks cost
+    time of their own: time the whole period without it). With `cpu`, each period's CPU time
+    of this thread is appended to it as well (time.thread_time_ns, a system call of ~1.4 us here
+    on each side): the period without the time the thread was not running (preempted). With
+    `fixed`, after each period one mechanism step on the same state and torques (reset before
+    each) is timed into it: a fixed input repeated between the periods, the machine's own spread
+    for comparison with the period's."""
     params = RobotParams.from_dict(tomllib.loads((ROOT / "configs/robot.toml").read_text()))
     channel = f"bench-emulator-direct-{time.monotonic_ns()}"
     emu = Emulator(params, EmulatorConfig.from_toml(ROOT / "configs/emulator.toml"),
@@ -137,9 +147,20 @@ def sync_direct(cycles: int = 3000, period_ns: int = 2_000_000) -> list[int]:
         emu.pump()
         while bus.recv(0) is not None:
             pass
+        if stages is not None:
+            emu.stage_cost_ns = stages
+        # as the loop's real-time set-up does (runtime/loop.py): what start-up made is frozen,
+        # the collector walks only what the periods allocate
+        gc.collect()
+        gc.freeze()
         t = time.monotonic_ns()
         sync = can.Message(arbitration_id=0x080, data=b"\x01", is_extended_id=False)
         perf = time.perf_counter_ns
+        thread_ns = time.thread_time_ns
+        ref = Mechanism(params, params.home, substeps=emu.cfg.substeps, friction=emu.cfg.friction)
+        X0, tau0 = list(params.home), [0.02, -0.01, 0.015, -0.02]
+        fixed_out: list[int] = []
+        cpu_out: list[int] = []
         for k in range(cycles):
             t += period_ns
             sync.data[0] = k % 16 + 1
@@ -147,17 +168,46 @@ def sync_direct(cycles: int = 3000, period_ns: int = 2_000_000) -> list[int]:
             rpdos = [can.Message(arbitration_id=0x201 + i, is_extended_id=False,
                                  data=struct.pack("<Hh", cw, int(20 * math.sin(0.01 * k + i))))
                      for i in range(4)]
+            c0 = thread_ns() if cpu is not None else 0
             t0 = perf()
             emu._handle_at(sync, t)
             for m in rpdos:
                 emu._handle_at(m, t + period_ns // 4)
             out.append(perf() - t0)
+            if cpu is not None:
+                cpu_out.append(thread_ns() - c0)
+            if fixed is not None:
+                ref.set_state(X0, (0.01, 0.0, 0.0))
+                f0 = perf()
+                ref.step(tau0, period_ns * 1e-9)
+                fixed_out.append(perf() - f0)
             while bus.recv(0) is not None:
                 pass
     finally:
+        gc.unfreeze()
         emu.stop()
         bus.shutdown()
+    if stages is not None:
+        for s in stages.samples:
+            del s[:50]
+    if cpu is not None:
+        cpu.extend(cpu_out[50:])
+    if fixed is not None:
+        fixed.extend(fixed_out[50:])
     return out[50:]
+
+
+def stage_table(cycles: int) -> list[tuple[str, list[int]]]:
+    """(stage, ns per period) of `sync_direct` with the emulator's stage clock, the whole period
+    first (timed in the same run, stage marks included)."""
+    # here, not at the top: sync_direct also times trees without the stage clock (A/B runs)
+    from rtcontrol.drivers.emulator.stageclock import NAMES as STAGE_NAMES  # noqa: PLC0415
+    from rtcontrol.drivers.emulator.stageclock import StageClock  # noqa: PLC0415
+
+    stages = StageClock()
+    whole = sync_direct(cycles, stages=stages)
+    return [("whole period (with the stage marks)", whole),
+            *((f"  {name}", vals) for name, vals in zip(STAGE_NAMES, stages.samples, strict=True))]
 
 
 def main(argv: list[str]) -> int:
@@ -231,6 +281,20 @@ def main(argv: list[str]) -> int:
     print(f"\nemulator period driven directly (timers + SYNC + 4 RPDO1, one thread): median "
           f"{pct(direct, 0.5):.1f} us, p99 {pct(direct, 0.99):.1f} us "
           f"({100 * pct(direct, 0.5) / 1000:.1f} % of a 1 ms period)")
+    cpu: list[int] = []
+    fixed: list[int] = []
+    again = sync_direct(1500, cpu=cpu, fixed=fixed)
+    print("the same again, with its thread CPU time and a fixed input repeated between the periods:")
+    for name, vals in (("period, wall", again), ("period, thread CPU time", cpu),
+                       ("one mechanism step, same input each time", fixed)):
+        print(f"  {name:42s} median {pct(vals, 0.5):7.1f} us, p99 {pct(vals, 0.99):7.1f} us, "
+              f"p99/median {pct(vals, 0.99) / pct(vals, 0.5):4.2f}")
+    print(f"\nthe same, per stage (stage clock on; medians do not add up to the whole's), load "
+          f"{pathlib.Path('/proc/loadavg').read_text().split()[0] if loadavg.exists() else '?'}")
+    print(f"{'stage':40s} {'median us':>10s} {'p99 us':>10s} {'mean us':>10s}")
+    for name, vals in stage_table(1500):
+        mean = sum(vals) / len(vals) / 1e3
+        print(f"{name:40s} {pct(vals, 0.5):10.1f} {pct(vals, 0.99):10.1f} {mean:10.1f}")
     return 0
 
 
