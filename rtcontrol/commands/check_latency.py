@@ -43,16 +43,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 class LatencySink:
-    """A recorder for the loop that keeps what the histogram needs, in preallocated arrays."""
+    """A recorder for the loop that keeps what the histogram needs, in preallocated arrays. Its
+    `push_io` packs every cycle into a ring of record slots as the service's recorder does (same
+    packer, same slot size, pages touched beforehand), so the loop's work is the service's."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, ring_slots: int = 5000) -> None:
+        import mmap
+
         import numpy as np
+
+        from rtcontrol.runtime.record import RECORD_SIZE
+        from rtcontrol.runtime.recorder import record_packer
 
         self.lateness = np.zeros(capacity, dtype=np.int64)
         self.work = np.zeros(capacity, dtype=np.int64)       # wake -> RPDO sent
         self.compute = np.zeros(capacity, dtype=np.int64)    # tick.step
         self.n = 0
         self.events = 0
+        self._slots = max(1, ring_slots)
+        self._ring = mmap.mmap(-1, self._slots * RECORD_SIZE)
+        np.frombuffer(self._ring, np.uint8)[:] = 0    # no first-touch page fault in the loop
+        self._pack = record_packer()
+        self._size = RECORD_SIZE
+
+    def push_io(self, io: Any) -> bool:
+        i = self.n
+        if i >= len(self.lateness):
+            return False
+        self._pack(self._ring, (i % self._slots) * self._size, io)
+        self.lateness[i] = io.lateness_ns
+        self.work[i] = io.phase_ns[4]
+        self.compute[i] = io.compute_ns
+        self.n = i + 1
+        return True
 
     def push(self, rec: Any) -> bool:
         i = self.n
@@ -157,7 +180,10 @@ def run(args: argparse.Namespace) -> int:
     rated_joint = params.drive.rated_torque_motor * params.drive.gear_ratio
     transport = NullTransport(q_home, rated_torque_joint=rated_joint)
     n_cycles = int(args.duration * 1e9 / period_ns)
-    sink = LatencySink(n_cycles + 16)
+    from rtcontrol.runtime.recorder import RecorderConfig
+
+    # the ring the service's recorder would have at this period
+    sink = LatencySink(n_cycles + 16, max(16, round(RecorderConfig.ring_s / (period_ns / 1e9))))
     loop = Loop(tick, transport, MonotonicClock(spin_ns=spin_us * 1000), period_ns,
                 feedback_deadline_ns=period_ns // 2, recorder=sink, rt=rt)
     thread = threading.Thread(target=loop.run, name="control-loop")

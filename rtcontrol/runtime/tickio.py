@@ -8,10 +8,17 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import Any
+from typing import Any, Final
 
 from rtcontrol.runtime.events import Reason, State
 
+try:   # mypyc's runtime library: its writes compile to native calls (FieldPacker)
+    from librt.strings import BytesWriter, write_f64_le, write_i16_le, write_i32_le, write_i64_le
+    NATIVE_WRITES = True
+except ImportError:   # a pure install without it: pack_io only
+    NATIVE_WRITES = False
+
+RECORD_SIZE: Final = 805
 RECORD_STRUCT = struct.Struct(
     '<Qqqq5iIIB4d4d4B4BH4i4H4H4hBHBH4d4d3d3d4ddhdd3d3d3d3d3ddBdi3ddB3dIIH4dBHhBB4QH3d'
     '3d3d3d3d3dIB3d'
@@ -320,6 +327,158 @@ def pack_outputs(buf: Any, off: int, o: TickIO) -> None:
         o.d_obs[2], o.jog_x[0], o.jog_x[1], o.jog_x[2], o.jog_v[0], o.jog_v[1],
         o.jog_v[2], o.jog_target[0], o.jog_target[1], o.jog_target[2], o.jog_left, o.jog_limited,
     )
+
+
+def _u16(v: int) -> int:
+    """A u2 field's value as the signed int of the same 2 bytes;
+    ValueError outside [0, 2**16)."""
+    if v >> 16:
+        raise ValueError("u2 field out of range")
+    return v - ((v >> 15) << 16)
+
+
+def _u32(v: int) -> int:
+    """A u4 field's value as the signed int of the same 4 bytes;
+    ValueError outside [0, 2**32)."""
+    if v >> 32:
+        raise ValueError("u4 field out of range")
+    return v - ((v >> 31) << 32)
+
+
+def _u64(v: int) -> int:
+    """A u8 field's value as the signed int of the same 8 bytes;
+    ValueError outside [0, 2**64)."""
+    if v >> 63:   # 2**63 and more, or negative: rare (bit 63 of a miss window)
+        if v >> 64:
+            raise ValueError("u8 field out of range")
+        return v - 18446744073709551616
+    return v
+
+
+def _write_i4s(w: BytesWriter, v: list[int], n: int) -> None:
+    """v[0] .. v[n - 1], each as a i4 field."""
+    for i in range(n):
+        write_i32_le(w, v[i])
+
+
+def _write_f8s(w: BytesWriter, v: list[float], n: int) -> None:
+    """v[0] .. v[n - 1], each as a f8 field."""
+    for i in range(n):
+        write_f64_le(w, v[i])
+
+
+def _write_u1s(w: BytesWriter, v: list[int], n: int) -> None:
+    """v[0] .. v[n - 1], each as a u1 field."""
+    for i in range(n):
+        w.append(v[i])
+
+
+def _write_u2s(w: BytesWriter, v: list[int], n: int) -> None:
+    """v[0] .. v[n - 1], each as a u2 field."""
+    for i in range(n):
+        write_i16_le(w, _u16(v[i]))
+
+
+def _write_i2s(w: BytesWriter, v: list[int], n: int) -> None:
+    """v[0] .. v[n - 1], each as a i2 field."""
+    for i in range(n):
+        write_i16_le(w, v[i])
+
+
+def _write_u8s(w: BytesWriter, v: list[int], n: int) -> None:
+    """v[0] .. v[n - 1], each as a u8 field."""
+    for i in range(n):
+        write_i64_le(w, _u64(v[i]))
+
+
+class FieldPacker:
+    """Packs a TickIO as pack_io does, byte for byte, but field by field: compiled, each field
+    is one native write of its unboxed value (no Python object per value, no format to parse),
+    then the record is copied into the slot in one slice assignment. Pure Python, 138
+    interpreted calls are slower than pack_io's one struct call: use pack_io there
+    (runtime.recorder.record_packer chooses). A value struct refuses (out of its field's
+    range, not a number) is handed to pack_io, which raises struct's own error. One packer
+    per thread: the writer is reused from call to call."""
+
+    __slots__ = ('_w',)
+
+    _w: BytesWriter
+
+    def __init__(self) -> None:
+        self._w = BytesWriter()
+
+    def pack_into(self, buf: Any, off: int, o: TickIO) -> None:
+        """Pack o into buf at off (RECORD_SIZE bytes)."""
+        w = self._w
+        w.truncate(0)
+        try:
+            write_i64_le(w, _u64(o.cycle))
+            write_i64_le(w, o.t_ns)
+            write_i64_le(w, o.wall_ns)
+            write_i64_le(w, o.lateness_ns)
+            _write_i4s(w, o.phase_ns, 5)
+            write_i32_le(w, _u32(o.overruns))
+            write_i32_le(w, _u32(o.skipped))
+            w.append(o.command)
+            _write_f8s(w, o.q1M, 4)
+            _write_f8s(w, o.tau_actual, 4)
+            _write_u1s(w, o.fresh, 4)
+            _write_u1s(w, o.drive_state, 4)
+            write_i16_le(w, _u16(o.fault_flags))
+            _write_i4s(w, o.counts, 4)
+            _write_u2s(w, o.statusword, 4)
+            _write_u2s(w, o.controlword, 4)
+            _write_i2s(w, o.tau_raw, 4)
+            w.append(o.state)
+            write_i16_le(w, _u16(o.reason))
+            w.append(o.request)
+            write_i16_le(w, _u16(o.missed))
+            _write_f8s(w, o.q1M_dot, 4)
+            _write_f8s(w, o.tau_cmd, 4)
+            _write_f8s(w, o.x_est, 3)
+            _write_f8s(w, o.xd_est, 3)
+            _write_f8s(w, o.residual, 4)
+            write_f64_le(w, o.residual_n)
+            write_i16_le(w, o.dk_iterations)
+            write_f64_le(w, o.dk_error)
+            write_f64_le(w, o.traj_t)
+            _write_f8s(w, o.x_ref, 3)
+            _write_f8s(w, o.xd_ref, 3)
+            _write_f8s(w, o.xdd_ref, 3)
+            _write_f8s(w, o.err, 3)
+            _write_f8s(w, o.wrench, 3)
+            write_f64_le(w, o.preload)
+            w.append(o.saturated)
+            write_f64_le(w, o.scale)
+            write_i32_le(w, o.compute_ns)
+            _write_f8s(w, o.x_true, 3)
+            write_f64_le(w, o.traj_rate)
+            w.append(o.traj_phase)
+            _write_f8s(w, o.x_hold, 3)
+            write_i32_le(w, _u32(o.state_cycles))
+            write_i32_le(w, _u32(o.sat_cycles))
+            write_i16_le(w, _u16(o.missed_on_time))
+            _write_f8s(w, o.q_used, 4)
+            w.append(o.initialised)
+            write_i16_le(w, _u16(o.resetting))
+            write_i16_le(w, o.startup_retry)
+            w.append(o.quick)
+            w.append(o.shutdown)
+            _write_u8s(w, o.miss_window, 4)
+            write_i16_le(w, _u16(o.verdict))
+            _write_f8s(w, o.x_obs, 3)
+            _write_f8s(w, o.wrench_prev, 3)
+            _write_f8s(w, o.d_obs, 3)
+            _write_f8s(w, o.jog_x, 3)
+            _write_f8s(w, o.jog_v, 3)
+            _write_f8s(w, o.jog_target, 3)
+            write_i32_le(w, _u32(o.jog_left))
+            w.append(o.jog_limited)
+            _write_f8s(w, o.jog_request, 3)
+        except (ValueError, TypeError, OverflowError, IndexError):
+            pack_io(buf, off, o)   # struct's error for what it refuses (or its bytes)
+            return
+        buf[off:off + RECORD_SIZE] = w.getvalue()
 
 
 class TickState:

@@ -25,6 +25,7 @@ from rtcontrol.runtime.record import CARRIED, INPUT_FIELDS, OUTPUT_FIELDS, RECOR
 TARGET = Path(__file__).with_name("tickio.py")
 _CODES = {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i", "u8": "Q", "i8": "q",
           "f8": "d", "f4": "f"}
+_KINDS = {c: k for k, c in _CODES.items()}
 
 
 def _fields() -> list[tuple[str, str, int]]:
@@ -118,10 +119,17 @@ def source() -> str:
         "",
         "import math",
         "import struct",
-        "from typing import Any",
+        "from typing import Any, Final",
         "",
         "from rtcontrol.runtime.events import Reason, State",
         "",
+        "try:   # mypyc's runtime library: its writes compile to native calls (FieldPacker)",
+        "    from librt.strings import BytesWriter, write_f64_le, write_i16_le, write_i32_le, write_i64_le",
+        "    NATIVE_WRITES = True",
+        "except ImportError:   # a pure install without it: pack_io only",
+        "    NATIVE_WRITES = False",
+        "",
+        f"RECORD_SIZE: Final = {RECORD_DTYPE.itemsize}",
         "RECORD_STRUCT = struct.Struct(",
         *[f"    {fmt[i:i + 80]!r}" for i in range(0, len(fmt), 80)],
         ")",
@@ -168,8 +176,104 @@ def source() -> str:
         line, pos = _assign(name, n, pos)
         lines.append(line)
     lines += _rerun_source(fields)
+    lines += _native_source(fields)
     lines += _state_source()
     return "\n".join(lines) + "\n"
+
+
+# struct code -> (the native write, the bytes it writes, the helper that maps an unsigned field's
+# value onto the write's signed range of the same bytes; "" = none)
+_WRITES = {"d": ("write_f64_le", 8, ""), "q": ("write_i64_le", 8, ""), "Q": ("write_i64_le", 8, "_u64"),
+           "i": ("write_i32_le", 4, ""), "I": ("write_i32_le", 4, "_u32"), "h": ("write_i16_le", 2, ""),
+           "H": ("write_i16_le", 2, "_u16"), "B": ("append", 1, "")}
+
+# Compiled, mypyc turns int -> i16/i32/i64/u8 into a range-checked conversion (ValueError outside
+# the type) and each write into a few C stores. The unsigned fields go through the signed write of
+# the same width: these map [0, 2**bits) onto it and refuse the rest, so nothing struct refuses
+# is written silently.
+_UNSIGNED_HELPERS = (
+    ("_u16", "u2", 16, "v - ((v >> 15) << 16)"),
+    ("_u32", "u4", 32, "v - ((v >> 31) << 32)"),
+)
+
+
+def _native_source(fields: list[Field]) -> list[str]:
+    """FieldPacker: the record written field by field with librt.strings' writes (native calls on
+    unboxed values when compiled), then copied into the slot in one slice assignment."""
+    lines: list[str] = []
+    for name, kind, bits, expr in _UNSIGNED_HELPERS:
+        lines += ["", "", f"def {name}(v: int) -> int:",
+                  f'    """A {kind} field\'s value as the signed int of the same {bits // 8} bytes;',
+                  f'    ValueError outside [0, 2**{bits})."""',
+                  f"    if v >> {bits}:",
+                  f'        raise ValueError("{kind} field out of range")',
+                  f"    return {expr}"]
+    lines += ["", "", "def _u64(v: int) -> int:",
+              '    """A u8 field\'s value as the signed int of the same 8 bytes;',
+              '    ValueError outside [0, 2**64)."""',
+              "    if v >> 63:   # 2**63 and more, or negative: rare (bit 63 of a miss window)",
+              "        if v >> 64:",
+              '            raise ValueError("u8 field out of range")',
+              "        return v - 18446744073709551616",
+              "    return v"]
+    body: list[str] = []
+    arrays: dict[str, str] = {}     # struct code -> the function writing a list of that type
+    size = 0
+    for name, code, n in fields:
+        if code not in _WRITES:
+            raise ValueError(f"record field {name}: no native write for struct code {code!r}")
+        write, nbytes, helper = _WRITES[code]
+        size += nbytes * max(n, 1)
+        if n:
+            # one function per item type, indexed as pack_io's arguments are (a short list raises
+            # IndexError, a long one's extra items are unused): unrolled, or a loop per field (gcc
+            # unrolls it), the packer's code is 23 KB against 12 + 5 KB, and after the loop's
+            # sleep the code is fetched from a cold cache
+            fn = arrays.setdefault(code, f"_write_{_KINDS[code]}s")
+            body.append(f"{fn}(w, o.{name}, {n})")
+            continue
+        val = f"{helper}(o.{name})" if helper else f"o.{name}"
+        body.append(f"w.append({val})" if write == "append" else f"{write}(w, {val})")
+    for code, fn in arrays.items():
+        write, _nbytes, helper = _WRITES[code]
+        val = f"{helper}(v[i])" if helper else "v[i]"
+        t = "float" if code in "df" else "int"
+        lines += ["", "", f"def {fn}(w: BytesWriter, v: list[{t}], n: int) -> None:",
+                  f'    """v[0] .. v[n - 1], each as a {_KINDS[code]} field."""',
+                  "    for i in range(n):",
+                  f"        {'w.append(' + val + ')' if write == 'append' else write + '(w, ' + val + ')'}"]
+    if size != RECORD_DTYPE.itemsize:
+        raise ValueError(f"native writes cover {size} bytes, the record has {RECORD_DTYPE.itemsize}")
+    lines += [
+        "", "",
+        "class FieldPacker:",
+        '    """Packs a TickIO as pack_io does, byte for byte, but field by field: compiled, each field',
+        "    is one native write of its unboxed value (no Python object per value, no format to parse),",
+        "    then the record is copied into the slot in one slice assignment. Pure Python, 138",
+        "    interpreted calls are slower than pack_io's one struct call: use pack_io there",
+        "    (runtime.recorder.record_packer chooses). A value struct refuses (out of its field's",
+        "    range, not a number) is handed to pack_io, which raises struct's own error. One packer",
+        '    per thread: the writer is reused from call to call."""',
+        "",
+        "    __slots__ = ('_w',)",
+        "",
+        "    _w: BytesWriter",
+        "",
+        "    def __init__(self) -> None:",
+        "        self._w = BytesWriter()",
+        "",
+        "    def pack_into(self, buf: Any, off: int, o: TickIO) -> None:",
+        '        """Pack o into buf at off (RECORD_SIZE bytes)."""',
+        "        w = self._w",
+        "        w.truncate(0)",
+        "        try:",
+        *[f"            {line}" for line in body],
+        "        except (ValueError, TypeError, OverflowError, IndexError):",
+        "            pack_io(buf, off, o)   # struct's error for what it refuses (or its bytes)",
+        "            return",
+        "        buf[off:off + RECORD_SIZE] = w.getvalue()",
+    ]
+    return lines
 
 
 _ENUMS = ("State", "Reason")

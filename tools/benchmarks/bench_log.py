@@ -25,6 +25,7 @@ from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, empty_re
 from rtcontrol.runtime.recorder import Recorder, RecorderConfig, config_metadata
 
 PERIOD_NS = 2_000_000
+BLOCK = 50      # paced_run: consecutive cycles of one way
 
 
 def synthetic(n: int, seed: int = 0) -> np.ndarray:
@@ -83,16 +84,22 @@ def _noop(x: Any) -> None:
 
 
 def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
-    """The loop's record push at 500 Hz, paced, four ways in turn (every fourth cycle each):
-    `pack_push`, the loop's former path (pack the TickIO into its own buffer, then copy that
-    record into the ring); `push_io`, the loop's path (the TickIO packed straight into the ring's
-    slot); `push`, the record copy alone. `base` is an empty call timed the same way in every
-    cycle just before: the floor of this machine's timing after a 2 ms sleep."""
+    """The loop's record push at 500 Hz, paced, five ways: `pack_push`, the loop's former path
+    (pack the TickIO into its own buffer, then copy that record into the ring); `push_io`, the
+    loop's path (the TickIO packed straight into the ring's slot by `recorder.record_packer`:
+    compiled, tickio.FieldPacker); `push_io_struct`, the same with one struct call (pack_io: the
+    path before FieldPacker, the A of an A/B in the same run); `push`, the record copy alone;
+    `copy`, the same bytes into a private buffer. The ways take turns in blocks of BLOCK cycles,
+    so each runs in every cycle of its block, as the loop's push does (taken in turn cycle by
+    cycle, a way's code was last used 10 ms before, and the two that share struct's code warmed
+    each other). `base` is an empty call timed the same way in every cycle just before: the
+    floor of this machine's timing after a 2 ms sleep."""
     n = int(seconds * 1e9 / PERIOD_NS)
     recs = synthetic(n)
     rec = Recorder(RecorderConfig(directory=directory, prefix="paced"),
                    {"config": config_metadata({"bench.toml": "x = 1\n"})})
     rec.start()
+    ways = 5
     cost = np.zeros(n, np.int64)
     base = np.zeros(n, np.int64)
     slot = empty_record()
@@ -103,6 +110,9 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     private = memoryview(bytearray(rec.config.capacity * RECORD_SIZE))
     src = memoryview(slot.reshape(1).view(np.uint8))
     perf = time.perf_counter_ns
+    # the build's packer; push_io_struct swaps in pack_io for its cycles (a build without
+    # record_packer: push_io is pack_io already)
+    packer = getattr(rec, "_pack", pack_io)
     t0 = time.monotonic_ns() + PERIOD_NS
     w0 = time.monotonic()
     for i in range(n):
@@ -114,7 +124,7 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
         a = perf()
         _noop(slot)
         base[i] = perf() - a
-        way = i % 4
+        way = i // BLOCK % ways
         if way == 0:
             a = perf()
             pack_io(buf, 0, io)
@@ -125,6 +135,12 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             rec.push_io(io)
             cost[i] = perf() - a
         elif way == 2:
+            rec._pack = pack_io
+            a = perf()
+            rec.push_io(io)
+            cost[i] = perf() - a
+            rec._pack = packer
+        elif way == 3:
             # the loop's own record buffer, as in the former path (push caches its source's view)
             buf[:] = raw[i * RECORD_SIZE:(i + 1) * RECORD_SIZE]
             a = perf()
@@ -139,6 +155,7 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     # the same pushes back to back (warm caches), ring drained in between
     warm = np.zeros(4000, np.int64)
     warm_io = np.zeros(4000, np.int64)
+    warm_struct = np.zeros(4000, np.int64)
     for k in range(0, 4000, 1000):
         while rec.stats().lag:
             time.sleep(0.005)
@@ -149,14 +166,23 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             a = perf()
             rec.push_io(io)
             warm_io[j] = perf() - a
+            rec._pack = pack_io
+            a = perf()
+            rec.push_io(io)
+            warm_struct[j] = perf() - a
+            rec._pack = packer
     stats = rec.stop()
     rec.close()
     files = sorted(directory.glob("paced-*.mcap"))
     size = sum(f.stat().st_size for f in files)
-    return {"n": n, "wall": wall, "pack_push": cost[0::4], "push_io": cost[1::4], "push": cost[2::4],
-            "copy": cost[3::4], "base": base, "base_pack_push": base[0::4], "base_push_io": base[1::4],
-            "base_push": base[2::4], "base_copy": base[3::4],
-            "stats": stats, "bytes_per_cycle": size / n, "warm": warm[0::2], "warm_io": warm_io[0::2]}
+    way_of = np.arange(n) // BLOCK % ways
+    names = ("pack_push", "push_io", "push_io_struct", "push", "copy")
+    return {"n": n, "wall": wall, "base": base,
+            **{k: cost[way_of == j] for j, k in enumerate(names)},
+            **{"base_" + k: base[way_of == j] for j, k in enumerate(names)},
+            "packer": getattr(packer, "__qualname__", repr(packer)),
+            "stats": stats, "bytes_per_cycle": size / n, "warm": warm[0::2], "warm_io": warm_io[0::2],
+            "warm_struct": warm_struct[0::2]}
 
 
 def writer_cpu_share(directory: Path, seconds: float) -> tuple[float, float]:
@@ -231,13 +257,15 @@ def main(argv: list[str]) -> int:
             *[(label, f"p50 {pct(r[k], 50) / 1e3:.2f} us  p99 {pct(r[k], 99) / 1e3:.2f} us  "
                f"max {np.max(r[k]) / 1e3:.1f} us   (empty call, same cycles: p50 "
                f"{pct(r['base_' + k], 50) / 1e3:.2f}  p99 {pct(r['base_' + k], 99) / 1e3:.2f} us)")
-              for k, label in (("push_io", "loop push: TickIO packed into the slot"),
+              for k, label in (("push_io", f"loop push: TickIO packed into the slot ({r['packer']})"),
+                               ("push_io_struct", "the same, one struct call (pack_io)"),
                                ("pack_push", "former: pack to own buffer + record copy"),
                                ("push", "record copy alone (push)"),
                                ("copy", "692 B copy to a private buffer"))],
-            ("push back to back (warm): copy / push_io", f"p50 {pct(r['warm'], 50) / 1e3:.2f} / "
-             f"{pct(r['warm_io'], 50) / 1e3:.2f} us  p99 {pct(r['warm'], 99) / 1e3:.2f} / "
-             f"{pct(r['warm_io'], 99) / 1e3:.2f} us"),
+            ("push back to back (warm): copy / push_io / struct",
+             f"p50 {pct(r['warm'], 50) / 1e3:.2f} / {pct(r['warm_io'], 50) / 1e3:.2f} / "
+             f"{pct(r['warm_struct'], 50) / 1e3:.2f} us  p99 {pct(r['warm'], 99) / 1e3:.2f} / "
+             f"{pct(r['warm_io'], 99) / 1e3:.2f} / {pct(r['warm_struct'], 99) / 1e3:.2f} us"),
             ("dropped (ring full) / disk", f"{s.dropped} / {s.disk_dropped}"),
             ("bytes per cycle on disk", f"{r['bytes_per_cycle']:.0f} B "
              f"({r['bytes_per_cycle'] * 500 / 1e3:.0f} kB/s, {r['bytes_per_cycle'] * 1.8:.0f} MB/h)"),
