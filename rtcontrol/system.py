@@ -39,6 +39,8 @@ from rtcontrol.runtime.log_schema import jsonable
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
 from rtcontrol.runtime.tick import Tick
 
+LOCKSTEP_WRITER_WAIT_S = 30.0   # a lockstep loop waits this long for the log writer, then drops
+
 
 class LockstepClock(FakeClock):
     """Real monotonic time until the loop starts, then time that advances only by the loop's
@@ -181,6 +183,11 @@ class System:
                         raise RuntimeError(f"emulator did not answer SYNC {k} within 10 s")
                     # answers the drives send before the feedback deadline arrive in this cycle
                     emu.serve_due(lock_clock.now_ns() + deadline)
+                    rec = self.recorder
+                    if rec is not None:
+                        # a lockstep run outruns the log writer of a busy machine: wait for
+                        # it rather than drop records (a writer gone or stuck drops, as live)
+                        rec.wait_for_room(LOCKSTEP_WRITER_WAIT_S)
             elif emu is not None:
                 # Real time with the emulator in this process: it answers each SYNC inside the
                 # loop thread (its thread would trade the interpreter lock with the loop on every

@@ -151,6 +151,17 @@ def _run_script(text: str, compiled_dir: Path | None, tmp_path: Path) -> subproc
                           env=_env(compiled_dir), timeout=600)
 
 
+def test_field_packer_writes_structs_bytes_compiled(compiled_dir, tmp_path):
+    # the log push's native field-by-field packer against one struct call, run where its writes are
+    # native calls on unboxed values (pure Python, the same file runs in the host suite)
+    env = {**_env(compiled_dir), "RTCONTROL_EXPECT_COMPILED": "1"}
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        str(ROOT / "tests" / "test_field_packer.py")],
+                       capture_output=True, text=True, cwd=tmp_path, env=env, timeout=900)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    assert " passed" in r.stdout and "skipped" not in r.stdout, r.stdout[-2000:]
+
+
 _CHECK_IN_WORKER = """
 import pickle
 from rtcontrol.checker import TrajectoryChecker

@@ -25,7 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_daemon import START_TIMEOUT, WAIT, DaemonProcess, make_config  # noqa: I001
 
-from rtcontrol.runtime.control_plane import MAX_RESTARTS
+from rtcontrol.runtime.control_plane import MAX_RESTARTS, _published
 from rtcontrol.runtime.control_socket import ControlServer, request
 from rtcontrol.runtime.snapshot import SharedSnapshot, SnapshotError
 
@@ -81,6 +81,28 @@ def test_snapshot_never_returns_a_torn_or_half_written_copy():
             raw.read(timeout_s=0.01)
     finally:
         raw.close()
+        reader.close()
+        snap.close()
+
+
+def test_a_publisher_stuck_in_mid_write_leaves_the_last_consistent_answer():
+    """The daemon's publisher preempted between its two sequence writes (seen at load 7): a
+    status request is answered from the last consistent snapshot, or forwarded (None) before the
+    first, never with an error; the next publication is read as soon as it is complete."""
+    snap = SharedSnapshot.create(capacity=4096)
+    reader = SharedSnapshot.attach(os.dup(snap.fd))
+    try:
+        answer = _published(reader)
+        struct.pack_into("<Q", snap._mm, 0, 1)            # the first publication, stuck
+        assert answer("status", "") is None
+        snap._seq = 0
+        snap.publish(json.dumps({"status": "ok one"}).encode())
+        assert answer("status", "") == "ok one"
+        struct.pack_into("<Q", snap._mm, 0, snap._seq + 1)   # the next one, stuck
+        assert answer("status", "") == "ok one"
+        snap.publish(json.dumps({"status": "ok two"}).encode())
+        assert answer("status", "") == "ok two"
+    finally:
         reader.close()
         snap.close()
 

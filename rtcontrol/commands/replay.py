@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -23,11 +24,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--csv", metavar="DIR", help="export every channel, the events and the texts to DIR")
     parser.add_argument("--rerun", action="store_true",
                         help="feed the logged inputs through the tick and report any output that differs")
+    parser.add_argument("--jobs", type=_jobs, default=None, metavar="N",
+                        help="processes stepping the re-run (default: up to 4 of this process's "
+                             "CPUs for a log over 64 MB, else 1)")
     parser.add_argument("--scene", metavar="OUT.mcap",
                         help="write a copy of the log with the Foxglove scene channels added "
                              "(for older logs)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                         help="progress bar on stderr (default: when stderr is a terminal)")
+
+
+AUTO_JOBS_BYTES = 64 << 20      # below this a re-run takes seconds: starting workers does not pay
+AUTO_JOBS_MAX = 4
+
+
+def _jobs(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 256:
+        raise argparse.ArgumentTypeError(f"expected a whole number of processes from 1 to 256, got {text!r}")
+    return n
+
+
+def auto_jobs(file_size: int) -> int:
+    """Worker processes for a re-run of a log this size: one per CPU this process may use, at
+    most AUTO_JOBS_MAX; 1 (this process) for a small log."""
+    if file_size < AUTO_JOBS_BYTES:
+        return 1
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(AUTO_JOBS_MAX, cpus))
 
 
 def _tick_factory():  # type: ignore[no-untyped-def]
@@ -133,12 +163,13 @@ def run(args: argparse.Namespace) -> int:
         factory = _tick_factory()
         bar = rp.Progress("re-running", show)
         try:
-            rep = rp.rerun(log, factory, progress=bar)
+            jobs = args.jobs if args.jobs is not None else auto_jobs(log.file_size)
+            rep = rp.rerun(log, factory, progress=bar, jobs=jobs)
         except (KeyError, ValueError) as exc:
             bar.close()
             report("replay", f"--rerun: cannot rebuild the tick from the log's metadata: {exc}")
             return EXIT_UNREADABLE
-        except (rp.LogError, OSError) as exc:
+        except (rp.LogError, OSError, rp.RerunWorkerError) as exc:
             bar.close()
             report("replay", f"--rerun: {exc}")
             return EXIT_UNREADABLE

@@ -317,9 +317,15 @@ def _published(snapshot: SharedSnapshot) -> Callable[[str, str], str | None]:
             return None
         seq = snapshot.sequence()
         if seq != state["seq"]:
-            data = snapshot.read()
-            state["replies"] = json.loads(data) if data else {}
-            state["seq"] = seq
+            try:
+                data = snapshot.read()
+            except SnapshotError:
+                # the publisher was preempted in mid-write (a loaded machine): answer from the
+                # last consistent copy, or forward (None) before the first; read again next time
+                pass
+            else:
+                state["replies"] = json.loads(data) if data else {}
+                state["seq"] = seq
         reply = state["replies"].get(command)
         return reply if isinstance(reply, str) else None
 

@@ -52,6 +52,7 @@ from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, RECORD_VERSION
 SCENE_SCHEMA_ENCODING = "protobuf"
 
 _MSG_OVERHEAD = 31      # opcode + length + channel + sequence + log_time + publish_time
+TAKE_S = 1.0             # records taken per writer step, in seconds of the loop (see take_records)
 
 
 def _event_text(code: int, node: int, value: int) -> str:
@@ -434,9 +435,16 @@ class LogWriter:
         self.chunk_bytes = 0
 
     # --- work -----------------------------------------------------------------------------
+    def backlog(self) -> int:
+        """Records published and not yet taken."""
+        return int(self.hdr[rc.H_WRITE]) - int(self.hdr[rc.H_READ])
+
     def take_records(self) -> np.ndarray:
+        """The next records, at most TAKE_S of them: a writer catching up on a backlog publishes
+        its heartbeat between slices, so it is not taken for a hung one and killed."""
         r = int(self.hdr[rc.H_READ])
         w = int(self.hdr[rc.H_WRITE])
+        w = min(w, r + max(1, int(TAKE_S / self.cfg.period_s)))
         n = w - r
         if n <= 0:
             return self.slots[:0].copy()
@@ -785,7 +793,8 @@ def run(fd: int) -> int:
 
     lw.poll_control = poll_control
     while not (lw.stopping or stop_flag["term"]):
-        readable, _, _ = select.select([] if eof else [ctl], [], [], lw.cfg.poll_s)
+        wait = 0.0 if lw.backlog() > 0 else lw.cfg.poll_s     # catching up: no pause between slices
+        readable, _, _ = select.select([] if eof else [ctl], [], [], wait)
         if readable:
             if not _read_exact(ctl, buf):
                 eof = True          # the parent is gone: drain what it published, then finish
@@ -798,6 +807,8 @@ def run(fd: int) -> int:
         lw.step()
     # final drain: the producer has stopped (or died); write everything it published
     lw.step()
+    while lw.backlog() > 0:
+        lw.step()
     try:
         poll_control()
         if lw.writer is not None:

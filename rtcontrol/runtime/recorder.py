@@ -32,13 +32,15 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rtcontrol.compiled import module_kind
+from rtcontrol.runtime import tickio
 from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, pack_io
 
 log = logging.getLogger("rtcontrol.recorder")
@@ -93,6 +95,16 @@ def layout(capacity: int, ev_capacity: int) -> tuple[int, int, int]:
     ev_off = (ev_off + 63) // 64 * 64
     total = ev_off + ev_capacity * EVENT_DTYPE.itemsize
     return rec_off, ev_off, (total + mmap.PAGESIZE - 1) // mmap.PAGESIZE * mmap.PAGESIZE
+
+
+def record_packer() -> Callable[[Any, int, Any], None]:
+    """The fastest packer of a TickIO into a record slot in this build, `(buf, off, io)`, for one
+    thread. Compiled: tickio.FieldPacker, native writes of the unboxed fields and one copy (one
+    struct call boxes and parses 138 arguments: docs/performance.md). Pure Python: pack_io, one
+    struct call (138 interpreted writes are slower). The bytes are the same (tests/test_tickio.py)."""
+    if tickio.NATIVE_WRITES and module_kind(tickio.__name__) == "compiled":
+        return tickio.FieldPacker().pack_into
+    return pack_io
 
 
 class RecorderError(RuntimeError):
@@ -255,6 +267,7 @@ class Recorder:
         self._rotations = 0
         self._src_obj: object = None
         self._src_mv: memoryview | None = None
+        self._pack = record_packer()     # push_io's, for the loop thread
         self._proc: subprocess.Popen[bytes] | None = None
         self._pipe_lock = threading.Lock()
         self._text_ids = 0
@@ -298,8 +311,8 @@ class Recorder:
         return True
 
     def push_io(self, io: Any) -> bool:
-        """Pack a `record.TickIO` straight into the next slot (one struct.pack_into, no record
-        array needed). Same rules as `push`."""
+        """Pack a `record.TickIO` straight into the next slot (`record_packer`, no record array
+        needed). Same rules as `push`."""
         w = self._w
         if w - self._r_seen >= self._cap:
             h = self._h
@@ -308,7 +321,7 @@ class Recorder:
                 self._dropped += 1
                 h[H_DROPPED] = self._dropped
                 return False
-        pack_io(self._mm, self._rec_off + (w % self._cap) * RECORD_SIZE, io)
+        self._pack(self._mm, self._rec_off + (w % self._cap) * RECORD_SIZE, io)
         w += 1
         self._w = w
         self._h[H_WRITE] = w
@@ -633,6 +646,22 @@ class Recorder:
     def files(self) -> list[Path]:
         """All log files with this prefix in the directory, oldest first."""
         return sorted(self.config.directory.glob(f"{self.config.prefix}-*.mcap"))
+
+    def wait_for_room(self, timeout_s: float) -> bool:
+        """Wait until the writer has taken the ring down to half full (a lockstep run: loop
+        time is not real time, so the loop waits for the writer instead of outrunning it and
+        dropping records). False if it did not within `timeout_s`, or there is no writer."""
+        half = self._cap // 2
+        h = self._h
+        if self._w - h[H_READ] <= half:
+            return True
+        deadline = time.monotonic() + timeout_s
+        while self._w - h[H_READ] > half:
+            proc = self._proc
+            if proc is None or proc.poll() is not None or time.monotonic() > deadline:
+                return False
+            time.sleep(0.002)
+        return True
 
     def stats(self) -> RecorderStats:
         h = self._hdr

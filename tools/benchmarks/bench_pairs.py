@@ -14,7 +14,8 @@ Parts (median / p99 in us unless said otherwise):
   the tick rebuilt where the log loads the trajectory, as the re-run does; outputs checked;
 - emulator period, direct: the emulator's work for one period (the drives' timers, one SYNC with
   its TPDOs, RPDO latch and physics, four RPDO1) driven from one thread, python-can's virtual bus
-  (bench_emulator.sync_direct); emulator SYNC, own thread: its SYNC processing during a scripted
+  (bench_emulator.sync_direct), and the same period's thread CPU time (preemption left out: what
+  the p99 owes to the machine); emulator SYNC, own thread: its SYNC processing during a scripted
   lockstep run in its own thread, which includes waiting for the loop thread's interpreter lock;
 - transport: start_cycle + collect + send of one cycle on python-can's virtual bus (lockstep,
   the responder's time inside the barrier excluded) -- tools/benchmarks/bench_transport; and

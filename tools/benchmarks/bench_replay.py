@@ -30,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 _JOB = r"""
 import sys, time, tempfile
 from rtcontrol.runtime import replay as rp
-job, path, tick = sys.argv[1], sys.argv[2], sys.argv[3]
+job, path, tick, processes = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 
 class NullTick:
     @classmethod
@@ -63,12 +63,13 @@ else:
         factory = Tick.from_metadata
     else:
         factory = NullTick.from_metadata
-    rep = rp.rerun(log, factory)
+    rep = rp.rerun(log, factory, jobs=processes)
     cycles, dur = rep.cycles, rep.log_seconds
     if not rep.identical:
         print("DIFFERENT", rep.first_cycle, file=sys.stderr)
 print(cycles, dur, time.perf_counter() - t0)
 """
+
 
 
 def _bench_log_module():
@@ -240,14 +241,15 @@ def print_split(path: Path) -> None:
           f"{period_us / (out + 15):.0f}x / {period_us / (out + 20):.0f}x")
 
 
-def run_job(job: str, path: Path, tick: str) -> tuple[int, float, float, float]:
-    """(cycles, log seconds, wall seconds, peak RSS in MB) of one job in a child process."""
+def run_job(job: str, path: Path, tick: str, processes: int = 1) -> tuple[int, float, float, float]:
+    """(cycles, log seconds, wall seconds, peak RSS in MB) of one job in a child process (the
+    RSS is the largest of that process and of its worker processes)."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:
         os.close(r)
         os.dup2(w, 1)
-        os.execv(sys.executable, [sys.executable, "-c", _JOB, job, str(path), tick])
+        os.execv(sys.executable, [sys.executable, "-c", _JOB, job, str(path), tick, str(processes)])
     os.close(w)
     with os.fdopen(r) as f:
         out = f.read()
@@ -267,9 +269,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--tick", choices=("real", "null"), default=None,
                    help="tick of the re-run (default: real for --log, null for the synthetic log)")
     p.add_argument("--jobs", default="summary,csv,rerun", help="comma-separated: summary,csv,rerun")
+    p.add_argument("--processes", type=int, default=1, metavar="N",
+                   help="worker processes of the re-run (rtcontrol replay --rerun --jobs N)")
     p.add_argument("--split", action="store_true",
                    help="with --log or --lockstep: the re-run's CPU per cycle, part by part")
     args = p.parse_args(argv)
+    if args.processes > 1 and args.tick == "null":
+        p.error("--processes needs the real tick (the null tick lives in the job's own script)")
     jobs = [j for j in args.jobs.split(",") if j]
     with tempfile.TemporaryDirectory() as tmp:
         if args.log:
@@ -289,8 +295,10 @@ def main(argv: list[str]) -> int:
         size = path.stat().st_size
         rows = []
         for job in jobs:
-            cycles, dur, wall, rss = run_job(job, path, tick)
-            label = {"csv": "summary + csv", "rerun": f"rerun ({tick} tick)"}.get(job, job)
+            n_proc = args.processes if job == "rerun" else 1
+            cycles, dur, wall, rss = run_job(job, path, tick, n_proc)
+            label = {"csv": "summary + csv",
+                     "rerun": f"rerun ({tick} tick{f', {n_proc} proc' if n_proc > 1 else ''})"}.get(job, job)
             rows.append((label, cycles, size / 1e6, rss, wall, dur / wall if wall > 0 else float("inf")))
     print(f"{'job':<18} {'cycles':>9} {'file MB':>8} {'peak RSS MB':>12} {'wall s':>8} {'x real time':>12}")
     for label, cycles, mb, rss, wall, speed in rows:

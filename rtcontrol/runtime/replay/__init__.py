@@ -26,6 +26,7 @@ from rtcontrol.runtime.replay.rerun import (
     FieldDiff,
     RerunReport,
     RerunTick,
+    RerunWorkerError,
     TickFactory,
     compare_outputs,
     format_rerun,
@@ -35,7 +36,7 @@ from rtcontrol.runtime.replay.summary import Summary, format_summary, period_of,
 
 __all__ = [
     "Batch", "CsvExport", "Decimated", "FieldDiff", "LogData", "LogError", "LogSource", "LogStream",
-    "Progress", "RerunReport", "RerunTick", "Summary", "TickFactory", "compare_outputs", "draw",
-    "export_csv", "format_rerun", "format_summary", "open_log", "period_of", "plot", "read_log",
-    "rerun", "summarize",
+    "Progress", "RerunReport", "RerunTick", "RerunWorkerError", "Summary", "TickFactory",
+    "compare_outputs", "draw", "export_csv", "format_rerun", "format_summary", "open_log",
+    "period_of", "plot", "read_log", "rerun", "summarize",
 ]

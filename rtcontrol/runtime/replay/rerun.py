@@ -8,8 +8,13 @@ tick). Memory holds one batch of records and the per-field tallies.
 
 from __future__ import annotations
 
+import json
+import multiprocessing as mp
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -54,6 +59,7 @@ class RerunReport:
     rebuilds: list[int]              # cycles at which the tick was rebuilt for a new text
     notes: list[str] = field(default_factory=list)
     total_seconds: float = 0.0       # wall time of the whole re-run, reading and comparing included
+    jobs: int = 1                    # processes that stepped it (seconds: their stepping, summed)
 
     @property
     def speed(self) -> float:
@@ -109,6 +115,13 @@ class _Tally:
             m = float(d.max())
             self.finite_max = m if self.finite_max is None else max(self.finite_max, m)
 
+    def merge(self, o: _Tally) -> None:
+        self.count += o.count
+        if o.first is not None:
+            self.first = o.first if self.first is None else min(self.first, o.first)
+        if o.finite_max is not None:
+            self.finite_max = o.finite_max if self.finite_max is None else max(self.finite_max, o.finite_max)
+
     def result(self) -> FieldDiff:
         if self.count == 0:
             return FieldDiff(self.name, 0, None, 0.0)
@@ -128,6 +141,15 @@ class Comparison:
         cycles = logged["cycle"]
         for t in self.tallies:
             t.add(logged, rerun, cycles)
+
+    @property
+    def identical(self) -> bool:
+        return all(t.count == 0 for t in self.tallies)
+
+    def merge(self, other: Comparison) -> None:
+        """Add another part's tallies (parts in any order give the same result)."""
+        for t, o in zip(self.tallies, other.tallies, strict=True):
+            t.merge(o)
 
     def result(self, skip: tuple[str, ...] | list[str] = ()) -> tuple[list[FieldDiff], int | None]:
         diffs = [t.result() for t in self.tallies if t.name not in skip]
@@ -153,8 +175,173 @@ def _store(res: Any, out: np.ndarray, dest: memoryview, off: int) -> None:
         pack_io(dest, off, res)
 
 
-def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None) -> RerunReport:
-    """Feed the logged inputs through a tick rebuilt from the log; compare every output field."""
+@dataclass
+class _Unit:
+    """One batch of logged records to step: everything a tick needs to run it on its own."""
+    records: np.ndarray                          # consecutive cycles, as logged
+    before: np.ndarray | None                    # the record before the first (None: the log's start)
+    metadata: dict[str, dict[str, str]]          # in effect at the first record
+    changes: list[tuple[int, list[dict[str, Any]]]]   # (index, texts taking effect there)
+
+
+def _with_text(metadata: dict[str, dict[str, str]], t: Mapping[str, Any], cycle: int) -> None:
+    metadata[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
+                                "cycle": str(cycle), "id": str(t.get("id", ""))}
+
+
+def _step_unit(u: _Unit, tick: RerunTick | None, factory: TickFactory,
+               fresh: Callable[[dict[str, dict[str, str]], np.ndarray | None], RerunTick]
+               ) -> tuple[RerunTick, np.ndarray, float]:
+    """Step one unit; `tick` continues from the unit before (None: `fresh` builds one restored
+    from `u.before`). Returns the tick, the re-run records and the stepping time."""
+    r = u.records
+    m = len(r)
+    metadata = {k: dict(v) for k, v in u.metadata.items()}
+    if tick is None:
+        tick = fresh(metadata, u.before)
+    out_all = r.copy()
+    dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
+    at_text = dict(u.changes)
+    bounds = sorted({0, m, *at_text})
+    t0 = time.perf_counter()
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        if lo in at_text:
+            c = int(r["cycle"][lo])
+            for t in at_text[lo]:
+                _with_text(metadata, t, c)
+            tick = factory(metadata)
+            before = r[lo - 1] if lo else u.before
+            if before is not None:
+                tick.restore(before)
+        at = getattr(tick, "rerun_at", None)
+        if at is not None:
+            for i in range(lo, hi):
+                at(dest, i * RECORD_SIZE)    # the inputs from out_all's copy, outputs over them
+            continue
+        for i in range(lo, hi):
+            # 0-d views, not r[i] (a numpy.void): converting a void record back to an array,
+            # as reading its fields does, costs more than the compiled tick's whole step
+            out = out_all[i, ...]            # the output record in place: the inputs, as logged
+            _store(tick.rerun_step(r[i, ...], out), out, dest, i * RECORD_SIZE)
+    return tick, out_all, time.perf_counter() - t0
+
+
+class _Serial:
+    """Units stepped in this process by one tick that runs on from unit to unit."""
+
+    def __init__(self, factory: TickFactory, cmp: Comparison) -> None:
+        self.factory, self.cmp = factory, cmp
+        self.tick: RerunTick | None = None
+        self.seconds = 0.0
+
+    def _fresh(self, metadata: dict[str, dict[str, str]], before: np.ndarray | None) -> RerunTick:
+        tick = self.factory(metadata)
+        if before is not None:
+            tick.restore(before)
+        return tick
+
+    def submit(self, u: _Unit) -> None:
+        self.tick, out, dt = _step_unit(u, self.tick, self.factory, self._fresh)
+        self.seconds += dt
+        self.cmp.add(u.records, out)
+
+    def finish(self) -> None:
+        pass
+
+
+# Worker processes keep one tick per metadata (building one can mean tabulating a trajectory)
+# and restore it from each unit's `before` record: the tick continues identically from any
+# record (the carried state is in the record; tests/test_tick.py).
+_WORKER_TICKS: dict[str, RerunTick] = {}
+
+
+def _work(factory: TickFactory, u: _Unit) -> tuple[Comparison, float]:
+    def fresh(metadata: dict[str, dict[str, str]], before: np.ndarray | None) -> RerunTick:
+        if before is None:                   # the log's first cycle: a tick as built
+            return factory(metadata)
+        key = json.dumps(metadata, sort_keys=True)
+        tick = _WORKER_TICKS.get(key)
+        if tick is None:
+            if len(_WORKER_TICKS) >= 4:
+                _WORKER_TICKS.clear()
+            tick = _WORKER_TICKS[key] = factory(metadata)
+        tick.restore(before)
+        return tick
+
+    _tick, out, dt = _step_unit(u, None, factory, fresh)
+    cmp = Comparison()
+    cmp.add(u.records, out)
+    return cmp, dt
+
+
+class RerunWorkerError(RuntimeError):
+    """A re-run worker process ended without a result."""
+
+
+class _Parallel:
+    """Units stepped in `jobs` worker processes, at most 2 per worker in flight (memory stays
+    bounded), their comparisons merged in order. Up to a log's first difference the tick's state
+    is the logged one, so a unit restored from its `before` record steps exactly as one tick
+    running through would; from the first unit that differs on, a serial tick takes over, so
+    the counts after it are the ones a single tick reports."""
+
+    def __init__(self, factory: TickFactory, cmp: Comparison, jobs: int) -> None:
+        self.factory, self.cmp = factory, cmp
+        # spawn: a fresh interpreter, whatever threads or libraries this process has started
+        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
+        self.pending: deque[tuple[_Unit, Future[tuple[Comparison, float]]]] = deque()
+        self.limit = 2 * jobs
+        self.serial: _Serial | None = None
+        self._seconds = 0.0
+
+    @property
+    def seconds(self) -> float:
+        return self._seconds + (self.serial.seconds if self.serial is not None else 0.0)
+
+    def _collect(self) -> None:
+        u, f = self.pending.popleft()
+        try:
+            c, dt = f.result()
+        except BrokenProcessPool as exc:
+            raise RerunWorkerError(f"a re-run worker process ended abruptly ({exc}); "
+                                   "run with one process (--jobs 1)") from exc
+        if c.identical:
+            self.cmp.merge(c)
+            self._seconds += dt
+            return
+        rest = [u, *(pu for pu, _ in self.pending)]
+        for _, pf in self.pending:
+            pf.cancel()
+        self.pending.clear()
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        self.serial = _Serial(self.factory, self.cmp)
+        for pu in rest:
+            self.serial.submit(pu)
+
+    def submit(self, u: _Unit) -> None:
+        if self.serial is not None:
+            self.serial.submit(u)
+            return
+        self.pending.append((u, self.pool.submit(_work, self.factory, u)))
+        while len(self.pending) > self.limit:
+            self._collect()
+
+    def finish(self) -> None:
+        try:
+            while self.pending:
+                self._collect()
+        finally:
+            for _, f in self.pending:
+                f.cancel()
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None,
+          jobs: int = 1) -> RerunReport:
+    """Feed the logged inputs through a tick rebuilt from the log; compare every output field.
+    With `jobs` > 1 the batches are stepped in that many processes, each from the record
+    before it (`factory` must then be picklable, a module-level function or classmethod); the
+    report is the same."""
     started = time.perf_counter()
     if isinstance(log, LogStream) and not log.texts_known:
         log.scan_texts()                    # the texts, before the cycles they apply at
@@ -169,70 +356,49 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     n = 0
     first_t: int | None = None
     last_t = 0
-    seconds = 0.0
-    tick: RerunTick | None = None
-    metadata: dict[str, dict[str, str]] = {}
+    metadata: dict[str, dict[str, str]] | None = None
     prev: np.ndarray | None = None
     last_cycle: int | None = None
-    for b in log.batches(progress, json_topics=(TEXT_TOPIC,)):   # events are not needed
-        if tick is None:                   # the metadata is complete once the first chunk is in
-            metadata = {k: dict(v) for k, v in log.metadata.items()}
-            tick = factory(metadata)
-            prev = log.snapshot
-            if prev is not None:
-                tick.restore(prev)
-        r = b.records
-        m = len(r)
-        if m == 0:
-            continue
-        out_all = r.copy()
-        dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
-        cyc = r["cycle"].astype(np.int64)
-        if last_cycle is not None and int(cyc[0]) != last_cycle + 1:
-            gaps += 1
-        gaps += int(np.count_nonzero(np.diff(cyc) != 1))
-        last_cycle = int(cyc[-1])
-        # the records where a text takes effect split the batch; between them, one tick steps
-        at_text = set(np.flatnonzero(np.isin(cyc, text_cycles)).tolist()) if text_cycles.size else set()
-        bounds = sorted({0, m, *at_text})
-        t0 = time.perf_counter()
-        for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-            if lo in at_text:
-                c = int(cyc[lo])
-                for t in changes[c]:
-                    metadata[str(t["name"])] = {"text": str(t["text"]), "sha256": str(t.get("sha256", "")),
-                                                "cycle": str(c), "id": str(t.get("id", ""))}
-                    tick = factory(metadata)
-                    before = r[lo - 1] if lo else prev
-                    if before is not None:
-                        tick.restore(before)
-                    rebuilds.append(c)
-            at = getattr(tick, "rerun_at", None)
-            if at is not None:
-                for i in range(lo, hi):
-                    at(dest, i * RECORD_SIZE)    # the inputs from out_all's copy, outputs over them
+    stepper: _Serial | _Parallel = _Serial(factory, cmp) if jobs <= 1 else _Parallel(factory, cmp, jobs)
+    try:
+        for b in log.batches(progress, json_topics=(TEXT_TOPIC,)):   # events are not needed
+            if metadata is None:       # the metadata is complete once the first chunk is in
+                metadata = {k: dict(v) for k, v in log.metadata.items()}
+                prev = log.snapshot
+            r = b.records
+            m = len(r)
+            if m == 0:
                 continue
-            for i in range(lo, hi):
-                # 0-d views, not r[i] (a numpy.void): converting a void record back to an array,
-                # as reading its fields does, costs more than the compiled tick's whole step
-                out = out_all[i, ...]            # the output record in place: the inputs, as logged
-                _store(tick.rerun_step(r[i, ...], out), out, dest, i * RECORD_SIZE)
-        seconds += time.perf_counter() - t0
-        prev = r[m - 1].copy()
-        cmp.add(r, out_all)
-        if logged_period(log.metadata) is None:     # else the period is known: no spacing needed
-            period.add(r["t_ns"])
-        if first_t is None:
-            first_t = int(r["t_ns"][0])
-        last_t = int(r["t_ns"][-1])
-        n += m
+            cyc = r["cycle"].astype(np.int64)
+            if last_cycle is not None and int(cyc[0]) != last_cycle + 1:
+                gaps += 1
+            gaps += int(np.count_nonzero(np.diff(cyc) != 1))
+            last_cycle = int(cyc[-1])
+            # the records where a text takes effect: the tick is rebuilt there
+            at_text = np.flatnonzero(np.isin(cyc, text_cycles)).tolist() if text_cycles.size else []
+            unit = _Unit(r, prev, {k: dict(v) for k, v in metadata.items()},
+                         [(i, changes[int(cyc[i])]) for i in at_text])
+            for i, texts in unit.changes:
+                for t in texts:
+                    _with_text(metadata, t, int(cyc[i]))
+                    rebuilds.append(int(cyc[i]))
+            stepper.submit(unit)
+            prev = r[m - 1].copy()
+            if logged_period(log.metadata) is None:     # else the period is known: no spacing needed
+                period.add(r["t_ns"])
+            if first_t is None:
+                first_t = int(r["t_ns"][0])
+            last_t = int(r["t_ns"][-1])
+            n += m
+    finally:
+        stepper.finish()
     notes: list[str] = []
     needed = [f for f in log.fields_missing if f in TICK_INPUTS]
     if needed:
         notes.append(f"log lacks tick inputs {needed}; differences are expected")
     if gaps:
         notes.append(f"{gaps} gap(s) in the cycle sequence; the tick ran on without the missing cycles")
-    note = algorithm_note(metadata)
+    note = algorithm_note(metadata or {})
     if note:
         notes.append(note)
     # outputs added to the record after the log was written: nothing logged to compare with
@@ -242,8 +408,8 @@ def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None
     diffs, first = cmp.result(skip=unlogged)
     log_s = ((last_t - first_t) / 1e9 + period.period(log.metadata)) if n and first_t is not None else 0.0
     return RerunReport(cycles=n, identical=first is None, fields=diffs, first_cycle=first,
-                       seconds=seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes,
-                       total_seconds=time.perf_counter() - started)
+                       seconds=stepper.seconds, log_seconds=log_s, rebuilds=rebuilds, notes=notes,
+                       total_seconds=time.perf_counter() - started, jobs=max(jobs, 1))
 
 
 def algorithm_note(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
@@ -261,10 +427,14 @@ def algorithm_note(metadata: Mapping[str, Mapping[str, str]]) -> str | None:
             "the controller's outputs (and what follows from them) differ in the last bits")
 
 
+def _in_jobs(jobs: int) -> str:
+    return f" in {jobs} processes" if jobs > 1 else ""
+
+
 def format_rerun(rep: RerunReport) -> str:
     lines = [f"re-run of {rep.cycles} cycles: " + ("bit-identical" if rep.identical else
              f"DIFFERENT from cycle {rep.first_cycle}") +
-             f"  ({rep.seconds:.2f} s stepping, {rep.speed:.0f}x real time; "
+             f"  ({rep.seconds:.2f} s stepping{_in_jobs(rep.jobs)}, {rep.speed:.0f}x real time; "
              f"{rep.total_seconds:.2f} s in all, {rep.total_speed:.0f}x)"]
     width = max((len(d.field) for d in rep.fields), default=5)
     lines.append(f"{'field':<{width}}  {'cycles differing':>16}  {'first cycle':>12}  {'max |diff|':>12}")
