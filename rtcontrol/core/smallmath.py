@@ -175,11 +175,11 @@ def min_norm43(J: Mat43, F: Sequence[float]) -> list[float]:
     return j_v(J, mat3_v(inv3(jtj(J)), F))
 
 
-def min_norm43_rows(J: Rows, F0: float, F1: float, F2: float) -> list[float]:
-    """`min_norm43` on row lists, F = (F0, F1, F2): inv3 of J^T J by the same cofactors, no
-    intermediate matrices."""
-    a, b, c, e, f, k = jtj6(J)
-    d, g, h = b, c, f          # J^T J is symmetric: inv3's d, g, h
+def solve_sym6(S: Sym6, F0: float, F1: float, F2: float) -> Vec3t:
+    """x = S^-1 F for the symmetric 3x3 S = (a00, a01, a02, a11, a12, a22), by inv3's cofactors
+    (the same operations as inv3 on the full matrix, then inv @ F); ZeroDivisionError as inv3."""
+    a, b, c, e, f, k = S
+    d, g, h = b, c, f          # symmetric: inv3's d, g, h
     c00 = e * k - f * h
     c01 = f * g - d * k
     c02 = d * h - e * g
@@ -190,9 +190,15 @@ def min_norm43_rows(J: Rows, F0: float, F1: float, F2: float) -> list[float]:
     i00, i01, i02 = c00 * inv, (c * h - b * k) * inv, (b * f - c * e) * inv
     i10, i11, i12 = c01 * inv, (a * k - c * g) * inv, (c * d - a * f) * inv
     i20, i21, i22 = c02 * inv, (b * g - a * h) * inv, (a * e - b * d) * inv
-    x0 = i00 * F0 + i01 * F1 + i02 * F2
-    x1 = i10 * F0 + i11 * F1 + i12 * F2
-    x2 = i20 * F0 + i21 * F1 + i22 * F2
+    return (i00 * F0 + i01 * F1 + i02 * F2,
+            i10 * F0 + i11 * F1 + i12 * F2,
+            i20 * F0 + i21 * F1 + i22 * F2)
+
+
+def min_norm43_rows(J: Rows, F0: float, F1: float, F2: float) -> list[float]:
+    """`min_norm43` on row lists, F = (F0, F1, F2): inv3 of J^T J by the same cofactors, no
+    intermediate matrices."""
+    x0, x1, x2 = solve_sym6(jtj6(J), F0, F1, F2)
     r0, r1, r2, r3 = J[0], J[1], J[2], J[3]
     return [r0[0] * x0 + r0[1] * x1 + r0[2] * x2, r1[0] * x0 + r1[1] * x1 + r1[2] * x2,
             r2[0] * x0 + r2[1] * x1 + r2[2] * x2, r3[0] * x0 + r3[1] * x1 + r3[2] * x2]
@@ -200,21 +206,7 @@ def min_norm43_rows(J: Rows, F0: float, F1: float, F2: float) -> list[float]:
 
 def min_norm43_12(J: J12, F0: float, F1: float, F2: float) -> list[float]:
     """`min_norm43_rows` of the 12-tuple."""
-    a, b, c, e, f, k = jtj6_12(J)
-    d, g, h = b, c, f          # J^T J is symmetric: inv3's d, g, h
-    c00 = e * k - f * h
-    c01 = f * g - d * k
-    c02 = d * h - e * g
-    det = a * c00 + b * c01 + c * c02
-    if det == 0.0 or not det - det == 0.0:   # zero, or not finite (inv3)
-        raise ZeroDivisionError("singular 3x3 matrix")
-    inv = 1.0 / det
-    i00, i01, i02 = c00 * inv, (c * h - b * k) * inv, (b * f - c * e) * inv
-    i10, i11, i12 = c01 * inv, (a * k - c * g) * inv, (c * d - a * f) * inv
-    i20, i21, i22 = c02 * inv, (b * g - a * h) * inv, (a * e - b * d) * inv
-    x0 = i00 * F0 + i01 * F1 + i02 * F2
-    x1 = i10 * F0 + i11 * F1 + i12 * F2
-    x2 = i20 * F0 + i21 * F1 + i22 * F2
+    x0, x1, x2 = solve_sym6(jtj6_12(J), F0, F1, F2)
     r00, r01, r02, r10, r11, r12, r20, r21, r22, r30, r31, r32 = J
     return [r00 * x0 + r01 * x1 + r02 * x2, r10 * x0 + r11 * x1 + r12 * x2,
             r20 * x0 + r21 * x1 + r22 * x2, r30 * x0 + r31 * x1 + r32 * x2]
