@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from rtcontrol.compiled import module_kind
 from rtcontrol.runtime import tickio
-from rtcontrol.runtime.record import RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
+from rtcontrol.runtime.record import INPUT_FIELDS, OUTPUT_FIELDS, RECORD_DTYPE, RECORD_SIZE, TickIO, pack_io
 from rtcontrol.runtime.recorder import record_packer
 
 # librt comes with the package's dependencies; where it is missing, pack_io alone is used
@@ -104,6 +104,8 @@ def test_the_build_under_test_is_the_expected_one():
     assert kind == ("compiled" if EXPECT_COMPILED else kind)
     # the recorder packs with FieldPacker compiled and with pack_io pure (where it is faster)
     packer = record_packer()
+    # pack_outputs writes natively compiled with librt, with struct pure (where that is faster)
+    assert tickio.NATIVE_IO == (kind == "compiled" and tickio.NATIVE_WRITES)
     if kind == "compiled":
         assert isinstance(getattr(packer, "__self__", None), tickio.FieldPacker)
     else:
@@ -214,7 +216,10 @@ io.cycle = 7
 a, b = bytearray(RECORD_SIZE), bytearray(RECORD_SIZE)
 record_packer()(a, 0, io)
 pack_io(b, 0, io)
-print(tickio.NATIVE_WRITES, record_packer() is pack_io, a == b)
+c = bytearray(RECORD_SIZE)
+tickio.pack_outputs(c, 0, io)
+tickio.unpack_inputs(a, 0, io)
+print(tickio.NATIVE_WRITES, tickio.NATIVE_IO, record_packer() is pack_io, a == b, io.cycle)
 """
 
 
@@ -225,7 +230,7 @@ def test_a_pure_install_without_librt_packs_with_struct(tmp_path):
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env,
                        cwd=tmp_path, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["False", "True", "True"], r.stdout + r.stderr
+    assert r.stdout.split() == ["False", "False", "True", "True", "7"], r.stdout + r.stderr
 
 
 def test_check_latency_sink_packs_each_cycle_into_its_ring_as_the_recorder_does():
@@ -249,3 +254,159 @@ def test_check_latency_sink_packs_each_cycle_into_its_ring_as_the_recorder_does(
         want = bytearray(RECORD_SIZE)
         pack_io(want, 0, io)
         assert bytes(sink._ring[slot * RECORD_SIZE:(slot + 1) * RECORD_SIZE]) == bytes(want)
+
+
+# --- the re-run's pair: pack_outputs (native runs compiled) and unpack_inputs ------------------
+
+def _code(dt: np.dtype) -> str:
+    """struct's code of a numpy base type (the test's own table, not the generator's)."""
+    return {"u1": "B", "i1": "b", "u2": "H", "i2": "h", "u4": "I", "i4": "i", "u8": "Q", "i8": "q",
+            "f8": "d", "f4": "f"}[dt.str.lstrip("<>|=")]
+
+
+def _runs_of(names: tuple[str, ...]) -> list[tuple[int, str, list[object]]]:
+    """(offset, struct format, [(field, count)]) of each run of consecutive record fields in names."""
+    runs: list[tuple[int, str, list[object]]] = []
+    prev = False
+    for name, dt, n in FIELDS:
+        if name in names:
+            if not prev:
+                runs.append((int(RECORD_DTYPE.fields[name][1]), "<", []))
+            off, fmt, fl = runs[-1]
+            runs[-1] = (off, fmt + (f"{n}" if n else "") + _code(dt), [*fl, (name, n)])
+        prev = name in names
+    return runs
+
+
+def _struct_pack_outputs(buf: object, off: int, io: TickIO) -> None:
+    """The reference: struct.pack_into of each run of output fields, formats from RECORD_DTYPE."""
+    for roff, fmt, fl in _runs_of(OUTPUT_FIELDS):
+        args = []
+        for name, n in fl:
+            v = getattr(io, name)
+            args += [v[i] for i in range(n)] if n else [v]
+        struct.pack_into(fmt, buf, off + roff, *args)
+
+
+def _buffers(raw: bytes):
+    """The same bytes in buffers of each kind (the re-run's is a memoryview of a numpy array); the
+    last, of 8-byte items, refuses a slice assignment of bytes but not struct."""
+    arr = np.frombuffer(bytearray(raw), np.uint8).copy()
+    mm = mmap.mmap(-1, len(raw))
+    mm[:] = raw
+    out = [("bytearray", bytearray(raw)), ("memoryview", memoryview(bytearray(raw))),
+           ("numpy memoryview", memoryview(arr.copy())), ("numpy array", arr), ("mmap", mm)]
+    if len(raw) % 8 == 0:
+        out.append(("memoryview of Q", memoryview(bytearray(raw)).cast("Q")))
+    return out
+
+
+@settings(max_examples=200 if EXPECT_COMPILED else 60, deadline=None)
+@given(tick_ios(), st.integers(0, 3), st.binary(min_size=2 * RECORD_SIZE + 70, max_size=2 * RECORD_SIZE + 70))
+def test_pack_outputs_writes_structs_bytes_into_every_buffer_kind(io, k, logged):
+    off = 8 * k     # 8-byte aligned: the buffer of 8-byte items takes struct's bytes too
+    for kind, buf in _buffers(logged):
+        want = bytearray(logged)
+        _struct_pack_outputs(want, off, io)
+        tickio.pack_outputs(buf, off, io)
+        assert bytes(buf) == bytes(want), kind
+
+
+@needs_librt
+@settings(max_examples=200, deadline=None)
+@given(tick_ios(), bad_values(), st.binary(min_size=RECORD_SIZE, max_size=RECORD_SIZE))
+def test_pack_outputs_refuses_what_struct_refuses_with_its_error_and_its_bytes(io, bad, logged):
+    name, index, value = bad
+    if name not in OUTPUT_FIELDS:
+        return
+    try:
+        if index < 0:
+            setattr(io, name, value)
+        else:
+            getattr(io, name)[index] = value
+    except TypeError:
+        return      # compiled, a typed attribute refuses a non-int before any packing
+    results = []
+    for pack in (_struct_pack_outputs, tickio.pack_outputs):
+        buf = memoryview(bytearray(logged))
+        with pytest.raises(Exception) as exc:   # noqa: B017 - compared just below
+            pack(buf, 0, io)
+        results.append((type(exc.value), str(exc.value), bytes(buf)))
+    assert results[1] == results[0]
+
+
+@pytest.mark.parametrize("kind", ["short", "negative offset", "bytes", "2-d memoryview"])
+def test_pack_outputs_leaves_a_buffer_it_cannot_write_to_struct(kind):
+    io = TickIO()
+    io.x_est[0] = 1.5
+    bufs = {"short": lambda: bytearray(RECORD_SIZE - 1), "negative offset": lambda: bytearray(RECORD_SIZE),
+            "bytes": lambda: bytes(RECORD_SIZE),
+            "2-d memoryview": lambda: memoryview(bytearray(2 * RECORD_SIZE)).cast("B", (2, RECORD_SIZE))}
+    off = -RECORD_SIZE if kind == "negative offset" else 0
+    results = []
+    for pack in (_struct_pack_outputs, tickio.pack_outputs):
+        buf = bufs[kind]()
+        try:
+            pack(buf, off, io)
+            results.append(("ok", bytes(buf)))
+        except Exception as e:   # noqa: BLE001 - compared just below
+            results.append((type(e), str(e), len(buf)))
+    assert results[1] == results[0]
+
+
+@settings(max_examples=200 if EXPECT_COMPILED else 60, deadline=None)
+@given(st.binary(min_size=RECORD_SIZE, max_size=RECORD_SIZE), tick_ios(), st.integers(0, 3))
+def test_unpack_inputs_reads_structs_values_from_every_buffer_kind(raw, before, k):
+    """Every input as struct.unpack_from reads it (floats bit for bit: NaN payloads, -0.0),
+    lists filled in place; every other field keeps its value."""
+    off = 8 * k
+    data = bytes(off) + raw
+    for kind, buf in [*_buffers(data), ("bytes", data)]:
+        io = TickIO()
+        for name, _dt, n in FIELDS:
+            v = getattr(before, name)
+            if n:
+                getattr(io, name)[:] = v
+            else:
+                setattr(io, name, v)
+        ids = {name: id(getattr(io, name)) for name, _dt, n in FIELDS if n}
+        tickio.unpack_inputs(buf, off, io)
+        for name, dt, n in FIELDS:
+            got = getattr(io, name) if n else [getattr(io, name)]
+            if name in INPUT_FIELDS:
+                fmt = "<" + (f"{n}" if n else "") + _code(dt)
+                want = list(struct.unpack_from(fmt, raw, int(RECORD_DTYPE.fields[name][1])))
+            else:
+                want = getattr(before, name) if n else [getattr(before, name)]
+            if dt.kind == "f":
+                assert [_float_bits(x) for x in got] == [_float_bits(x) for x in want], (kind, name)
+            else:
+                assert got == want, (kind, name)
+        assert all(id(getattr(io, name)) == i for name, i in ids.items()), kind
+
+
+@pytest.mark.parametrize("change", [-2, -1, 1, 2])
+def test_unpack_inputs_gives_an_input_list_of_another_length_the_fields_length(change):
+    # as a slice assignment does: the list object is kept, its length becomes the field's
+    rec = np.zeros((), RECORD_DTYPE)
+    rec["q1M"] = [1.0, -0.0, float("inf"), 4.0]
+    rec["counts"] = [-1, 2, -(2**31), 2**31 - 1]
+    io = TickIO()
+    lists = (io.q1M, io.counts)
+    for lst in lists:
+        if change < 0:
+            del lst[change:]
+        else:
+            lst.extend([lst[0]] * change)
+    tickio.unpack_inputs(memoryview(bytearray(rec.tobytes())), 0, io)
+    assert (io.q1M, io.counts) == lists and io.q1M is lists[0] and io.counts is lists[1]
+    assert [_float_bits(x) for x in io.q1M] == [_float_bits(x) for x in rec["q1M"].tolist()]
+    assert io.counts == rec["counts"].tolist()
+
+
+def test_unpack_inputs_of_a_short_buffer_raises_structs_error():
+    io = TickIO()
+    with pytest.raises(struct.error):
+        tickio.unpack_inputs(memoryview(bytearray(RECORD_SIZE - 1)), 0, io)
+    with pytest.raises(struct.error):
+        tickio.unpack_inputs(bytearray(RECORD_SIZE), 1, io)

@@ -8,15 +8,26 @@ from __future__ import annotations
 
 import math
 import struct
+import types
 from typing import Any, Final
 
 from rtcontrol.runtime.events import Reason, State
 
-try:   # mypyc's runtime library: its writes compile to native calls (FieldPacker)
+try:   # mypyc's runtime library: its writes compile to native calls
     from librt.strings import BytesWriter, write_f64_le, write_i16_le, write_i32_le, write_i64_le
     NATIVE_WRITES = True
-except ImportError:   # a pure install without it: pack_io only
+except ImportError:   # a pure install without it: struct only
     NATIVE_WRITES = False
+
+
+def _compiled() -> bool:
+    """True in the mypyc build of this module (a compiled function is no Python function)."""
+    return not isinstance(_compiled, types.FunctionType)
+
+
+# pack_outputs writes field by field where that is native; interpreted, its struct calls are
+# faster than the many calls
+NATIVE_IO: Final = NATIVE_WRITES and _compiled()
 
 RECORD_SIZE: Final = 805
 RECORD_STRUCT = struct.Struct(
@@ -213,65 +224,230 @@ def unpack_io(buf: Any, off: int, o: TickIO) -> None:
     o.t_ns = v[1]
     o.wall_ns = v[2]
     o.lateness_ns = v[3]
-    o.phase_ns[:] = v[4:9]
+    if len(o.phase_ns) == 5:
+        o.phase_ns[0] = v[4]
+        o.phase_ns[1] = v[5]
+        o.phase_ns[2] = v[6]
+        o.phase_ns[3] = v[7]
+        o.phase_ns[4] = v[8]
+    else:
+        o.phase_ns[:] = v[4:9]
     o.overruns = v[9]
     o.skipped = v[10]
     o.command = v[11]
-    o.q1M[:] = v[12:16]
-    o.tau_actual[:] = v[16:20]
-    o.fresh[:] = v[20:24]
-    o.drive_state[:] = v[24:28]
+    if len(o.q1M) == 4:
+        o.q1M[0] = v[12]
+        o.q1M[1] = v[13]
+        o.q1M[2] = v[14]
+        o.q1M[3] = v[15]
+    else:
+        o.q1M[:] = v[12:16]
+    if len(o.tau_actual) == 4:
+        o.tau_actual[0] = v[16]
+        o.tau_actual[1] = v[17]
+        o.tau_actual[2] = v[18]
+        o.tau_actual[3] = v[19]
+    else:
+        o.tau_actual[:] = v[16:20]
+    if len(o.fresh) == 4:
+        o.fresh[0] = v[20]
+        o.fresh[1] = v[21]
+        o.fresh[2] = v[22]
+        o.fresh[3] = v[23]
+    else:
+        o.fresh[:] = v[20:24]
+    if len(o.drive_state) == 4:
+        o.drive_state[0] = v[24]
+        o.drive_state[1] = v[25]
+        o.drive_state[2] = v[26]
+        o.drive_state[3] = v[27]
+    else:
+        o.drive_state[:] = v[24:28]
     o.fault_flags = v[28]
-    o.counts[:] = v[29:33]
-    o.statusword[:] = v[33:37]
-    o.controlword[:] = v[37:41]
-    o.tau_raw[:] = v[41:45]
+    if len(o.counts) == 4:
+        o.counts[0] = v[29]
+        o.counts[1] = v[30]
+        o.counts[2] = v[31]
+        o.counts[3] = v[32]
+    else:
+        o.counts[:] = v[29:33]
+    if len(o.statusword) == 4:
+        o.statusword[0] = v[33]
+        o.statusword[1] = v[34]
+        o.statusword[2] = v[35]
+        o.statusword[3] = v[36]
+    else:
+        o.statusword[:] = v[33:37]
+    if len(o.controlword) == 4:
+        o.controlword[0] = v[37]
+        o.controlword[1] = v[38]
+        o.controlword[2] = v[39]
+        o.controlword[3] = v[40]
+    else:
+        o.controlword[:] = v[37:41]
+    if len(o.tau_raw) == 4:
+        o.tau_raw[0] = v[41]
+        o.tau_raw[1] = v[42]
+        o.tau_raw[2] = v[43]
+        o.tau_raw[3] = v[44]
+    else:
+        o.tau_raw[:] = v[41:45]
     o.state = v[45]
     o.reason = v[46]
     o.request = v[47]
     o.missed = v[48]
-    o.q1M_dot[:] = v[49:53]
-    o.tau_cmd[:] = v[53:57]
-    o.x_est[:] = v[57:60]
-    o.xd_est[:] = v[60:63]
-    o.residual[:] = v[63:67]
+    if len(o.q1M_dot) == 4:
+        o.q1M_dot[0] = v[49]
+        o.q1M_dot[1] = v[50]
+        o.q1M_dot[2] = v[51]
+        o.q1M_dot[3] = v[52]
+    else:
+        o.q1M_dot[:] = v[49:53]
+    if len(o.tau_cmd) == 4:
+        o.tau_cmd[0] = v[53]
+        o.tau_cmd[1] = v[54]
+        o.tau_cmd[2] = v[55]
+        o.tau_cmd[3] = v[56]
+    else:
+        o.tau_cmd[:] = v[53:57]
+    if len(o.x_est) == 3:
+        o.x_est[0] = v[57]
+        o.x_est[1] = v[58]
+        o.x_est[2] = v[59]
+    else:
+        o.x_est[:] = v[57:60]
+    if len(o.xd_est) == 3:
+        o.xd_est[0] = v[60]
+        o.xd_est[1] = v[61]
+        o.xd_est[2] = v[62]
+    else:
+        o.xd_est[:] = v[60:63]
+    if len(o.residual) == 4:
+        o.residual[0] = v[63]
+        o.residual[1] = v[64]
+        o.residual[2] = v[65]
+        o.residual[3] = v[66]
+    else:
+        o.residual[:] = v[63:67]
     o.residual_n = v[67]
     o.dk_iterations = v[68]
     o.dk_error = v[69]
     o.traj_t = v[70]
-    o.x_ref[:] = v[71:74]
-    o.xd_ref[:] = v[74:77]
-    o.xdd_ref[:] = v[77:80]
-    o.err[:] = v[80:83]
-    o.wrench[:] = v[83:86]
+    if len(o.x_ref) == 3:
+        o.x_ref[0] = v[71]
+        o.x_ref[1] = v[72]
+        o.x_ref[2] = v[73]
+    else:
+        o.x_ref[:] = v[71:74]
+    if len(o.xd_ref) == 3:
+        o.xd_ref[0] = v[74]
+        o.xd_ref[1] = v[75]
+        o.xd_ref[2] = v[76]
+    else:
+        o.xd_ref[:] = v[74:77]
+    if len(o.xdd_ref) == 3:
+        o.xdd_ref[0] = v[77]
+        o.xdd_ref[1] = v[78]
+        o.xdd_ref[2] = v[79]
+    else:
+        o.xdd_ref[:] = v[77:80]
+    if len(o.err) == 3:
+        o.err[0] = v[80]
+        o.err[1] = v[81]
+        o.err[2] = v[82]
+    else:
+        o.err[:] = v[80:83]
+    if len(o.wrench) == 3:
+        o.wrench[0] = v[83]
+        o.wrench[1] = v[84]
+        o.wrench[2] = v[85]
+    else:
+        o.wrench[:] = v[83:86]
     o.preload = v[86]
     o.saturated = v[87]
     o.scale = v[88]
     o.compute_ns = v[89]
-    o.x_true[:] = v[90:93]
+    if len(o.x_true) == 3:
+        o.x_true[0] = v[90]
+        o.x_true[1] = v[91]
+        o.x_true[2] = v[92]
+    else:
+        o.x_true[:] = v[90:93]
     o.traj_rate = v[93]
     o.traj_phase = v[94]
-    o.x_hold[:] = v[95:98]
+    if len(o.x_hold) == 3:
+        o.x_hold[0] = v[95]
+        o.x_hold[1] = v[96]
+        o.x_hold[2] = v[97]
+    else:
+        o.x_hold[:] = v[95:98]
     o.state_cycles = v[98]
     o.sat_cycles = v[99]
     o.missed_on_time = v[100]
-    o.q_used[:] = v[101:105]
+    if len(o.q_used) == 4:
+        o.q_used[0] = v[101]
+        o.q_used[1] = v[102]
+        o.q_used[2] = v[103]
+        o.q_used[3] = v[104]
+    else:
+        o.q_used[:] = v[101:105]
     o.initialised = v[105]
     o.resetting = v[106]
     o.startup_retry = v[107]
     o.quick = v[108]
     o.shutdown = v[109]
-    o.miss_window[:] = v[110:114]
+    if len(o.miss_window) == 4:
+        o.miss_window[0] = v[110]
+        o.miss_window[1] = v[111]
+        o.miss_window[2] = v[112]
+        o.miss_window[3] = v[113]
+    else:
+        o.miss_window[:] = v[110:114]
     o.verdict = v[114]
-    o.x_obs[:] = v[115:118]
-    o.wrench_prev[:] = v[118:121]
-    o.d_obs[:] = v[121:124]
-    o.jog_x[:] = v[124:127]
-    o.jog_v[:] = v[127:130]
-    o.jog_target[:] = v[130:133]
+    if len(o.x_obs) == 3:
+        o.x_obs[0] = v[115]
+        o.x_obs[1] = v[116]
+        o.x_obs[2] = v[117]
+    else:
+        o.x_obs[:] = v[115:118]
+    if len(o.wrench_prev) == 3:
+        o.wrench_prev[0] = v[118]
+        o.wrench_prev[1] = v[119]
+        o.wrench_prev[2] = v[120]
+    else:
+        o.wrench_prev[:] = v[118:121]
+    if len(o.d_obs) == 3:
+        o.d_obs[0] = v[121]
+        o.d_obs[1] = v[122]
+        o.d_obs[2] = v[123]
+    else:
+        o.d_obs[:] = v[121:124]
+    if len(o.jog_x) == 3:
+        o.jog_x[0] = v[124]
+        o.jog_x[1] = v[125]
+        o.jog_x[2] = v[126]
+    else:
+        o.jog_x[:] = v[124:127]
+    if len(o.jog_v) == 3:
+        o.jog_v[0] = v[127]
+        o.jog_v[1] = v[128]
+        o.jog_v[2] = v[129]
+    else:
+        o.jog_v[:] = v[127:130]
+    if len(o.jog_target) == 3:
+        o.jog_target[0] = v[130]
+        o.jog_target[1] = v[131]
+        o.jog_target[2] = v[132]
+    else:
+        o.jog_target[:] = v[130:133]
     o.jog_left = v[133]
     o.jog_limited = v[134]
-    o.jog_request[:] = v[135:138]
+    if len(o.jog_request) == 3:
+        o.jog_request[0] = v[135]
+        o.jog_request[1] = v[136]
+        o.jog_request[2] = v[137]
+    else:
+        o.jog_request[:] = v[135:138]
 
 
 INPUT_STRUCT = struct.Struct(
@@ -293,19 +469,62 @@ def unpack_inputs(buf: Any, off: int, o: TickIO) -> None:
     o.t_ns = v[1]
     o.lateness_ns = v[2]
     o.command = v[3]
-    o.q1M[:] = v[4:8]
-    o.tau_actual[:] = v[8:12]
-    o.fresh[:] = v[12:16]
-    o.drive_state[:] = v[16:20]
+    if len(o.q1M) == 4:
+        o.q1M[0] = v[4]
+        o.q1M[1] = v[5]
+        o.q1M[2] = v[6]
+        o.q1M[3] = v[7]
+    else:
+        o.q1M[:] = v[4:8]
+    if len(o.tau_actual) == 4:
+        o.tau_actual[0] = v[8]
+        o.tau_actual[1] = v[9]
+        o.tau_actual[2] = v[10]
+        o.tau_actual[3] = v[11]
+    else:
+        o.tau_actual[:] = v[8:12]
+    if len(o.fresh) == 4:
+        o.fresh[0] = v[12]
+        o.fresh[1] = v[13]
+        o.fresh[2] = v[14]
+        o.fresh[3] = v[15]
+    else:
+        o.fresh[:] = v[12:16]
+    if len(o.drive_state) == 4:
+        o.drive_state[0] = v[16]
+        o.drive_state[1] = v[17]
+        o.drive_state[2] = v[18]
+        o.drive_state[3] = v[19]
+    else:
+        o.drive_state[:] = v[16:20]
     o.fault_flags = v[20]
-    o.counts[:] = v[21:25]
-    o.statusword[:] = v[25:29]
-    o.jog_request[:] = v[29:32]
+    if len(o.counts) == 4:
+        o.counts[0] = v[21]
+        o.counts[1] = v[22]
+        o.counts[2] = v[23]
+        o.counts[3] = v[24]
+    else:
+        o.counts[:] = v[21:25]
+    if len(o.statusword) == 4:
+        o.statusword[0] = v[25]
+        o.statusword[1] = v[26]
+        o.statusword[2] = v[27]
+        o.statusword[3] = v[28]
+    else:
+        o.statusword[:] = v[25:29]
+    if len(o.jog_request) == 3:
+        o.jog_request[0] = v[29]
+        o.jog_request[1] = v[30]
+        o.jog_request[2] = v[31]
+    else:
+        o.jog_request[:] = v[29:32]
 
 
 def pack_outputs(buf: Any, off: int, o: TickIO) -> None:
     """Pack the fields the tick computes (record.OUTPUT_FIELDS) into the record at off of
     buf; its other bytes are left as they are (the re-run: the logged inputs)."""
+    if NATIVE_IO and _pack_outputs_native(buf, off, o):
+        return
     OUTPUT_STRUCT_0.pack_into(
         buf, off + 175,
         o.state, o.reason, o.request, o.missed, o.q1M_dot[0], o.q1M_dot[1],
@@ -327,6 +546,68 @@ def pack_outputs(buf: Any, off: int, o: TickIO) -> None:
         o.d_obs[2], o.jog_x[0], o.jog_x[1], o.jog_x[2], o.jog_v[0], o.jog_v[1],
         o.jog_v[2], o.jog_target[0], o.jog_target[1], o.jog_target[2], o.jog_left, o.jog_limited,
     )
+
+
+def _pack_outputs_native(buf: Any, off: int, o: TickIO) -> bool:
+    """pack_outputs with native writes, each run copied into place in one slice
+    assignment; False where the struct path is to do it (not a byte buffer, too short,
+    a value struct refuses: it raises struct's error, having written what it writes
+    before; a run written here it writes again with the same bytes)."""
+    if off < 0 or not (type(buf) is memoryview or type(buf) is bytearray):
+        return False
+    if len(buf) < off + RECORD_SIZE:   # a bytearray's slice assignment would resize it
+        return False
+    w = BytesWriter()
+    try:
+        w.append(o.state)
+        write_i16_le(w, _u16(o.reason))
+        w.append(o.request)
+        write_i16_le(w, _u16(o.missed))
+        _write_f8s(w, o.q1M_dot, 4)
+        _write_f8s(w, o.tau_cmd, 4)
+        _write_f8s(w, o.x_est, 3)
+        _write_f8s(w, o.xd_est, 3)
+        _write_f8s(w, o.residual, 4)
+        write_f64_le(w, o.residual_n)
+        write_i16_le(w, o.dk_iterations)
+        write_f64_le(w, o.dk_error)
+        write_f64_le(w, o.traj_t)
+        _write_f8s(w, o.x_ref, 3)
+        _write_f8s(w, o.xd_ref, 3)
+        _write_f8s(w, o.xdd_ref, 3)
+        _write_f8s(w, o.err, 3)
+        _write_f8s(w, o.wrench, 3)
+        write_f64_le(w, o.preload)
+        w.append(o.saturated)
+        write_f64_le(w, o.scale)
+        buf[off + 175:off + 488] = w.getvalue()
+        w.truncate(0)
+        write_f64_le(w, o.traj_rate)
+        w.append(o.traj_phase)
+        _write_f8s(w, o.x_hold, 3)
+        write_i32_le(w, _u32(o.state_cycles))
+        write_i32_le(w, _u32(o.sat_cycles))
+        write_i16_le(w, _u16(o.missed_on_time))
+        _write_f8s(w, o.q_used, 4)
+        w.append(o.initialised)
+        write_i16_le(w, _u16(o.resetting))
+        write_i16_le(w, o.startup_retry)
+        w.append(o.quick)
+        w.append(o.shutdown)
+        _write_u8s(w, o.miss_window, 4)
+        write_i16_le(w, _u16(o.verdict))
+        _write_f8s(w, o.x_obs, 3)
+        _write_f8s(w, o.wrench_prev, 3)
+        _write_f8s(w, o.d_obs, 3)
+        _write_f8s(w, o.jog_x, 3)
+        _write_f8s(w, o.jog_v, 3)
+        _write_f8s(w, o.jog_target, 3)
+        write_i32_le(w, _u32(o.jog_left))
+        w.append(o.jog_limited)
+        buf[off + 516:off + 781] = w.getvalue()
+    except (ValueError, TypeError, OverflowError, IndexError, NotImplementedError):
+        return False
+    return True
 
 
 def _u16(v: int) -> int:

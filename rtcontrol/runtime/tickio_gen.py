@@ -7,8 +7,9 @@ The generated module is plain typed Python, so mypy checks it and mypyc compiles
 classes with unboxed fields; a test keeps it in step with the record:
 - `TickIO`: one attribute per record field, with explicit pack and unpack (one struct call each),
   and the re-run's pair `unpack_inputs` (the tick's inputs only, one struct call that skips the
-  rest) and `pack_outputs` (the fields the tick computes, one struct call per contiguous run, the
-  bytes in between left as they are);
+  rest, lists filled item by item) and `pack_outputs` (the fields the tick computes, one struct
+  call per contiguous run, the bytes in between left as they are; compiled with librt, each run
+  written natively as FieldPacker does and copied into place);
 - `TickState`: the tick's carried state, one attribute per CARRIED entry, with `reset()`,
   `load(io)` (restore from a logged cycle) and `store(io)` (write into this cycle's record).
 """
@@ -60,7 +61,11 @@ def _runs(fields: list[Field], chosen: set[str]) -> list[tuple[int, list[Field]]
 
 def _assign(name: str, n: int, pos: int) -> tuple[str, int]:
     if n:
-        return f"    o.{name}[:] = v[{pos}:{pos + n}]", pos + n
+        # item by item: compiled, a slice assignment is a slice object and a generic call; one of
+        # another length is resized as the slice assignment does
+        return "\n".join([f"    if len(o.{name}) == {n}:",
+                          *[f"        o.{name}[{i}] = v[{pos + i}]" for i in range(n)],
+                          "    else:", f"        o.{name}[:] = v[{pos}:{pos + n}]"]), pos + n
     return f"    o.{name} = v[{pos}]", pos + 1
 
 
@@ -92,7 +97,9 @@ def _rerun_source(fields: list[Field]) -> list[str]:
             lines.append(line)
     lines += ["", "", "def pack_outputs(buf: Any, off: int, o: TickIO) -> None:",
               '    """Pack the fields the tick computes (record.OUTPUT_FIELDS) into the record at off of',
-              '    buf; its other bytes are left as they are (the re-run: the logged inputs)."""']
+              '    buf; its other bytes are left as they are (the re-run: the logged inputs)."""',
+              "    if NATIVE_IO and _pack_outputs_native(buf, off, o):",
+              "        return"]
     for k, (roff, run) in enumerate(runs):
         args: list[str] = []
         for name, _, n in run:
@@ -102,7 +109,42 @@ def _rerun_source(fields: list[Field]) -> list[str]:
         for i in range(0, len(args), 6):
             lines.append("        " + ", ".join(args[i:i + 6]) + ",")
         lines.append("    )")
+    return lines + _native_rerun_source(fields, runs)
+
+
+def _native_rerun_source(fields: list[Field], runs: list[tuple[int, list[Field]]]) -> list[str]:
+    """pack_outputs' native path (compiled, with librt): the outputs written as FieldPacker does,
+    each run copied into place in one slice assignment; False where the struct path is to do the
+    work (and raise struct's error). unpack_inputs has none: one struct call and item by item
+    assignments were as fast as librt's reads from a copy of the bytes, which needs one more path."""
+    lines: list[str] = []
+    lines += ["", "", "def _pack_outputs_native(buf: Any, off: int, o: TickIO) -> bool:",
+              '    """pack_outputs with native writes, each run copied into place in one slice',
+              "    assignment; False where the struct path is to do it (not a byte buffer, too short,",
+              "    a value struct refuses: it raises struct's error, having written what it writes",
+              '    before; a run written here it writes again with the same bytes)."""',
+              "    if off < 0 or not (type(buf) is memoryview or type(buf) is bytearray):",
+              "        return False",
+              "    if len(buf) < off + RECORD_SIZE:   # a bytearray's slice assignment would resize it",
+              "        return False",
+              "    w = BytesWriter()",
+              "    try:"]
+    for k, (roff, run) in enumerate(runs):
+        size = sum(_size(f) for f in run)
+        if k:
+            lines.append("        w.truncate(0)")
+        lines += [f"        {line}" for line in _write_body(run)]
+        lines.append(f"        buf[off + {roff}:off + {roff + size}] = w.getvalue()")
+    # a memoryview of other items or dimensions refuses the bytes (ValueError, NotImplementedError)
+    lines += ["    except (ValueError, TypeError, OverflowError, IndexError, NotImplementedError):",
+              "        return False",
+              "    return True"]
     return lines
+
+
+def _size(f: Field) -> int:
+    """A field's bytes in the record."""
+    return int(RECORD_DTYPE.fields[f[0]][0].itemsize)  # type: ignore[index]
 
 
 def source() -> str:
@@ -119,15 +161,26 @@ def source() -> str:
         "",
         "import math",
         "import struct",
+        "import types",
         "from typing import Any, Final",
         "",
         "from rtcontrol.runtime.events import Reason, State",
         "",
-        "try:   # mypyc's runtime library: its writes compile to native calls (FieldPacker)",
+        "try:   # mypyc's runtime library: its writes compile to native calls",
         "    from librt.strings import BytesWriter, write_f64_le, write_i16_le, write_i32_le, write_i64_le",
         "    NATIVE_WRITES = True",
-        "except ImportError:   # a pure install without it: pack_io only",
+        "except ImportError:   # a pure install without it: struct only",
         "    NATIVE_WRITES = False",
+        "",
+        "",
+        "def _compiled() -> bool:",
+        '    """True in the mypyc build of this module (a compiled function is no Python function)."""',
+        "    return not isinstance(_compiled, types.FunctionType)",
+        "",
+        "",
+        "# pack_outputs writes field by field where that is native; interpreted, its struct calls are",
+        "# faster than the many calls",
+        "NATIVE_IO: Final = NATIVE_WRITES and _compiled()",
         "",
         f"RECORD_SIZE: Final = {RECORD_DTYPE.itemsize}",
         "RECORD_STRUCT = struct.Struct(",
@@ -197,6 +250,25 @@ _UNSIGNED_HELPERS = (
 )
 
 
+def _write_body(fields: list[Field]) -> list[str]:
+    """The native writes of fields, in order, into the BytesWriter w (from the TickIO o)."""
+    body: list[str] = []
+    for name, code, n in fields:
+        if code not in _WRITES:
+            raise ValueError(f"record field {name}: no native write for struct code {code!r}")
+        write, _nbytes, helper = _WRITES[code]
+        if n:
+            # one function per item type, indexed as pack_io's arguments are (a short list raises
+            # IndexError, a long one's extra items are unused): unrolled, or a loop per field (gcc
+            # unrolls it), the packer's code is 23 KB against 12 + 5 KB, and after the loop's
+            # sleep the code is fetched from a cold cache
+            body.append(f"_write_{_KINDS[code]}s(w, o.{name}, {n})")
+            continue
+        val = f"{helper}(o.{name})" if helper else f"o.{name}"
+        body.append(f"w.append({val})" if write == "append" else f"{write}(w, {val})")
+    return body
+
+
 def _native_source(fields: list[Field]) -> list[str]:
     """FieldPacker: the record written field by field with librt.strings' writes (native calls on
     unboxed values when compiled), then copied into the slot in one slice assignment."""
@@ -216,24 +288,9 @@ def _native_source(fields: list[Field]) -> list[str]:
               '            raise ValueError("u8 field out of range")',
               "        return v - 18446744073709551616",
               "    return v"]
-    body: list[str] = []
-    arrays: dict[str, str] = {}     # struct code -> the function writing a list of that type
-    size = 0
-    for name, code, n in fields:
-        if code not in _WRITES:
-            raise ValueError(f"record field {name}: no native write for struct code {code!r}")
-        write, nbytes, helper = _WRITES[code]
-        size += nbytes * max(n, 1)
-        if n:
-            # one function per item type, indexed as pack_io's arguments are (a short list raises
-            # IndexError, a long one's extra items are unused): unrolled, or a loop per field (gcc
-            # unrolls it), the packer's code is 23 KB against 12 + 5 KB, and after the loop's
-            # sleep the code is fetched from a cold cache
-            fn = arrays.setdefault(code, f"_write_{_KINDS[code]}s")
-            body.append(f"{fn}(w, o.{name}, {n})")
-            continue
-        val = f"{helper}(o.{name})" if helper else f"o.{name}"
-        body.append(f"w.append({val})" if write == "append" else f"{write}(w, {val})")
+    body = _write_body(fields)
+    size = sum(_WRITES[code][1] * max(n, 1) for _name, code, n in fields)
+    arrays = {code: f"_write_{_KINDS[code]}s" for _name, code, n in fields if n}
     for code, fn in arrays.items():
         write, _nbytes, helper = _WRITES[code]
         val = f"{helper}(v[i])" if helper else "v[i]"
