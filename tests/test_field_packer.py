@@ -410,3 +410,30 @@ def test_unpack_inputs_of_a_short_buffer_raises_structs_error():
         tickio.unpack_inputs(memoryview(bytearray(RECORD_SIZE - 1)), 0, io)
     with pytest.raises(struct.error):
         tickio.unpack_inputs(bytearray(RECORD_SIZE), 1, io)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_ring_push_packs_into_the_next_free_slot_publishes_and_counts_drops(native):
+    if native and not tickio.NATIVE_WRITES:
+        pytest.skip("librt is not installed")
+    hw, hr, hd = 3, 8, 4
+    header = memoryview(bytearray(32 * 8)).cast("Q")
+    slots = mmap.mmap(-1, 40 + 2 * RECORD_SIZE)
+    ring = tickio.RingPush(slots, header, 40, 2, (hw, hr, hd), tickio.FieldPacker() if native else None)
+    ios = []
+    for k in range(3):
+        io = TickIO()
+        io.cycle, io.x_est[2] = k + 1, -0.0 if k else float("nan")
+        ios.append(io)
+    assert ring.push_io(ios[0]) and ring.push_io(ios[1])
+    assert (header[hw], header[hd]) == (2, 0)
+    assert not ring.push_io(ios[2])                  # the writer has read nothing: full
+    assert (ring.w, ring.dropped, header[hw], header[hd]) == (2, 1, 2, 1)
+    header[hr] = 1                                  # the writer is done with slot 0
+    assert ring.push_io(ios[2])
+    assert (ring.w, ring.r_seen, header[hw]) == (3, 1, 3)
+    for slot, io in ((0, ios[2]), (1, ios[1])):
+        fmt = "<" + "".join((f"{n}" if n else "") + _code(dt) for _name, dt, n in FIELDS)
+        values = [x for name, _dt, n in FIELDS for x in (getattr(io, name) if n else [getattr(io, name)])]
+        assert slots[40 + slot * RECORD_SIZE:40 + (slot + 1) * RECORD_SIZE] == struct.pack(fmt, *values), slot
+    assert slots[:40] == bytes(40)

@@ -97,14 +97,33 @@ def layout(capacity: int, ev_capacity: int) -> tuple[int, int, int]:
     return rec_off, ev_off, (total + mmap.PAGESIZE - 1) // mmap.PAGESIZE * mmap.PAGESIZE
 
 
+def field_packer() -> tickio.FieldPacker | None:
+    """A FieldPacker where it is the faster packer (compiled, with librt), else None (pack_io)."""
+    if tickio.NATIVE_WRITES and module_kind(tickio.__name__) == "compiled":
+        return tickio.FieldPacker()
+    return None
+
+
 def record_packer() -> Callable[[Any, int, Any], None]:
     """The fastest packer of a TickIO into a record slot in this build, `(buf, off, io)`, for one
     thread. Compiled: tickio.FieldPacker, native writes of the unboxed fields and one copy (one
     struct call boxes and parses 138 arguments: docs/performance.md). Pure Python: pack_io, one
     struct call (138 interpreted writes are slower). The bytes are the same (tests/test_tickio.py)."""
-    if tickio.NATIVE_WRITES and module_kind(tickio.__name__) == "compiled":
-        return tickio.FieldPacker().pack_into
-    return pack_io
+    packer = field_packer()
+    return pack_io if packer is None else packer.pack_into
+
+
+class _RingPush:
+    """`recorder.push_io` is its ring's compiled method itself, so the loop's push runs no Python
+    frame (the loop looks it up once); `Recorder.push_io`, on the class, is the plain function
+    (for wrappers and tests that patch it)."""
+
+    def __init__(self, fn: Callable[..., bool]) -> None:
+        self.fn = fn
+        self.__doc__ = fn.__doc__
+
+    def __get__(self, obj: Any, owner: type | None = None) -> Any:
+        return self.fn if obj is None else obj._ring.push_io
 
 
 class RecorderError(RuntimeError):
@@ -258,16 +277,15 @@ class Recorder:
         self._mv = memoryview(self._mm)
         self._rec_off = rec_off
         self._events = np.frombuffer(self._mm, EVENT_DTYPE, self._ev_cap, ev_off)
-        # producer-private copies of the indices it owns (no read-modify-write of shared words)
-        self._w = 0
-        self._r_seen = 0             # the writer's read index as last seen (only ever grows)
-        self._dropped = 0
+        # producer-private copies of the indices it owns (no read-modify-write of shared words),
+        # kept by the ring's producer side (compiled with the packer: push_io is one native call)
+        self._ring = tickio.RingPush(self._mm, self._h, rec_off, self._cap, (H_WRITE, H_READ, H_DROPPED),
+                                     field_packer())
         self._ev_w = 0
         self._ev_dropped = 0
         self._rotations = 0
         self._src_obj: object = None
         self._src_mv: memoryview | None = None
-        self._pack = record_packer()     # push_io's, for the loop thread
         self._proc: subprocess.Popen[bytes] | None = None
         self._pipe_lock = threading.Lock()
         self._text_ids = 0
@@ -291,41 +309,28 @@ class Recorder:
     def push(self, rec: np.ndarray | np.void) -> bool:
         """Copy one record (RECORD_DTYPE, 0-d array or np.void) into the ring. Returns False, and
         counts a drop, when the ring is full. Never blocks."""
-        w = self._w
-        if w - self._r_seen >= self._cap:
-            # looks full with the last read index seen: look at the writer's current one
-            h = self._h
-            self._r_seen = h[H_READ]
-            if w - self._r_seen >= self._cap:
-                self._dropped += 1
-                h[H_DROPPED] = self._dropped
-                return False
+        ring = self._ring
+        if not ring.room():
+            return False
         if rec is not self._src_obj:
             self._src_mv = self._bytes_of(rec)
             self._src_obj = rec
-        off = self._rec_off + (w % self._cap) * RECORD_SIZE
+        off = ring.slot()
         self._mv[off:off + RECORD_SIZE] = self._src_mv  # type: ignore[index,assignment]
-        w += 1
-        self._w = w
-        self._h[H_WRITE] = w
+        ring.publish()
         return True
 
-    def push_io(self, io: Any) -> bool:
+    def _push_io(self, io: Any) -> bool:
         """Pack a `record.TickIO` straight into the next slot (`record_packer`, no record array
         needed). Same rules as `push`."""
-        w = self._w
-        if w - self._r_seen >= self._cap:
-            h = self._h
-            self._r_seen = h[H_READ]
-            if w - self._r_seen >= self._cap:
-                self._dropped += 1
-                h[H_DROPPED] = self._dropped
-                return False
-        self._pack(self._mm, self._rec_off + (w % self._cap) * RECORD_SIZE, io)
-        w += 1
-        self._w = w
-        self._h[H_WRITE] = w
-        return True
+        return self._ring.push_io(io)
+
+    push_io = _RingPush(_push_io)
+
+    @property
+    def _w(self) -> int:
+        """Records published (pushed and not dropped)."""
+        return self._ring.w
 
     @staticmethod
     def _bytes_of(rec: np.ndarray | np.void) -> memoryview:
@@ -673,7 +678,7 @@ class Recorder:
         if self._proc is not None and not alive:
             state = f"exited ({self._proc.returncode})"
         return RecorderStats(
-            pushed=self._w, dropped=self._dropped, events_pushed=self._ev_w,
+            pushed=self._w, dropped=self._ring.dropped, events_pushed=self._ev_w,
             events_dropped=self._ev_dropped, written=int(h[H_WRITTEN]), flushed=int(h[H_FLUSHED]),
             disk_dropped=int(h[H_DISK_DROPPED]), lag=lag, lag_s=lag * self.config.period_s,
             bytes_written=int(h[H_BYTES]), files=int(h[H_FILES]), write_errors=int(h[H_WRITE_ERRORS]),

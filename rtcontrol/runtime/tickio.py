@@ -762,6 +762,77 @@ class FieldPacker:
         buf[off:off + RECORD_SIZE] = w.getvalue()
 
 
+class RingPush:
+    """The producer's side of the recorder's ring of record slots (runtime.recorder: the
+    layout and the rules), compiled with the packer: the record packed into the next free slot
+    and the write index published in one native call (a full ring: dropped and counted). The
+    recorder owns the shared memory; w, r_seen and dropped are the producer's own indices (the
+    writer's read index as last seen only ever grows). packer None: pack_io, one struct call
+    (pure Python, where it is the faster)."""
+
+    __slots__ = ('packer', 'w', 'r_seen', 'dropped', '_mm', '_h', '_off', '_cap', '_hw', '_hr',
+                 '_hd')
+
+    packer: FieldPacker | None
+    w: int
+    r_seen: int
+    dropped: int
+    _mm: Any
+    _h: Any
+    _off: int
+    _cap: int
+    _hw: int
+    _hr: int
+    _hd: int
+
+    def __init__(self, mm: Any, header: Any, off: int, cap: int, words: tuple[int, int, int],
+                 packer: FieldPacker | None) -> None:
+        """mm: the slots' buffer, from byte off, cap slots; header: its words (8-byte items),
+        words: the indices of the write index, the read index and the drop count in it."""
+        self.packer = packer
+        self.w = 0
+        self.r_seen = 0
+        self.dropped = 0
+        self._mm = mm
+        self._h = header
+        self._off = off
+        self._cap = cap
+        self._hw, self._hr, self._hd = words
+
+    def room(self) -> bool:
+        """A free slot (False counts a drop): the writer's read index is looked at only when
+        the ring looks full with the last one seen."""
+        w = self.w
+        if w - self.r_seen >= self._cap:
+            self.r_seen = int(self._h[self._hr])
+            if w - self.r_seen >= self._cap:
+                self.dropped += 1
+                self._h[self._hd] = self.dropped
+                return False
+        return True
+
+    def slot(self) -> int:
+        """The byte offset of the next slot."""
+        return self._off + (self.w % self._cap) * RECORD_SIZE
+
+    def publish(self) -> None:
+        """The next slot is written: publish it (one aligned 8-byte store, after the slot's)."""
+        self.w += 1
+        self._h[self._hw] = self.w
+
+    def push_io(self, io: TickIO) -> bool:
+        """Pack io into the next slot and publish it; False (a drop counted) when full."""
+        if not self.room():
+            return False
+        p = self.packer
+        if p is not None:
+            p.pack_into(self._mm, self.slot(), io)
+        else:
+            pack_io(self._mm, self.slot(), io)
+        self.publish()
+        return True
+
+
 class TickState:
     """The tick's state carried from one cycle to the next (runtime.record.CARRIED)."""
 

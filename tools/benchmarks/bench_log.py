@@ -110,9 +110,10 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     private = memoryview(bytearray(rec.config.capacity * RECORD_SIZE))
     src = memoryview(slot.reshape(1).view(np.uint8))
     perf = time.perf_counter_ns
-    # the build's packer; push_io_struct swaps in pack_io for its cycles (a build without
-    # record_packer: push_io is pack_io already)
-    packer = getattr(rec, "_pack", pack_io)
+    # the build's packer (in the ring's producer side); push_io_struct swaps in pack_io (None)
+    # for its cycles (pure Python: pack_io already)
+    ring = rec._ring
+    packer = ring.packer
     t0 = time.monotonic_ns() + PERIOD_NS
     w0 = time.monotonic()
     for i in range(n):
@@ -135,11 +136,11 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             rec.push_io(io)
             cost[i] = perf() - a
         elif way == 2:
-            rec._pack = pack_io
+            ring.packer = None
             a = perf()
             rec.push_io(io)
             cost[i] = perf() - a
-            rec._pack = packer
+            ring.packer = packer
         elif way == 3:
             # the loop's own record buffer, as in the former path (push caches its source's view)
             buf[:] = raw[i * RECORD_SIZE:(i + 1) * RECORD_SIZE]
@@ -166,11 +167,11 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             a = perf()
             rec.push_io(io)
             warm_io[j] = perf() - a
-            rec._pack = pack_io
+            ring.packer = None
             a = perf()
             rec.push_io(io)
             warm_struct[j] = perf() - a
-            rec._pack = packer
+            ring.packer = packer
     stats = rec.stop()
     rec.close()
     files = sorted(directory.glob("paced-*.mcap"))
@@ -180,7 +181,7 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     return {"n": n, "wall": wall, "base": base,
             **{k: cost[way_of == j] for j, k in enumerate(names)},
             **{"base_" + k: base[way_of == j] for j, k in enumerate(names)},
-            "packer": getattr(packer, "__qualname__", repr(packer)),
+            "packer": "pack_io" if packer is None else type(packer).__name__ + ".pack_into",
             "stats": stats, "bytes_per_cycle": size / n, "warm": warm[0::2], "warm_io": warm_io[0::2],
             "warm_struct": warm_struct[0::2]}
 
@@ -261,7 +262,7 @@ def main(argv: list[str]) -> int:
                                ("push_io_struct", "the same, one struct call (pack_io)"),
                                ("pack_push", "former: pack to own buffer + record copy"),
                                ("push", "record copy alone (push)"),
-                               ("copy", "692 B copy to a private buffer"))],
+                               ("copy", f"{RECORD_SIZE} B copy to a private buffer"))],
             ("push back to back (warm): copy / push_io / struct",
              f"p50 {pct(r['warm'], 50) / 1e3:.2f} / {pct(r['warm_io'], 50) / 1e3:.2f} / "
              f"{pct(r['warm_struct'], 50) / 1e3:.2f} us  p99 {pct(r['warm'], 99) / 1e3:.2f} / "
