@@ -114,6 +114,7 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     # for its cycles (pure Python: pack_io already)
     ring = rec._ring
     packer = ring.packer
+    push_io = rec.push_io     # looked up once, as the loop does (the ring's compiled method)
     t0 = time.monotonic_ns() + PERIOD_NS
     w0 = time.monotonic()
     for i in range(n):
@@ -133,12 +134,12 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             cost[i] = perf() - a
         elif way == 1:
             a = perf()
-            rec.push_io(io)
+            push_io(io)
             cost[i] = perf() - a
         elif way == 2:
             ring.packer = None
             a = perf()
-            rec.push_io(io)
+            push_io(io)
             cost[i] = perf() - a
             ring.packer = packer
         elif way == 3:
@@ -165,11 +166,11 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             rec.push(view)
             warm[j] = perf() - a
             a = perf()
-            rec.push_io(io)
+            push_io(io)
             warm_io[j] = perf() - a
             ring.packer = None
             a = perf()
-            rec.push_io(io)
+            push_io(io)
             warm_struct[j] = perf() - a
             ring.packer = packer
     stats = rec.stop()
