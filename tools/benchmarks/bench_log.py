@@ -110,10 +110,18 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     private = memoryview(bytearray(rec.config.capacity * RECORD_SIZE))
     src = memoryview(slot.reshape(1).view(np.uint8))
     perf = time.perf_counter_ns
-    # the build's packer (in the ring's producer side); push_io_struct swaps in pack_io (None)
-    # for its cycles (pure Python: pack_io already)
-    ring = rec._ring
-    packer = ring.packer
+    # the build's packer (in the ring's producer side); push_io_struct swaps in pack_io for its
+    # cycles (pure Python: pack_io already). A build from before RingPush (an A/B against an
+    # older one) keeps its packer in rec._pack.
+    ring = getattr(rec, "_ring", None)
+    packer = ring.packer if ring is not None else getattr(rec, "_pack", pack_io)
+
+    def use(p: Any) -> None:
+        if ring is not None:
+            ring.packer = None if p is pack_io else p
+        else:
+            rec._pack = p
+
     push_io = rec.push_io     # looked up once, as the loop does (the ring's compiled method)
     t0 = time.monotonic_ns() + PERIOD_NS
     w0 = time.monotonic()
@@ -137,11 +145,11 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             push_io(io)
             cost[i] = perf() - a
         elif way == 2:
-            ring.packer = None
+            use(pack_io)
             a = perf()
             push_io(io)
             cost[i] = perf() - a
-            ring.packer = packer
+            use(packer)
         elif way == 3:
             # the loop's own record buffer, as in the former path (push caches its source's view)
             buf[:] = raw[i * RECORD_SIZE:(i + 1) * RECORD_SIZE]
@@ -168,11 +176,11 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
             a = perf()
             push_io(io)
             warm_io[j] = perf() - a
-            ring.packer = None
+            use(pack_io)
             a = perf()
             push_io(io)
             warm_struct[j] = perf() - a
-            ring.packer = packer
+            use(packer)
     stats = rec.stop()
     rec.close()
     files = sorted(directory.glob("paced-*.mcap"))
@@ -182,7 +190,8 @@ def paced_run(directory: Path, seconds: float) -> dict[str, Any]:
     return {"n": n, "wall": wall, "base": base,
             **{k: cost[way_of == j] for j, k in enumerate(names)},
             **{"base_" + k: base[way_of == j] for j, k in enumerate(names)},
-            "packer": "pack_io" if packer is None else type(packer).__name__ + ".pack_into",
+            "packer": ("pack_io" if packer is None or packer is pack_io
+                       else getattr(packer, "__qualname__", type(packer).__name__ + ".pack_into")),
             "stats": stats, "bytes_per_cycle": size / n, "warm": warm[0::2], "warm_io": warm_io[0::2],
             "warm_struct": warm_struct[0::2]}
 
