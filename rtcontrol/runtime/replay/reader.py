@@ -105,6 +105,19 @@ def _copy_fields(src: np.ndarray, dst: np.ndarray, present: set[str]) -> None:
     present.update(filled)
 
 
+def _copy_truth(tarr: np.ndarray, rows: np.ndarray, recs: np.ndarray, truth: np.ndarray,
+                present: set[str]) -> None:
+    """`x_true` of the /truth rows `rows` into the records flagged in `truth`: the field alone,
+    not the channel's rows copied into whole records first (the other fields it fills are
+    dropped there anyway)."""
+    runs, convert, filled = _plan(tarr.dtype)
+    present.update(filled)
+    if "x_true" not in filled:
+        return
+    name = next(n for n in tarr.dtype.names or () if ls.RECORD_FIELD_OF_ROS.get(n) == "x_true")
+    recs["x_true"][truth] = tarr[name][rows]
+
+
 def _first_per_cycle(arr: np.ndarray) -> np.ndarray:
     """Rows sorted by cycle, the first of each cycle kept (the usual case: already so)."""
     c = arr["cycle"]
@@ -227,10 +240,7 @@ class _Joiner:
                 c = tarr["cycle"]
                 pos = np.minimum(np.searchsorted(c, cycles), len(c) - 1)
                 truth = c[pos] == cycles
-                sub = np.zeros(int(truth.sum()), RECORD_DTYPE)
-                sub["x_true"] = np.nan
-                _copy_fields(tarr[pos[truth]], sub, self.present)
-                recs["x_true"][truth] = sub["x_true"]
+                _copy_truth(tarr, pos[truth], recs, truth, self.present)
         self.done = w
         return recs, truth
 

@@ -87,6 +87,12 @@ def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
         return False
     ua = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
     ub = np.ascontiguousarray(b).reshape(-1).view(np.uint8)
+    # compared in the widest words the size allows: a quarter of the elements for 805-byte
+    # records taken 4 at a time, an eighth for 8
+    for w in (np.uint64, np.uint32):
+        size = np.dtype(w).itemsize
+        if len(ua) % size == 0:
+            return bool(np.array_equal(ua.view(w), ub.view(w)))
     return bool(np.array_equal(ua, ub))
 
 
@@ -274,6 +280,29 @@ def _work(factory: TickFactory, u: _Unit) -> tuple[Comparison, float]:
     return cmp, dt
 
 
+def _module_of(factory: TickFactory) -> str | None:
+    """The module defining `factory` (a compiled classmethod names it only on its class)."""
+    for obj in (factory, getattr(factory, "__self__", None)):
+        mod = getattr(obj, "__module__", None)
+        if isinstance(mod, str) and mod not in ("builtins", "__main__", "__mp_main__"):
+            return mod
+    return None
+
+
+def _worker_context(factory: TickFactory) -> Any:
+    """Workers forked from a fork server: a fresh interpreter started once (whatever threads or
+    libraries this process has started), with this module and the factory's (numpy, the tick)
+    imported before it forks. Each spawned worker imported them on its own, ~0.3 s of CPU apiece.
+    The server's module list is fixed when it first starts; later factories' modules are
+    imported by the workers that unpickle them."""
+    try:
+        ctx = mp.get_context("forkserver")
+    except ValueError:                       # no fork server on this platform
+        return mp.get_context("spawn")
+    ctx.set_forkserver_preload([m for m in (__name__, _module_of(factory)) if m])
+    return ctx
+
+
 class RerunWorkerError(RuntimeError):
     """A re-run worker process ended without a result."""
 
@@ -287,8 +316,7 @@ class _Parallel:
 
     def __init__(self, factory: TickFactory, cmp: Comparison, jobs: int) -> None:
         self.factory, self.cmp = factory, cmp
-        # spawn: a fresh interpreter, whatever threads or libraries this process has started
-        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
+        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_worker_context(factory))
         self.pending: deque[tuple[_Unit, Future[tuple[Comparison, float]]]] = deque()
         self.limit = 2 * jobs
         self.serial: _Serial | None = None
