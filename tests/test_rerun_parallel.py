@@ -4,6 +4,8 @@ logs that differ; a failing or dying worker is an error in the caller, not a wro
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import os
 import subprocess
 import sys
@@ -102,3 +104,106 @@ def test_cli_jobs(tmp_path: Path) -> None:
     assert "bit-identical" in ok.stdout and "in 2 processes" in ok.stdout
     bad = subprocess.run([*run, "--jobs", "0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--jobs" in bad.stderr and "1 to 256" in bad.stderr
+
+
+
+@pytest.fixture(scope="module")
+def live_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A log of this version (every field logged, so the workers' batches match the log and
+    no serial take-over hides them): a lockstep run loading its trajectory mid-log."""
+    from test_integration import CONFIGS, run
+
+    d = tmp_path_factory.mktemp("rerun_parallel")
+    run(d, trajectory=CONFIGS / "trajectories/line_arc.toml")
+    (f,) = sorted(d.glob("*.mcap"))
+    return f
+
+
+def _body(rep: replay.RerunReport) -> list[str]:
+    """format_rerun's lines after the first (which has the timings)."""
+    return replay.format_rerun(rep).splitlines()[1:]
+
+
+def test_reports_match_across_jobs_on_a_log_with_a_gap_and_a_text(live_log: Path) -> None:
+    """Five cycles cut out after the trajectory is loaded: one tick runs on across the gap; 1, 2
+    and 3 processes, batches of uneven sizes, report the same."""
+    log = replay.read_log(live_log)
+    assert not log.fields_missing and len(log.texts) == 1
+    cyc = log.records["cycle"].astype(np.int64)
+    at = int(np.flatnonzero(cyc == int(log.texts[0]["cycle"]))[0])
+    n = len(log.records)
+    assert 0 < at < n - 400
+    keep = np.ones(n, bool)
+    keep[at + 200:at + 205] = False
+    gapped = dataclasses.replace(log, records=log.records[keep].copy(),
+                                 truth=None if log.truth is None else log.truth[keep])
+    cuts = [7, 20, 21, at - 1, at, at + 1, at + 198, at + 200, at + 201, *range(at + 300, n, 333)]
+    reps = [replay.rerun(_Cut(gapped, cuts), Tick.from_metadata, jobs=j) for j in (1, 2, 3)]
+    assert reps[0].cycles == n - 5
+    assert any("1 gap(s)" in note for note in reps[0].notes)
+    assert reps[0].rebuilds == [int(log.texts[0]["cycle"])]
+    for r in reps[1:]:
+        _same_report(r, reps[0])
+        assert _body(r) == _body(reps[0])
+
+
+def test_a_difference_only_in_a_later_batch_is_found_and_counted_once(live_log: Path) -> None:
+    """One logged output (not carried state) changed in the sixth of the batches: the report
+    names that cycle and field, one cycle, the size of the change, and nothing else differs."""
+    log = replay.read_log(live_log)
+    recs = log.records.copy()
+    step = len(recs) // 8
+    i = 5 * step + step // 2
+    recs["residual"][i] += 1.0
+    changed = dataclasses.replace(log, records=recs)
+    cuts = list(range(step, len(recs), step))
+    for jobs in (1, 2):
+        rep = replay.rerun(_Cut(changed, cuts), Tick.from_metadata, jobs=jobs)
+        assert not rep.identical and rep.first_cycle == int(recs["cycle"][i])
+        by_field = {d.field: d for d in rep.fields}
+        assert by_field["residual"].cycles_different == 1
+        assert by_field["residual"].first_cycle == int(recs["cycle"][i])
+        assert by_field["residual"].max_abs == pytest.approx(1.0)
+        assert all(d.cycles_different == 0 for d in rep.fields if d.field != "residual")
+
+
+def _dying_on_the_trajectory(metadata: dict[str, dict[str, str]]) -> Tick:
+    if metadata.get("trajectory", {}).get("text"):
+        os._exit(3)
+    return Tick.from_metadata(metadata)
+
+
+def test_a_worker_that_dies_mid_log_is_an_error_and_leaves_no_slot_files(live_log: Path) -> None:
+    """The workers step the batches before the trajectory is loaded, then die on the first one
+    after it: the caller gets the error, and the shared files the records went through are gone."""
+    shm = Path("/dev/shm")
+    before = set(shm.glob("rtcontrol-rerun-*")) if shm.is_dir() else set()
+    log = replay.read_log(live_log)
+    with pytest.raises(replay.RerunWorkerError, match="ended abruptly"):
+        replay.rerun(_Cut(log, list(range(50, len(log.records), 50))), _dying_on_the_trajectory, jobs=2)
+    if shm.is_dir():
+        assert set(shm.glob("rtcontrol-rerun-*")) <= before
+
+
+def test_slots_carry_records_grow_and_refuse_what_they_cannot_carry() -> None:
+    rr = importlib.import_module("rtcontrol.runtime.replay.rerun")
+    log = replay.read_log(DATA / "rerun_fixture_short_line.mcap")
+    slots = rr._Slots(2)
+    try:
+        small = slots.put(log.records[:10])
+        assert small is not None
+        assert rr._shared_records(small).tobytes() == log.records[:10].tobytes()
+        slots.release(small)
+        big = np.concatenate([log.records] * 2)      # more than the slot's first file holds
+        assert big.nbytes > 1 << 20
+        ref = slots.put(big)
+        assert ref is not None and ref[0] == small[0] and ref[1] != small[1]
+        assert not Path(small[1]).exists()
+        assert rr._shared_records(ref).tobytes() == big.tobytes()
+        assert slots.put(log.records[::2]) is None                   # not contiguous: pickled
+        assert slots.put(log.records[:5]) is not None
+        assert slots.put(log.records[:5]) is None                    # none free
+    finally:
+        slots.close()
+        rr._WORKER_MAPS.clear()
+    assert not Path(ref[1]).exists()

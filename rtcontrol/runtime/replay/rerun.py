@@ -8,8 +8,12 @@ tick). Memory holds one batch of records and the per-field tallies.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import mmap
 import multiprocessing as mp
+import os
+import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -261,7 +265,31 @@ class _Serial:
 _WORKER_TICKS: dict[str, RerunTick] = {}
 
 
-def _work(factory: TickFactory, u: _Unit) -> tuple[Comparison, float]:
+_WORKER_MAPS: dict[int, tuple[str, mmap.mmap]] = {}
+
+_Shared = tuple[int, str, int]          # (slot, file, records): where a unit's records wait
+
+
+def _shared_records(ref: _Shared) -> np.ndarray:
+    """A unit's records, read in place from the slot file the command's process put them in."""
+    slot, path, count = ref
+    cur = _WORKER_MAPS.get(slot)
+    if cur is None or cur[0] != path:         # new, or the slot was given a larger file
+        if cur is not None:
+            del _WORKER_MAPS[slot]
+            try:
+                cur[1].close()
+            except BufferError:               # still viewed: closed when collected
+                pass
+        with open(path, "rb") as f:
+            cur = _WORKER_MAPS[slot] = (path, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+    return np.frombuffer(cur[1], RECORD_DTYPE, count=count)
+
+
+def _work(factory: TickFactory, u: _Unit, shared: _Shared | None = None) -> tuple[Comparison, float]:
+    if shared is not None:
+        u = dataclasses.replace(u, records=_shared_records(shared))
+
     def fresh(metadata: dict[str, dict[str, str]], before: np.ndarray | None) -> RerunTick:
         if before is None:                   # the log's first cycle: a tick as built
             return factory(metadata)
@@ -303,8 +331,71 @@ def _worker_context(factory: TickFactory) -> Any:
     return ctx
 
 
+_NO_RECORDS = np.zeros(0, RECORD_DTYPE)
+
+
 class RerunWorkerError(RuntimeError):
     """A re-run worker process ended without a result."""
+
+
+class _Slots:
+    """Files in shared memory (/dev/shm where there is one) that carry the units' records to
+    the workers: one copy in, read in place there. Pickled, a batch went through the pipe with
+    half a dozen copies between the two processes. A slot is used again once its unit's result
+    is in; one that is too small gets a larger file."""
+
+    def __init__(self, count: int) -> None:
+        shm = "/dev/shm"
+        self.dir = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else None
+        self.files: list[tuple[str, mmap.mmap] | None] = [None] * count
+        self.free = list(range(count))
+
+    def put(self, records: np.ndarray) -> _Shared | None:
+        """The records in a free slot (None: none free, or not records this can carry)."""
+        if not self.free or records.dtype != RECORD_DTYPE or not records.flags.c_contiguous:
+            return None
+        nbytes = records.nbytes
+        k = self.free[-1]
+        cur = self.files[k]
+        if cur is None or len(cur[1]) < nbytes:
+            self._drop(k)
+            size = -(-max(nbytes + nbytes // 4, 1 << 20) // mmap.PAGESIZE) * mmap.PAGESIZE
+            try:
+                fd, path = tempfile.mkstemp(prefix="rtcontrol-rerun-", dir=self.dir)
+            except OSError:
+                return None
+            try:
+                os.ftruncate(fd, size)
+                mm = mmap.mmap(fd, size)
+            except OSError:
+                os.unlink(path)
+                return None
+            finally:
+                os.close(fd)
+            cur = self.files[k] = (path, mm)
+        if nbytes:
+            dst = np.frombuffer(cur[1], np.uint8, count=nbytes)
+            dst[:] = records.reshape(-1).view(np.uint8)
+            del dst
+        self.free.pop()
+        return k, cur[0], len(records)
+
+    def release(self, ref: _Shared | None) -> None:
+        if ref is not None:
+            self.free.append(ref[0])
+
+    def _drop(self, k: int) -> None:
+        cur, self.files[k] = self.files[k], None
+        if cur is not None:
+            cur[1].close()
+            os.unlink(cur[0])          # a worker's mapping of it stays valid
+
+    def close(self) -> None:
+        for k in range(len(self.files)):
+            try:
+                self._drop(k)
+            except OSError:
+                pass
 
 
 class _Parallel:
@@ -317,8 +408,9 @@ class _Parallel:
     def __init__(self, factory: TickFactory, cmp: Comparison, jobs: int) -> None:
         self.factory, self.cmp = factory, cmp
         self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_worker_context(factory))
-        self.pending: deque[tuple[_Unit, Future[tuple[Comparison, float]]]] = deque()
+        self.pending: deque[tuple[_Unit, _Shared | None, Future[tuple[Comparison, float]]]] = deque()
         self.limit = 2 * jobs
+        self.slots = _Slots(self.limit + 1)
         self.serial: _Serial | None = None
         self._seconds = 0.0
 
@@ -327,18 +419,19 @@ class _Parallel:
         return self._seconds + (self.serial.seconds if self.serial is not None else 0.0)
 
     def _collect(self) -> None:
-        u, f = self.pending.popleft()
+        u, ref, f = self.pending.popleft()
         try:
             c, dt = f.result()
         except BrokenProcessPool as exc:
             raise RerunWorkerError(f"a re-run worker process ended abruptly ({exc}); "
                                    "run with one process (--jobs 1)") from exc
+        self.slots.release(ref)
         if c.identical:
             self.cmp.merge(c)
             self._seconds += dt
             return
-        rest = [u, *(pu for pu, _ in self.pending)]
-        for _, pf in self.pending:
+        rest = [u, *(pu for pu, _, _ in self.pending)]
+        for _, _, pf in self.pending:
             pf.cancel()
         self.pending.clear()
         self.pool.shutdown(wait=False, cancel_futures=True)
@@ -350,7 +443,12 @@ class _Parallel:
         if self.serial is not None:
             self.serial.submit(u)
             return
-        self.pending.append((u, self.pool.submit(_work, self.factory, u)))
+        ref = self.slots.put(u.records)
+        if ref is None:
+            f = self.pool.submit(_work, self.factory, u)
+        else:       # the records through the slot, the rest pickled
+            f = self.pool.submit(_work, self.factory, dataclasses.replace(u, records=_NO_RECORDS), ref)
+        self.pending.append((u, ref, f))
         while len(self.pending) > self.limit:
             self._collect()
 
@@ -359,9 +457,10 @@ class _Parallel:
             while self.pending:
                 self._collect()
         finally:
-            for _, f in self.pending:
+            for _, _, f in self.pending:
                 f.cancel()
             self.pool.shutdown(wait=True, cancel_futures=True)
+            self.slots.close()
 
 
 def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None,
