@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import multiprocessing as mp
 import os
 import subprocess
 import sys
@@ -45,11 +46,25 @@ def _same_report(a: replay.RerunReport, b: replay.RerunReport) -> None:
     assert a.rebuilds == b.rebuilds and a.notes == b.notes
 
 
+RR = importlib.import_module("rtcontrol.runtime.replay.rerun")
+
+
+@pytest.fixture
+def workers_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every batch to the workers: the command's process steps none while they start."""
+    monkeypatch.setattr(RR, "HEAD_START", False)
+
+
+@pytest.mark.parametrize("head_start", [False, True], ids=["workers", "head-start"])
 @pytest.mark.parametrize("path", FIXTURES, ids=[p.stem for p in FIXTURES])
-def test_parallel_rerun_reports_what_one_tick_reports(path: Path) -> None:
+def test_parallel_rerun_reports_what_one_tick_reports(path: Path, head_start: bool,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """Cut every few records, at random places, at the record a text takes effect and the one
-    after it. The predictive fixtures are of older algorithm versions: they differ from this
-    build, so their counts after the first difference come from the serial take-over."""
+    after it; all batches to the workers, or the first ones stepped here while they start. The
+    predictive fixtures are of older algorithm versions and the other two lack outputs added
+    since: they differ from the log, so their counts after the first difference come from the
+    serial take-over."""
+    monkeypatch.setattr(RR, "HEAD_START", head_start)
     log = replay.read_log(path)
     n = len(log.records)
     cyc = log.records["cycle"].astype(np.int64)
@@ -64,7 +79,7 @@ def test_parallel_rerun_reports_what_one_tick_reports(path: Path) -> None:
     assert parallel.jobs == 2 and "in 2 processes" in replay.format_rerun(parallel)
 
 
-def test_parallel_rerun_of_a_log_that_differs_counts_like_one_tick() -> None:
+def test_parallel_rerun_of_a_log_that_differs_counts_like_one_tick(workers_only: None) -> None:
     """A log that differs from cycle 9 on: a restore from each logged record would hide how
     the difference carries on; the counts must be the single tick's."""
     path = DATA / "rerun_fixture_predictive_v1.mcap"
@@ -84,13 +99,13 @@ def _dying_factory(metadata: object) -> Tick:
     os._exit(3)
 
 
-def test_a_factory_error_in_a_worker_reaches_the_caller() -> None:
+def test_a_factory_error_in_a_worker_reaches_the_caller(workers_only: None) -> None:
     log = replay.read_log(FIXTURES[0])
     with pytest.raises(ValueError, match="not a robot"):
         replay.rerun(_Cut(log, [100, 200]), _refusing_factory, jobs=2)
 
 
-def test_a_worker_that_dies_is_an_error_not_a_report() -> None:
+def test_a_worker_that_dies_is_an_error_not_a_report(workers_only: None) -> None:
     log = replay.read_log(FIXTURES[0])
     with pytest.raises(replay.RerunWorkerError, match="ended abruptly"):
         replay.rerun(_Cut(log, [100, 200]), _dying_factory, jobs=2)
@@ -124,7 +139,7 @@ def _body(rep: replay.RerunReport) -> list[str]:
     return replay.format_rerun(rep).splitlines()[1:]
 
 
-def test_reports_match_across_jobs_on_a_log_with_a_gap_and_a_text(live_log: Path) -> None:
+def test_reports_match_across_jobs_on_a_log_with_a_gap_and_a_text(live_log: Path, workers_only: None) -> None:
     """Five cycles cut out after the trajectory is loaded: one tick runs on across the gap; 1, 2
     and 3 processes, batches of uneven sizes, report the same."""
     log = replay.read_log(live_log)
@@ -147,7 +162,8 @@ def test_reports_match_across_jobs_on_a_log_with_a_gap_and_a_text(live_log: Path
         assert _body(r) == _body(reps[0])
 
 
-def test_a_difference_only_in_a_later_batch_is_found_and_counted_once(live_log: Path) -> None:
+def test_a_difference_only_in_a_later_batch_is_found_and_counted_once(live_log: Path,
+                                                                    workers_only: None) -> None:
     """One logged output (not carried state) changed in the sixth of the batches: the report
     names that cycle and field, one cycle, the size of the change, and nothing else differs."""
     log = replay.read_log(live_log)
@@ -173,7 +189,8 @@ def _dying_on_the_trajectory(metadata: dict[str, dict[str, str]]) -> Tick:
     return Tick.from_metadata(metadata)
 
 
-def test_a_worker_that_dies_mid_log_is_an_error_and_leaves_no_slot_files(live_log: Path) -> None:
+def test_a_worker_that_dies_mid_log_is_an_error_and_leaves_no_slot_files(live_log: Path,
+                                                                       workers_only: None) -> None:
     """The workers step the batches before the trajectory is loaded, then die on the first one
     after it: the caller gets the error, and the shared files the records went through are gone."""
     shm = Path("/dev/shm")
@@ -186,7 +203,7 @@ def test_a_worker_that_dies_mid_log_is_an_error_and_leaves_no_slot_files(live_lo
 
 
 def test_slots_carry_records_grow_and_refuse_what_they_cannot_carry() -> None:
-    rr = importlib.import_module("rtcontrol.runtime.replay.rerun")
+    rr = RR
     log = replay.read_log(DATA / "rerun_fixture_short_line.mcap")
     slots = rr._Slots(2)
     try:
@@ -207,3 +224,28 @@ def test_slots_carry_records_grow_and_refuse_what_they_cannot_carry() -> None:
         slots.close()
         rr._WORKER_MAPS.clear()
     assert not Path(ref[1]).exists()
+
+
+def _dying_in_a_worker(metadata: dict[str, dict[str, str]]) -> Tick:
+    if mp.parent_process() is not None:
+        os._exit(3)
+    return Tick.from_metadata(metadata)
+
+
+def test_the_head_start_then_the_workers_report_what_one_tick_reports(live_log: Path) -> None:
+    """A log long enough that the workers, once started, step the rest: the same report as one
+    tick, with a difference placed late in the log; and a worker that dies after the head start
+    is still an error."""
+    log = replay.read_log(live_log)
+    recs = log.records.copy()
+    i = len(recs) - 100
+    recs["residual"][i] += 1.0
+    changed = dataclasses.replace(log, records=recs)
+    cuts = list(range(25, len(recs), 25))
+    whole = replay.rerun(changed, Tick.from_metadata)
+    parallel = replay.rerun(_Cut(changed, cuts), Tick.from_metadata, jobs=2)
+    _same_report(parallel, whole)
+    assert whole.first_cycle == int(recs["cycle"][i])
+    # the fork server is up now: the workers start within a few of the small batches
+    with pytest.raises(replay.RerunWorkerError, match="ended abruptly"):
+        replay.rerun(_Cut(log, cuts), _dying_in_a_worker, jobs=2)

@@ -14,6 +14,7 @@ import mmap
 import multiprocessing as mp
 import os
 import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -332,6 +333,11 @@ def _worker_context(factory: TickFactory) -> Any:
 
 
 _NO_RECORDS = np.zeros(0, RECORD_DTYPE)
+HEAD_START = True       # this process steps the first units while the workers start
+
+
+def _ready() -> None:
+    """A task that only starts a worker."""
 
 
 class RerunWorkerError(RuntimeError):
@@ -413,10 +419,43 @@ class _Parallel:
         self.slots = _Slots(self.limit + 1)
         self.serial: _Serial | None = None
         self._seconds = 0.0
+        # Starting the workers blocks for as long as the fork server takes to import (~0.3 s,
+        # one core): meanwhile this process steps the first units itself, one tick running on
+        # from the log's start, as the serial re-run does.
+        self.head: _Serial | None = _Serial(factory, Comparison()) if HEAD_START else None
+        self._starting = threading.Thread(target=self._start_workers, args=(jobs,),
+                                          name="rerun-start-workers", daemon=True)
+        self._starting.start()
+
+    def _start_workers(self, jobs: int) -> None:
+        try:
+            for _ in range(jobs):           # one worker started per task while none is idle
+                self.pool.submit(_ready)
+        except (RuntimeError, OSError):     # a pool that cannot start shows in the units' results
+            pass
 
     @property
     def seconds(self) -> float:
-        return self._seconds + (self.serial.seconds if self.serial is not None else 0.0)
+        head = self.head.seconds if self.head is not None and self.head is not self.serial else 0.0
+        return self._seconds + head + (self.serial.seconds if self.serial is not None else 0.0)
+
+    def _step_head(self, u: _Unit) -> bool:
+        """Step `u` here if the workers are still starting (True); the first difference makes
+        this tick the serial one from there on."""
+        head = self.head
+        if head is None:
+            return False
+        if not self._starting.is_alive():
+            self._seconds += head.seconds
+            self.head = None
+            return False
+        c = head.cmp = Comparison()
+        head.submit(u)
+        self.cmp.merge(c)
+        if not c.identical:
+            head.cmp = self.cmp
+            self.serial = head
+        return True
 
     def _collect(self) -> None:
         u, ref, f = self.pending.popleft()
@@ -443,6 +482,8 @@ class _Parallel:
         if self.serial is not None:
             self.serial.submit(u)
             return
+        if self._step_head(u):
+            return
         ref = self.slots.put(u.records)
         if ref is None:
             f = self.pool.submit(_work, self.factory, u)
@@ -459,6 +500,7 @@ class _Parallel:
         finally:
             for _, _, f in self.pending:
                 f.cancel()
+            self._starting.join()
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.slots.close()
 
