@@ -10,6 +10,7 @@ import multiprocessing as mp
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -229,6 +230,7 @@ def test_slots_carry_records_grow_and_refuse_what_they_cannot_carry() -> None:
 def _dying_in_a_worker(metadata: dict[str, dict[str, str]]) -> Tick:
     if mp.parent_process() is not None:
         os._exit(3)
+    time.sleep(1.0)         # here: the workers have started before the second batch
     return Tick.from_metadata(metadata)
 
 
@@ -246,6 +248,5 @@ def test_the_head_start_then_the_workers_report_what_one_tick_reports(live_log: 
     parallel = replay.rerun(_Cut(changed, cuts), Tick.from_metadata, jobs=2)
     _same_report(parallel, whole)
     assert whole.first_cycle == int(recs["cycle"][i])
-    # the fork server is up now: the workers start within a few of the small batches
     with pytest.raises(replay.RerunWorkerError, match="ended abruptly"):
         replay.rerun(_Cut(log, cuts), _dying_in_a_worker, jobs=2)

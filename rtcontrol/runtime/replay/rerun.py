@@ -340,6 +340,15 @@ def _ready() -> None:
     """A task that only starts a worker."""
 
 
+def _fork_server() -> Any:
+    """multiprocessing's fork server of this process (None if this Python has none)."""
+    try:
+        from multiprocessing import forkserver  # noqa: PLC0415
+    except ImportError:
+        return None
+    return getattr(forkserver, "_forkserver", None)
+
+
 class RerunWorkerError(RuntimeError):
     """A re-run worker process ended without a result."""
 
@@ -413,7 +422,10 @@ class _Parallel:
 
     def __init__(self, factory: TickFactory, cmp: Comparison, jobs: int) -> None:
         self.factory, self.cmp = factory, cmp
-        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=_worker_context(factory))
+        ctx = _worker_context(factory)
+        self._server = _fork_server() if ctx.get_start_method() == "forkserver" else None
+        self._own_server = self._server is not None and getattr(self._server, "_forkserver_pid", 1) is None
+        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
         self.pending: deque[tuple[_Unit, _Shared | None, Future[tuple[Comparison, float]]]] = deque()
         self.limit = 2 * jobs
         self.slots = _Slots(self.limit + 1)
@@ -503,6 +515,18 @@ class _Parallel:
             self._starting.join()
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.slots.close()
+            self._stop_server()
+
+    def _stop_server(self) -> None:
+        """Stop the fork server this re-run started: else it lives as long as this process,
+        numpy and the tick loaded, and the workers' CPU time and memory are never counted in
+        this process's (it is waited for here, and it waits for its workers)."""
+        stop = getattr(self._server, "_stop", None)
+        if self._own_server and stop is not None:
+            try:
+                stop()
+            except OSError:
+                pass
 
 
 def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None,
