@@ -67,7 +67,12 @@ else:
     cycles, dur = rep.cycles, rep.log_seconds
     if not rep.identical:
         print("DIFFERENT", rep.first_cycle, file=sys.stderr)
-print(cycles, dur, time.perf_counter() - t0)
+import resource
+def cpu(who):
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+# this process (its reading threads included) and its workers (the fork server waited for)
+print(cycles, dur, time.perf_counter() - t0, cpu(resource.RUSAGE_SELF), cpu(resource.RUSAGE_CHILDREN))
 """
 
 
@@ -241,9 +246,11 @@ def print_split(path: Path) -> None:
           f"{period_us / (out + 15):.0f}x / {period_us / (out + 20):.0f}x")
 
 
-def run_job(job: str, path: Path, tick: str, processes: int = 1) -> tuple[int, float, float, float]:
-    """(cycles, log seconds, wall seconds, peak RSS in MB) of one job in a child process (the
-    RSS is the largest of that process and of its worker processes)."""
+def run_job(job: str, path: Path, tick: str, processes: int = 1
+            ) -> tuple[int, float, float, float, float, float]:
+    """(cycles, log seconds, wall seconds, peak RSS in MB, CPU seconds of the job's own process
+    and of its workers) of one job in a child process (the RSS is the largest of that process
+    and of its worker processes)."""
     r, w = os.pipe()
     pid = os.fork()
     if pid == 0:
@@ -256,8 +263,8 @@ def run_job(job: str, path: Path, tick: str, processes: int = 1) -> tuple[int, f
     _, status, usage = os.wait4(pid, 0)
     if status != 0 or not out.strip():
         raise SystemExit(f"bench replay: the {job} job failed (status {status})")
-    cycles, dur, wall = out.split()
-    return int(cycles), float(dur), float(wall), usage.ru_maxrss / 1024.0
+    cycles, dur, wall, own, workers = out.split()
+    return int(cycles), float(dur), float(wall), usage.ru_maxrss / 1024.0, float(own), float(workers)
 
 
 def main(argv: list[str]) -> int:
@@ -296,13 +303,17 @@ def main(argv: list[str]) -> int:
         rows = []
         for job in jobs:
             n_proc = args.processes if job == "rerun" else 1
-            cycles, dur, wall, rss = run_job(job, path, tick, n_proc)
+            cycles, dur, wall, rss, own, workers = run_job(job, path, tick, n_proc)
             label = {"csv": "summary + csv",
                      "rerun": f"rerun ({tick} tick{f', {n_proc} proc' if n_proc > 1 else ''})"}.get(job, job)
-            rows.append((label, cycles, size / 1e6, rss, wall, dur / wall if wall > 0 else float("inf")))
-    print(f"{'job':<18} {'cycles':>9} {'file MB':>8} {'peak RSS MB':>12} {'wall s':>8} {'x real time':>12}")
-    for label, cycles, mb, rss, wall, speed in rows:
-        print(f"{label:<18} {cycles:>9} {mb:>8.1f} {rss:>12.0f} {wall:>8.1f} {speed:>12.1f}")
+            per = 1e6 / max(cycles, 1)
+            rows.append((label, cycles, size / 1e6, rss, wall, dur / wall if wall > 0 else float("inf"),
+                         own * per, workers * per))
+    print(f"{'job':<18} {'cycles':>9} {'file MB':>8} {'peak RSS MB':>12} {'wall s':>8} {'x real time':>12} "
+          f"{'CPU us/cycle: own':>18} {'workers':>8}")
+    for label, cycles, mb, rss, wall, speed, own_us, workers_us in rows:
+        print(f"{label:<18} {cycles:>9} {mb:>8.1f} {rss:>12.0f} {wall:>8.1f} {speed:>12.1f} "
+              f"{own_us:>18.1f} {workers_us:>8.1f}")
     print(f"(this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB peak, "
           "the log's writer included)")
     return 0
