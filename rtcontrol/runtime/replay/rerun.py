@@ -200,17 +200,32 @@ def _with_text(metadata: dict[str, dict[str, str]], t: Mapping[str, Any], cycle:
                                 "cycle": str(cycle), "id": str(t.get("id", ""))}
 
 
+def _scratch_copy(r: np.ndarray, scratch: list[np.ndarray] | None) -> np.ndarray:
+    """A copy of `r` in `scratch`'s buffer, kept from batch to batch (a fresh 2 MB array per
+    batch is faulted in page by page, each time the allocator has handed the last one back);
+    the buffer is replaced by a larger one when `r` does not fit."""
+    if scratch is None or r.dtype != RECORD_DTYPE:
+        return r.copy()
+    m = len(r)
+    if not scratch or len(scratch[0]) < m:
+        scratch[:] = [np.empty(m + m // 4, RECORD_DTYPE)]
+    out = scratch[0][:m]
+    out.view(np.uint8)[...] = np.ascontiguousarray(r).view(np.uint8)     # every byte, as copy() does
+    return out
+
+
 def _step_unit(u: _Unit, tick: RerunTick | None, factory: TickFactory,
-               fresh: Callable[[dict[str, dict[str, str]], np.ndarray | None], RerunTick]
-               ) -> tuple[RerunTick, np.ndarray, float]:
+               fresh: Callable[[dict[str, dict[str, str]], np.ndarray | None], RerunTick],
+               scratch: list[np.ndarray] | None = None) -> tuple[RerunTick, np.ndarray, float]:
     """Step one unit; `tick` continues from the unit before (None: `fresh` builds one restored
-    from `u.before`). Returns the tick, the re-run records and the stepping time."""
+    from `u.before`). Returns the tick, the re-run records (in `scratch`'s buffer, if given:
+    valid until the next unit) and the stepping time."""
     r = u.records
     m = len(r)
     metadata = {k: dict(v) for k, v in u.metadata.items()}
     if tick is None:
         tick = fresh(metadata, u.before)
-    out_all = r.copy()
+    out_all = _scratch_copy(r, scratch)
     dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
     at_text = dict(u.changes)
     bounds = sorted({0, m, *at_text})
@@ -244,6 +259,7 @@ class _Serial:
         self.factory, self.cmp = factory, cmp
         self.tick: RerunTick | None = None
         self.seconds = 0.0
+        self.scratch: list[np.ndarray] = []
 
     def _fresh(self, metadata: dict[str, dict[str, str]], before: np.ndarray | None) -> RerunTick:
         tick = self.factory(metadata)
@@ -252,7 +268,7 @@ class _Serial:
         return tick
 
     def submit(self, u: _Unit) -> None:
-        self.tick, out, dt = _step_unit(u, self.tick, self.factory, self._fresh)
+        self.tick, out, dt = _step_unit(u, self.tick, self.factory, self._fresh, self.scratch)
         self.seconds += dt
         self.cmp.add(u.records, out)
 
@@ -267,6 +283,7 @@ _WORKER_TICKS: dict[str, RerunTick] = {}
 
 
 _WORKER_MAPS: dict[int, tuple[str, mmap.mmap]] = {}
+_WORKER_SCRATCH: list[np.ndarray] = []
 
 _Shared = tuple[int, str, int]          # (slot, file, records): where a unit's records wait
 
@@ -303,7 +320,7 @@ def _work(factory: TickFactory, u: _Unit, shared: _Shared | None = None) -> tupl
         tick.restore(before)
         return tick
 
-    _tick, out, dt = _step_unit(u, None, factory, fresh)
+    _tick, out, dt = _step_unit(u, None, factory, fresh, _WORKER_SCRATCH)
     cmp = Comparison()
     cmp.add(u.records, out)
     return cmp, dt
