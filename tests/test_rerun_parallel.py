@@ -250,3 +250,20 @@ def test_the_head_start_then_the_workers_report_what_one_tick_reports(live_log: 
     assert whole.first_cycle == int(recs["cycle"][i])
     with pytest.raises(replay.RerunWorkerError, match="ended abruptly"):
         replay.rerun(_Cut(log, cuts), _dying_in_a_worker, jobs=2)
+
+
+def test_slot_files_of_a_killed_re_run_are_removed_by_the_next() -> None:
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    slots = RR._Slots(1)
+    stale = Path(slots.dir) / f"rtcontrol-rerun-{int(gone.stdout)}-abc"
+    live = Path(slots.dir) / f"rtcontrol-rerun-{os.getpid()}-abc"
+    other = Path(slots.dir) / "rtcontrol-rerun-notapid-abc"
+    try:
+        for f in (stale, live, other):
+            f.write_bytes(b"x")
+        RR._Slots(1)
+        assert not stale.exists() and live.exists() and other.exists()
+    finally:
+        for f in (stale, live, other):
+            f.unlink(missing_ok=True)

@@ -378,9 +378,30 @@ class _Slots:
 
     def __init__(self, count: int) -> None:
         shm = "/dev/shm"
-        self.dir = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else None
+        self.dir = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else tempfile.gettempdir()
         self.files: list[tuple[str, mmap.mmap] | None] = [None] * count
         self.free = list(range(count))
+        self._remove_stale()
+
+    def _remove_stale(self) -> None:
+        """Slot files of re-runs whose process is gone (killed before it could remove them)."""
+        try:
+            names = os.listdir(self.dir)
+        except OSError:
+            return
+        for name in names:
+            parts = name.split("-")
+            if len(parts) < 4 or parts[:2] != ["rtcontrol", "rerun"] or not parts[2].isdigit():
+                continue
+            try:
+                os.kill(int(parts[2]), 0)
+            except ProcessLookupError:
+                try:
+                    os.unlink(os.path.join(self.dir, name))
+                except OSError:
+                    pass
+            except OSError:           # alive, another user's
+                pass
 
     def put(self, records: np.ndarray) -> _Shared | None:
         """The records in a free slot (None: none free, or not records this can carry)."""
@@ -393,7 +414,7 @@ class _Slots:
             self._drop(k)
             size = -(-max(nbytes + nbytes // 4, 1 << 20) // mmap.PAGESIZE) * mmap.PAGESIZE
             try:
-                fd, path = tempfile.mkstemp(prefix="rtcontrol-rerun-", dir=self.dir)
+                fd, path = tempfile.mkstemp(prefix=f"rtcontrol-rerun-{os.getpid()}-", dir=self.dir)
             except OSError:
                 return None
             try:
@@ -418,9 +439,13 @@ class _Slots:
 
     def _drop(self, k: int) -> None:
         cur, self.files[k] = self.files[k], None
-        if cur is not None:
+        if cur is None:
+            return
+        try:
             cur[1].close()
-            os.unlink(cur[0])          # a worker's mapping of it stays valid
+        except BufferError:            # still viewed here: unmapped when collected
+            pass
+        os.unlink(cur[0])              # a worker's mapping of it stays valid
 
     def close(self) -> None:
         for k in range(len(self.files)):
