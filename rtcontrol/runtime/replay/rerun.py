@@ -8,8 +8,13 @@ tick). Memory holds one batch of records and the per-field tallies.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import mmap
 import multiprocessing as mp
+import os
+import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -87,6 +92,12 @@ def _same_bytes(a: np.ndarray, b: np.ndarray) -> bool:
         return False
     ua = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
     ub = np.ascontiguousarray(b).reshape(-1).view(np.uint8)
+    # compared in the widest words the size allows: a quarter of the elements for 805-byte
+    # records taken 4 at a time, an eighth for 8
+    for w in (np.uint64, np.uint32):
+        size = np.dtype(w).itemsize
+        if len(ua) % size == 0:
+            return bool(np.array_equal(ua.view(w), ub.view(w)))
     return bool(np.array_equal(ua, ub))
 
 
@@ -189,17 +200,32 @@ def _with_text(metadata: dict[str, dict[str, str]], t: Mapping[str, Any], cycle:
                                 "cycle": str(cycle), "id": str(t.get("id", ""))}
 
 
+def _scratch_copy(r: np.ndarray, scratch: list[np.ndarray] | None) -> np.ndarray:
+    """A copy of `r` in `scratch`'s buffer, kept from batch to batch (a fresh 2 MB array per
+    batch is faulted in page by page, each time the allocator has handed the last one back);
+    the buffer is replaced by a larger one when `r` does not fit."""
+    if scratch is None or r.dtype != RECORD_DTYPE:
+        return r.copy()
+    m = len(r)
+    if not scratch or len(scratch[0]) < m:
+        scratch[:] = [np.empty(m + m // 4, RECORD_DTYPE)]
+    out = scratch[0][:m]
+    out.view(np.uint8)[...] = np.ascontiguousarray(r).view(np.uint8)     # every byte, as copy() does
+    return out
+
+
 def _step_unit(u: _Unit, tick: RerunTick | None, factory: TickFactory,
-               fresh: Callable[[dict[str, dict[str, str]], np.ndarray | None], RerunTick]
-               ) -> tuple[RerunTick, np.ndarray, float]:
+               fresh: Callable[[dict[str, dict[str, str]], np.ndarray | None], RerunTick],
+               scratch: list[np.ndarray] | None = None) -> tuple[RerunTick, np.ndarray, float]:
     """Step one unit; `tick` continues from the unit before (None: `fresh` builds one restored
-    from `u.before`). Returns the tick, the re-run records and the stepping time."""
+    from `u.before`). Returns the tick, the re-run records (in `scratch`'s buffer, if given:
+    valid until the next unit) and the stepping time."""
     r = u.records
     m = len(r)
     metadata = {k: dict(v) for k, v in u.metadata.items()}
     if tick is None:
         tick = fresh(metadata, u.before)
-    out_all = r.copy()
+    out_all = _scratch_copy(r, scratch)
     dest = memoryview(out_all.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
     at_text = dict(u.changes)
     bounds = sorted({0, m, *at_text})
@@ -233,6 +259,7 @@ class _Serial:
         self.factory, self.cmp = factory, cmp
         self.tick: RerunTick | None = None
         self.seconds = 0.0
+        self.scratch: list[np.ndarray] = []
 
     def _fresh(self, metadata: dict[str, dict[str, str]], before: np.ndarray | None) -> RerunTick:
         tick = self.factory(metadata)
@@ -241,7 +268,7 @@ class _Serial:
         return tick
 
     def submit(self, u: _Unit) -> None:
-        self.tick, out, dt = _step_unit(u, self.tick, self.factory, self._fresh)
+        self.tick, out, dt = _step_unit(u, self.tick, self.factory, self._fresh, self.scratch)
         self.seconds += dt
         self.cmp.add(u.records, out)
 
@@ -255,7 +282,32 @@ class _Serial:
 _WORKER_TICKS: dict[str, RerunTick] = {}
 
 
-def _work(factory: TickFactory, u: _Unit) -> tuple[Comparison, float]:
+_WORKER_MAPS: dict[int, tuple[str, mmap.mmap]] = {}
+_WORKER_SCRATCH: list[np.ndarray] = []
+
+_Shared = tuple[int, str, int]          # (slot, file, records): where a unit's records wait
+
+
+def _shared_records(ref: _Shared) -> np.ndarray:
+    """A unit's records, read in place from the slot file the command's process put them in."""
+    slot, path, count = ref
+    cur = _WORKER_MAPS.get(slot)
+    if cur is None or cur[0] != path:         # new, or the slot was given a larger file
+        if cur is not None:
+            del _WORKER_MAPS[slot]
+            try:
+                cur[1].close()
+            except BufferError:               # still viewed: closed when collected
+                pass
+        with open(path, "rb") as f:
+            cur = _WORKER_MAPS[slot] = (path, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+    return np.frombuffer(cur[1], RECORD_DTYPE, count=count)
+
+
+def _work(factory: TickFactory, u: _Unit, shared: _Shared | None = None) -> tuple[Comparison, float]:
+    if shared is not None:
+        u = dataclasses.replace(u, records=_shared_records(shared))
+
     def fresh(metadata: dict[str, dict[str, str]], before: np.ndarray | None) -> RerunTick:
         if before is None:                   # the log's first cycle: a tick as built
             return factory(metadata)
@@ -268,14 +320,139 @@ def _work(factory: TickFactory, u: _Unit) -> tuple[Comparison, float]:
         tick.restore(before)
         return tick
 
-    _tick, out, dt = _step_unit(u, None, factory, fresh)
+    _tick, out, dt = _step_unit(u, None, factory, fresh, _WORKER_SCRATCH)
     cmp = Comparison()
     cmp.add(u.records, out)
     return cmp, dt
 
 
+def _module_of(factory: TickFactory) -> str | None:
+    """The module defining `factory` (a compiled classmethod names it only on its class)."""
+    for obj in (factory, getattr(factory, "__self__", None)):
+        mod = getattr(obj, "__module__", None)
+        if isinstance(mod, str) and mod not in ("builtins", "__main__", "__mp_main__"):
+            return mod
+    return None
+
+
+def _worker_context(factory: TickFactory) -> Any:
+    """Workers forked from a fork server: a fresh interpreter started once (whatever threads or
+    libraries this process has started), with this module and the factory's (numpy, the tick)
+    imported before it forks. Each spawned worker imported them on its own, ~0.3 s of CPU apiece.
+    The server's module list is fixed when it first starts; later factories' modules are
+    imported by the workers that unpickle them."""
+    try:
+        ctx = mp.get_context("forkserver")
+    except ValueError:                       # no fork server on this platform
+        return mp.get_context("spawn")
+    ctx.set_forkserver_preload([m for m in (__name__, _module_of(factory)) if m])
+    return ctx
+
+
+_NO_RECORDS = np.zeros(0, RECORD_DTYPE)
+HEAD_START = True       # this process steps the first units while the workers start
+
+
+def _ready() -> None:
+    """A task that only starts a worker."""
+
+
+def _fork_server() -> Any:
+    """multiprocessing's fork server of this process (None if this Python has none)."""
+    try:
+        from multiprocessing import forkserver  # noqa: PLC0415
+    except ImportError:
+        return None
+    return getattr(forkserver, "_forkserver", None)
+
+
 class RerunWorkerError(RuntimeError):
     """A re-run worker process ended without a result."""
+
+
+class _Slots:
+    """Files in shared memory (/dev/shm where there is one) that carry the units' records to
+    the workers: one copy in, read in place there. Pickled, a batch went through the pipe with
+    half a dozen copies between the two processes. A slot is used again once its unit's result
+    is in; one that is too small gets a larger file."""
+
+    def __init__(self, count: int) -> None:
+        shm = "/dev/shm"
+        self.dir = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else tempfile.gettempdir()
+        self.files: list[tuple[str, mmap.mmap] | None] = [None] * count
+        self.free = list(range(count))
+        self._remove_stale()
+
+    def _remove_stale(self) -> None:
+        """Slot files of re-runs whose process is gone (killed before it could remove them)."""
+        try:
+            names = os.listdir(self.dir)
+        except OSError:
+            return
+        for name in names:
+            parts = name.split("-")
+            if len(parts) < 4 or parts[:2] != ["rtcontrol", "rerun"] or not parts[2].isdigit():
+                continue
+            try:
+                os.kill(int(parts[2]), 0)
+            except ProcessLookupError:
+                try:
+                    os.unlink(os.path.join(self.dir, name))
+                except OSError:
+                    pass
+            except OSError:           # alive, another user's
+                pass
+
+    def put(self, records: np.ndarray) -> _Shared | None:
+        """The records in a free slot (None: none free, or not records this can carry)."""
+        if not self.free or records.dtype != RECORD_DTYPE or not records.flags.c_contiguous:
+            return None
+        nbytes = records.nbytes
+        k = self.free[-1]
+        cur = self.files[k]
+        if cur is None or len(cur[1]) < nbytes:
+            self._drop(k)
+            size = -(-max(nbytes + nbytes // 4, 1 << 20) // mmap.PAGESIZE) * mmap.PAGESIZE
+            try:
+                fd, path = tempfile.mkstemp(prefix=f"rtcontrol-rerun-{os.getpid()}-", dir=self.dir)
+            except OSError:
+                return None
+            try:
+                os.ftruncate(fd, size)
+                mm = mmap.mmap(fd, size)
+            except OSError:
+                os.unlink(path)
+                return None
+            finally:
+                os.close(fd)
+            cur = self.files[k] = (path, mm)
+        if nbytes:
+            dst = np.frombuffer(cur[1], np.uint8, count=nbytes)
+            dst[:] = records.reshape(-1).view(np.uint8)
+            del dst
+        self.free.pop()
+        return k, cur[0], len(records)
+
+    def release(self, ref: _Shared | None) -> None:
+        if ref is not None:
+            self.free.append(ref[0])
+
+    def _drop(self, k: int) -> None:
+        cur, self.files[k] = self.files[k], None
+        if cur is None:
+            return
+        try:
+            cur[1].close()
+        except BufferError:            # still viewed here: unmapped when collected
+            pass
+        os.unlink(cur[0])              # a worker's mapping of it stays valid
+
+    def close(self) -> None:
+        for k in range(len(self.files)):
+            try:
+                self._drop(k)
+            except OSError:
+                pass
 
 
 class _Parallel:
@@ -287,30 +464,67 @@ class _Parallel:
 
     def __init__(self, factory: TickFactory, cmp: Comparison, jobs: int) -> None:
         self.factory, self.cmp = factory, cmp
-        # spawn: a fresh interpreter, whatever threads or libraries this process has started
-        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"))
-        self.pending: deque[tuple[_Unit, Future[tuple[Comparison, float]]]] = deque()
+        ctx = _worker_context(factory)
+        self._server = _fork_server() if ctx.get_start_method() == "forkserver" else None
+        self._own_server = self._server is not None and getattr(self._server, "_forkserver_pid", 1) is None
+        self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+        self.pending: deque[tuple[_Unit, _Shared | None, Future[tuple[Comparison, float]]]] = deque()
         self.limit = 2 * jobs
+        self.slots = _Slots(self.limit + 1)
         self.serial: _Serial | None = None
         self._seconds = 0.0
+        # Starting the workers blocks for as long as the fork server takes to import (~0.3 s,
+        # one core): meanwhile this process steps the first units itself, one tick running on
+        # from the log's start, as the serial re-run does.
+        self.head: _Serial | None = _Serial(factory, Comparison()) if HEAD_START else None
+        self._starting = threading.Thread(target=self._start_workers, args=(jobs,),
+                                          name="rerun-start-workers", daemon=True)
+        self._starting.start()
+
+    def _start_workers(self, jobs: int) -> None:
+        try:
+            for _ in range(jobs):           # one worker started per task while none is idle
+                self.pool.submit(_ready)
+        except (RuntimeError, OSError):     # a pool that cannot start shows in the units' results
+            pass
 
     @property
     def seconds(self) -> float:
-        return self._seconds + (self.serial.seconds if self.serial is not None else 0.0)
+        head = self.head.seconds if self.head is not None and self.head is not self.serial else 0.0
+        return self._seconds + head + (self.serial.seconds if self.serial is not None else 0.0)
+
+    def _step_head(self, u: _Unit) -> bool:
+        """Step `u` here if the workers are still starting (True); the first difference makes
+        this tick the serial one from there on."""
+        head = self.head
+        if head is None:
+            return False
+        if not self._starting.is_alive():
+            self._seconds += head.seconds
+            self.head = None
+            return False
+        c = head.cmp = Comparison()
+        head.submit(u)
+        self.cmp.merge(c)
+        if not c.identical:
+            head.cmp = self.cmp
+            self.serial = head
+        return True
 
     def _collect(self) -> None:
-        u, f = self.pending.popleft()
+        u, ref, f = self.pending.popleft()
         try:
             c, dt = f.result()
         except BrokenProcessPool as exc:
             raise RerunWorkerError(f"a re-run worker process ended abruptly ({exc}); "
                                    "run with one process (--jobs 1)") from exc
+        self.slots.release(ref)
         if c.identical:
             self.cmp.merge(c)
             self._seconds += dt
             return
-        rest = [u, *(pu for pu, _ in self.pending)]
-        for _, pf in self.pending:
+        rest = [u, *(pu for pu, _, _ in self.pending)]
+        for _, _, pf in self.pending:
             pf.cancel()
         self.pending.clear()
         self.pool.shutdown(wait=False, cancel_futures=True)
@@ -322,7 +536,14 @@ class _Parallel:
         if self.serial is not None:
             self.serial.submit(u)
             return
-        self.pending.append((u, self.pool.submit(_work, self.factory, u)))
+        if self._step_head(u):
+            return
+        ref = self.slots.put(u.records)
+        if ref is None:
+            f = self.pool.submit(_work, self.factory, u)
+        else:       # the records through the slot, the rest pickled
+            f = self.pool.submit(_work, self.factory, dataclasses.replace(u, records=_NO_RECORDS), ref)
+        self.pending.append((u, ref, f))
         while len(self.pending) > self.limit:
             self._collect()
 
@@ -331,9 +552,23 @@ class _Parallel:
             while self.pending:
                 self._collect()
         finally:
-            for _, f in self.pending:
+            for _, _, f in self.pending:
                 f.cancel()
+            self._starting.join()
             self.pool.shutdown(wait=True, cancel_futures=True)
+            self.slots.close()
+            self._stop_server()
+
+    def _stop_server(self) -> None:
+        """Stop the fork server this re-run started: else it lives as long as this process,
+        numpy and the tick loaded, and the workers' CPU time and memory are never counted in
+        this process's (it is waited for here, and it waits for its workers)."""
+        stop = getattr(self._server, "_stop", None)
+        if self._own_server and stop is not None:
+            try:
+                stop()
+            except OSError:
+                pass
 
 
 def rerun(log: LogSource, factory: TickFactory, progress: Progress | None = None,
