@@ -142,17 +142,24 @@ def bad_values(draw: st.DrawFn) -> tuple[str, int, object]:
     return name, draw(st.integers(0, max(n - 1, 0))) if n else -1, value
 
 
-@needs_librt
-@settings(max_examples=200, deadline=None)
-@given(tick_ios(), bad_values())
-def test_a_value_struct_refuses_raises_structs_error_and_the_next_pack_is_whole(io, bad):
-    name, index, value = bad
+def _set_bad(io, name, index, value) -> bool:
+    """Put a bad value into io's field (or its item); False where the typed attribute refuses it."""
     try:
         if index < 0:
             setattr(io, name, value)
         else:
             getattr(io, name)[index] = value
     except TypeError:
+        return False
+    return True
+
+
+@needs_librt
+@settings(max_examples=200, deadline=None)
+@given(tick_ios(), bad_values())
+def test_a_value_struct_refuses_raises_structs_error_and_the_next_pack_is_whole(io, bad):
+    name, index, value = bad
+    if not _set_bad(io, name, index, value):
         return      # compiled, a typed attribute refuses a non-int before any packing
     errors = []
     for pack in (pack_io, tickio.FieldPacker().pack_into):
@@ -319,12 +326,7 @@ def test_pack_outputs_refuses_what_struct_refuses_with_its_error_and_its_bytes(i
     name, index, value = bad
     if name not in OUTPUT_FIELDS:
         return
-    try:
-        if index < 0:
-            setattr(io, name, value)
-        else:
-            getattr(io, name)[index] = value
-    except TypeError:
+    if not _set_bad(io, name, index, value):
         return      # compiled, a typed attribute refuses a non-int before any packing
     results = []
     for pack in (_struct_pack_outputs, tickio.pack_outputs):
