@@ -188,6 +188,7 @@ class Daemon:
             else:
                 self.control = ControlPlane(self.socket_path, self.socket_mode, self.handle_command,
                                             self.handle_payload, self.published_replies,
+                                            publish_fast=self.published_loop,
                                             rate=control_socket.RATE,
                                             on_exit=self._on_control_exit)
                 self.control.bind()
@@ -237,15 +238,20 @@ class Daemon:
         code = control.proc.poll() if control.proc is not None else None
         if control.restart():
             log.error("control socket process ended (exit %s): restarted (%d so far)", code, control.restarts)
-            self._status_cache = None
+            self._refresh_status()
             return True
         log.critical("control socket process ended (exit %s) and keeps ending: stopping the robot", code)
         self._control_failed = True
         return False
 
-    def published_replies(self) -> dict[str, str]:
-        """What the control-plane process answers without asking: argument-less status and help."""
-        return {"status": self._status_reply(fresh=True), "help": self.handle_command("help", "")}
+    def published_replies(self) -> dict[str, Any]:
+        """What the control-plane process answers without asking: argument-less status and help.
+        This is the daemon's slowly changing part of the status (ControlPlane.publish)."""
+        return {"status": self.daemon_status(), "help": self.handle_command("help", "")}
+
+    def published_loop(self) -> dict[str, Any]:
+        """The status fields that change every cycle, published at the snapshot's own rate."""
+        return {"status": self.loop_status()}
 
     def _start_system(self) -> None:
         if KEEP_HEAP and self.system.app.service.realtime.lock_memory:
@@ -274,11 +280,17 @@ class Daemon:
 
     def _log_problem(self, message: str) -> None:
         """The recorder's watcher found its writer dead or hung (it logs the error itself)."""
-        self._status_cache = None
+        self._refresh_status()
         try:
             self.notifier.status(f"{self.status_line()}; log writer: {message}")
         except Exception:  # noqa: BLE001 - STATUS is best effort
             log.exception("STATUS update failed")
+
+    def _refresh_status(self) -> None:
+        """Something the daemon's part of the status shows changed: rebuild it now."""
+        self._status_cache = None
+        if self.control is not None:
+            self.control.publish()
 
     def _wait_first_cycles(self) -> None:
         deadline = time.monotonic() + self.opt.ready_timeout_s
@@ -295,12 +307,20 @@ class Daemon:
 
     def status(self) -> dict[str, Any]:
         """The `status` reply: the loop's own status plus the daemon's view."""
-        out: dict[str, Any] = {}
-        if self.loop is not None:
-            out.update(_jsonable(self.loop.status()))
-        out["emulator"] = self.opt.emulator
-        out["pid"] = os.getpid()
+        out = self.loop_status()
+        out.update(self.daemon_status())
+        return out
+
+    def loop_status(self) -> dict[str, Any]:
+        """The part of the status that changes every cycle: the loop's own, and the uptime."""
+        out: dict[str, Any] = _jsonable(self.loop.status()) if self.loop is not None else {}
         out["uptime_s"] = round(time.monotonic() - self.started_monotonic, 1)
+        return out
+
+    def daemon_status(self) -> dict[str, Any]:
+        """The daemon's view: settings, helper processes, log writer (they change seldom, and
+        cost more to gather than the loop's fields)."""
+        out: dict[str, Any] = {"emulator": self.opt.emulator, "pid": os.getpid()}
         out["watchdog"] = {
             "systemd": self.notifier.watchdog_enabled,
             "interval_s": self.notifier.watchdog_s,

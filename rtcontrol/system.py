@@ -25,6 +25,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,10 @@ from rtcontrol.runtime.log_schema import jsonable
 from rtcontrol.runtime.loop import FakeClock, Loop, MonotonicClock, RealtimeSettings
 from rtcontrol.runtime.tick import Tick
 
+# With the emulator answered inline, the loop's switch interval while it sleeps (Loop._run): a
+# thread holding the interpreter lock when the loop wakes keeps it at most about this long.
+# Measured at 1 ms (docs/performance.md): lateness p99 ~130 us, a third of the overruns of 200 us
+INLINE_ASLEEP_SWITCH_S = 50e-6
 LOCKSTEP_WRITER_WAIT_S = 30.0   # a lockstep loop waits this long for the log writer, then drops
 
 
@@ -73,8 +78,6 @@ class System:
                  drive_profile: str | None = None, live: str | None = None) -> None:
         if channel is not None and channel != app.bus.channel:
             # one unit instance per CAN interface (rtcontrol@can0): the instance names the channel
-            from dataclasses import replace  # noqa: PLC0415
-
             app = replace(app, bus=replace(app.bus, channel=channel))
         if drive_profile is not None:
             # every node described by this drive profile (and the emulator impersonating it)
@@ -107,8 +110,6 @@ class System:
         self.realtime = realtime
         ctl = app.controller
         if controller is not None and controller != ctl.controller:
-            from dataclasses import replace  # noqa: PLC0415
-
             ctl = replace(ctl, controller=controller)
         self.controller_config = ctl
         self.bus: Any = None
@@ -209,6 +210,12 @@ class System:
             rt = self.realtime if self.realtime is not None else (
                 RealtimeSettings(freeze_gc=False, switch_interval_s=0.0) if self.lockstep
                 else app.service.realtime)
+            inline = emu is not None and not self.lockstep
+            if inline and rt.switch_interval_s and not rt.cycle_switch_interval_s:
+                # the inline emulator's cycle never waits outside the interpreter: the other
+                # threads of this process wait for the loop's cycle, the loop only briefly for them
+                rt = replace(rt, switch_interval_s=min(rt.switch_interval_s, INLINE_ASLEEP_SWITCH_S),
+                             cycle_switch_interval_s=app.bus.period_ns * 1e-9)
             truth = self.emulator.true_pose if self.emulator is not None else None
             self.loop = Loop(self.tick, self.transport, self.clock, app.bus.period_ns,
                              app.bus.feedback_deadline_ns, self.recorder, rt, truth=truth)

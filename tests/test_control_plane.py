@@ -25,7 +25,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_daemon import START_TIMEOUT, WAIT, DaemonProcess, make_config  # noqa: I001
 
-from rtcontrol.runtime.control_plane import MAX_RESTARTS, _published
+from rtcontrol.runtime import control_plane
+from rtcontrol.runtime.control_plane import MAX_RESTARTS, ControlPlane, _published
 from rtcontrol.runtime.control_socket import ControlServer, request
 from rtcontrol.runtime.snapshot import SharedSnapshot, SnapshotError
 
@@ -105,6 +106,77 @@ def test_a_publisher_stuck_in_mid_write_leaves_the_last_consistent_answer():
     finally:
         reader.close()
         snap.close()
+
+
+_json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**53, 2**53) | st.text(max_size=20)
+    | st.floats(allow_nan=False, allow_infinity=False),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12)
+_parts = st.dictionaries(st.text(min_size=1, max_size=8), _json_values, max_size=6)
+
+
+@settings(max_examples=80, deadline=None)
+@given(fast=_parts, slow=_parts, help_text=st.text(max_size=40))
+def test_a_status_in_two_parts_reads_back_as_one_merged_reply(fast, slow, help_text):
+    """The publisher splices the daemon's part (serialised once per SLOW_PUBLISH_S) beside the
+    loop's; the reader's reply equals one JSON object of both, the slow part's keys last, as a
+    dict merge computes it; a string reply passes through as it is."""
+    snap = SharedSnapshot.create(capacity=1 << 16)
+    reader = SharedSnapshot.attach(os.dup(snap.fd))
+    try:
+        enc = control_plane._dumps
+        snap.publish(control_plane.compose_publication(
+            {"status": enc(fast)}, {"status": enc(slow), "help": enc("ok " + help_text)}))
+        answer = _published(reader)
+        reply = answer("status", "")
+        assert reply is not None and reply.startswith("ok ")
+        assert json.loads(reply[3:]) == {**fast, **slow}
+        assert list(json.loads(reply[3:])) == list({**fast, **slow})
+        assert answer("help", "") == "ok " + help_text
+        assert answer("status", "x") is None          # with an argument: forwarded
+        assert answer("nothing", "") is None
+    finally:
+        reader.close()
+        snap.close()
+
+
+def test_the_daemons_part_is_rebuilt_seldom_and_the_loops_every_time(monkeypatch):
+    """publish(everything=False) (the publication thread) builds the slow part once per
+    SLOW_PUBLISH_S, the fast part every time; publish() (after a command) builds both."""
+    now = [1000.0]
+    monkeypatch.setattr(control_plane.time, "monotonic", lambda: now[0])
+    calls = {"slow": 0, "fast": 0}
+
+    def slow():
+        calls["slow"] += 1
+        return {"status": {"pid": calls["slow"]}, "help": "ok help"}
+
+    def fast():
+        calls["fast"] += 1
+        return {"status": {"cycle": calls["fast"]}}
+
+    plane = ControlPlane("/nonexistent/ctl.sock", 0o600, lambda c, a: "", lambda c, n, t: "", slow,
+                         publish_fast=fast)
+    plane.snapshot = SharedSnapshot.create(capacity=4096)
+    reader = SharedSnapshot.attach(os.dup(plane.snapshot.fd))
+    answer = _published(reader)
+    try:
+        plane.publish(everything=False)
+        for _ in range(3):
+            now[0] += control_plane.SLOW_PUBLISH_S / 4
+            plane.publish(everything=False)
+        assert calls == {"slow": 1, "fast": 4}
+        assert json.loads(answer("status", "")[3:]) == {"cycle": 4, "pid": 1}
+        now[0] += control_plane.SLOW_PUBLISH_S
+        plane.publish(everything=False)
+        assert calls == {"slow": 2, "fast": 5}
+        plane.publish()                                   # after a forwarded command
+        assert calls == {"slow": 3, "fast": 6}
+        assert json.loads(answer("status", "")[3:]) == {"cycle": 6, "pid": 3}
+    finally:
+        reader.close()
+        plane.snapshot.close()
 
 
 def test_snapshot_under_concurrent_writes_reads_only_published_values():

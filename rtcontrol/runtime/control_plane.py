@@ -6,9 +6,18 @@
     daemon before the bus is touched)        -->   ControlServer: parsing, limits, timeouts
     publishes {command: reply} (status, help)      answers argument-less requests of a published
     into a SharedSnapshot at PUBLISH_S       -->   command from the snapshot, in its I/O thread
+    (the loop's part; the daemon's own part        (merges a reply's parts once per publication)
+    at SLOW_PUBLISH_S and after each command)
     "control-link" thread: one request at a  <-->  forwards every other request (one at a time,
     time -> Daemon.handle_command / _payload       from its worker thread) over a socketpair
     holds the write end of a liveness pipe   -->   exits when it reads EOF (and PR_SET_PDEATHSIG)
+
+A published reply is a string (sent as it is), or parts: JSON objects merged in order and sent as
+"ok " + JSON. The status is two parts: the loop's fields (cheap, every PUBLISH_S) and the daemon's
+view (log writer, planner, settings: ~10x the work, every SLOW_PUBLISH_S and after every forwarded
+command). Whatever the publisher thread does holds the daemon's interpreter lock, and a loop thread
+waking meanwhile waits for it up to the switch interval: building the whole status 20 times a
+second took the 1 ms loop's wake-up lateness p99 from ~60 us to ~230 us.
 
 A status flood, many clients or slow clients are the child's work: the daemon's interpreter (and
 so the loop thread's GIL) sees a fixed publication rate and only the commands that reach it, one
@@ -50,7 +59,8 @@ from rtcontrol.runtime.snapshot import SharedSnapshot, SnapshotError
 
 log = logging.getLogger("rtcontrol.control_plane")
 
-PUBLISH_S = 0.05            # status age at most this (as the in-process snapshot before)
+PUBLISH_S = 0.05            # the loop's status fields are at most this old
+SLOW_PUBLISH_S = 0.5        # the daemon's own, at most this (and fresh after every command)
 LINK_TIMEOUT_S = 30.0       # the daemon answers a forwarded request within this, or it is an error
 MAX_LINK_MESSAGE = control_socket.MAX_PAYLOAD * 2 + 4096   # a payload JSON-escaped, plus the frame
 MAX_RESTARTS = 5
@@ -60,6 +70,8 @@ PR_SET_PDEATHSIG = 1        # include/uapi/linux/prctl.h
 
 CommandHandler = Callable[[str, str], str]
 PayloadHandler = Callable[[str, str, str], str]
+# {command: reply string | JSON object (a part of the reply)}
+Publication = Callable[[], dict[str, Any]]
 
 
 # -- the daemon's side ---------------------------------------------------------------------------
@@ -71,13 +83,17 @@ class ControlPlane:
     (the daemon's main thread): PR_SET_PDEATHSIG fires when the spawning thread ends."""
 
     def __init__(self, path: str, mode: int, handler: CommandHandler, payload_handler: PayloadHandler,
-                 publish: Callable[[], dict[str, str]], *, rate: float | None = None,
-                 on_exit: Callable[[], None] | None = None) -> None:
+                 publish: Publication, *, publish_fast: Publication | None = None,
+                 rate: float | None = None, on_exit: Callable[[], None] | None = None) -> None:
         self.path = os.path.abspath(path)
         self.mode = mode
         self.handler = handler
         self.payload_handler = payload_handler
-        self.publish_fn = publish
+        self.publish_fn = publish            # every SLOW_PUBLISH_S, and on publish(everything)
+        self.publish_fast = publish_fast     # every PUBLISH_S; its parts come first in a reply
+        self._slow: dict[str, bytes] | None = None
+        self._slow_at = 0.0
+        self.publications = [0, 0]           # [all parts, the fast part only]
         self.rate = rate
         self.on_exit = on_exit
         self.listener: socket.socket | None = None
@@ -133,14 +149,24 @@ class ControlPlane:
 
     # -- publication ---------------------------------------------------------------------------
 
-    def publish(self) -> None:
-        """Write the current replies of the published commands into the snapshot."""
+    def publish(self, everything: bool = True) -> None:
+        """Write the current replies of the published commands into the snapshot: every part,
+        or (everything=False) the fast part and the slow one only once it is SLOW_PUBLISH_S old."""
         snap = self.snapshot
         if snap is None:
             return
         with self._publish_lock:   # built and written in order: never an older one last
             try:
-                data = json.dumps(self.publish_fn(), separators=(",", ":")).encode()
+                now = time.monotonic()
+                slow = self._slow
+                if everything or slow is None or now - self._slow_at >= SLOW_PUBLISH_S:
+                    slow = self._slow = {k: _dumps(v) for k, v in self.publish_fn().items()}
+                    self._slow_at = now
+                    self.publications[0] += 1
+                else:
+                    self.publications[1] += 1
+                fast = self.publish_fast() if self.publish_fast is not None else {}
+                data = compose_publication({k: _dumps(v) for k, v in fast.items()}, slow)
             except Exception:  # noqa: BLE001 - a status hiccup must not end publication
                 log.exception("control plane: building the status snapshot failed")
                 return
@@ -151,7 +177,7 @@ class ControlPlane:
 
     def _publish_loop(self) -> None:
         while not self._quit.wait(PUBLISH_S):
-            self.publish()
+            self.publish(everything=False)
 
     # -- the child -----------------------------------------------------------------------------
 
@@ -274,6 +300,36 @@ class ControlPlane:
             return f"error internal: {type(exc).__name__}: {exc}"
 
 
+def _dumps(value: Any) -> bytes:
+    return json.dumps(value, separators=(",", ":")).encode()
+
+
+def compose_publication(fast: dict[str, bytes], slow: dict[str, bytes]) -> bytes:
+    """One JSON object {command: reply}: a command with parts on both sides gets the list
+    [fast, slow]. The slow side is serialised once per SLOW_PUBLISH_S and spliced in as bytes."""
+    items = []
+    for key in {**fast, **slow}:
+        parts = [p for p in (fast.get(key), slow.get(key)) if p is not None]
+        value = parts[0] if len(parts) == 1 else b"[" + b",".join(parts) + b"]"
+        items.append(_dumps(key) + b":" + value)
+    return b"{" + b",".join(items) + b"}"
+
+
+def render_reply(value: Any) -> str | None:
+    """A published reply as sent to a client: a string as it is; a JSON object, or a list of
+    them merged in order, as "ok " + JSON; anything else is not a reply (None: forward)."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, dict):
+        return "ok " + json.dumps(value, separators=(",", ":"))
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        merged: dict[str, Any] = {}
+        for part in value:
+            merged.update(part)
+        return "ok " + json.dumps(merged, separators=(",", ":"))
+    return None
+
+
 def _effective_level() -> int:
     return logging.getLogger("rtcontrol").getEffectiveLevel()
 
@@ -324,10 +380,12 @@ def _published(snapshot: SharedSnapshot) -> Callable[[str, str], str | None]:
                 # last consistent copy, or forward (None) before the first; read again next time
                 pass
             else:
-                state["replies"] = json.loads(data) if data else {}
+                published = json.loads(data) if data else {}
+                # rendered once per publication, not once per request
+                state["replies"] = {k: render_reply(v) for k, v in published.items()} \
+                    if isinstance(published, dict) else {}
                 state["seq"] = seq
-        reply = state["replies"].get(command)
-        return reply if isinstance(reply, str) else None
+        return state["replies"].get(command)
 
     return answer
 

@@ -96,6 +96,10 @@ class RealtimeSettings:
     lock_memory: bool = False         # mlockall(MCL_CURRENT | MCL_FUTURE)
     freeze_gc: bool = True
     switch_interval_s: float = 0.0002
+    # > 0: the interpreter's switch interval is switch_interval_s only while the loop sleeps and
+    # this while it runs its cycle (see Loop._run); for a cycle that never waits outside the
+    # interpreter (the in-process emulator answered inline), 0 = one interval throughout
+    cycle_switch_interval_s: float = 0.0
 
 
 @dataclass
@@ -144,6 +148,8 @@ def apply_realtime(rt: RealtimeSettings) -> RealtimeReport:
     if rt.switch_interval_s:
         sys.setswitchinterval(rt.switch_interval_s)
         rep.switch_interval = f"{sys.getswitchinterval() * 1e6:.0f} us"
+        if rt.cycle_switch_interval_s:
+            rep.switch_interval += f" asleep, {rt.cycle_switch_interval_s * 1e6:.0f} us in a cycle"
     if rt.freeze_gc:
         gc.collect()
         gc.freeze()
@@ -283,6 +289,8 @@ class Loop:
                 pass
             raise
         finally:
+            if self.rt.cycle_switch_interval_s and self.rt.switch_interval_s:
+                sys.setswitchinterval(self.rt.switch_interval_s)   # not left at the cycle's
             self.running = False
             with self._lock:
                 while self._pending:
@@ -299,8 +307,20 @@ class Loop:
         perf = time.perf_counter_ns
         tick.stage_clock = perf   # stage times of the tick, on the same clock as the phases
         next_t = clock.now_ns() + period
+        # A thread waiting for the interpreter lock asks its holder to drop it after the switch
+        # interval, read when it starts to wait. Short while the loop sleeps: a thread holding
+        # the lock when the loop wakes gives it up soon. Long while the cycle runs: a thread
+        # that starts waiting then does not cut into the cycle; it runs once the loop sleeps.
+        # Only for a cycle that does not itself release the lock to wait (see RealtimeSettings).
+        asleep_si = self.rt.switch_interval_s
+        cycle_si = self.rt.cycle_switch_interval_s if asleep_si else 0.0
+        set_si = sys.setswitchinterval
         while not self._stop.is_set():
+            if cycle_si:
+                set_si(asleep_si)
             clock.sleep_until(next_t)
+            if cycle_si:
+                set_si(cycle_si)
             wake = clock.now_ns()
             late = wake - next_t
             if late >= period:
