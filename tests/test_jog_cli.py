@@ -109,9 +109,17 @@ def jog_server(tmp_path):
         srv.close()
 
 
-def _client(sock, *args, stdin=subprocess.DEVNULL):
+def _client(sock, *args, stdin=subprocess.DEVNULL, **kwargs):
     return subprocess.Popen([sys.executable, "-m", "rtcontrol", "ctl", "--socket", str(sock), *args],
-                            stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                            stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            **kwargs)
+
+
+def _sigint_default() -> None:
+    # A test runner started in the background (`cmd &` without job control) ignores SIGINT, and a
+    # child inherits that: Python then installs no KeyboardInterrupt handler. An operator's
+    # terminal delivers Ctrl-C with the default disposition; give the client that.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 RELEASED = "jog released: the deadman brakes it to rest"
@@ -141,7 +149,7 @@ def test_client_renews_until_stdin_ends(jog_server):
 
 def test_client_lets_go_on_ctrl_c(jog_server):
     srv, handler = jog_server()
-    p = _client(srv.path, "jog", "x", "0.01", stdin=subprocess.PIPE)
+    p = _client(srv.path, "jog", "x", "0.01", stdin=subprocess.PIPE, preexec_fn=_sigint_default)
     handler.wait_for(3)
     p.send_signal(signal.SIGINT)                      # its input stays open: only the signal ends it
     out, err = p.stdout.read(), p.stderr.read()
