@@ -362,12 +362,12 @@ class Daemon:
                                  "heartbeat_age_s": _round(recorder.heartbeat_age_s(), 3)}
         return out
 
-    def _status_reply(self, fresh: bool = False) -> str:
+    def _status_reply(self) -> str:
         """The status reply, rebuilt at most every STATUS_MAX_AGE_S: a flood of requests costs
         the socket thread a copy, not a walk over the loop's state each."""
         now = time.monotonic()
         cached = self._status_cache
-        if not fresh and cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
+        if cached is not None and now - cached[0] < STATUS_MAX_AGE_S:
             return cached[1]
         text = "ok " + json.dumps(self.status(), separators=(",", ":"))
         self._status_cache = (now, text)

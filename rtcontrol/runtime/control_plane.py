@@ -93,7 +93,6 @@ class ControlPlane:
         self.publish_fast = publish_fast     # every PUBLISH_S; its parts come first in a reply
         self._slow: dict[str, bytes] | None = None
         self._slow_at = 0.0
-        self.publications = [0, 0]           # [all parts, the fast part only]
         self.rate = rate
         self.on_exit = on_exit
         self.listener: socket.socket | None = None
@@ -162,9 +161,6 @@ class ControlPlane:
                 if everything or slow is None or now - self._slow_at >= SLOW_PUBLISH_S:
                     slow = self._slow = {k: _dumps(v) for k, v in self.publish_fn().items()}
                     self._slow_at = now
-                    self.publications[0] += 1
-                else:
-                    self.publications[1] += 1
                 fast = self.publish_fast() if self.publish_fast is not None else {}
                 data = compose_publication({k: _dumps(v) for k, v in fast.items()}, slow)
             except Exception:  # noqa: BLE001 - a status hiccup must not end publication
