@@ -46,7 +46,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -123,7 +122,7 @@ class Emulator:
                  faults: Iterable[FaultSpec] | None = None, truth: str | Path | None = None,
                  mechanism_factory: Callable[..., Any] | None = None,
                  rx_time: str | None = None, poll_s: float | None = None, realtime: bool | None = None,
-                 history: int = 20000, bus_cfg: Any = None, tx_stamps: str | None = None) -> None:
+                 bus_cfg: Any = None, tx_stamps: str | None = None) -> None:
         if cfg is None:
             cfg = EmulatorConfig()
         elif isinstance(cfg, Mapping):
@@ -193,7 +192,6 @@ class Emulator:
         self._routes: dict[int, list[Callable[[bytes, int], None]]] = {}
         self._rpdo_routes: dict[int, list[tuple[Drive, Pdo]]] = {}
         self._sync_cobs: frozenset[int] = frozenset(d.sync_cob for d in self.drives)
-        self._history: deque[tuple[int, tuple[float, ...], tuple[float, ...]]] = deque(maxlen=history)
         self._pose: tuple[tuple[float, ...], tuple[float, ...]] = ((0.0,) * 3, (0.0,) * 3)
         self._truth: TruthWriter | None = None
         self._physics_t = 0.0
@@ -242,7 +240,7 @@ class Emulator:
         if self.tx_stamps != "bus" and hasattr(self._bus, "preserve_timestamps"):
             self._bus.preserve_timestamps = True   # python-can virtual bus: keep the drive's stamp
         self._wall_to_clock = self._now() - time.time_ns()
-        self._set_pose(0)
+        self._set_pose()
         self._worker = threading.Thread(target=self._run, name="drive-emulator", daemon=True)
         self._worker.start()
         if not self._booted.wait(timeout):
@@ -324,18 +322,7 @@ class Emulator:
         X, Xd = self._pose
         return np.array(X), np.array(Xd)
 
-    def pose_at(self, k: int) -> tuple[Any, Any]:
-        """(X, Xd) at SYNC k (0 = start), from a bounded history; KeyError when not held."""
-        import numpy as np
-
-        for kk, X, Xd in reversed(self._history):
-            if kk == k:
-                return np.array(X), np.array(Xd)
-            if kk < k:
-                break
-        raise KeyError(f"pose of SYNC {k} not in the history")
-
-    def _set_pose(self, k: int) -> None:
+    def _set_pose(self) -> None:
         m = self.mechanism
         if isinstance(m, Mechanism):
             X, Xd = m.pose_state()      # a direct call when compiled
@@ -346,7 +333,6 @@ class Emulator:
             else:
                 X, Xd = tuple(_floats(m.X)), tuple(_floats(m.Xd))
         self._pose = (X, Xd)
-        self._history.append((k, X, Xd))
 
     # -- the thread ------------------------------------------------------------------------------------
     def _now(self) -> int:
@@ -694,7 +680,7 @@ class Emulator:
                 d.sync_latch()
         if stages is not None:
             stages.mark(sc.RPDO_LATCH)
-        self._set_pose(k)
+        self._set_pose()
         tau = [d.tau_joint for d in drives]
         if self._truth is not None:
             X, Xd = self._pose
