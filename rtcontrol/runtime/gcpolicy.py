@@ -9,7 +9,11 @@ drives' RPDO timeout after a 52-61 ms hole) came from there. Planning now runs i
 worker process (rtcontrol/checker.py); the policy stays for whatever else allocates.
 
 So, while the process runs:
-- the young generations are collected automatically as usual (short pauses, most garbage);
+- the young generations are collected automatically as usual (short pauses, most garbage). Short
+  only while the per-cycle code keeps nothing alive: only allocations count towards the next young
+  collection (tuples from the free list not even those), and one collection walks everything that
+  entered the generation since the last. A 20 000-entry history of three tuples per SYNC in the
+  emulator made it 5-25 ms every ~20 s at 1 ms (tests/test_young_generation.py keeps that out);
 - the full collection is not triggered automatically (its threshold is set out of reach);
 - `maybe_collect(quiet)` runs it when the caller says the robot is at rest with its drives
   disabled (IDLE, SAFE_STOPPED), at most every `min_interval_s`; what survives a young
