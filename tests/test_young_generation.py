@@ -40,32 +40,27 @@ CYCLES = 3000
 PER_CYCLES = 20
 
 
-def _young_after(system: System, cycles: int) -> Counter[str]:
-    """Types of the objects in the young generation after `cycles` cycles with the collector off."""
-    io = system.loop.io
-    gc.collect()
-    gc.disable()
-    try:
-        c0 = io.cycle
-        end = time.monotonic() + 300.0
-        while io.cycle < c0 + cycles:
-            assert system.thread.is_alive(), "control loop ended"
-            assert time.monotonic() < end, "timed out"
-            time.sleep(0.002)
-        young = gc.get_objects(generation=0)
-        kinds = Counter(type(o).__qualname__ for o in young)
-        del young
-        return kinds
-    finally:
-        gc.enable()
-
-
 def _wait(system: System, pred, timeout: float = 300.0) -> None:
     end = time.monotonic() + timeout
     while not pred(system.loop.io):
         assert system.thread.is_alive(), "control loop ended"
         assert time.monotonic() < end, "timed out"
         time.sleep(0.002)
+
+
+def _young_after(system: System, cycles: int) -> Counter[str]:
+    """Types of the objects in the young generation after `cycles` cycles with the collector off."""
+    gc.collect()
+    gc.disable()
+    try:
+        c0 = system.loop.io.cycle
+        _wait(system, lambda io: io.cycle >= c0 + cycles)
+        young = gc.get_objects(generation=0)
+        kinds = Counter(type(o).__qualname__ for o in young)
+        del young
+        return kinds
+    finally:
+        gc.enable()
 
 
 @pytest.mark.parametrize("controller", ["p", "pd_ff", "predictive"])
